@@ -1,0 +1,301 @@
+//! The `hvs` command line.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use hvs::camera::PinholeCamera;
+use hvs::config::{Config, Scenario};
+use hvs::kinematics::{Tdcr, TendonMm};
+use hvs::render::{self, Light, Renderer, Scene};
+use hvs::{basin, report, sim};
+
+const DEFAULT_SCENARIO: &str = "rt-config/scenarios/ibvs-basin.toml";
+
+/// Hybrid visual servoing of a tendon-driven continuum robot.
+#[derive(Parser)]
+#[command(name = "hvs", version, about, long_about = None)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Lockstep simulation of a scenario: render -> estimate -> apply, one iteration at a time.
+    /// Writes telemetry.csv, timing.csv, summary.json and plot.png per run.
+    Sim {
+        /// Scenario file (rt-config/scenarios/*.toml).
+        #[arg(long, default_value = DEFAULT_SCENARIO)]
+        scenario: PathBuf,
+        /// Output folder (default: runs/<scenario name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Render the tip camera's view at a tendon configuration to a PNG.
+    Render {
+        /// Tendon displacements q1,q2 in mm.
+        #[arg(long, value_parser = parse_pair, allow_hyphen_values = true)]
+        q: (f64, f64),
+        /// Configuration directory (robot/camera/scene/controller.toml).
+        #[arg(long, default_value = "rt-config")]
+        config_dir: PathBuf,
+        /// Light position x,y,z in mm (base frame); default from scene.toml.
+        #[arg(long, value_parser = parse_triple, allow_hyphen_values = true)]
+        light: Option<(f64, f64, f64)>,
+        /// Point-light intensity (0 = off); default from scene.toml.
+        #[arg(long)]
+        light_intensity: Option<f64>,
+        /// Ambient level; default from scene.toml.
+        #[arg(long)]
+        ambient: Option<f64>,
+        #[arg(long, default_value = "view.png")]
+        out: PathBuf,
+    },
+    /// Measure the basin of IBVS alone (largest start distance that still converges).
+    Basin {
+        #[arg(long, default_value = DEFAULT_SCENARIO)]
+        scenario: PathBuf,
+        /// Number of start directions around the target.
+        #[arg(long, default_value_t = 16)]
+        directions: usize,
+        /// Radius step in mm.
+        #[arg(long, default_value_t = 0.25)]
+        step_mm: f64,
+        /// Largest radius tried in mm.
+        #[arg(long, default_value_t = 6.0)]
+        max_mm: f64,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn parse_pair(s: &str) -> Result<(f64, f64), String> {
+    let v = parse_list(s, 2)?;
+    Ok((v[0], v[1]))
+}
+
+fn parse_triple(s: &str) -> Result<(f64, f64, f64), String> {
+    let v = parse_list(s, 3)?;
+    Ok((v[0], v[1], v[2]))
+}
+
+fn parse_list(s: &str, n: usize) -> Result<Vec<f64>, String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<f64>().map_err(|e| format!("`{x}`: {e}")))
+        .collect::<Result<_, _>>()?;
+    if v.len() != n || v.iter().any(|x| !x.is_finite()) {
+        return Err(format!(
+            "expected {n} comma-separated finite numbers, got `{s}`"
+        ));
+    }
+    Ok(v)
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Sim { scenario, out } => cmd_sim(&scenario, out),
+        Command::Render {
+            q,
+            config_dir,
+            light,
+            light_intensity,
+            ambient,
+            out,
+        } => cmd_render(q, &config_dir, light, light_intensity, ambient, &out),
+        Command::Basin {
+            scenario,
+            directions,
+            step_mm,
+            max_mm,
+            out,
+        } => cmd_basin(&scenario, directions, step_mm, max_mm, out),
+    }
+}
+
+fn progress_bar(len: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} ({elapsed}, eta {eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn cmd_sim(scenario_path: &Path, out: Option<PathBuf>) -> Result<()> {
+    let scenario = Scenario::load(scenario_path)?;
+    let runs = sim::run_specs(&scenario);
+    let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
+    let per_run = u64::from(scenario.spec.iterations);
+    let bar = progress_bar(per_run * runs.len() as u64, &scenario.spec.name);
+    let mut summaries = Vec::with_capacity(runs.len());
+    for spec in &runs {
+        let result = sim::run(&scenario, spec, |_| bar.inc(1))?;
+        let dir = if runs.len() == 1 {
+            out.clone()
+        } else {
+            out.join(format!("run-{:03}", spec.index))
+        };
+        summaries.push(report::write_run(&dir, &scenario, &result)?);
+    }
+    bar.finish_and_clear();
+    if runs.len() > 1 {
+        report::write_json(&out.join("scenario-summary.json"), &summaries)?;
+    }
+    print_summary(&scenario, &summaries, &out);
+    Ok(())
+}
+
+fn fmt_opt(v: Option<usize>) -> String {
+    v.map_or_else(|| "never".to_string(), |v| v.to_string())
+}
+
+fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path) {
+    println!(
+        "scenario {} ({}), method {}, {} iterations, {} run(s)",
+        scenario.spec.name,
+        scenario.file.display(),
+        scenario.spec.method.name(),
+        scenario.spec.iterations,
+        summaries.len()
+    );
+    println!(
+        "{:>4} {:>17} {:>9} {:>10} {:>10} {:>9} {:>12} {:>10}",
+        "run",
+        "start q (mm)",
+        "complete",
+        "conv. it.",
+        "tol. it.",
+        "final SAD",
+        "|q-q*| (mm)",
+        "it. (ms)"
+    );
+    for s in summaries.iter().take(40) {
+        println!(
+            "{:>4} {:>17} {:>9} {:>10} {:>10} {:>9.4} {:>12.4} {:>10.2}",
+            s.run,
+            format!("({:.2}, {:.2})", s.start_q_mm[0], s.start_q_mm[1]),
+            if s.task_completed { "yes" } else { "NO" },
+            fmt_opt(s.convergence_iteration),
+            fmt_opt(s.tolerance_iteration),
+            s.final_sad,
+            s.final_q_error_mm,
+            s.mean_iteration_time_s * 1e3
+        );
+    }
+    if summaries.len() > 40 {
+        println!(
+            "... {} more runs in {}",
+            summaries.len() - 40,
+            out.display()
+        );
+    }
+    let done = summaries.iter().filter(|s| s.task_completed).count();
+    println!(
+        "completed {done}/{} (|q - q*|_inf < {} mm at the end); outputs in {}",
+        summaries.len(),
+        scenario.config.controller.metrics.completion_tolerance_mm,
+        out.display()
+    );
+}
+
+fn cmd_render(
+    q: (f64, f64),
+    config_dir: &Path,
+    light_pos: Option<(f64, f64, f64)>,
+    intensity: Option<f64>,
+    ambient: Option<f64>,
+    out: &Path,
+) -> Result<()> {
+    let cfg = Config::load_dir(config_dir)?;
+    let robot = Tdcr::from_config(&cfg.robot);
+    let q = TendonMm::new(q.0, q.1);
+    if !robot.within_limits(&q) {
+        bail!(
+            "--q {q:?} mm is outside the tendon limits of +-{} mm (robot.toml tendon_limit_mm)",
+            robot.tendon_limit_mm
+        );
+    }
+    let mut light = Light::from(&cfg.scene.light);
+    if let Some((x, y, z)) = light_pos {
+        light.position_mm = nalgebra::Vector3::new(x, y, z);
+    }
+    if let Some(i) = intensity {
+        if !(0.0..=4.0).contains(&i) {
+            bail!("--light-intensity {i} is out of range (allowed 0 ..= 4)");
+        }
+        light.intensity = i;
+    }
+    if let Some(a) = ambient {
+        if !(0.0..=2.0).contains(&a) {
+            bail!("--ambient {a} is out of range (allowed 0 ..= 2)");
+        }
+        light.ambient = a;
+    }
+    let camera = PinholeCamera::from_config(&cfg.camera);
+    let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+    let mut rgb = vec![0; renderer.frame_len()];
+    renderer.render(&robot.camera_pose(&q), &light, &mut rgb);
+    render::save_png(out, &camera, &rgb).with_context(|| format!("writing {}", out.display()))?;
+    println!(
+        "wrote {} ({}x{})",
+        out.display(),
+        camera.width_px,
+        camera.height_px
+    );
+    Ok(())
+}
+
+fn cmd_basin(
+    scenario_path: &Path,
+    directions: usize,
+    step_mm: f64,
+    max_mm: f64,
+    out: Option<PathBuf>,
+) -> Result<()> {
+    if directions == 0 || !(step_mm > 0.0) || !(max_mm >= step_mm) {
+        bail!("need --directions >= 1 and 0 < --step-mm <= --max-mm");
+    }
+    let scenario = Scenario::load(scenario_path)?;
+    let steps = (max_mm / step_mm).floor() as u64;
+    let bar = progress_bar(directions as u64 * steps, "basin (runs, upper bound)");
+    let report = basin::measure(&scenario, directions, step_mm, max_mm, || bar.inc(1))?;
+    bar.finish_and_clear();
+    for d in &report.directions {
+        println!(
+            "direction {:>6.1} deg: converges up to {:.2} mm{}",
+            d.angle_deg,
+            d.converged_radius_mm,
+            d.failed_radius_mm.map_or_else(
+                || format!(" (no failure up to {max_mm} mm)"),
+                |f| format!(", fails at {f:.2} mm")
+            )
+        );
+    }
+    println!(
+        "IBVS basin around q* = {:?} mm: {:.2} mm ({} directions, step {} mm, {} iterations, tolerance {} mm)",
+        report.target_q_mm,
+        report.basin_radius_mm,
+        directions,
+        step_mm,
+        report.iterations,
+        report.tolerance_mm
+    );
+    if let Some(path) = out {
+        report::write_json(&path, &report)?;
+    }
+    Ok(())
+}

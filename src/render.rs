@@ -1,0 +1,634 @@
+//! Deterministic software renderer of the servoing scene (DESIGN.md "Camera and scene").
+//!
+//! The robot hangs from the ceiling of a textured room; the target plane (the room's floor) lies
+//! `target_distance_mm` beyond the tip of the straight robot and carries the blue square block
+//! whose top-face corners are the IBVS features, plus grey-ish props that cast shadows. One ray
+//! per pixel centre; pixels whose surface or shadow state differs from a neighbour's are
+//! re-rendered with an n x n supersampling grid (anti-aliasing where it matters, at edges).
+//! Blue is reserved for the block: every other albedo satisfies `B <= (R + G) / 2`.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+
+use crate::camera::PinholeCamera;
+use crate::config::{LightConfig, OcclusionConfig, SceneConfig};
+
+/// Albedo of the block's top face (the feature surface).
+const BLOCK_TOP_ALBEDO: [f64; 3] = [0.16, 0.27, 0.82];
+/// Albedo of the block's sides (neutral, so only the top face segments as blue).
+const BLOCK_SIDE_ALBEDO: [f64; 3] = [0.45, 0.45, 0.45];
+/// Offset along a shadow ray that keeps it off its own surface (mm).
+const SHADOW_EPS_MM: f64 = 1e-6;
+/// Marks a shadowed sample in the surface id.
+const SHADOW_BIT: u16 = 0x8000;
+
+/// Room faces (ids 0..6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum RoomFace {
+    WallNegX = 0,
+    WallPosX = 1,
+    WallNegY = 2,
+    WallPosY = 3,
+    Ceiling = 4,
+    Floor = 5,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Material {
+    Block,
+    Prop([f64; 3]),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct SceneBox {
+    min: Vector3<f64>,
+    max: Vector3<f64>,
+    material: Material,
+}
+
+/// The light of one frame (position, diffuse intensity, ambient level).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Light {
+    pub position_mm: Vector3<f64>,
+    pub intensity: f64,
+    pub ambient: f64,
+}
+
+impl From<&LightConfig> for Light {
+    fn from(cfg: &LightConfig) -> Self {
+        Self {
+            position_mm: Vector3::from(cfg.position_mm),
+            intensity: cfg.intensity,
+            ambient: cfg.ambient,
+        }
+    }
+}
+
+/// A black image-space rectangle (pixels, top-left origin).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Occluder {
+    pub x_px: u32,
+    pub y_px: u32,
+    pub width_px: u32,
+    pub height_px: u32,
+}
+
+impl From<&OcclusionConfig> for Occluder {
+    fn from(cfg: &OcclusionConfig) -> Self {
+        let [x_px, y_px, width_px, height_px] = cfg.rect_px;
+        Self {
+            x_px,
+            y_px,
+            width_px,
+            height_px,
+        }
+    }
+}
+
+/// Geometry and textures of the world (base frame, mm).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scene {
+    floor_z_mm: f64,
+    room_half_mm: f64,
+    boxes: Vec<SceneBox>,
+    texture_seed: u64,
+    edge_supersampling: u32,
+    block_size_mm: f64,
+    block_top_z_mm: f64,
+}
+
+impl Scene {
+    /// Builds the scene for a robot of backbone length `robot_length_mm`.
+    pub fn from_config(cfg: &SceneConfig, robot_length_mm: f64) -> Self {
+        let floor_z_mm = robot_length_mm + cfg.target_distance_mm;
+        let half = cfg.block_size_mm / 2.0;
+        let block_top_z_mm = floor_z_mm - cfg.block_height_mm;
+        let mut boxes = vec![SceneBox {
+            min: Vector3::new(-half, -half, block_top_z_mm),
+            max: Vector3::new(half, half, floor_z_mm),
+            material: Material::Block,
+        }];
+        boxes.extend(cfg.props.iter().map(|p| {
+            let [cx, cy] = p.center_mm;
+            let [sx, sy, sz] = p.size_mm;
+            SceneBox {
+                min: Vector3::new(cx - sx / 2.0, cy - sy / 2.0, floor_z_mm - sz),
+                max: Vector3::new(cx + sx / 2.0, cy + sy / 2.0, floor_z_mm),
+                material: Material::Prop(p.color),
+            }
+        }));
+        Self {
+            floor_z_mm,
+            room_half_mm: cfg.room_half_width_mm,
+            boxes,
+            texture_seed: cfg.texture_seed,
+            edge_supersampling: cfg.edge_supersampling,
+            block_size_mm: cfg.block_size_mm,
+            block_top_z_mm,
+        }
+    }
+
+    /// The four top-face corners of the blue block in the base frame, counter-clockwise
+    /// seen from the base (the IBVS feature points).
+    pub fn block_corners_mm(&self) -> [Point3<f64>; 4] {
+        let h = self.block_size_mm / 2.0;
+        let z = self.block_top_z_mm;
+        [
+            Point3::new(-h, -h, z),
+            Point3::new(h, -h, z),
+            Point3::new(h, h, z),
+            Point3::new(-h, h, z),
+        ]
+    }
+
+    /// Depth of the block's top face from the camera of the straight robot.
+    pub fn block_top_z_mm(&self) -> f64 {
+        self.block_top_z_mm
+    }
+
+    /// Nearest surface hit by the ray (origin inside the room): (t, surface id, normal).
+    fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> (f64, u16, Vector3<f64>) {
+        // The room is an axis-aligned box the ray starts inside: leave through the nearest face.
+        let w = self.room_half_mm;
+        let mut best_t = f64::INFINITY;
+        let mut best_id = RoomFace::Floor as u16;
+        let mut best_n = Vector3::new(0.0, 0.0, -1.0);
+        let candidates = [
+            (
+                d.x,
+                o.x,
+                -w,
+                w,
+                RoomFace::WallNegX,
+                RoomFace::WallPosX,
+                0usize,
+            ),
+            (d.y, o.y, -w, w, RoomFace::WallNegY, RoomFace::WallPosY, 1),
+            (
+                d.z,
+                o.z,
+                0.0,
+                self.floor_z_mm,
+                RoomFace::Ceiling,
+                RoomFace::Floor,
+                2,
+            ),
+        ];
+        for (dk, ok, lo, hi, face_lo, face_hi, axis) in candidates {
+            if dk.abs() < 1e-15 {
+                continue;
+            }
+            let (t, face, sign) = if dk > 0.0 {
+                ((hi - ok) / dk, face_hi, -1.0)
+            } else {
+                ((lo - ok) / dk, face_lo, 1.0)
+            };
+            if t < best_t {
+                best_t = t;
+                best_id = face as u16;
+                best_n = Vector3::zeros();
+                best_n[axis] = sign;
+            }
+        }
+        let inv = d.map(|v| 1.0 / v);
+        for (i, b) in self.boxes.iter().enumerate() {
+            if let Some((t, axis, sign)) = slab(o, &inv, b) {
+                if t > 0.0 && t < best_t {
+                    best_t = t;
+                    best_id = 6 + (i as u16) * 6 + (axis as u16) * 2 + u16::from(sign > 0.0);
+                    best_n = Vector3::zeros();
+                    best_n[axis] = sign;
+                }
+            }
+        }
+        (best_t, best_id, best_n)
+    }
+
+    /// True when a box blocks the segment from `p` to the light.
+    fn in_shadow(&self, p: &Vector3<f64>, light: &Vector3<f64>) -> bool {
+        let d = light - p;
+        let inv = d.map(|v| 1.0 / v);
+        self.boxes.iter().any(|b| {
+            slab_range(p, &inv, b)
+                .is_some_and(|(t0, t1)| t1 > SHADOW_EPS_MM && t0 < 1.0 && t0 <= t1)
+        })
+    }
+
+    /// Albedo of a surface point.
+    fn albedo(&self, id: u16, p: &Vector3<f64>) -> [f64; 3] {
+        let seed = self.texture_seed;
+        if id >= 6 {
+            let index = usize::from((id - 6) / 6);
+            let face = (id - 6) % 6;
+            return match self.boxes[index].material {
+                // Faces 4/5 are the z slabs; the top face (towards the camera) has normal -z.
+                Material::Block if face == 4 => BLOCK_TOP_ALBEDO,
+                Material::Block => BLOCK_SIDE_ALBEDO,
+                Material::Prop(c) => {
+                    let n = 0.85 + 0.3 * value_noise(p.x / 9.0 + p.z / 7.0, p.y / 9.0, seed ^ 0x55);
+                    c.map(|v| v * n)
+                }
+            };
+        }
+        match id {
+            x if x == RoomFace::Floor as u16 => floor_texture(p.x, p.y, seed),
+            x if x == RoomFace::Ceiling as u16 => {
+                let g = 0.35 + 0.3 * fbm(p.x / 80.0, p.y / 80.0, seed ^ 0x11);
+                [g * 1.05, g, g * 0.9]
+            }
+            x if x == RoomFace::WallNegX as u16 => wall_texture(p.y, p.z, 0, seed),
+            x if x == RoomFace::WallPosX as u16 => wall_texture(p.y, p.z, 1, seed),
+            x if x == RoomFace::WallNegY as u16 => wall_texture(p.x, p.z, 2, seed),
+            _ => wall_texture(p.x, p.z, 3, seed),
+        }
+    }
+
+    /// Traces one camera ray: surface id (with shadow bit) and linear RGB.
+    fn shade(&self, o: &Vector3<f64>, d: &Vector3<f64>, light: &Light) -> (u16, [f64; 3]) {
+        let (t, id, n) = self.intersect(o, d);
+        let p = o + d * t;
+        let albedo = self.albedo(id, &p);
+        let to_light = light.position_mm - p;
+        let lambert = n.dot(&to_light) / to_light.norm();
+        let mut shade = light.ambient;
+        let mut sid = id;
+        if lambert > 0.0 && light.intensity > 0.0 {
+            if self.in_shadow(&p, &light.position_mm) {
+                sid |= SHADOW_BIT;
+            } else {
+                shade += light.intensity * lambert;
+            }
+        }
+        (sid, albedo.map(|a| a * shade))
+    }
+}
+
+/// Ray/box entry: (t, axis, outward normal sign of the entered face).
+fn slab(o: &Vector3<f64>, inv: &Vector3<f64>, b: &SceneBox) -> Option<(f64, usize, f64)> {
+    let mut t_near = f64::NEG_INFINITY;
+    let mut t_far = f64::INFINITY;
+    let mut axis = 0;
+    let mut sign = 0.0;
+    for k in 0..3 {
+        let t0 = (b.min[k] - o[k]) * inv[k];
+        let t1 = (b.max[k] - o[k]) * inv[k];
+        let (lo, hi, s) = if t0 < t1 {
+            (t0, t1, -1.0)
+        } else {
+            (t1, t0, 1.0)
+        };
+        if lo > t_near {
+            t_near = lo;
+            axis = k;
+            sign = s;
+        }
+        t_far = t_far.min(hi);
+    }
+    (t_near <= t_far && t_far > 0.0).then_some((t_near, axis, sign))
+}
+
+/// Ray/box overlap interval.
+fn slab_range(o: &Vector3<f64>, inv: &Vector3<f64>, b: &SceneBox) -> Option<(f64, f64)> {
+    let mut t_near = f64::NEG_INFINITY;
+    let mut t_far = f64::INFINITY;
+    for k in 0..3 {
+        let t0 = (b.min[k] - o[k]) * inv[k];
+        let t1 = (b.max[k] - o[k]) * inv[k];
+        t_near = t_near.max(t0.min(t1));
+        t_far = t_far.min(t0.max(t1));
+    }
+    (t_near <= t_far).then_some((t_near, t_far))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Procedural textures (band-limited value noise, deterministic per seed)
+
+fn hash2(ix: i64, iy: i64, seed: u64) -> f64 {
+    let mut h = (ix as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (iy as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ seed.wrapping_mul(0x1656_67B1_9E37_79F9);
+    h ^= h >> 29;
+    h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    h ^= h >> 32;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Smooth value noise in [0, 1).
+fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
+    let (fx, fy) = (x.floor(), y.floor());
+    let (ix, iy) = (fx as i64, fy as i64);
+    let (tx, ty) = (x - fx, y - fy);
+    let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
+    let a = hash2(ix, iy, seed);
+    let b = hash2(ix + 1, iy, seed);
+    let c = hash2(ix, iy + 1, seed);
+    let d = hash2(ix + 1, iy + 1, seed);
+    let top = a + (b - a) * sx;
+    let bottom = c + (d - c) * sx;
+    top + (bottom - top) * sy
+}
+
+/// Two octaves of value noise in [0, 1).
+fn fbm(x: f64, y: f64, seed: u64) -> f64 {
+    (2.0 * value_noise(x, y, seed) + value_noise(2.0 * x + 17.3, 2.0 * y - 5.1, seed ^ 0xA5)) / 3.0
+}
+
+fn mix(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
+}
+
+fn smoothstep(edge0: f64, edge1: f64, x: f64) -> f64 {
+    let t = ((x - edge0) / (edge1 - edge0)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
+/// Warm palette with `B <= (R + G) / 2` everywhere (convex combinations keep it).
+const WARM: [[f64; 3]; 4] = [
+    [0.85, 0.35, 0.25],
+    [0.90, 0.75, 0.30],
+    [0.35, 0.70, 0.35],
+    [0.75, 0.50, 0.60],
+];
+
+fn palette(t: f64, colors: &[[f64; 3]; 4]) -> [f64; 3] {
+    let x = t.clamp(0.0, 0.999_999) * 3.0;
+    let i = x.floor() as usize;
+    mix(colors[i], colors[i + 1], x - i as f64)
+}
+
+/// Target plane: neutral grey texture near the block (so block edges mix with zero-blueness
+/// surroundings), colourful patches further out that make far views distinct.
+fn floor_texture(x: f64, y: f64, seed: u64) -> [f64; 3] {
+    let g = 0.45
+        + 0.25 * fbm(x / 14.0, y / 14.0, seed)
+        + 0.1 * value_noise(x / 45.0, y / 45.0, seed ^ 3);
+    let grey = [g, g, g];
+    let r = (x * x + y * y).sqrt();
+    let m = 0.85 * smoothstep(70.0, 130.0, r);
+    if m <= 0.0 {
+        return grey;
+    }
+    let hue = value_noise(x / 90.0 + 3.7, y / 90.0 - 1.3, seed ^ 0x77);
+    let colour = palette(hue, &WARM).map(|c| c * (0.7 + 0.6 * g));
+    mix(grey, colour, m)
+}
+
+/// Each wall its own palette and stripe direction, so strongly bent views are distinct.
+fn wall_texture(a: f64, z: f64, wall: u64, seed: u64) -> [f64; 3] {
+    const WALLS: [[[f64; 3]; 2]; 4] = [
+        [[0.80, 0.45, 0.35], [0.55, 0.30, 0.25]],
+        [[0.45, 0.70, 0.40], [0.30, 0.45, 0.25]],
+        [[0.85, 0.80, 0.45], [0.55, 0.50, 0.30]],
+        [[0.70, 0.55, 0.60], [0.45, 0.35, 0.40]],
+    ];
+    let [light, dark] = WALLS[wall as usize];
+    let n = fbm(a / 60.0, z / 60.0, seed ^ (wall + 100));
+    let stripes = 0.5 + 0.5 * ((a * (0.02 + 0.006 * wall as f64)) + 0.8 * wall as f64).sin();
+    mix(dark, light, (0.6 * n + 0.4 * stripes).clamp(0.0, 1.0))
+}
+
+// ---------------------------------------------------------------------------------------------
+// The renderer
+
+/// Renders RGB8 frames of a scene through a camera; owns its scratch buffer, so rendering
+/// allocates nothing after construction.
+#[derive(Debug, Clone)]
+pub struct Renderer {
+    scene: Scene,
+    camera: PinholeCamera,
+    ids: Vec<u16>,
+}
+
+impl Renderer {
+    pub fn new(scene: Scene, camera: PinholeCamera) -> Self {
+        let ids = vec![0; camera.pixel_count()];
+        Self { scene, camera, ids }
+    }
+
+    pub fn scene(&self) -> &Scene {
+        &self.scene
+    }
+
+    pub fn camera(&self) -> &PinholeCamera {
+        &self.camera
+    }
+
+    /// Bytes of one RGB8 frame.
+    pub fn frame_len(&self) -> usize {
+        self.camera.pixel_count() * 3
+    }
+
+    /// Renders the view of a camera at `camera_pose` (camera-to-base) into `rgb`
+    /// (row-major RGB8, `frame_len()` bytes).
+    pub fn render(&mut self, camera_pose: &Isometry3<f64>, light: &Light, rgb: &mut [u8]) {
+        assert_eq!(rgb.len(), self.frame_len(), "frame buffer size");
+        let (w, h) = (
+            self.camera.width_px as usize,
+            self.camera.height_px as usize,
+        );
+        let origin = camera_pose.translation.vector;
+        let rot = camera_pose.rotation.to_rotation_matrix();
+        for row in 0..h {
+            for col in 0..w {
+                let ray = rot
+                    * self
+                        .camera
+                        .ray_direction(col as f64 + 0.5, row as f64 + 0.5);
+                let (id, c) = self.scene.shade(&origin, &ray, light);
+                self.ids[row * w + col] = id;
+                write_rgb(&mut rgb[(row * w + col) * 3..], c);
+            }
+        }
+        // Supersample every pixel whose surface differs from its right or lower neighbour.
+        let n = self.scene.edge_supersampling.max(1) as usize;
+        if n == 1 {
+            return;
+        }
+        let inv_n = 1.0 / n as f64;
+        for row in 0..h {
+            for col in 0..w {
+                let id = self.ids[row * w + col];
+                let edge = (col + 1 < w && self.ids[row * w + col + 1] != id)
+                    || (row + 1 < h && self.ids[(row + 1) * w + col] != id)
+                    || (col > 0 && self.ids[row * w + col - 1] != id)
+                    || (row > 0 && self.ids[(row - 1) * w + col] != id);
+                if !edge {
+                    continue;
+                }
+                let mut acc = [0.0; 3];
+                for sy in 0..n {
+                    for sx in 0..n {
+                        let x = col as f64 + (sx as f64 + 0.5) * inv_n;
+                        let y = row as f64 + (sy as f64 + 0.5) * inv_n;
+                        let ray = rot * self.camera.ray_direction(x, y);
+                        let (_, c) = self.scene.shade(&origin, &ray, light);
+                        for k in 0..3 {
+                            acc[k] += to_display(c[k]);
+                        }
+                    }
+                }
+                let px = &mut rgb[(row * w + col) * 3..(row * w + col) * 3 + 3];
+                for k in 0..3 {
+                    px[k] = (acc[k] * inv_n * inv_n).round() as u8;
+                }
+            }
+        }
+    }
+}
+
+/// Linear shaded value (1.0 = white) to an 8-bit level, clamped.
+fn to_display(v: f64) -> f64 {
+    (v * 255.0).clamp(0.0, 255.0)
+}
+
+fn write_rgb(px: &mut [u8], c: [f64; 3]) {
+    for k in 0..3 {
+        px[k] = to_display(c[k]).round() as u8;
+    }
+}
+
+/// Blacks out the occluders (clipped to the image).
+pub fn apply_occluders(camera: &PinholeCamera, rgb: &mut [u8], occluders: &[Occluder]) {
+    let (w, h) = (camera.width_px, camera.height_px);
+    for o in occluders {
+        let x1 = (o.x_px + o.width_px).min(w);
+        let y1 = (o.y_px + o.height_px).min(h);
+        for row in o.y_px.min(h)..y1 {
+            let start = (row * w + o.x_px.min(w)) as usize * 3;
+            let end = (row * w + x1) as usize * 3;
+            rgb[start..end].fill(0);
+        }
+    }
+}
+
+/// Writes an RGB8 frame as PNG.
+pub fn save_png(
+    path: &std::path::Path,
+    camera: &PinholeCamera,
+    rgb: &[u8],
+) -> Result<(), image::ImageError> {
+    image::save_buffer(
+        path,
+        rgb,
+        camera.width_px,
+        camera.height_px,
+        image::ExtendedColorType::Rgb8,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kinematics::{Tdcr, TendonMm};
+
+    fn setup() -> (Renderer, Tdcr, Light) {
+        let cfg = crate::testutil::config();
+        let robot = Tdcr::from_config(&cfg.robot);
+        let scene = Scene::from_config(&cfg.scene, robot.length_mm);
+        let renderer = Renderer::new(scene, PinholeCamera::from_config(&cfg.camera));
+        (renderer, robot, Light::from(&cfg.scene.light))
+    }
+
+    #[test]
+    fn rendering_is_deterministic() {
+        let (mut r, robot, light) = setup();
+        let pose = robot.camera_pose(&TendonMm::new(1.3, -0.7));
+        let mut a = vec![0; r.frame_len()];
+        let mut b = vec![1; r.frame_len()];
+        r.render(&pose, &light, &mut a);
+        r.render(&pose, &light, &mut b);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn only_the_block_is_blue() {
+        // Far views never contain the block; no pixel there may look blue to the detector.
+        let (mut r, robot, light) = setup();
+        let mut rgb = vec![0; r.frame_len()];
+        for q in [(-10.0, 9.0), (10.0, -8.0), (13.0, 0.0), (0.0, -13.5)] {
+            r.render(
+                &robot.camera_pose(&TendonMm::new(q.0, q.1)),
+                &light,
+                &mut rgb,
+            );
+            let max_blueness = rgb
+                .chunks(3)
+                .map(|p| f64::from(p[2]) - 0.5 * (f64::from(p[0]) + f64::from(p[1])))
+                .fold(f64::MIN, f64::max);
+            assert!(max_blueness < 8.0, "q {q:?}: blueness {max_blueness}");
+        }
+    }
+
+    #[test]
+    fn every_bent_view_sees_content() {
+        // |q| <= 15 mm: no view may be flat (the room surrounds the robot).
+        let (mut r, robot, light) = setup();
+        let mut rgb = vec![0; r.frame_len()];
+        for q in [(15.0, 0.0), (-10.6, 10.6), (0.0, -15.0), (-10.0, 9.0)] {
+            r.render(
+                &robot.camera_pose(&TendonMm::new(q.0, q.1)),
+                &light,
+                &mut rgb,
+            );
+            let mean = rgb.iter().map(|&v| f64::from(v)).sum::<f64>() / rgb.len() as f64;
+            let var = rgb
+                .iter()
+                .map(|&v| (f64::from(v) - mean).powi(2))
+                .sum::<f64>()
+                / rgb.len() as f64;
+            assert!(var.sqrt() > 10.0, "q {q:?}: contrast {}", var.sqrt());
+        }
+    }
+
+    #[test]
+    fn occluders_black_out_their_rectangle() {
+        let (mut r, robot, light) = setup();
+        let mut rgb = vec![0; r.frame_len()];
+        r.render(&robot.camera_pose(&TendonMm::zeros()), &light, &mut rgb);
+        let cam = *r.camera();
+        let o = Occluder {
+            x_px: 200,
+            y_px: 10,
+            width_px: 40,
+            height_px: 5,
+        };
+        apply_occluders(&cam, &mut rgb, &[o]);
+        let w = cam.width_px as usize;
+        for row in 0..cam.height_px as usize {
+            for col in 0..w {
+                let inside = (200..224).contains(&col) && (10..15).contains(&row);
+                let px = &rgb[(row * w + col) * 3..(row * w + col) * 3 + 3];
+                if inside {
+                    assert_eq!(px, [0, 0, 0]);
+                } else {
+                    assert_ne!(px, [0, 0, 0], "pixel ({col}, {row})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn shadows_follow_the_light() {
+        let (mut r, robot, light) = setup();
+        let pose = robot.camera_pose(&TendonMm::zeros());
+        let mut a = vec![0; r.frame_len()];
+        let mut b = vec![0; r.frame_len()];
+        r.render(&pose, &light, &mut a);
+        let moved = Light {
+            position_mm: light.position_mm + Vector3::new(-300.0, 250.0, 100.0),
+            ..light
+        };
+        r.render(&pose, &moved, &mut b);
+        assert_ne!(a, b);
+        let off = Light {
+            intensity: 0.0,
+            ..light
+        };
+        r.render(&pose, &off, &mut b);
+        let mean = |v: &[u8]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
+        assert!(mean(&b) < 0.6 * mean(&a), "light off must darken the frame");
+    }
+}
