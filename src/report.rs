@@ -198,16 +198,10 @@ fn draw_panel<DB: DrawingBackend>(
     x_max: f64,
     series: &[Series<'_>],
     hline: Option<(f64, &str)>,
+    fixed_y: Option<(f64, f64)>,
 ) -> Result<(), String> {
-    let (y0, y1) = y_range(
-        series,
-        hline
-            .as_slice()
-            .iter()
-            .map(|h| h.0)
-            .collect::<Vec<_>>()
-            .as_slice(),
-    );
+    let extra: Vec<f64> = hline.iter().map(|h| h.0).collect();
+    let (y0, y1) = fixed_y.unwrap_or_else(|| y_range(series, &extra));
     let mut chart = ChartBuilder::on(area)
         .caption(title, ("sans-serif", 18))
         .margin(8)
@@ -288,6 +282,7 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             x_max,
             &[line("applied", &|r| applied_level(r.applied), BLUE)],
             None,
+            Some((-0.2, 1.2)),
         )?;
         draw_panel(
             &panels[1],
@@ -295,6 +290,7 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             x_max,
             &[line("SAD", &|r| r.sad, RED)],
             Some((0.06, "0.06")),
+            None,
         )?;
         draw_panel(
             &panels[2],
@@ -302,6 +298,7 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             x_max,
             &[line("q1", &|r| r.q_mm[0], BLUE)],
             Some((target.x, "q1*")),
+            None,
         )?;
         draw_panel(
             &panels[3],
@@ -309,6 +306,7 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             x_max,
             &[line("q2", &|r| r.q_mm[1], BLUE)],
             Some((target.y, "q2*")),
+            None,
         )?;
         draw_panel(
             &panels[4],
@@ -316,12 +314,14 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             x_max,
             &[line("dq1", &|r| r.dq_mm[0], GREEN)],
             None,
+            None,
         )?;
         draw_panel(
             &panels[5],
             "dq2 (mm)",
             x_max,
             &[line("dq2", &|r| r.dq_mm[1], GREEN)],
+            None,
             None,
         )
     };

@@ -1,0 +1,86 @@
+//! Shared helpers of the integration tests.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use hvs::camera::PinholeCamera;
+use hvs::config::Config;
+use hvs::features::{FeatureDetector, FeatureParams};
+use hvs::kinematics::{Tdcr, TendonMm};
+use hvs::render::{Light, Renderer, Scene};
+use nalgebra::Point2;
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+pub fn config_dir() -> PathBuf {
+    repo().join("rt-config")
+}
+
+pub fn scenario(name: &str) -> PathBuf {
+    config_dir().join("scenarios").join(name)
+}
+
+/// The default world: robot, renderer, detector, light.
+pub struct World {
+    pub robot: Tdcr,
+    pub camera: PinholeCamera,
+    pub renderer: Renderer,
+    pub detector: FeatureDetector,
+    pub light: Light,
+    pub rgb: Vec<u8>,
+}
+
+impl World {
+    pub fn new() -> Self {
+        Self::from_config(&Config::load_dir(&config_dir()).expect("rt-config loads"))
+    }
+
+    pub fn from_config(cfg: &Config) -> Self {
+        let robot = Tdcr::from_config(&cfg.robot);
+        let camera = PinholeCamera::from_config(&cfg.camera);
+        let renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+        let detector = FeatureDetector::new(
+            FeatureParams::from(&cfg.controller.features),
+            camera.width_px,
+            camera.height_px,
+        );
+        let rgb = vec![0; renderer.frame_len()];
+        Self {
+            robot,
+            camera,
+            renderer,
+            detector,
+            light: Light::from(&cfg.scene.light),
+            rgb,
+        }
+    }
+
+    pub fn render(&mut self, q: &TendonMm) {
+        let pose = self.robot.camera_pose(q);
+        self.renderer.render(&pose, &self.light, &mut self.rgb);
+    }
+
+    /// True projections of the block's top-face corners (None if one is behind the camera).
+    pub fn true_corners(&self, q: &TendonMm) -> Option<[Point2<f64>; 4]> {
+        let pose = self.robot.camera_pose(q);
+        let world = self.renderer.scene().block_corners_mm();
+        let mut out = [Point2::origin(); 4];
+        for (o, p) in out.iter_mut().zip(world.iter()) {
+            *o = self.camera.project(&pose.inverse_transform_point(p))?;
+        }
+        Some(out)
+    }
+}
+
+pub fn tmpdir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("hvs-test-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+pub fn read(path: &Path) -> Vec<u8> {
+    std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}

@@ -1,0 +1,132 @@
+//! Bad configuration files fail with an error naming the file, the field and the value, and
+//! nothing runs (no output folder is written).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use hvs::config::{Config, ConfigError, Scenario};
+
+/// A copy of rt-config/ in a temporary folder, with `file` replaced by `text`.
+fn config_with(tag: &str, file: &str, edit: impl Fn(&str) -> String) -> PathBuf {
+    let dir = common::tmpdir(tag);
+    let src = common::config_dir();
+    std::fs::create_dir_all(dir.join("scenarios")).unwrap();
+    for name in ["robot.toml", "camera.toml", "scene.toml", "controller.toml"] {
+        std::fs::copy(src.join(name), dir.join(name)).unwrap();
+    }
+    std::fs::copy(
+        src.join("scenarios/ibvs-basin.toml"),
+        dir.join("scenarios/ibvs-basin.toml"),
+    )
+    .unwrap();
+    let path = dir.join(file);
+    let text = std::fs::read_to_string(&path).unwrap();
+    let edited = edit(&text);
+    assert_ne!(edited, text, "the edit must change {file}");
+    std::fs::write(&path, edited).unwrap();
+    dir
+}
+
+/// Runs `hvs sim` on the scenario in `dir`; asserts failure, no output, and returns stderr.
+fn sim_fails(dir: &Path) -> String {
+    let out = dir.join("out");
+    let res = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["sim", "--scenario"])
+        .arg(dir.join("scenarios/ibvs-basin.toml"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!res.status.success(), "hvs sim must refuse a bad config");
+    assert!(!out.exists(), "nothing may run with a bad config");
+    String::from_utf8_lossy(&res.stderr).into_owned()
+}
+
+fn assert_names(msg: &str, parts: &[&str]) {
+    for p in parts {
+        assert!(msg.contains(p), "error message {msg:?} does not name {p:?}");
+    }
+}
+
+#[test]
+fn the_shipped_configuration_loads() {
+    Config::load_dir(&common::config_dir()).unwrap();
+    for entry in std::fs::read_dir(common::config_dir().join("scenarios")).unwrap() {
+        let path = entry.unwrap().path();
+        Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    }
+}
+
+#[test]
+fn unknown_field_is_rejected() {
+    let dir = config_with("unknown", "controller.toml", |t| {
+        t.replace("gain = 0.3", "gain = 0.3\ngian = 0.5")
+    });
+    let err = Config::load_dir(&dir).unwrap_err();
+    assert!(matches!(err, ConfigError::Parse { .. }));
+    let msg = err.to_string();
+    assert_names(&msg, &["controller.toml", "ibvs.gian", "unknown field"]);
+    assert_names(&sim_fails(&dir), &["controller.toml", "ibvs.gian"]);
+}
+
+#[test]
+fn wrong_type_is_rejected() {
+    let dir = config_with("type", "robot.toml", |t| {
+        t.replace("length_mm = 500.0", "length_mm = \"five hundred\"")
+    });
+    let msg = Config::load_dir(&dir).unwrap_err().to_string();
+    assert_names(&msg, &["robot.toml", "length_mm", "five hundred"]);
+    assert_names(
+        &sim_fails(&dir),
+        &["robot.toml", "length_mm", "five hundred"],
+    );
+}
+
+#[test]
+fn out_of_range_is_rejected() {
+    let dir = config_with("range", "camera.toml", |t| {
+        t.replace("hfov_deg = 110.0", "hfov_deg = 200.0")
+    });
+    let err = Config::load_dir(&dir).unwrap_err();
+    assert!(matches!(err, ConfigError::Range { .. }));
+    let msg = err.to_string();
+    assert_names(&msg, &["camera.toml", "hfov_deg", "200", "10 ..= 170"]);
+    assert_names(&sim_fails(&dir), &["camera.toml", "hfov_deg", "200"]);
+}
+
+#[test]
+fn non_finite_and_nested_values_are_rejected() {
+    let dir = config_with("nan", "scene.toml", |t| {
+        t.replace("ambient = 0.35", "ambient = nan")
+    });
+    let msg = Config::load_dir(&dir).unwrap_err().to_string();
+    assert_names(&msg, &["scene.toml", "light.ambient", "NaN"]);
+    let dir = config_with("start", "scenarios/ibvs-basin.toml", |t| {
+        t.replace("start_q_mm = [[1.5, -1.0]]", "start_q_mm = [[1.5, -40.0]]")
+    });
+    let msg = Scenario::load(&dir.join("scenarios/ibvs-basin.toml"))
+        .unwrap_err()
+        .to_string();
+    assert_names(&msg, &["ibvs-basin.toml", "start_q_mm[0][1]", "-40"]);
+}
+
+#[test]
+fn missing_file_is_rejected() {
+    let dir = config_with("missing", "scene.toml", |t| format!("{t}\n"));
+    std::fs::remove_file(dir.join("scene.toml")).unwrap();
+    let err = Config::load_dir(&dir).unwrap_err();
+    assert!(matches!(err, ConfigError::Io { .. }));
+    assert_names(&err.to_string(), &["scene.toml", "cannot read"]);
+    assert_names(&sim_fails(&dir), &["scene.toml"]);
+}
+
+#[test]
+fn missing_field_is_rejected() {
+    let dir = config_with("missing-field", "controller.toml", |t| {
+        t.replace("depth_mm = 145.0", "")
+    });
+    let msg = Config::load_dir(&dir).unwrap_err().to_string();
+    assert_names(&msg, &["controller.toml", "depth_mm", "missing field"]);
+}
