@@ -1,1 +1,73 @@
-fn main() {}
+//! Core benchmarks at 224x224 (criterion, one thread): render, features + SAD, the IBVS law.
+//! Targets (issue 2): render <= 5 ms, features + SAD <= 0.3 ms, IBVS law <= 20 us.
+
+use std::hint::black_box;
+use std::path::Path;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use hvs::camera::PinholeCamera;
+use hvs::config::Config;
+use hvs::features::{FeatureDetector, FeatureParams};
+use hvs::ibvs::Ibvs;
+use hvs::kinematics::{Tdcr, TendonMm};
+use hvs::render::{Light, Renderer, Scene};
+use hvs::sad::sad;
+
+fn setup() -> (Config, Tdcr, PinholeCamera, Renderer, Light) {
+    let cfg = Config::load_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config"))
+        .expect("rt-config loads");
+    let robot = Tdcr::from_config(&cfg.robot);
+    let camera = PinholeCamera::from_config(&cfg.camera);
+    let renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+    let light = Light::from(&cfg.scene.light);
+    (cfg, robot, camera, renderer, light)
+}
+
+fn benches(c: &mut Criterion) {
+    let (cfg, robot, camera, mut renderer, light) = setup();
+    let q = TendonMm::new(1.2, -0.8);
+    let mut frame = vec![0u8; renderer.frame_len()];
+    let mut target = vec![0u8; renderer.frame_len()];
+    renderer.render(&robot.camera_pose(&TendonMm::zeros()), &light, &mut target);
+
+    c.bench_function("render_224x224", |b| {
+        let pose = robot.camera_pose(&q);
+        b.iter(|| renderer.render(black_box(&pose), &light, black_box(&mut frame)))
+    });
+    c.bench_function("render_224x224_bent_-10_9", |b| {
+        let pose = robot.camera_pose(&TendonMm::new(-10.0, 9.0));
+        let mut bent = vec![0u8; renderer.frame_len()];
+        b.iter(|| renderer.render(black_box(&pose), &light, black_box(&mut bent)))
+    });
+
+    renderer.render(&robot.camera_pose(&q), &light, &mut frame);
+    let mut detector = FeatureDetector::new(
+        FeatureParams::from(&cfg.controller.features),
+        camera.width_px,
+        camera.height_px,
+    );
+    c.bench_function("features_plus_sad_224x224", |b| {
+        b.iter(|| {
+            let s = sad(black_box(&target), black_box(&frame));
+            let d = detector.detect(black_box(&frame));
+            black_box((s, d))
+        })
+    });
+
+    let current = detector.detect(&frame).expect("block visible");
+    let desired = detector.detect(&target).expect("block visible");
+    let ibvs = Ibvs::new(&cfg.controller.ibvs, camera);
+    c.bench_function("ibvs_law", |b| {
+        b.iter(|| {
+            ibvs.step(
+                &robot,
+                black_box(&q),
+                black_box(&current),
+                black_box(&desired),
+            )
+        })
+    });
+}
+
+criterion_group!(core, benches);
+criterion_main!(core);

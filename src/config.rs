@@ -54,8 +54,8 @@ pub fn parse_toml<T: DeserializeOwned>(file: &Path, text: &str) -> Result<T, Con
         // serde reports an unknown key at its parent; name the key itself as the field.
         let field = match unknown_field_name(&message) {
             Some(key) if path == "." => key,
-            Some(key) => format!("{path}.{key}"),
-            None => path,
+            Some(key) if !path.ends_with(&key) => format!("{path}.{key}"),
+            _ => path,
         };
         if let Some(line) = line {
             message.push_str(&format!(" (line {line})"));
@@ -290,6 +290,9 @@ pub struct PropConfig {
     pub color: [f64; 3],
 }
 
+/// The renderer culls boxes with a 32-bit mask: the block plus at most 31 props.
+pub const MAX_PROPS: usize = 31;
+
 impl Validate for LightConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         for (i, v) in self.position_mm.iter().enumerate() {
@@ -320,6 +323,13 @@ impl Validate for SceneConfig {
         )?;
         c.range_u64("edge_supersampling", self.edge_supersampling.into(), 1, 8)?;
         self.light.validate(c)?;
+        if self.props.len() > MAX_PROPS {
+            return Err(c.error(
+                "props",
+                format!("{} entries", self.props.len()),
+                format!("at most {MAX_PROPS} props"),
+            ));
+        }
         for (i, p) in self.props.iter().enumerate() {
             for k in 0..2 {
                 c.range(
@@ -596,8 +606,8 @@ impl ScenarioFile {
             )?;
         }
         for (i, s) in self.start_q_mm.iter().enumerate() {
-            for k in 0..2 {
-                c.range(&format!("start_q_mm[{i}][{k}]"), s[k], -limit, limit)?;
+            for (k, v) in s.iter().enumerate() {
+                c.range(&format!("start_q_mm[{i}][{k}]"), *v, -limit, limit)?;
             }
         }
         if let Some(r) = &self.random_starts {

@@ -226,7 +226,8 @@ impl FeatureDetector {
             return Err(NotDetected::BadFit { rms_px: worst_rms });
         }
         let quad_area = polygon_area(&corners);
-        if !(quad_area > 0.0)
+        if quad_area.is_nan()
+            || quad_area <= 0.0
             || ((soft_area - quad_area) / quad_area).abs() > self.params.max_area_mismatch
         {
             return Err(NotDetected::BadShape);

@@ -78,7 +78,7 @@ pub fn control_law(
 ) -> Option<Vector2<f64>> {
     let svd = l_e.svd(true, true);
     let sigma_max = svd.singular_values.max();
-    if !(sigma_max > 0.0) {
+    if sigma_max.is_nan() || sigma_max <= 0.0 {
         return None;
     }
     let pinv = svd.pseudo_inverse(cutoff * sigma_max).ok()?;

@@ -96,7 +96,17 @@ fn parse_list(s: &str, n: usize) -> Result<Vec<f64>, String> {
     Ok(v)
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -266,7 +276,8 @@ fn cmd_basin(
     max_mm: f64,
     out: Option<PathBuf>,
 ) -> Result<()> {
-    if directions == 0 || !(step_mm > 0.0) || !(max_mm >= step_mm) {
+    let valid = step_mm.is_finite() && max_mm.is_finite() && step_mm > 0.0 && max_mm >= step_mm;
+    if directions == 0 || !valid {
         bail!("need --directions >= 1 and 0 < --step-mm <= --max-mm");
     }
     let scenario = Scenario::load(scenario_path)?;

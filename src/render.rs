@@ -84,16 +84,79 @@ impl From<&OcclusionConfig> for Occluder {
     }
 }
 
+/// Margin of the culling rectangles (px or mm), far above rounding error.
+const CULL_PAD: f64 = 1e-3;
+
+/// Axis-aligned rectangle used for culling.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Rect {
+    min: (f64, f64),
+    max: (f64, f64),
+}
+
+impl Rect {
+    const EMPTY: Rect = Rect {
+        min: (f64::INFINITY, f64::INFINITY),
+        max: (f64::NEG_INFINITY, f64::NEG_INFINITY),
+    };
+    const EVERYWHERE: Rect = Rect {
+        min: (f64::NEG_INFINITY, f64::NEG_INFINITY),
+        max: (f64::INFINITY, f64::INFINITY),
+    };
+
+    fn grow(&mut self, x: f64, y: f64) {
+        self.min = (self.min.0.min(x), self.min.1.min(y));
+        self.max = (self.max.0.max(x), self.max.1.max(y));
+    }
+
+    fn padded(self, pad: f64) -> Rect {
+        Rect {
+            min: (self.min.0 - pad, self.min.1 - pad),
+            max: (self.max.0 + pad, self.max.1 + pad),
+        }
+    }
+
+    #[inline]
+    fn contains(&self, x: f64, y: f64) -> bool {
+        x >= self.min.0 && x <= self.max.0 && y >= self.min.1 && y <= self.max.1
+    }
+}
+
+/// Exact per-frame culling: a box can only be hit by rays through its projected image
+/// rectangle, and can only shadow floor points inside its shadow's rectangle on the floor
+/// (the convex hull of its corners projected from the light). Boxes reaching behind the camera
+/// or above the light are never culled.
+#[derive(Debug, Clone, PartialEq)]
+struct FrameCull {
+    screen: Vec<Rect>,
+    floor_shadow: Vec<Rect>,
+    /// Union of `floor_shadow`.
+    floor_shadow_any: Rect,
+}
+
+impl FrameCull {
+    /// Bit i set when box i's image rectangle overlaps image rows [y0, y1].
+    fn row_mask(&self, y0: f64, y1: f64) -> u32 {
+        self.screen
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| r.max.1 >= y0 && r.min.1 <= y1)
+            .fold(0, |m, (i, _)| m | (1 << i))
+    }
+}
+
 /// Geometry and textures of the world (base frame, mm).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scene {
     floor_z_mm: f64,
     room_half_mm: f64,
     boxes: Vec<SceneBox>,
-    texture_seed: u64,
+    noise: Noise,
     edge_supersampling: u32,
     block_size_mm: f64,
     block_top_z_mm: f64,
+    /// Smallest z of any box (the top of the tallest one).
+    boxes_top_z_mm: f64,
 }
 
 impl Scene {
@@ -116,11 +179,13 @@ impl Scene {
                 material: Material::Prop(p.color),
             }
         }));
+        let boxes_top_z_mm = boxes.iter().map(|b| b.min.z).fold(f64::INFINITY, f64::min);
         Self {
+            boxes_top_z_mm,
             floor_z_mm,
             room_half_mm: cfg.room_half_width_mm,
             boxes,
-            texture_seed: cfg.texture_seed,
+            noise: Noise::new(cfg.texture_seed),
             edge_supersampling: cfg.edge_supersampling,
             block_size_mm: cfg.block_size_mm,
             block_top_z_mm,
@@ -146,41 +211,32 @@ impl Scene {
     }
 
     /// Nearest surface hit by the ray (origin inside the room): (t, surface id, normal).
-    fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>) -> (f64, u16, Vector3<f64>) {
+    fn intersect(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        sample_px: (f64, f64),
+        row_boxes: u32,
+        cull: &FrameCull,
+    ) -> (f64, u16, Vector3<f64>) {
         // The room is an axis-aligned box the ray starts inside: leave through the nearest face.
         let w = self.room_half_mm;
+        let inv = d.map(|v| 1.0 / v);
         let mut best_t = f64::INFINITY;
         let mut best_id = RoomFace::Floor as u16;
         let mut best_n = Vector3::new(0.0, 0.0, -1.0);
-        let candidates = [
-            (
-                d.x,
-                o.x,
-                -w,
-                w,
-                RoomFace::WallNegX,
-                RoomFace::WallPosX,
-                0usize,
-            ),
-            (d.y, o.y, -w, w, RoomFace::WallNegY, RoomFace::WallPosY, 1),
-            (
-                d.z,
-                o.z,
-                0.0,
-                self.floor_z_mm,
-                RoomFace::Ceiling,
-                RoomFace::Floor,
-                2,
-            ),
+        let bounds = [
+            (-w, w, RoomFace::WallNegX, RoomFace::WallPosX),
+            (-w, w, RoomFace::WallNegY, RoomFace::WallPosY),
+            (0.0, self.floor_z_mm, RoomFace::Ceiling, RoomFace::Floor),
         ];
-        for (dk, ok, lo, hi, face_lo, face_hi, axis) in candidates {
-            if dk.abs() < 1e-15 {
-                continue;
-            }
-            let (t, face, sign) = if dk > 0.0 {
-                ((hi - ok) / dk, face_hi, -1.0)
+        for (axis, (lo, hi, face_lo, face_hi)) in bounds.into_iter().enumerate() {
+            let (t, face, sign) = if d[axis] > 0.0 {
+                ((hi - o[axis]) * inv[axis], face_hi, -1.0)
+            } else if d[axis] < 0.0 {
+                ((lo - o[axis]) * inv[axis], face_lo, 1.0)
             } else {
-                ((lo - ok) / dk, face_lo, 1.0)
+                continue;
             };
             if t < best_t {
                 best_t = t;
@@ -189,9 +245,16 @@ impl Scene {
                 best_n[axis] = sign;
             }
         }
-        let inv = d.map(|v| 1.0 / v);
-        for (i, b) in self.boxes.iter().enumerate() {
-            if let Some((t, axis, sign)) = slab(o, &inv, b) {
+        // Only boxes whose image rectangle covers this row, then this column.
+        let mut candidates = row_boxes;
+        while candidates != 0 {
+            let i = candidates.trailing_zeros() as usize;
+            candidates &= candidates - 1;
+            let r = &cull.screen[i];
+            if sample_px.0 < r.min.0 || sample_px.0 > r.max.0 {
+                continue;
+            }
+            if let Some((t, axis, sign)) = slab(o, &inv, &self.boxes[i]) {
                 if t > 0.0 && t < best_t {
                     best_t = t;
                     best_id = 6 + (i as u16) * 6 + (axis as u16) * 2 + u16::from(sign > 0.0);
@@ -204,18 +267,91 @@ impl Scene {
     }
 
     /// True when a box blocks the segment from `p` to the light.
-    fn in_shadow(&self, p: &Vector3<f64>, light: &Vector3<f64>) -> bool {
-        let d = light - p;
-        let inv = d.map(|v| 1.0 / v);
-        self.boxes.iter().any(|b| {
-            slab_range(p, &inv, b)
-                .is_some_and(|(t0, t1)| t1 > SHADOW_EPS_MM && t0 < 1.0 && t0 <= t1)
-        })
+    fn in_shadow(
+        &self,
+        p: &Vector3<f64>,
+        on_floor: bool,
+        light: &Vector3<f64>,
+        cull: &FrameCull,
+    ) -> bool {
+        // The inverse direction (three divisions) is computed only if some box survives culling.
+        if on_floor && !cull.floor_shadow_any.contains(p.x, p.y) {
+            return false;
+        }
+        // Every box lies between z = boxes_top_z_mm and the floor: a segment to the light that
+        // stays above that band cannot be blocked.
+        if p.z.max(light.z) < self.boxes_top_z_mm {
+            return false;
+        }
+        let mut inv: Option<Vector3<f64>> = None;
+        self.boxes
+            .iter()
+            .zip(&cull.floor_shadow)
+            .any(|(b, shadow)| {
+                if on_floor && !shadow.contains(p.x, p.y) {
+                    return false;
+                }
+                let inv = *inv.get_or_insert_with(|| (light - p).map(|v| 1.0 / v));
+                slab_range(p, &inv, b)
+                    .is_some_and(|(t0, t1)| t1 > SHADOW_EPS_MM && t0 < 1.0 && t0 <= t1)
+            })
+    }
+
+    /// Per-frame culling rectangles of every box (see [`FrameCull`]).
+    fn cull(
+        &self,
+        camera: &PinholeCamera,
+        pose: &Isometry3<f64>,
+        light: &Light,
+        out: &mut FrameCull,
+    ) {
+        out.screen.clear();
+        out.floor_shadow.clear();
+        out.floor_shadow_any = Rect::EMPTY;
+        for b in &self.boxes {
+            let corner = |k: usize| {
+                Vector3::new(
+                    if k & 1 == 0 { b.min.x } else { b.max.x },
+                    if k & 2 == 0 { b.min.y } else { b.max.y },
+                    if k & 4 == 0 { b.min.z } else { b.max.z },
+                )
+            };
+            let mut screen = Rect::EMPTY;
+            for k in 0..8 {
+                match camera.project(&pose.inverse_transform_point(&Point3::from(corner(k)))) {
+                    Some(px) => screen.grow(px.x, px.y),
+                    None => {
+                        screen = Rect::EVERYWHERE;
+                        break;
+                    }
+                }
+            }
+            out.screen.push(screen.padded(CULL_PAD));
+            // Shadow of the box on the floor plane: the corners projected from the light.
+            let l = light.position_mm;
+            let mut shadow = Rect::EMPTY;
+            for k in 0..8 {
+                let c = corner(k);
+                if c.z >= self.floor_z_mm - 1e-9 {
+                    shadow.grow(c.x, c.y);
+                } else if l.z < c.z - 1e-9 {
+                    let s = (self.floor_z_mm - l.z) / (c.z - l.z);
+                    shadow.grow(l.x + (c.x - l.x) * s, l.y + (c.y - l.y) * s);
+                } else {
+                    shadow = Rect::EVERYWHERE;
+                    break;
+                }
+            }
+            let shadow = shadow.padded(CULL_PAD);
+            out.floor_shadow_any.grow(shadow.min.0, shadow.min.1);
+            out.floor_shadow_any.grow(shadow.max.0, shadow.max.1);
+            out.floor_shadow.push(shadow);
+        }
     }
 
     /// Albedo of a surface point.
     fn albedo(&self, id: u16, p: &Vector3<f64>) -> [f64; 3] {
-        let seed = self.texture_seed;
+        let noise = &self.noise;
         if id >= 6 {
             let index = usize::from((id - 6) / 6);
             let face = (id - 6) % 6;
@@ -224,27 +360,35 @@ impl Scene {
                 Material::Block if face == 4 => BLOCK_TOP_ALBEDO,
                 Material::Block => BLOCK_SIDE_ALBEDO,
                 Material::Prop(c) => {
-                    let n = 0.85 + 0.3 * value_noise(p.x / 9.0 + p.z / 7.0, p.y / 9.0, seed ^ 0x55);
+                    let n = 0.85 + 0.3 * noise.value(p.x / 9.0 + p.z / 7.0, p.y / 9.0, 2);
                     c.map(|v| v * n)
                 }
             };
         }
         match id {
-            x if x == RoomFace::Floor as u16 => floor_texture(p.x, p.y, seed),
+            x if x == RoomFace::Floor as u16 => floor_texture(noise, p.x, p.y),
             x if x == RoomFace::Ceiling as u16 => {
-                let g = 0.35 + 0.3 * fbm(p.x / 80.0, p.y / 80.0, seed ^ 0x11);
+                let g = 0.35 + 0.3 * noise.fbm(p.x / 80.0, p.y / 80.0, 4);
                 [g * 1.05, g, g * 0.9]
             }
-            x if x == RoomFace::WallNegX as u16 => wall_texture(p.y, p.z, 0, seed),
-            x if x == RoomFace::WallPosX as u16 => wall_texture(p.y, p.z, 1, seed),
-            x if x == RoomFace::WallNegY as u16 => wall_texture(p.x, p.z, 2, seed),
-            _ => wall_texture(p.x, p.z, 3, seed),
+            x if x == RoomFace::WallNegX as u16 => wall_texture(noise, p.y, p.z, 0),
+            x if x == RoomFace::WallPosX as u16 => wall_texture(noise, p.y, p.z, 1),
+            x if x == RoomFace::WallNegY as u16 => wall_texture(noise, p.x, p.z, 2),
+            _ => wall_texture(noise, p.x, p.z, 3),
         }
     }
 
     /// Traces one camera ray: surface id (with shadow bit) and linear RGB.
-    fn shade(&self, o: &Vector3<f64>, d: &Vector3<f64>, light: &Light) -> (u16, [f64; 3]) {
-        let (t, id, n) = self.intersect(o, d);
+    fn shade(
+        &self,
+        o: &Vector3<f64>,
+        d: &Vector3<f64>,
+        sample_px: (f64, f64),
+        row_boxes: u32,
+        light: &Light,
+        cull: &FrameCull,
+    ) -> (u16, [f64; 3]) {
+        let (t, id, n) = self.intersect(o, d, sample_px, row_boxes, cull);
         let p = o + d * t;
         let albedo = self.albedo(id, &p);
         let to_light = light.position_mm - p;
@@ -252,7 +396,7 @@ impl Scene {
         let mut shade = light.ambient;
         let mut sid = id;
         if lambert > 0.0 && light.intensity > 0.0 {
-            if self.in_shadow(&p, &light.position_mm) {
+            if self.in_shadow(&p, id == RoomFace::Floor as u16, &light.position_mm, cull) {
                 sid |= SHADOW_BIT;
             } else {
                 shade += light.intensity * lambert;
@@ -263,6 +407,7 @@ impl Scene {
 }
 
 /// Ray/box entry: (t, axis, outward normal sign of the entered face).
+#[inline]
 fn slab(o: &Vector3<f64>, inv: &Vector3<f64>, b: &SceneBox) -> Option<(f64, usize, f64)> {
     let mut t_near = f64::NEG_INFINITY;
     let mut t_far = f64::INFINITY;
@@ -281,20 +426,29 @@ fn slab(o: &Vector3<f64>, inv: &Vector3<f64>, b: &SceneBox) -> Option<(f64, usiz
             axis = k;
             sign = s;
         }
-        t_far = t_far.min(hi);
+        if hi < t_far {
+            t_far = hi;
+        }
     }
     (t_near <= t_far && t_far > 0.0).then_some((t_near, axis, sign))
 }
 
 /// Ray/box overlap interval.
+#[inline]
 fn slab_range(o: &Vector3<f64>, inv: &Vector3<f64>, b: &SceneBox) -> Option<(f64, f64)> {
     let mut t_near = f64::NEG_INFINITY;
     let mut t_far = f64::INFINITY;
     for k in 0..3 {
         let t0 = (b.min[k] - o[k]) * inv[k];
         let t1 = (b.max[k] - o[k]) * inv[k];
-        t_near = t_near.max(t0.min(t1));
-        t_far = t_far.min(t0.max(t1));
+        // Plain comparisons (no NaN handling needed: inv is never NaN) compile to minsd/maxsd.
+        let (lo, hi) = if t0 < t1 { (t0, t1) } else { (t1, t0) };
+        if lo > t_near {
+            t_near = lo;
+        }
+        if hi < t_far {
+            t_far = hi;
+        }
     }
     (t_near <= t_far).then_some((t_near, t_far))
 }
@@ -312,24 +466,64 @@ fn hash2(ix: i64, iy: i64, seed: u64) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// Smooth value noise in [0, 1).
-fn value_noise(x: f64, y: f64, seed: u64) -> f64 {
-    let (fx, fy) = (x.floor(), y.floor());
-    let (ix, iy) = (fx as i64, fy as i64);
-    let (tx, ty) = (x - fx, y - fy);
-    let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
-    let a = hash2(ix, iy, seed);
-    let b = hash2(ix + 1, iy, seed);
-    let c = hash2(ix, iy + 1, seed);
-    let d = hash2(ix + 1, iy + 1, seed);
-    let top = a + (b - a) * sx;
-    let bottom = c + (d - c) * sx;
-    top + (bottom - top) * sy
+/// `x.floor() as i64` without the libm call (baseline x86-64 has no SSE4.1 `roundsd`).
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let i = x as i64;
+    if (i as f64) > x {
+        i - 1
+    } else {
+        i
+    }
 }
 
-/// Two octaves of value noise in [0, 1).
-fn fbm(x: f64, y: f64, seed: u64) -> f64 {
-    (2.0 * value_noise(x, y, seed) + value_noise(2.0 * x + 17.3, 2.0 * y - 5.1, seed ^ 0xA5)) / 3.0
+/// Side of the lattice table of the value noise (the noise tiles with this period in cells).
+const NOISE_LATTICE: usize = 256;
+
+/// Lattice values of the value noise, hashed once from the texture seed (a table lookup per
+/// lattice point keeps the per-ray texture cost low).
+#[derive(Debug, Clone, PartialEq)]
+struct Noise {
+    lattice: Vec<f32>,
+}
+
+impl Noise {
+    fn new(seed: u64) -> Self {
+        let n = NOISE_LATTICE as i64;
+        let lattice = (0..n * n)
+            .map(|i| hash2(i % n, i / n, seed) as f32)
+            .collect();
+        Self { lattice }
+    }
+
+    #[inline(always)]
+    fn at(&self, ix: i64, iy: i64) -> f64 {
+        let mask = NOISE_LATTICE as i64 - 1;
+        f64::from(self.lattice[((iy & mask) as usize) * NOISE_LATTICE + (ix & mask) as usize])
+    }
+
+    /// Smooth value noise in [0, 1); `layer` decorrelates independent uses of the one table.
+    #[inline(always)]
+    fn value(&self, x: f64, y: f64, layer: u32) -> f64 {
+        let (x, y) = (x + 37.0 * f64::from(layer), y + 91.0 * f64::from(layer));
+        let (ix, iy) = (floor_i64(x), floor_i64(y));
+        let (fx, fy) = (ix as f64, iy as f64);
+        let (tx, ty) = (x - fx, y - fy);
+        let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
+        let a = self.at(ix, iy);
+        let b = self.at(ix + 1, iy);
+        let c = self.at(ix, iy + 1);
+        let d = self.at(ix + 1, iy + 1);
+        let top = a + (b - a) * sx;
+        let bottom = c + (d - c) * sx;
+        top + (bottom - top) * sy
+    }
+
+    /// Two octaves of value noise in [0, 1).
+    #[inline]
+    fn fbm(&self, x: f64, y: f64, layer: u32) -> f64 {
+        (2.0 * self.value(x, y, layer) + self.value(2.0 * x + 17.3, 2.0 * y - 5.1, layer + 1)) / 3.0
+    }
 }
 
 fn mix(a: [f64; 3], b: [f64; 3], t: f64) -> [f64; 3] {
@@ -355,29 +549,29 @@ const WARM: [[f64; 3]; 4] = [
 
 fn palette(t: f64, colors: &[[f64; 3]; 4]) -> [f64; 3] {
     let x = t.clamp(0.0, 0.999_999) * 3.0;
-    let i = x.floor() as usize;
+    let i = x as usize; // x >= 0: truncation is floor
     mix(colors[i], colors[i + 1], x - i as f64)
 }
 
 /// Target plane: neutral grey texture near the block (so block edges mix with zero-blueness
 /// surroundings), colourful patches further out that make far views distinct.
-fn floor_texture(x: f64, y: f64, seed: u64) -> [f64; 3] {
-    let g = 0.45
-        + 0.25 * fbm(x / 14.0, y / 14.0, seed)
-        + 0.1 * value_noise(x / 45.0, y / 45.0, seed ^ 3);
+fn floor_texture(noise: &Noise, x: f64, y: f64) -> [f64; 3] {
+    let g = 0.40
+        + 0.25 * noise.value(x / 11.0, y / 11.0, 6)
+        + 0.17 * noise.value(x / 37.0, y / 37.0, 8);
     let grey = [g, g, g];
     let r = (x * x + y * y).sqrt();
     let m = 0.85 * smoothstep(70.0, 130.0, r);
     if m <= 0.0 {
         return grey;
     }
-    let hue = value_noise(x / 90.0 + 3.7, y / 90.0 - 1.3, seed ^ 0x77);
+    let hue = noise.value(x / 90.0 + 3.7, y / 90.0 - 1.3, 9);
     let colour = palette(hue, &WARM).map(|c| c * (0.7 + 0.6 * g));
     mix(grey, colour, m)
 }
 
 /// Each wall its own palette and stripe direction, so strongly bent views are distinct.
-fn wall_texture(a: f64, z: f64, wall: u64, seed: u64) -> [f64; 3] {
+fn wall_texture(noise: &Noise, a: f64, z: f64, wall: u32) -> [f64; 3] {
     const WALLS: [[[f64; 3]; 2]; 4] = [
         [[0.80, 0.45, 0.35], [0.55, 0.30, 0.25]],
         [[0.45, 0.70, 0.40], [0.30, 0.45, 0.25]],
@@ -385,8 +579,11 @@ fn wall_texture(a: f64, z: f64, wall: u64, seed: u64) -> [f64; 3] {
         [[0.70, 0.55, 0.60], [0.45, 0.35, 0.40]],
     ];
     let [light, dark] = WALLS[wall as usize];
-    let n = fbm(a / 60.0, z / 60.0, seed ^ (wall + 100));
-    let stripes = 0.5 + 0.5 * ((a * (0.02 + 0.006 * wall as f64)) + 0.8 * wall as f64).sin();
+    let n = noise.fbm(a / 60.0, z / 60.0, 10 + 2 * wall);
+    // Smooth triangle-wave stripes (no libm call per sample).
+    let phase = a * (0.003 + 0.001 * f64::from(wall)) + 0.13 * f64::from(wall);
+    let tri = 1.0 - (2.0 * (phase - floor_i64(phase) as f64) - 1.0).abs();
+    let stripes = smoothstep(0.0, 1.0, tri);
     mix(dark, light, (0.6 * n + 0.4 * stripes).clamp(0.0, 1.0))
 }
 
@@ -400,12 +597,24 @@ pub struct Renderer {
     scene: Scene,
     camera: PinholeCamera,
     ids: Vec<u16>,
+    cull: FrameCull,
 }
 
 impl Renderer {
     pub fn new(scene: Scene, camera: PinholeCamera) -> Self {
         let ids = vec![0; camera.pixel_count()];
-        Self { scene, camera, ids }
+        let n = scene.boxes.len();
+        let cull = FrameCull {
+            screen: Vec::with_capacity(n),
+            floor_shadow: Vec::with_capacity(n),
+            floor_shadow_any: Rect::EMPTY,
+        };
+        Self {
+            scene,
+            camera,
+            ids,
+            cull,
+        }
     }
 
     pub fn scene(&self) -> &Scene {
@@ -431,24 +640,31 @@ impl Renderer {
         );
         let origin = camera_pose.translation.vector;
         let rot = camera_pose.rotation.to_rotation_matrix();
+        self.scene
+            .cull(&self.camera, camera_pose, light, &mut self.cull);
+        // Ray directions step linearly across the image: d(x, y) = R [(x - cx)/f, (y - cy)/f, 1].
+        let step_x = rot * Vector3::new(1.0 / self.camera.f_px, 0.0, 0.0);
         for row in 0..h {
+            let row_start = rot * self.camera.ray_direction(0.5, row as f64 + 0.5);
+            let row_boxes = self.cull.row_mask(row as f64, row as f64 + 1.0);
             for col in 0..w {
-                let ray = rot
-                    * self
-                        .camera
-                        .ray_direction(col as f64 + 0.5, row as f64 + 0.5);
-                let (id, c) = self.scene.shade(&origin, &ray, light);
+                let (x, y) = (col as f64 + 0.5, row as f64 + 0.5);
+                let ray = row_start + step_x * col as f64;
+                let (id, c) = self
+                    .scene
+                    .shade(&origin, &ray, (x, y), row_boxes, light, &self.cull);
                 self.ids[row * w + col] = id;
                 write_rgb(&mut rgb[(row * w + col) * 3..], c);
             }
         }
-        // Supersample every pixel whose surface differs from its right or lower neighbour.
+        // Supersample every pixel whose surface (or shadow state) differs from a 4-neighbour's.
         let n = self.scene.edge_supersampling.max(1) as usize;
         if n == 1 {
             return;
         }
         let inv_n = 1.0 / n as f64;
         for row in 0..h {
+            let row_boxes = self.cull.row_mask(row as f64, row as f64 + 1.0);
             for col in 0..w {
                 let id = self.ids[row * w + col];
                 let edge = (col + 1 < w && self.ids[row * w + col + 1] != id)
@@ -464,7 +680,9 @@ impl Renderer {
                         let x = col as f64 + (sx as f64 + 0.5) * inv_n;
                         let y = row as f64 + (sy as f64 + 0.5) * inv_n;
                         let ray = rot * self.camera.ray_direction(x, y);
-                        let (_, c) = self.scene.shade(&origin, &ray, light);
+                        let (_, c) =
+                            self.scene
+                                .shade(&origin, &ray, (x, y), row_boxes, light, &self.cull);
                         for k in 0..3 {
                             acc[k] += to_display(c[k]);
                         }
@@ -472,7 +690,7 @@ impl Renderer {
                 }
                 let px = &mut rgb[(row * w + col) * 3..(row * w + col) * 3 + 3];
                 for k in 0..3 {
-                    px[k] = (acc[k] * inv_n * inv_n).round() as u8;
+                    px[k] = (acc[k] * inv_n * inv_n + 0.5) as u8;
                 }
             }
         }
@@ -486,7 +704,8 @@ fn to_display(v: f64) -> f64 {
 
 fn write_rgb(px: &mut [u8], c: [f64; 3]) {
     for k in 0..3 {
-        px[k] = to_display(c[k]).round() as u8;
+        // to_display is in [0, 255]: adding 0.5 and truncating rounds.
+        px[k] = (to_display(c[k]) + 0.5) as u8;
     }
 }
 

@@ -67,7 +67,7 @@ fn unknown_field_is_rejected() {
     let err = Config::load_dir(&dir).unwrap_err();
     assert!(matches!(err, ConfigError::Parse { .. }));
     let msg = err.to_string();
-    assert_names(&msg, &["controller.toml", "ibvs.gian", "unknown field"]);
+    assert_names(&msg, &["controller.toml", "ibvs.gian`", "unknown field"]);
     assert_names(&sim_fails(&dir), &["controller.toml", "ibvs.gian"]);
 }
 
