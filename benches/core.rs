@@ -46,6 +46,12 @@ fn benches(c: &mut Criterion) {
         camera.width_px,
         camera.height_px,
     );
+    c.bench_function("sad_224x224", |b| {
+        b.iter(|| sad(black_box(&target), black_box(&frame)))
+    });
+    c.bench_function("features_224x224", |b| {
+        b.iter(|| detector.detect(black_box(&frame)))
+    });
     c.bench_function("features_plus_sad_224x224", |b| {
         b.iter(|| {
             let s = sad(black_box(&target), black_box(&frame));

@@ -14,6 +14,7 @@
 use nalgebra::{Point2, Vector2};
 
 use crate::config::FeatureConfig;
+use crate::num::floor_i64;
 
 /// Pixels darker than this in every channel count as occluder black.
 const OCCLUDER_BLACK_LEVEL: u8 = 8;
@@ -327,17 +328,18 @@ impl FeatureDetector {
     /// Blueness at a continuous image point (bilinear between pixel centres, 0 outside).
     fn sample(&self, p: &Point2<f64>) -> f64 {
         let (fx, fy) = (p.x - 0.5, p.y - 0.5);
-        let (x0, y0) = (fx.floor(), fy.floor());
-        let (tx, ty) = (fx - x0, fy - y0);
-        let at = |x: f64, y: f64| -> f64 {
-            if x < 0.0 || y < 0.0 || x >= self.width as f64 || y >= self.height as f64 {
+        let (x0, y0) = (floor_i64(fx), floor_i64(fy));
+        let (tx, ty) = (fx - x0 as f64, fy - y0 as f64);
+        let (w, h) = (self.width as i64, self.height as i64);
+        let at = |x: i64, y: i64| -> f64 {
+            if x < 0 || y < 0 || x >= w || y >= h {
                 0.0
             } else {
-                f64::from(self.blueness[y as usize * self.width + x as usize])
+                f64::from(self.blueness[(y * w + x) as usize])
             }
         };
-        let top = at(x0, y0) * (1.0 - tx) + at(x0 + 1.0, y0) * tx;
-        let bottom = at(x0, y0 + 1.0) * (1.0 - tx) + at(x0 + 1.0, y0 + 1.0) * tx;
+        let top = at(x0, y0) * (1.0 - tx) + at(x0 + 1, y0) * tx;
+        let bottom = at(x0, y0 + 1) * (1.0 - tx) + at(x0 + 1, y0 + 1) * tx;
         top * (1.0 - ty) + bottom * ty
     }
 

@@ -11,6 +11,7 @@ pub mod features;
 pub mod ibvs;
 pub mod kinematics;
 pub mod metrics;
+pub mod num;
 pub mod render;
 pub mod report;
 pub mod sad;

@@ -11,6 +11,7 @@ use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::camera::PinholeCamera;
 use crate::config::{LightConfig, OcclusionConfig, SceneConfig};
+use crate::num::floor_i64;
 
 /// Albedo of the block's top face (the feature surface).
 const BLOCK_TOP_ALBEDO: [f64; 3] = [0.16, 0.27, 0.82];
@@ -464,17 +465,6 @@ fn hash2(ix: i64, iy: i64, seed: u64) -> f64 {
     h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
     h ^= h >> 32;
     (h >> 11) as f64 / (1u64 << 53) as f64
-}
-
-/// `x.floor() as i64` without the libm call (baseline x86-64 has no SSE4.1 `roundsd`).
-#[inline]
-fn floor_i64(x: f64) -> i64 {
-    let i = x as i64;
-    if (i as f64) > x {
-        i - 1
-    } else {
-        i
-    }
 }
 
 /// Side of the lattice table of the value noise (the noise tiles with this period in cells).

@@ -13,18 +13,16 @@ pub fn sad(target: &[u8], current: &[u8]) -> f64 {
     if target.is_empty() {
         return 0.0;
     }
-    // Integer sum (exact, order-independent); 8 lanes let the compiler vectorise it.
-    let mut lanes = [0u32; 8];
+    // Exact integer sum. Per chunk of 4096 bytes a u32 cannot overflow (4096 * 255 < 2^32), and
+    // the plain zip/map/sum form auto-vectorises.
     let mut total: u64 = 0;
-    for (a, b) in target.chunks(1 << 16).zip(current.chunks(1 << 16)) {
-        // A chunk of 65536 bytes sums to at most 65536 * 255 / 8 per lane: no u32 overflow.
-        for (ca, cb) in a.chunks(8).zip(b.chunks(8)) {
-            for i in 0..ca.len() {
-                lanes[i] += u32::from(ca[i].abs_diff(cb[i]));
-            }
-        }
-        total += lanes.iter().map(|&v| u64::from(v)).sum::<u64>();
-        lanes = [0; 8];
+    for (a, b) in target.chunks(4096).zip(current.chunks(4096)) {
+        let chunk: u32 = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| u32::from(x.abs_diff(*y)))
+            .sum();
+        total += u64::from(chunk);
     }
     total as f64 / (255.0 * target.len() as f64)
 }

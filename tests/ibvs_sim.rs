@@ -31,14 +31,15 @@ fn converges_from_20_seeded_starts_inside_the_basin() {
 }
 
 #[test]
-fn basin_is_at_least_2_mm() {
-    // Eight directions at the README's 2 mm bound (the full measurement is `hvs basin`).
+fn basin_is_at_least_3_mm() {
+    // Eight directions at 3 mm (`hvs basin` measures 3.25 mm over 16 directions; the issue asks
+    // for at least 2 mm).
     let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
     for d in 0..8 {
         let a = std::f64::consts::TAU * d as f64 / 8.0;
         let spec = RunSpec {
             index: d,
-            start_q_mm: TendonMm::new(2.0 * a.cos(), 2.0 * a.sin()),
+            start_q_mm: TendonMm::new(3.0 * a.cos(), 3.0 * a.sin()),
             target_q_mm: TendonMm::zeros(),
         };
         let result = sim::run(&scenario, &spec, |_| {}).unwrap();
