@@ -198,11 +198,15 @@ fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path)
             "{:>4} {:>17} {:>9} {:>10} {:>10} {:>9.4} {:>12.4} {:>10.2}",
             s.run,
             format!("({:.2}, {:.2})", s.start_q_mm[0], s.start_q_mm[1]),
-            if s.task_completed { "yes" } else { "NO" },
-            fmt_opt(s.convergence_iteration),
-            fmt_opt(s.tolerance_iteration),
-            s.final_sad,
-            s.final_q_error_mm,
+            if s.metrics.task_completed {
+                "yes"
+            } else {
+                "NO"
+            },
+            fmt_opt(s.metrics.convergence_iteration),
+            fmt_opt(s.metrics.tolerance_iteration),
+            s.metrics.final_sad,
+            s.metrics.final_q_error_mm,
             s.mean_iteration_time_s * 1e3
         );
     }
@@ -213,7 +217,10 @@ fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path)
             out.display()
         );
     }
-    let done = summaries.iter().filter(|s| s.task_completed).count();
+    let done = summaries
+        .iter()
+        .filter(|s| s.metrics.task_completed)
+        .count();
     println!(
         "completed {done}/{} (|q - q*|_inf < {} mm at the end); outputs in {}",
         summaries.len(),

@@ -10,6 +10,7 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use crate::config::Scenario;
+use crate::metrics::RunMetrics;
 use crate::sim::{Applied, RunResult, TelemetryRow};
 
 #[derive(Debug, thiserror::Error)]
@@ -41,23 +42,18 @@ pub struct Summary {
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
     pub final_q_mm: [f64; 2],
-    pub task_completed: bool,
-    pub iterations: usize,
+    /// Table 2 metrics (task_completed, iterations, convergence_iteration, final_sad, dq_std,
+    /// tpl, final_q_error_mm, tolerance_iteration), flattened into the summary.
+    #[serde(flatten)]
+    pub metrics: RunMetrics,
     /// Measured wall-clock compute time per iteration (render + estimate + apply).
     pub mean_iteration_time_s: f64,
-    pub convergence_iteration: Option<usize>,
-    pub final_sad: f64,
-    pub dq_std: [f64; 2],
-    pub tpl: [f64; 2],
-    pub final_q_error_mm: f64,
-    pub tolerance_iteration: Option<usize>,
     pub completion_tolerance_mm: f64,
     pub hold_iterations: usize,
 }
 
 impl Summary {
     pub fn new(scenario: &Scenario, result: &RunResult) -> Self {
-        let m = &result.metrics;
         Self {
             scenario: scenario.spec.name.clone(),
             method: scenario.spec.method.name().to_string(),
@@ -66,15 +62,8 @@ impl Summary {
             start_q_mm: result.spec.start_q_mm.into(),
             target_q_mm: result.spec.target_q_mm.into(),
             final_q_mm: result.final_q_mm.into(),
-            task_completed: m.task_completed,
-            iterations: m.iterations,
+            metrics: result.metrics.clone(),
             mean_iteration_time_s: result.mean_iteration_time_s(),
-            convergence_iteration: m.convergence_iteration,
-            final_sad: m.final_sad,
-            dq_std: m.dq_std,
-            tpl: m.tpl,
-            final_q_error_mm: m.final_q_error_mm,
-            tolerance_iteration: m.tolerance_iteration,
             completion_tolerance_mm: scenario.config.controller.metrics.completion_tolerance_mm,
             hold_iterations: result
                 .rows
