@@ -368,6 +368,7 @@ impl Validate for SceneConfig {
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
     pub ibvs: IbvsConfig,
+    pub dlbvs: DlbvsConfig,
     pub features: FeatureConfig,
     pub metrics: MetricsConfig,
 }
@@ -396,6 +397,19 @@ pub struct IbvsConfig {
     /// Largest tendon step per iteration (|dq|_inf); larger steps are scaled down.
     pub max_step_mm: f64,
     pub interaction: InteractionAt,
+}
+
+/// DLBVS, paper eqs. (6)-(7).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DlbvsConfig {
+    /// Model card (JSON), relative to the configuration directory. Loaded only when a scenario
+    /// uses DLBVS.
+    pub model_card: PathBuf,
+    /// alpha of eq. (7): dq = -alpha dq*.
+    pub alpha: f64,
+    /// Largest tendon step per iteration (|dq|_inf); larger steps are scaled down.
+    pub max_step_mm: f64,
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -471,6 +485,8 @@ impl Validate for ControllerConfig {
 /// Robot, camera, scene and controller configuration, loaded from one directory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Config {
+    /// The directory the files were read from (relative paths inside them start here).
+    pub dir: PathBuf,
     pub robot: RobotConfig,
     pub camera: CameraConfig,
     pub scene: SceneConfig,
@@ -481,6 +497,7 @@ impl Config {
     /// Loads `robot.toml`, `camera.toml`, `scene.toml` and `controller.toml` from `dir`.
     pub fn load_dir(dir: &Path) -> Result<Self, ConfigError> {
         Ok(Self {
+            dir: dir.to_path_buf(),
             robot: load_validated(&dir.join("robot.toml"))?,
             camera: load_validated(&dir.join("camera.toml"))?,
             scene: load_validated(&dir.join("scene.toml"))?,
@@ -497,12 +514,14 @@ impl Config {
 #[serde(rename_all = "lowercase")]
 pub enum Method {
     Ibvs,
+    Dlbvs,
 }
 
 impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Ibvs => "ibvs",
+            Method::Dlbvs => "dlbvs",
         }
     }
 }

@@ -11,7 +11,7 @@ use nalgebra::{Matrix2x6, Matrix6, Rotation3, SMatrix, SVector, Vector2};
 use crate::camera::PinholeCamera;
 use crate::config::{IbvsConfig, InteractionAt};
 use crate::features::Corners;
-use crate::kinematics::{Tdcr, TendonMm};
+use crate::kinematics::{limit_step, Tdcr, TendonMm};
 
 /// Stacked feature vector s = (u1, v1, ..., u4, v4), pixels relative to the principal point.
 pub type FeatureVector = SVector<f64, 8>;
@@ -160,12 +160,9 @@ impl Ibvs {
         let h = twist_to_camera(&pose.rotation.to_rotation_matrix());
         let l_e = task_jacobian(&j_img, &h, &robot.camera_jacobian(q_mm));
         let error = s - s_star;
-        let mut dq =
+        let dq =
             control_law(&l_e, &error, self.gain, self.svd_cutoff).ok_or(IbvsError::Degenerate)?;
-        let largest = dq.amax();
-        if largest > self.max_step_mm {
-            dq *= self.max_step_mm / largest;
-        }
+        let dq = limit_step(dq, self.max_step_mm);
         Ok(IbvsStep {
             dq_mm: dq,
             error_rms_px: (error.norm_squared() / 4.0).sqrt(),

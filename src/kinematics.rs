@@ -132,6 +132,16 @@ impl Tdcr {
     }
 }
 
+/// Scales a tendon step down (keeping its direction) so that |dq|_inf <= max_step_mm.
+pub fn limit_step(dq_mm: TendonMm, max_step_mm: f64) -> TendonMm {
+    let largest = dq_mm.amax();
+    if largest > max_step_mm {
+        dq_mm * (max_step_mm / largest)
+    } else {
+        dq_mm
+    }
+}
+
 /// A tendon command the servo mapping refuses.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum ServoMapError {

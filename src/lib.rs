@@ -7,6 +7,8 @@
 pub mod basin;
 pub mod camera;
 pub mod config;
+pub mod dataset;
+pub mod dlbvs;
 pub mod features;
 pub mod ibvs;
 pub mod kinematics;

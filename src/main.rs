@@ -54,6 +54,29 @@ enum Command {
         #[arg(long, default_value = "view.png")]
         out: PathBuf,
     },
+    /// Generate (or resume) the DLBVS training set: the paper's spiral plus random-target samples,
+    /// with moving-light shadows and black occlusions (format: see src/dataset.rs).
+    Dataset {
+        /// Dataset configuration.
+        #[arg(long, default_value = "rt-config/dataset.toml")]
+        config: PathBuf,
+        /// Directory of robot/camera/scene/controller.toml (default: the config's directory).
+        #[arg(long)]
+        config_dir: Option<PathBuf>,
+        /// Output folder; an unfinished dataset there is resumed.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Check a DLBVS model: load it through tract, run the exporter's reference pairs, compare
+    /// with onnxruntime and torch, and compare the pre-processing. Fails above the tolerance.
+    ModelCheck {
+        /// Model card (JSON) next to the ONNX file.
+        #[arg(long, default_value = "models/dlbvs.json")]
+        card: PathBuf,
+        /// Largest allowed |tract - onnxruntime|.
+        #[arg(long, default_value_t = 1e-4)]
+        tolerance: f32,
+    },
     /// Measure the basin of IBVS alone (largest start distance that still converges).
     Basin {
         #[arg(long, default_value = DEFAULT_SCENARIO)]
@@ -124,6 +147,12 @@ fn run() -> Result<()> {
             ambient,
             out,
         } => cmd_render(q, &config_dir, light, light_intensity, ambient, &out),
+        Command::Dataset {
+            config,
+            config_dir,
+            out,
+        } => cmd_dataset(&config, config_dir, &out),
+        Command::ModelCheck { card, tolerance } => cmd_model_check(&card, tolerance),
         Command::Basin {
             scenario,
             directions,
@@ -314,6 +343,56 @@ fn cmd_basin(
     );
     if let Some(path) = out {
         report::write_json(&path, &report)?;
+    }
+    Ok(())
+}
+
+fn cmd_dataset(config: &Path, config_dir: Option<PathBuf>, out: &Path) -> Result<()> {
+    let ds: hvs::dataset::DatasetConfig = hvs::config::load_validated(config)?;
+    let dir = config_dir.unwrap_or_else(|| config.parent().unwrap_or(Path::new(".")).to_path_buf());
+    let cfg = Config::load_dir(&dir)?;
+    let robot = Tdcr::from_config(&cfg.robot);
+    let camera = PinholeCamera::from_config(&cfg.camera);
+    let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+    let plan = hvs::dataset::Plan::new(ds, camera.width_px, camera.height_px);
+    let bar = progress_bar(plan.count(), "dataset");
+    let rendered = hvs::dataset::generate(
+        out,
+        &plan,
+        &mut renderer,
+        &robot,
+        &Light::from(&cfg.scene.light),
+        |done, _| bar.set_position(done),
+    )?;
+    bar.finish_and_clear();
+    println!(
+        "dataset {}: {} samples ({} rendered now, {} resumed), {} targets, {}x{} RGB",
+        out.display(),
+        plan.count(),
+        rendered,
+        plan.count() - rendered,
+        plan.targets_mm.len(),
+        camera.width_px,
+        camera.height_px
+    );
+    Ok(())
+}
+
+fn cmd_model_check(card: &Path, tolerance: f32) -> Result<()> {
+    let c = hvs::dlbvs::load_card(card)?;
+    let mut model = hvs::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
+    let p = hvs::dlbvs::check_parity(&mut model, card)?;
+    println!(
+        "{}: {} reference pairs; max |tract - onnxruntime| = {:.3e}, max |tract - torch| = {:.3e}, \
+max |pre-processing difference| = {:.3e}",
+        model.path.display(),
+        p.pairs,
+        p.max_diff_onnxruntime,
+        p.max_diff_torch,
+        p.max_diff_input
+    );
+    if p.pairs == 0 || p.max_diff_onnxruntime > tolerance || p.max_diff_input > 1e-6 {
+        bail!("parity check failed (tolerance {tolerance:e}, pre-processing 1e-6)");
     }
     Ok(())
 }

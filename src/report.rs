@@ -239,6 +239,7 @@ fn applied_level(a: Applied) -> f64 {
     match a {
         Applied::None => 0.0,
         Applied::Ibvs => 1.0,
+        Applied::Dlbvs => 2.0,
     }
 }
 
@@ -267,11 +268,11 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
     let draw = || -> Result<(), String> {
         draw_panel(
             &panels[0],
-            "controller (0 hold, 1 IBVS)",
+            "controller (0 hold, 1 IBVS, 2 DLBVS)",
             x_max,
             &[line("applied", &|r| applied_level(r.applied), BLUE)],
             None,
-            Some((-0.2, 1.2)),
+            Some((-0.2, 2.2)),
         )?;
         draw_panel(
             &panels[1],

@@ -9,9 +9,10 @@ use rand::{Rng, SeedableRng};
 
 use crate::camera::PinholeCamera;
 use crate::config::{Method, OcclusionConfig, Scenario};
+use crate::dlbvs::{self, DlbvsError, DlbvsModel};
 use crate::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
 use crate::ibvs::Ibvs;
-use crate::kinematics::{Tdcr, TendonMm};
+use crate::kinematics::{limit_step, Tdcr, TendonMm};
 use crate::metrics::{self, IterationSample, RunMetrics};
 use crate::render::{apply_occluders, Light, Occluder, Renderer, Scene};
 use crate::sad::sad;
@@ -20,6 +21,7 @@ use crate::sad::sad;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Applied {
     Ibvs,
+    Dlbvs,
     None,
 }
 
@@ -27,6 +29,7 @@ impl Applied {
     pub fn name(self) -> &'static str {
         match self {
             Applied::Ibvs => "ibvs",
+            Applied::Dlbvs => "dlbvs",
             Applied::None => "none",
         }
     }
@@ -75,6 +78,8 @@ pub struct TelemetryRow {
 /// Errors that prevent a simulation from starting.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {
+    #[error(transparent)]
+    Dlbvs(#[from] DlbvsError),
     #[error(
         "the target view at q* = {target_q_mm:?} mm does not show the feature block ({reason})"
     )]
@@ -96,7 +101,11 @@ pub struct Lockstep {
     method: Method,
     target_q_mm: TendonMm,
     target_rgb: Vec<u8>,
-    target_corners: Corners,
+    /// Features of the target view (None if the target view does not show the block).
+    target_corners: Option<Corners>,
+    dlbvs: Option<DlbvsModel>,
+    dlbvs_alpha: f64,
+    dlbvs_max_step_mm: f64,
     frame: Vec<u8>,
     active_occluders: Vec<Occluder>,
     q_mm: TendonMm,
@@ -119,13 +128,24 @@ impl Lockstep {
         let light = Light::from(&cfg.scene.light);
         let mut target_rgb = vec![0; renderer.frame_len()];
         renderer.render(&robot.camera_pose(&target_q_mm), &light, &mut target_rgb);
-        let target_corners =
-            detector
-                .detect(&target_rgb)
-                .map_err(|reason| SimError::TargetFeatures {
+        let target_corners = match detector.detect(&target_rgb) {
+            Ok(c) => Some(c),
+            Err(reason) if scenario.spec.method == Method::Ibvs => {
+                return Err(SimError::TargetFeatures {
                     target_q_mm: [target_q_mm.x, target_q_mm.y],
                     reason,
-                })?;
+                })
+            }
+            Err(_) => None,
+        };
+        let dlbvs = match scenario.spec.method {
+            Method::Dlbvs => Some(DlbvsModel::load(
+                &cfg.dir.join(&cfg.controller.dlbvs.model_card),
+                camera.width_px,
+                camera.height_px,
+            )?),
+            Method::Ibvs => None,
+        };
         let frame = vec![0; renderer.frame_len()];
         Ok(Self {
             ibvs: Ibvs::new(&cfg.controller.ibvs, camera),
@@ -139,6 +159,9 @@ impl Lockstep {
             target_q_mm,
             target_rgb,
             target_corners,
+            dlbvs,
+            dlbvs_alpha: cfg.controller.dlbvs.alpha,
+            dlbvs_max_step_mm: cfg.controller.dlbvs.max_step_mm,
             frame,
             active_occluders: Vec::with_capacity(scenario.spec.occlusions.len()),
             q_mm: TendonMm::zeros(),
@@ -188,24 +211,60 @@ impl Lockstep {
         let detection = self.detector.detect(&self.frame);
         let features_found = detection.is_ok();
         let mut feature_error_px = f64::NAN;
-        let (applied, reason, detail, dq) = match self.method {
-            Method::Ibvs => match detection {
-                Ok(corners) => match self
-                    .ibvs
-                    .step(&self.robot, &q, &corners, &self.target_corners)
-                {
-                    Ok(out) => {
-                        feature_error_px = out.error_rms_px;
-                        (Applied::Ibvs, Reason::Preferred, "", out.dq_mm)
-                    }
+        let (applied, reason, detail, dq) = match (self.method, &mut self.dlbvs) {
+            (Method::Dlbvs, Some(model)) => {
+                match model.estimate_error_mm(&self.target_rgb, &self.frame) {
+                    Ok(Some(error_mm)) => (
+                        Applied::Dlbvs,
+                        Reason::Preferred,
+                        "",
+                        limit_step(
+                            dlbvs::control_law(&error_mm, self.dlbvs_alpha),
+                            self.dlbvs_max_step_mm,
+                        ),
+                    ),
+                    Ok(None) => (
+                        Applied::None,
+                        Reason::Hold,
+                        "dlbvs-invalid",
+                        Vector2::zeros(),
+                    ),
                     Err(_) => (
                         Applied::None,
                         Reason::Hold,
-                        "ibvs-degenerate",
+                        "dlbvs-failed",
                         Vector2::zeros(),
                     ),
-                },
-                Err(e) => (Applied::None, Reason::Hold, e.code(), Vector2::zeros()),
+                }
+            }
+            (Method::Dlbvs, None) => (
+                Applied::None,
+                Reason::Hold,
+                "dlbvs-missing",
+                Vector2::zeros(),
+            ),
+            (Method::Ibvs, _) => match (detection, &self.target_corners) {
+                (Ok(corners), Some(target_corners)) => {
+                    match self.ibvs.step(&self.robot, &q, &corners, target_corners) {
+                        Ok(out) => {
+                            feature_error_px = out.error_rms_px;
+                            (Applied::Ibvs, Reason::Preferred, "", out.dq_mm)
+                        }
+                        Err(_) => (
+                            Applied::None,
+                            Reason::Hold,
+                            "ibvs-degenerate",
+                            Vector2::zeros(),
+                        ),
+                    }
+                }
+                (Err(e), _) => (Applied::None, Reason::Hold, e.code(), Vector2::zeros()),
+                (Ok(_), None) => (
+                    Applied::None,
+                    Reason::Hold,
+                    "no-target-features",
+                    Vector2::zeros(),
+                ),
             },
         };
         // The step never leaves the tendon limits and is never non-finite.

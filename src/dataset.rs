@@ -1,0 +1,495 @@
+//! The DLBVS training set (paper Sec. 2.2.3, DESIGN.md "DLBVS"): the paper's spiral for the fixed
+//! target q* = 0, plus samples around random targets for the target-conditioned network.
+//!
+//! Every sample is a pure function of (config, seed, index) — configuration, light, occluder,
+//! split — so generation is deterministic and can resume anywhere. The files (format
+//! `hvs-dataset-v1`, readable with numpy alone) are:
+//!
+//! - `meta.json`: format, image size, counts, the generating config, `complete` flag.
+//! - `samples.csv`: one line per sample, in index order (columns: [`SAMPLE_HEADER`]).
+//! - `images.u8`: the current images, `count x height x width x 3` uint8, row-major RGB.
+//! - `targets.csv` / `targets.u8`: the target images, same layout; sample column `target_id`.
+
+use std::io::{BufWriter, Seek, Write};
+use std::path::{Path, PathBuf};
+
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Checker, ConfigError, Validate};
+use crate::dlbvs::label;
+use crate::kinematics::TendonMm;
+use crate::render::{apply_occluders, Light, Occluder, Renderer};
+
+/// `rt-config/dataset.toml`.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetConfig {
+    pub seed: u64,
+    /// k of the label mapping tanh(k (q - q*)), q in metres (paper eq. (11): 10).
+    pub label_k_per_m: f64,
+    /// Fraction of samples held out for evaluation (chosen per sample from the seed).
+    pub heldout_fraction: f64,
+    pub spiral: SpiralConfig,
+    pub conditioned: ConditionedConfig,
+    pub augment: AugmentConfig,
+}
+
+/// The paper's spiral, eq. (9): q1 = (A/n) x cos(2 pi P x / n), q2 = (A/n) x sin(2 pi P x / n).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SpiralConfig {
+    pub n: u32,
+    pub amplitude_mm: f64,
+    pub periods: f64,
+}
+
+/// Random targets and current configurations around them.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ConditionedConfig {
+    /// Number of distinct random targets.
+    pub targets: u32,
+    /// Samples per target.
+    pub samples_per_target: u32,
+    /// Targets are uniform in the disk |q*| <= this (the target view must show the block).
+    pub target_radius_mm: f64,
+    /// Current configurations are uniform in the disk |q| <= this (the farthest start).
+    pub workspace_radius_mm: f64,
+    /// Fraction of samples drawn close to the target instead, uniform in |q - q*| <= near_radius_mm.
+    pub near_fraction: f64,
+    pub near_radius_mm: f64,
+}
+
+/// Moving-light shadows and black occlusion rectangles (paper Sec. 2.2.3).
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Light position drawn uniformly in this box (base frame, mm).
+    pub light_min_mm: [f64; 3],
+    pub light_max_mm: [f64; 3],
+    pub intensity_range: [f64; 2],
+    pub ambient_range: [f64; 2],
+    /// Probability that a sample gets one black rectangle.
+    pub occlusion_probability: f64,
+    /// Rectangle side range in pixels.
+    pub occluder_size_px: [u32; 2],
+}
+
+impl Validate for DatasetConfig {
+    fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        c.range("label_k_per_m", self.label_k_per_m, 0.1, 1000.0)?;
+        c.range("heldout_fraction", self.heldout_fraction, 0.0, 0.9)?;
+        c.range_u64("spiral.n", self.spiral.n.into(), 1, 1_000_000)?;
+        c.range("spiral.amplitude_mm", self.spiral.amplitude_mm, 0.0, 15.0)?;
+        c.range("spiral.periods", self.spiral.periods, 0.0, 1000.0)?;
+        let cd = &self.conditioned;
+        c.range_u64("conditioned.targets", cd.targets.into(), 0, 100_000)?;
+        c.range_u64(
+            "conditioned.samples_per_target",
+            cd.samples_per_target.into(),
+            0,
+            100_000,
+        )?;
+        c.range(
+            "conditioned.target_radius_mm",
+            cd.target_radius_mm,
+            0.0,
+            15.0,
+        )?;
+        c.range(
+            "conditioned.workspace_radius_mm",
+            cd.workspace_radius_mm,
+            0.0,
+            15.0,
+        )?;
+        c.range("conditioned.near_fraction", cd.near_fraction, 0.0, 1.0)?;
+        c.range("conditioned.near_radius_mm", cd.near_radius_mm, 0.0, 15.0)?;
+        let a = &self.augment;
+        for k in 0..3 {
+            c.range(
+                &format!("augment.light_min_mm[{k}]"),
+                a.light_min_mm[k],
+                -10_000.0,
+                10_000.0,
+            )?;
+            c.range(
+                &format!("augment.light_max_mm[{k}]"),
+                a.light_max_mm[k],
+                a.light_min_mm[k],
+                10_000.0,
+            )?;
+        }
+        c.range("augment.intensity_range[0]", a.intensity_range[0], 0.0, 4.0)?;
+        c.range(
+            "augment.intensity_range[1]",
+            a.intensity_range[1],
+            a.intensity_range[0],
+            4.0,
+        )?;
+        c.range("augment.ambient_range[0]", a.ambient_range[0], 0.0, 2.0)?;
+        c.range(
+            "augment.ambient_range[1]",
+            a.ambient_range[1],
+            a.ambient_range[0],
+            2.0,
+        )?;
+        c.range(
+            "augment.occlusion_probability",
+            a.occlusion_probability,
+            0.0,
+            1.0,
+        )?;
+        c.range_u64(
+            "augment.occluder_size_px[0]",
+            a.occluder_size_px[0].into(),
+            1,
+            4096,
+        )?;
+        c.range_u64(
+            "augment.occluder_size_px[1]",
+            a.occluder_size_px[1].into(),
+            a.occluder_size_px[0].into(),
+            4096,
+        )
+    }
+}
+
+/// Which part of the dataset a sample belongs to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SampleSet {
+    /// The paper's spiral towards the fixed target q* = 0 (target id 0).
+    Spiral,
+    /// Around a random target.
+    Conditioned,
+}
+
+/// Everything about one sample, derived from (config, index) alone.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleSpec {
+    pub index: u64,
+    pub set: SampleSet,
+    pub heldout: bool,
+    pub q_mm: TendonMm,
+    pub target_id: u32,
+    pub target_q_mm: TendonMm,
+    pub light: Light,
+    pub occluder: Option<Occluder>,
+    pub label: [f64; 2],
+}
+
+/// The dataset's sample and target plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    pub cfg: DatasetConfig,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// Target 0 is q* = 0 (the spiral's); then the random targets.
+    pub targets_mm: Vec<TendonMm>,
+}
+
+/// Per-sample generator, independent of any other sample.
+fn rng_for(seed: u64, stream: u64, index: u64) -> rand_chacha::ChaCha8Rng {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng.set_word_pos(u128::from(index) * 1024);
+    rng
+}
+
+fn uniform_disk(rng: &mut impl Rng, radius_mm: f64) -> TendonMm {
+    let r = radius_mm * rng.gen::<f64>().sqrt();
+    let a = rng.gen_range(0.0..std::f64::consts::TAU);
+    TendonMm::new(r * a.cos(), r * a.sin())
+}
+
+const STREAM_TARGETS: u64 = 1;
+const STREAM_SAMPLES: u64 = 2;
+const STREAM_SPLIT: u64 = 3;
+
+impl Plan {
+    pub fn new(cfg: DatasetConfig, width_px: u32, height_px: u32) -> Self {
+        let mut targets_mm = vec![TendonMm::zeros()];
+        for t in 0..cfg.conditioned.targets {
+            let mut rng = rng_for(cfg.seed, STREAM_TARGETS, u64::from(t));
+            targets_mm.push(uniform_disk(&mut rng, cfg.conditioned.target_radius_mm));
+        }
+        Self {
+            cfg,
+            width_px,
+            height_px,
+            targets_mm,
+        }
+    }
+
+    pub fn count(&self) -> u64 {
+        u64::from(self.cfg.spiral.n)
+            + u64::from(self.cfg.conditioned.targets)
+                * u64::from(self.cfg.conditioned.samples_per_target)
+    }
+
+    /// Sample `index` (0-based): first the spiral, then the conditioned samples target by target.
+    pub fn sample(&self, index: u64) -> SampleSpec {
+        let cfg = &self.cfg;
+        let mut rng = rng_for(cfg.seed, STREAM_SAMPLES, index);
+        let n_spiral = u64::from(cfg.spiral.n);
+        let (set, q_mm, target_id) = if index < n_spiral {
+            // Eq. (9) with x = index + 1 in 1..=n.
+            let x = (index + 1) as f64;
+            let n = f64::from(cfg.spiral.n);
+            let r = cfg.spiral.amplitude_mm / n * x;
+            let a = std::f64::consts::TAU * cfg.spiral.periods * x / n;
+            (
+                SampleSet::Spiral,
+                TendonMm::new(r * a.cos(), r * a.sin()),
+                0u32,
+            )
+        } else {
+            let k = index - n_spiral;
+            let target_id = 1 + (k / u64::from(cfg.conditioned.samples_per_target.max(1))) as u32;
+            let target = self.targets_mm[target_id as usize];
+            let c = &cfg.conditioned;
+            let q = if rng.gen::<f64>() < c.near_fraction {
+                target + uniform_disk(&mut rng, c.near_radius_mm)
+            } else {
+                uniform_disk(&mut rng, c.workspace_radius_mm)
+            };
+            (SampleSet::Conditioned, q, target_id)
+        };
+        let a = &cfg.augment;
+        let position_mm =
+            nalgebra::Vector3::from_fn(|k, _| rng.gen_range(a.light_min_mm[k]..=a.light_max_mm[k]));
+        let light = Light {
+            position_mm,
+            intensity: rng.gen_range(a.intensity_range[0]..=a.intensity_range[1]),
+            ambient: rng.gen_range(a.ambient_range[0]..=a.ambient_range[1]),
+        };
+        let occluder = (rng.gen::<f64>() < a.occlusion_probability).then(|| {
+            let w = rng
+                .gen_range(a.occluder_size_px[0]..=a.occluder_size_px[1])
+                .min(self.width_px);
+            let h = rng
+                .gen_range(a.occluder_size_px[0]..=a.occluder_size_px[1])
+                .min(self.height_px);
+            Occluder {
+                x_px: rng.gen_range(0..=self.width_px - w),
+                y_px: rng.gen_range(0..=self.height_px - h),
+                width_px: w,
+                height_px: h,
+            }
+        });
+        // Spiral samples are held out one by one; conditioned samples by target, so the
+        // held-out targets are never seen in training.
+        let heldout = match set {
+            SampleSet::Spiral => rng.gen::<f64>() < cfg.heldout_fraction,
+            SampleSet::Conditioned => {
+                rng_for(cfg.seed, STREAM_SPLIT, u64::from(target_id)).gen::<f64>()
+                    < cfg.heldout_fraction
+            }
+        };
+        let target_q_mm = self.targets_mm[target_id as usize];
+        SampleSpec {
+            index,
+            set,
+            heldout,
+            q_mm,
+            target_id,
+            target_q_mm,
+            light,
+            occluder,
+            label: label(&q_mm, &target_q_mm, cfg.label_k_per_m),
+        }
+    }
+}
+
+/// Columns of `samples.csv`.
+pub const SAMPLE_HEADER: &str = "index,set,split,q1_mm,q2_mm,target_id,target_q1_mm,target_q2_mm,\
+label1,label2,light_x_mm,light_y_mm,light_z_mm,light_intensity,ambient,\
+occluder_x_px,occluder_y_px,occluder_w_px,occluder_h_px";
+
+fn sample_line(s: &SampleSpec) -> String {
+    let o = s.occluder.unwrap_or(Occluder {
+        x_px: 0,
+        y_px: 0,
+        width_px: 0,
+        height_px: 0,
+    });
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+        s.index,
+        match s.set {
+            SampleSet::Spiral => "spiral",
+            SampleSet::Conditioned => "conditioned",
+        },
+        if s.heldout { "heldout" } else { "train" },
+        s.q_mm.x,
+        s.q_mm.y,
+        s.target_id,
+        s.target_q_mm.x,
+        s.target_q_mm.y,
+        s.label[0],
+        s.label[1],
+        s.light.position_mm.x,
+        s.light.position_mm.y,
+        s.light.position_mm.z,
+        s.light.intensity,
+        s.light.ambient,
+        o.x_px,
+        o.y_px,
+        o.width_px,
+        o.height_px
+    )
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: was generated with a different configuration; use a new folder")]
+    Mismatch { path: PathBuf },
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// `meta.json`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Meta {
+    pub format: String,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub channels: u32,
+    pub count: u64,
+    pub targets: u64,
+    pub complete: bool,
+    pub config: DatasetConfig,
+    /// The default light of the target images (scene.toml), for the record.
+    pub target_light: [f64; 5],
+}
+
+pub const FORMAT: &str = "hvs-dataset-v1";
+
+/// Writes (or resumes) a dataset in `dir`; `progress(done, total)` after each sample.
+/// Target images use `target_light` and no occluder. Returns the number of samples rendered now.
+pub fn generate(
+    dir: &Path,
+    plan: &Plan,
+    renderer: &mut Renderer,
+    robot: &crate::kinematics::Tdcr,
+    target_light: &Light,
+    mut progress: impl FnMut(u64, u64),
+) -> Result<u64, DatasetError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let frame_len = renderer.frame_len() as u64;
+    let mut meta = Meta {
+        format: FORMAT.to_string(),
+        width_px: plan.width_px,
+        height_px: plan.height_px,
+        channels: 3,
+        count: plan.count(),
+        targets: plan.targets_mm.len() as u64,
+        complete: false,
+        config: plan.cfg.clone(),
+        target_light: [
+            target_light.position_mm.x,
+            target_light.position_mm.y,
+            target_light.position_mm.z,
+            target_light.intensity,
+            target_light.ambient,
+        ],
+    };
+    let meta_path = dir.join("meta.json");
+    if meta_path.exists() {
+        let text = std::fs::read_to_string(&meta_path).map_err(io(&meta_path))?;
+        let old: Meta =
+            serde_json::from_str(&text).map_err(|e| io(&meta_path)(std::io::Error::other(e)))?;
+        if (Meta {
+            complete: false,
+            ..old
+        }) != meta
+        {
+            return Err(DatasetError::Mismatch { path: meta_path });
+        }
+    }
+    write_meta(&meta_path, &meta)?;
+
+    // Targets are few: always rewritten in full.
+    let mut frame = vec![0u8; frame_len as usize];
+    let targets_bin = dir.join("targets.u8");
+    let mut tb = BufWriter::new(std::fs::File::create(&targets_bin).map_err(io(&targets_bin))?);
+    let mut tcsv = String::from("target_id,q1_mm,q2_mm\n");
+    for (id, q) in plan.targets_mm.iter().enumerate() {
+        renderer.render(&robot.camera_pose(q), target_light, &mut frame);
+        tb.write_all(&frame).map_err(io(&targets_bin))?;
+        tcsv.push_str(&format!("{id},{},{}\n", q.x, q.y));
+    }
+    tb.flush().map_err(io(&targets_bin))?;
+    let targets_csv = dir.join("targets.csv");
+    std::fs::write(&targets_csv, tcsv).map_err(io(&targets_csv))?;
+
+    // Resume: keep the complete prefix present in both files.
+    let images = dir.join("images.u8");
+    let samples = dir.join("samples.csv");
+    let have_images = std::fs::metadata(&images)
+        .map(|m| m.len() / frame_len)
+        .unwrap_or(0);
+    let have_lines = std::fs::read_to_string(&samples)
+        .map(|t| {
+            t.lines()
+                .skip(1)
+                .filter(|l| l.ends_with(|c: char| c.is_ascii_digit()))
+                .count() as u64
+        })
+        .unwrap_or(0);
+    let start = have_images.min(have_lines).min(plan.count());
+    let mut img = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&images)
+        .map_err(io(&images))?;
+    img.set_len(start * frame_len).map_err(io(&images))?;
+    img.seek(std::io::SeekFrom::End(0)).map_err(io(&images))?;
+    let mut csv_text = String::from(SAMPLE_HEADER);
+    csv_text.push('\n');
+    for i in 0..start {
+        csv_text.push_str(&sample_line(&plan.sample(i)));
+    }
+    std::fs::write(&samples, &csv_text).map_err(io(&samples))?;
+    let mut csv = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&samples)
+        .map_err(io(&samples))?;
+    let mut img = BufWriter::new(img);
+
+    let total = plan.count();
+    for i in start..total {
+        let s = plan.sample(i);
+        renderer.render(&robot.camera_pose(&s.q_mm), &s.light, &mut frame);
+        if let Some(o) = &s.occluder {
+            apply_occluders(renderer.camera(), &mut frame, std::slice::from_ref(o));
+        }
+        img.write_all(&frame).map_err(io(&images))?;
+        // The image is on disk before its CSV line, so every line has its image on resume.
+        img.flush().map_err(io(&images))?;
+        csv.write_all(sample_line(&s).as_bytes())
+            .map_err(io(&samples))?;
+        progress(i + 1, total);
+    }
+    meta.complete = true;
+    write_meta(&meta_path, &meta)?;
+    Ok(total - start)
+}
+
+fn write_meta(path: &Path, meta: &Meta) -> Result<(), DatasetError> {
+    let text =
+        serde_json::to_string_pretty(meta).map_err(|e| io(path)(std::io::Error::other(e)))?;
+    std::fs::write(path, text + "\n").map_err(io(path))
+}

@@ -1,0 +1,165 @@
+"""Export a trained DLBVS network to ONNX with its model card and parity references.
+
+    python -m hvs_tools.export --train OUT --data DATA --models ../models [--name dlbvs]
+
+Writes ``NAME.onnx`` (opset 17, legacy exporter), ``NAME.json`` (the machine-readable card that
+``src/dlbvs.rs`` reads), ``NAME.md`` (the model card) and ``NAME-reference/`` (a few held-out
+image pairs as PNG, the torch and onnxruntime outputs on them, and one pre-processed input tensor
+as raw little-endian float32 to prove the Rust pre-processing identical).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import data
+from .model import DlbvsNet
+
+OPSET = 17
+REFERENCE_PAIRS = 4
+
+
+def load_trained(train_dir: Path) -> tuple[DlbvsNet, dict]:
+    ckpt = torch.load(train_dir / "model.pt", map_location="cpu", weights_only=True)
+    model = DlbvsNet(ckpt["height"], ckpt["width"], ckpt["width_mult"])
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    metrics = json.loads((train_dir / "metrics.json").read_text())
+    return model, metrics
+
+
+def save_png(path: Path, rgb: np.ndarray) -> None:
+    from PIL import Image
+
+    Image.fromarray(rgb, mode="RGB").save(path)
+
+
+def fmt_block(name: str, r: dict) -> list[str]:
+    if not r.get("count"):
+        return [f"- {name}: no held-out samples"]
+    lines = [f"- **{name}** ({r['count']} samples): label MSE {r['label_mse']:.3e}, "
+             f"RMS {r['rms_mm']:.3f} mm, max {r['max_mm']:.3f} mm"]
+    for key in ("quadrants", "bands"):
+        for k, v in r.get(key, {}).items():
+            lines.append(f"  - {k}: {v['count']} samples, MSE {v['label_mse']:.3e}, RMS {v['rms_mm']:.3f} mm")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--train", required=True, help="training output folder (model.pt, metrics.json)")
+    p.add_argument("--data", required=True, help="the dataset it was trained on (for references)")
+    p.add_argument("--models", required=True, help="output folder (the repository's models/)")
+    p.add_argument("--name", default="dlbvs")
+    p.add_argument("--retrain-command", default="bash tools/train-dlbvs.sh")
+    args = p.parse_args(argv)
+
+    train_dir, models = Path(args.train), Path(args.models)
+    models.mkdir(parents=True, exist_ok=True)
+    model, metrics = load_trained(train_dir)
+    a = metrics["args"]
+    meta = metrics["dataset_meta"]
+    factor, mean, std = a["downsample"], a["mean"], a["std"]
+    h, w = meta["height_px"] // factor, meta["width_px"] // factor
+    onnx_path = models / f"{args.name}.onnx"
+    torch.onnx.export(model, torch.zeros(1, 6, h, w), str(onnx_path), opset_version=OPSET,
+                      input_names=["input"], output_names=["label"], dynamo=False)
+
+    # References: held-out pairs, torch and onnxruntime outputs, one pre-processed tensor.
+    import onnxruntime as ort
+
+    ds = data.load(args.data, factor)
+    ref_dir = models / f"{args.name}-reference"
+    ref_dir.mkdir(exist_ok=True)
+    held = np.where(ds.heldout)[0]
+    pick = held[np.linspace(0, len(held) - 1, REFERENCE_PAIRS).astype(int)] if len(held) else []
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    pairs = []
+    for j, i in enumerate(pick):
+        target, current = data.raw_pair(ds, int(i))
+        x = data.preprocess_pair(target, current, factor, mean, std)
+        with torch.no_grad():
+            out_torch = model(torch.from_numpy(x)).numpy()[0]
+        out_ort = sess.run(None, {"input": x})[0][0]
+        if np.max(np.abs(out_ort - out_torch)) > 1e-5:
+            raise SystemExit(f"onnxruntime differs from torch by {np.max(np.abs(out_ort - out_torch))}")
+        save_png(ref_dir / f"pair-{j}-target.png", target)
+        save_png(ref_dir / f"pair-{j}-current.png", current)
+        if j == 0:
+            x.astype("<f4").tofile(ref_dir / "pair-0-input.f32")
+        pairs.append({"sample": int(i), "q_mm": ds.q_mm[i].tolist(), "target_q_mm": ds.target_q_mm[i].tolist(),
+                      "target_png": f"pair-{j}-target.png", "current_png": f"pair-{j}-current.png",
+                      "torch": out_torch.tolist(), "onnxruntime": out_ort.tolist()})
+    (ref_dir / "reference.json").write_text(json.dumps(
+        {"pairs": pairs, "input_f32": "pair-0-input.f32", "input_shape": [1, 6, h, w]}, indent=2) + "\n")
+
+    card = {
+        "onnx": onnx_path.name,
+        "reference": f"{ref_dir.name}/reference.json",
+        "image_width_px": meta["width_px"],
+        "image_height_px": meta["height_px"],
+        "downsample": factor,
+        "mean": mean,
+        "std": std,
+        "label_k_per_m": meta["config"]["label_k_per_m"],
+        "opset": OPSET,
+        "input": "target RGB then current RGB, box-reduced, (v/255 - mean)/std, NCHW [1, 6, h, w]",
+        "output": "tanh(k (q - q*)) per tendon, q in metres",
+        "seed": a["seed"],
+        "epochs": a["epochs"],
+        "train_wall_time_s": metrics["train_wall_time_s"],
+        "parameters": metrics["parameters"],
+        "heldout": metrics["heldout"],
+    }
+    (models / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
+
+    ho = metrics["heldout"]
+    cfg = meta["config"]
+    md = [
+        f"# Model card: `{args.name}.onnx`",
+        "",
+        "DLBVS network of hvs: (target image, current image) -> `tanh(k (q - q*))`, k = "
+        f"{cfg['label_k_per_m']} per metre (paper eq. (11)).",
+        "",
+        "## Data",
+        f"`hvs dataset` (seed {cfg['seed']}): the paper's spiral (n = {cfg['spiral']['n']}, "
+        f"A = {cfg['spiral']['amplitude_mm']} mm, P = {cfg['spiral']['periods']}) towards q* = 0, plus "
+        f"{cfg['conditioned']['targets']} random targets (|q*| <= {cfg['conditioned']['target_radius_mm']} mm) "
+        f"with {cfg['conditioned']['samples_per_target']} samples each (half within "
+        f"{cfg['conditioned']['near_radius_mm']} mm of the target, half anywhere in |q| <= "
+        f"{cfg['conditioned']['workspace_radius_mm']} mm); moving light, random black rectangles "
+        f"(p = {cfg['augment']['occlusion_probability']}). {meta['width_px']}x{meta['height_px']} RGB. "
+        f"Held out: {cfg['heldout_fraction']:.0%} of the spiral samples and of the targets (whole targets).",
+        "",
+        "## Training",
+        f"Compact CNN from scratch ({metrics['parameters']} parameters; CoordConv input, flattened head), "
+        f"MSE on the mapped labels, Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']}, "
+        f"{a['epochs']} epochs, seed {a['seed']}, {a['threads']} CPU threads, wall time "
+        f"{metrics['train_wall_time_s']:.0f} s.",
+        "",
+        "## Input",
+        f"Target then current image, each reduced by an exact {factor}x{factor} box average to "
+        f"{w}x{h}, scaled to [0, 1], normalised (v - {mean}) / {std}; NCHW float32 [1, 6, {h}, {w}]. "
+        f"ONNX opset {OPSET} (legacy exporter).",
+        "",
+        "## Held-out error (label units and tendon mm)",
+        *fmt_block("all held-out samples", ho["all"]),
+        *fmt_block("fixed target q* = 0 (spiral)", ho["fixed_target"]),
+        *fmt_block("held-out random targets", ho["conditioned"]),
+        "",
+        "## Retrain",
+        f"`{args.retrain_command}` (dataset, training, export; CPU).",
+        "",
+    ]
+    (models / f"{args.name}.md").write_text("\n".join(md))
+    print(f"wrote {onnx_path}, {models / (args.name + '.json')}, {models / (args.name + '.md')}, {ref_dir}/")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""Train the DLBVS network on an ``hvs dataset`` folder (CPU, fixed seeds).
+
+    python -m hvs_tools.train --data DATA --out OUT [--epochs 40] [--seed 0]
+
+MSE on the mapped labels, Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate
+schedule (peak ``--lr``) instead of the paper's constant 1e-4, because the network is trained
+from scratch. Writes ``OUT/model.pt``, ``OUT/metrics.json`` (per-epoch history and the final
+held-out figures) and ``OUT/curves.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import data, evaluate
+from .model import DlbvsNet
+
+
+def set_seeds(seed: int, threads: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.set_num_threads(threads)
+    torch.use_deterministic_algorithms(True)
+
+
+def batch_input(ds: data.Dataset, idx: np.ndarray, mean: float, std: float) -> torch.Tensor:
+    t = data.normalise(ds.targets[ds.target_id[idx]], ds.factor, mean, std)
+    c = data.normalise(ds.images[idx], ds.factor, mean, std)
+    return torch.from_numpy(np.concatenate([t, c], axis=1))
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, ds: data.Dataset, idx: np.ndarray, mean: float, std: float,
+            batch: int = 128) -> np.ndarray:
+    model.eval()
+    out = [model(batch_input(ds, idx[s:s + batch], mean, std)).numpy()
+           for s in range(0, len(idx), batch)]
+    return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
+
+
+def heldout_report(model, ds, mean, std) -> dict:
+    """Held-out metrics overall, for the fixed-target spiral and for the held-out targets."""
+    k = ds.label_k_per_m
+    report = {}
+    for name, mask in [("all", ds.heldout), ("fixed_target", ds.heldout & ds.spiral),
+                       ("conditioned", ds.heldout & ~ds.spiral)]:
+        idx = np.where(mask)[0]
+        pred = predict(model, ds, idx, mean, std)
+        report[name] = evaluate.summary(pred, ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k)
+    return report
+
+
+def plot_curves(history: list[dict], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    ax[0].semilogy(ep, [h["train_mse"] for h in history], label="train")
+    ax[0].semilogy(ep, [h["heldout_mse"] for h in history], label="held-out")
+    ax[0].axhline(3.9e-4, color="k", lw=0.8, ls="--", label="paper 3.9e-4")
+    ax[0].set_xlabel("epoch"), ax[0].set_ylabel("label MSE"), ax[0].legend()
+    ax[1].plot(ep, [h["heldout_rms_mm"] for h in history], label="held-out RMS")
+    ax[1].axhline(0.5, color="k", lw=0.8, ls="--", label="0.5 mm")
+    ax[1].set_xlabel("epoch"), ax[1].set_ylabel("tendon error RMS (mm)"), ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, help="hvs dataset folder")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--downsample", type=int, default=2, help="box-average factor before the network")
+    p.add_argument("--mean", type=float, default=0.5)
+    p.add_argument("--std", type=float, default=0.25)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--width-mult", type=int, default=1)
+    args = p.parse_args(argv)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    set_seeds(args.seed, args.threads)
+    t0 = time.time()
+    ds = data.load(args.data, args.downsample)
+    _, _, h, w = ds.images.shape
+    train_idx = np.where(~ds.heldout)[0]
+    print(f"data {args.data}: {len(ds.labels)} samples ({len(train_idx)} train, "
+          f"{int(ds.heldout.sum())} held out), input 6x{h}x{w}, loaded in {time.time() - t0:.1f} s",
+          flush=True)
+
+    model = DlbvsNet(h, w, args.width_mult)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr)
+    steps = max(1, (len(train_idx) + args.batch - 1) // args.batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps)
+    rng = np.random.default_rng(args.seed)
+    labels = torch.from_numpy(ds.labels)
+    history = []
+    t_train = time.time()
+    for epoch in range(1, args.epochs + 1):
+        model.train()
+        order = rng.permutation(train_idx)
+        total, seen = 0.0, 0
+        for s in range(0, len(order), args.batch):
+            idx = order[s:s + args.batch]
+            x, y = batch_input(ds, idx, args.mean, args.std), labels[idx]
+            loss = torch.nn.functional.mse_loss(model(x), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += float(loss) * len(idx)
+            seen += len(idx)
+            if sys.stdout.isatty():
+                print(f"\repoch {epoch}/{args.epochs} [{seen}/{len(order)}] loss {total / seen:.3e}",
+                      end="", flush=True)
+        rep = heldout_report(model, ds, args.mean, args.std)["all"]
+        history.append({"epoch": epoch, "train_mse": total / max(seen, 1),
+                        "heldout_mse": rep.get("label_mse", float("nan")),
+                        "heldout_rms_mm": rep.get("rms_mm", float("nan")),
+                        "elapsed_s": time.time() - t_train})
+        print(f"\repoch {epoch}/{args.epochs}: train MSE {history[-1]['train_mse']:.3e}, held-out MSE "
+              f"{history[-1]['heldout_mse']:.3e}, RMS {history[-1]['heldout_rms_mm']:.3f} mm "
+              f"({history[-1]['elapsed_s']:.0f} s)", flush=True)
+
+    torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
+                "width_mult": args.width_mult}, out / "model.pt")
+    metrics = {
+        "data": str(args.data),
+        "dataset_meta": ds.meta,
+        "args": vars(args),
+        "train_wall_time_s": time.time() - t_train,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "history": history,
+        "heldout": heldout_report(model, ds, args.mean, args.std),
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    plot_curves(history, out / "curves.png")
+    print(f"wrote {out / 'model.pt'}, {out / 'metrics.json'}, {out / 'curves.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

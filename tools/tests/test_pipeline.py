@@ -1,0 +1,131 @@
+"""Smoke test of the whole DLBVS pipeline on a tiny dataset: `hvs dataset` (deterministic and
+resumable), reading it in Python, one epoch of training, ONNX export with onnxruntime/torch
+parity, and the tract parity check of the exported model (`hvs model-check`)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hvs_tools import data, evaluate, export, train
+
+REPO = Path(__file__).resolve().parents[2]
+HVS = Path(os.environ.get("HVS_BIN", REPO / "target" / "debug" / "hvs"))
+
+TINY = """
+seed = 3
+label_k_per_m = 10.0
+heldout_fraction = 0.25
+[spiral]
+n = 24
+amplitude_mm = 10.0
+periods = 2.0
+[conditioned]
+targets = 4
+samples_per_target = 6
+target_radius_mm = 3.0
+workspace_radius_mm = 14.0
+near_fraction = 0.5
+near_radius_mm = 2.5
+[augment]
+light_min_mm = [-400.0, -400.0, 50.0]
+light_max_mm = [400.0, 400.0, 450.0]
+intensity_range = [0.3, 1.2]
+ambient_range = [0.2, 0.5]
+occlusion_probability = 0.5
+occluder_size_px = [15, 70]
+"""
+
+
+def sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def hvs(*args: str) -> str:
+    if not HVS.exists():
+        pytest.fail(f"{HVS} not built: run `cargo build` first (tools/test-all.sh does)")
+    res = subprocess.run([str(HVS), *args], capture_output=True, text=True, cwd=REPO)
+    assert res.returncode == 0, res.stderr
+    return res.stdout
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("tiny")
+    (root / "tiny.toml").write_text(TINY)
+    hvs("dataset", "--config", str(root / "tiny.toml"), "--config-dir", str(REPO / "rt-config"),
+        "--out", str(root / "data"))
+    return root
+
+
+def test_dataset_is_deterministic_and_resumable(tiny: Path) -> None:
+    d = tiny / "data"
+    before = {f: sha(d / f) for f in ("images.u8", "samples.csv", "targets.u8", "meta.json")}
+    # Interrupt: keep 10 samples, then resume.
+    frame = 224 * 224 * 3
+    with open(d / "images.u8", "r+b") as f:
+        f.truncate(10 * frame + 1234)  # a partly written frame too
+    lines = (d / "samples.csv").read_text().splitlines(keepends=True)
+    (d / "samples.csv").write_text("".join(lines[:12]))
+    out = hvs("dataset", "--config", str(tiny / "tiny.toml"), "--config-dir", str(REPO / "rt-config"),
+              "--out", str(d))
+    assert "38 rendered now" in out, out
+    assert {f: sha(d / f) for f in before} == before
+    # A fresh folder with the same seed gives the same bytes.
+    hvs("dataset", "--config", str(tiny / "tiny.toml"), "--config-dir", str(REPO / "rt-config"),
+        "--out", str(tiny / "again"))
+    assert sha(tiny / "again" / "images.u8") == before["images.u8"]
+
+
+def test_dataset_reads_in_python_with_paper_labels(tiny: Path) -> None:
+    ds = data.load(tiny / "data", 2)
+    assert ds.images.shape == (48, 3, 112, 112)
+    assert ds.targets.shape == (5, 3, 112, 112)
+    expected = np.tanh(10.0 * (ds.q_mm - ds.target_q_mm) * 1e-3)
+    assert np.allclose(ds.labels, expected, atol=1e-7)
+    # The spiral, eq. (9), x = 1..n, towards target 0 = (0, 0).
+    x = np.arange(1, 25)
+    spiral = np.stack([10 / 24 * x * np.cos(2 * np.pi * 2 * x / 24), 10 / 24 * x * np.sin(2 * np.pi * 2 * x / 24)], 1)
+    assert np.allclose(ds.q_mm[:24], spiral, atol=1e-12)
+    assert (ds.target_id[:24] == 0).all() and np.allclose(ds.target_q_mm[:24], 0)
+    # Held-out conditioned samples come in whole targets.
+    for t in np.unique(ds.target_id[24:]):
+        assert len(set(ds.heldout[24:][ds.target_id[24:] == t])) == 1
+
+
+def test_preprocessing_matches_a_direct_computation(tiny: Path) -> None:
+    ds = data.load(tiny / "data", 2)
+    target, current = data.raw_pair(ds, 30)
+    x = data.preprocess_pair(target, current, 2, 0.5, 0.25)
+    direct = current.astype(np.float64).reshape(112, 2, 112, 2, 3).mean(axis=(1, 3)) / 255.0
+    assert np.allclose(x[0, 3:], ((direct - 0.5) / 0.25).transpose(2, 0, 1), atol=1e-5)
+
+
+def test_mm_metrics() -> None:
+    labels = np.tanh(10.0 * np.array([[1e-3, -2e-3], [5e-3, 0.0]])).astype(np.float32)
+    pred = np.tanh(10.0 * np.array([[1.1e-3, -2e-3], [5e-3, 0.1e-3]])).astype(np.float32)
+    s = evaluate.summary(pred, labels, np.array([[1.0, -2.0], [5.0, 0.0]]), 10.0)
+    assert abs(s["rms_mm"] - 0.1 / np.sqrt(2)) < 1e-4
+    assert s["bands"]["2-5 mm"]["count"] == 1 and s["bands"]["5-10 mm"]["count"] == 1
+    assert "0-2 mm" not in s["bands"]
+    assert abs(s["bands"]["2-5 mm"]["rms_mm"] - 0.1 / np.sqrt(2)) < 1e-4
+
+
+def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
+    out = tiny / "train"
+    assert train.main(["--data", str(tiny / "data"), "--out", str(out), "--epochs", "1",
+                       "--threads", "1"]) == 0
+    for f in ("model.pt", "metrics.json", "curves.png"):
+        assert (out / f).exists()
+    models = tiny / "models"
+    assert export.main(["--train", str(out), "--data", str(tiny / "data"), "--models", str(models),
+                        "--name", "smoke"]) == 0
+    for f in ("smoke.onnx", "smoke.json", "smoke.md", "smoke-reference/reference.json"):
+        assert (models / f).exists()
+    report = hvs("model-check", "--card", str(models / "smoke.json"))
+    assert "reference pairs" in report
