@@ -544,6 +544,16 @@ pub struct RandomStartsConfig {
     pub max_radius_mm: f64,
 }
 
+/// Random (start, target) pairs: targets uniform in `|q*| <= target_radius_mm`, starts uniform in
+/// `|q| <= start_radius_mm`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RandomPairsConfig {
+    pub count: u32,
+    pub target_radius_mm: f64,
+    pub start_radius_mm: f64,
+}
+
 /// One scenario: what to run, from where, for how long, with which disturbances.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -562,6 +572,8 @@ pub struct ScenarioFile {
     pub start_q_mm: Vec<[f64; 2]>,
     /// Seeded random starts around the target, in addition to the fixed ones.
     pub random_starts: Option<RandomStartsConfig>,
+    /// Seeded random start/target pairs, in addition to the above.
+    pub random_pairs: Option<RandomPairsConfig>,
     #[serde(default)]
     pub occlusions: Vec<OcclusionConfig>,
     /// Directory of robot/camera/scene/controller.toml, relative to this file.
@@ -633,7 +645,23 @@ impl ScenarioFile {
             c.range_u64("random_starts.count", r.count.into(), 1, 100_000)?;
             c.range_open_min("random_starts.max_radius_mm", r.max_radius_mm, 0.0, limit)?;
         }
-        if self.start_q_mm.is_empty() && self.random_starts.is_none() {
+        if let Some(r) = &self.random_pairs {
+            c.range_u64("random_pairs.count", r.count.into(), 1, 100_000)?;
+            c.range(
+                "random_pairs.target_radius_mm",
+                r.target_radius_mm,
+                0.0,
+                limit,
+            )?;
+            c.range(
+                "random_pairs.start_radius_mm",
+                r.start_radius_mm,
+                0.0,
+                limit,
+            )?;
+        }
+        if self.start_q_mm.is_empty() && self.random_starts.is_none() && self.random_pairs.is_none()
+        {
             return Err(c.error(
                 "start_q_mm",
                 "[]",

@@ -20,6 +20,7 @@ use crate::config::{Checker, ConfigError, Validate};
 use crate::dlbvs::label;
 use crate::kinematics::TendonMm;
 use crate::render::{apply_occluders, Light, Occluder, Renderer};
+use crate::sim::uniform_disk;
 
 /// `rt-config/dataset.toml`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -194,12 +195,6 @@ fn rng_for(seed: u64, stream: u64, index: u64) -> rand_chacha::ChaCha8Rng {
     rng.set_stream(stream);
     rng.set_word_pos(u128::from(index) * 1024);
     rng
-}
-
-fn uniform_disk(rng: &mut impl Rng, radius_mm: f64) -> TendonMm {
-    let r = radius_mm * rng.gen::<f64>().sqrt();
-    let a = rng.gen_range(0.0..std::f64::consts::TAU);
-    TendonMm::new(r * a.cos(), r * a.sin())
 }
 
 const STREAM_TARGETS: u64 = 1;

@@ -77,6 +77,12 @@ enum Command {
         #[arg(long, default_value_t = 1e-4)]
         tolerance: f32,
     },
+    /// Benchmarks. `hvs bench dlbvs`: tract inference per frame (one thread) against
+    /// onnxruntime on the same ONNX in the same run (needs tools/requirements.txt installed).
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
     /// Measure the basin of IBVS alone (largest start distance that still converges).
     Basin {
         #[arg(long, default_value = DEFAULT_SCENARIO)]
@@ -93,6 +99,20 @@ enum Command {
         /// Write the report as JSON here.
         #[arg(long)]
         out: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each).
+    Dlbvs {
+        #[arg(long, default_value = "models/dlbvs.json")]
+        card: PathBuf,
+        #[arg(long, default_value_t = 1000)]
+        runs: usize,
+        /// Python interpreter that has onnxruntime.
+        #[arg(long, default_value = "python3")]
+        python: String,
     },
 }
 
@@ -153,6 +173,9 @@ fn run() -> Result<()> {
             out,
         } => cmd_dataset(&config, config_dir, &out),
         Command::ModelCheck { card, tolerance } => cmd_model_check(&card, tolerance),
+        Command::Bench {
+            what: BenchCommand::Dlbvs { card, runs, python },
+        } => cmd_bench_dlbvs(&card, runs, &python),
         Command::Basin {
             scenario,
             directions,
@@ -394,5 +417,68 @@ max |pre-processing difference| = {:.3e}",
     if p.pairs == 0 || p.max_diff_onnxruntime > tolerance || p.max_diff_input > 1e-6 {
         bail!("parity check failed (tolerance {tolerance:e}, pre-processing 1e-6)");
     }
+    Ok(())
+}
+
+/// p-th percentile (nearest rank) of sorted values.
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+fn cmd_bench_dlbvs(card: &Path, runs: usize, python: &str) -> Result<()> {
+    let c = hvs::dlbvs::load_card(card)?;
+    let mut model = hvs::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
+    let n = (c.image_width_px * c.image_height_px * 3) as usize;
+    let a: Vec<u8> = (0..n).map(|i| (i * 7 % 251) as u8).collect();
+    let b: Vec<u8> = (0..n).map(|i| (i * 13 % 253) as u8).collect();
+    for _ in 0..50 {
+        model.infer(&a, &b)?;
+    }
+    let mut t_us = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let t0 = std::time::Instant::now();
+        std::hint::black_box(model.infer(&a, &b)?);
+        t_us.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    t_us.sort_by(f64::total_cmp);
+    let (p50, p99) = (percentile(&t_us, 50.0), percentile(&t_us, 99.0));
+    println!(
+        "tract (pre-processing + inference), {runs} runs: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        p50,
+        p99,
+        t_us.last().copied().unwrap_or(f64::NAN)
+    );
+    let shape = c.input_shape().map(|v| v.to_string()).join(",");
+    let out = std::process::Command::new(python)
+        .args(["-m", "hvs_tools.bench_ort", "--onnx"])
+        .arg(std::fs::canonicalize(&model.path)?)
+        .args(["--shape", &shape, "--runs", &runs.to_string()])
+        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools"))
+        .output()
+        .with_context(|| format!("running {python} -m hvs_tools.bench_ort"))?;
+    if !out.status.success() {
+        bail!(
+            "onnxruntime baseline failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    let ort: serde_json::Value = serde_json::from_slice(&out.stdout)?;
+    let (o50, o99) = (
+        ort["p50_us"].as_f64().unwrap_or(f64::NAN),
+        ort["p99_us"].as_f64().unwrap_or(f64::NAN),
+    );
+    println!(
+        "{} (inference only), {runs} runs: p50 {o50:.0} us, p99 {o99:.0} us",
+        ort["runtime"].as_str().unwrap_or("onnxruntime")
+    );
+    println!(
+        "ratio tract / onnxruntime: p50 {:.2}x, p99 {:.2}x",
+        p50 / o50,
+        p99 / o99
+    );
     Ok(())
 }

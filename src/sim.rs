@@ -304,25 +304,39 @@ pub struct RunSpec {
 pub fn run_specs(scenario: &Scenario) -> Vec<RunSpec> {
     let spec = &scenario.spec;
     let target = TendonMm::from(spec.target_q_mm);
-    let mut starts: Vec<TendonMm> = spec.start_q_mm.iter().map(|s| TendonMm::from(*s)).collect();
+    let mut pairs: Vec<(TendonMm, TendonMm)> = spec
+        .start_q_mm
+        .iter()
+        .map(|s| (TendonMm::from(*s), target))
+        .collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed);
     if let Some(r) = &spec.random_starts {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed);
         for _ in 0..r.count {
-            // Uniform in the disk |q - q*| <= max_radius_mm: radius ~ sqrt(u).
-            let radius = r.max_radius_mm * rng.gen::<f64>().sqrt();
-            let angle = rng.gen_range(0.0..std::f64::consts::TAU);
-            starts.push(target + TendonMm::new(radius * angle.cos(), radius * angle.sin()));
+            pairs.push((target + uniform_disk(&mut rng, r.max_radius_mm), target));
         }
     }
-    starts
+    if let Some(r) = &spec.random_pairs {
+        for _ in 0..r.count {
+            let t = uniform_disk(&mut rng, r.target_radius_mm);
+            pairs.push((uniform_disk(&mut rng, r.start_radius_mm), t));
+        }
+    }
+    pairs
         .into_iter()
         .enumerate()
-        .map(|(index, start_q_mm)| RunSpec {
+        .map(|(index, (start_q_mm, target_q_mm))| RunSpec {
             index,
             start_q_mm,
-            target_q_mm: target,
+            target_q_mm,
         })
         .collect()
+}
+
+/// Uniform in the disk of radius `radius_mm` around 0 (radius ~ sqrt(u)).
+pub fn uniform_disk(rng: &mut impl Rng, radius_mm: f64) -> TendonMm {
+    let radius = radius_mm * rng.gen::<f64>().sqrt();
+    let angle = rng.gen_range(0.0..std::f64::consts::TAU);
+    TendonMm::new(radius * angle.cos(), radius * angle.sin())
 }
 
 /// A finished run: deterministic telemetry, measured compute times, metrics.

@@ -25,13 +25,14 @@ def conv(cin: int, cout: int, stride: int) -> nn.Sequential:
 class DlbvsNet(nn.Module):
     def __init__(self, height: int, width: int, width_mult: int = 1):
         super().__init__()
-        c = [32 * width_mult, 48 * width_mult, 64 * width_mult, 96 * width_mult, 128 * width_mult]
+        c = [16 * width_mult, 32 * width_mult, 48 * width_mult, 64 * width_mult, 96 * width_mult]
         ys = torch.linspace(-1.0, 1.0, height).view(1, 1, height, 1).expand(1, 1, height, width)
         xs = torch.linspace(-1.0, 1.0, width).view(1, 1, 1, width).expand(1, 1, height, width)
         self.register_buffer("coords", torch.cat([xs, ys], dim=1).contiguous(), persistent=False)
+        # Strides 2, 1, 2, 2, 2, 1: a 112x112 input ends as a 7x7 map that is flattened.
         self.features = nn.Sequential(
-            conv(8, c[0], 1),
-            conv(c[0], c[1], 2),
+            conv(8, c[0], 2),
+            conv(c[0], c[1], 1),
             conv(c[1], c[2], 2),
             conv(c[2], c[3], 2),
             conv(c[3], c[4], 2),
