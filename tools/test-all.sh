@@ -14,7 +14,12 @@ if [ ${#need[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y --no-install-recommends "${need[@]}"
 fi
 
+# Python packages of tools/ (training, export, onnxruntime baseline) and their tests.
+python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
+
 cargo fmt --check
 cargo clippy --all-targets -- -D warnings
 cargo bench --no-run          # benchmarks must keep compiling
 cargo test
+# The DLBVS pipeline smoke test (tiny dataset, training, export, tract parity) uses target/debug/hvs.
+(cd tools && python3 -m pytest -q)

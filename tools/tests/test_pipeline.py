@@ -129,3 +129,27 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
         assert (models / f).exists()
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
+
+
+def test_wrong_output_shape_is_refused_at_start_up(tiny: Path) -> None:
+    import json
+
+    import torch
+
+    models = tiny / "models"
+    if not (models / "smoke.json").exists():
+        pytest.skip("needs the smoke export")
+
+    class ThreeOutputs(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return x.mean(dim=(2, 3))[:, :3]
+
+    torch.onnx.export(ThreeOutputs(), torch.zeros(1, 6, 112, 112), str(models / "bad.onnx"),
+                      opset_version=17, input_names=["input"], output_names=["label"], dynamo=False)
+    card = json.loads((models / "smoke.json").read_text())
+    card["onnx"] = "bad.onnx"
+    (models / "bad.json").write_text(json.dumps(card))
+    res = subprocess.run([str(HVS), "model-check", "--card", str(models / "bad.json")],
+                         capture_output=True, text=True, cwd=REPO)
+    assert res.returncode != 0
+    assert "expected [1, 2]" in res.stderr and "bad.onnx" in res.stderr, res.stderr

@@ -1,0 +1,142 @@
+//! The committed DLBVS model through tract: start-up checks (missing, corrupt, wrong-size model
+//! fail with a clear error), parity with the exporter's references, and DLBVS alone in the
+//! lockstep simulator.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use hvs::config::Scenario;
+use hvs::dlbvs::{self, DlbvsError, DlbvsModel};
+use hvs::sim::{self, Applied};
+
+fn card() -> PathBuf {
+    common::repo().join("models/dlbvs.json")
+}
+
+/// A copy of the committed card and model in a temporary folder, the card edited by `edit`.
+fn copy_model(tag: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
+    let dir = common::tmpdir(tag);
+    let mut value: serde_json::Value = serde_json::from_slice(&common::read(&card())).unwrap();
+    let onnx = value["onnx"].as_str().unwrap().to_string();
+    std::fs::copy(common::repo().join("models").join(&onnx), dir.join(&onnx)).unwrap();
+    edit(&mut value);
+    let path = dir.join("dlbvs.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&value).unwrap()).unwrap();
+    path
+}
+
+fn load(path: &Path) -> Result<DlbvsModel, DlbvsError> {
+    DlbvsModel::load(path, 224, 224)
+}
+
+#[test]
+fn committed_model_matches_the_exporter_references() {
+    let mut model = load(&card()).expect("committed model loads");
+    let p = dlbvs::check_parity(&mut model, &card()).unwrap();
+    println!("{p:?}");
+    assert!(p.pairs >= 3);
+    assert!(p.max_diff_onnxruntime <= 1e-4, "{p:?}");
+    assert!(p.max_diff_torch <= 1e-4, "{p:?}");
+    assert!(
+        p.max_diff_input <= 1e-6,
+        "pre-processing differs from training: {p:?}"
+    );
+}
+
+#[test]
+fn inference_is_deterministic() {
+    let mut model = load(&card()).unwrap();
+    let a: Vec<u8> = (0..224 * 224 * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let b: Vec<u8> = (0..224 * 224 * 3).map(|i| (i * 13 % 253) as u8).collect();
+    let first = model.infer(&a, &b).unwrap();
+    assert_eq!(first, model.infer(&a, &b).unwrap());
+    assert!(first.iter().all(|v| v.is_finite()));
+}
+
+#[test]
+fn missing_model_fails_at_start_up() {
+    let path = copy_model("missing-onnx", |v| v["onnx"] = "nowhere.onnx".into());
+    let err = load(&path).unwrap_err();
+    assert!(matches!(err, DlbvsError::Model { .. }));
+    assert!(err.to_string().contains("nowhere.onnx"), "{err}");
+    let err = load(Path::new("/nonexistent/dlbvs.json")).unwrap_err();
+    assert!(err.to_string().contains("/nonexistent/dlbvs.json"), "{err}");
+}
+
+#[test]
+fn corrupt_model_fails_at_start_up() {
+    let path = copy_model("corrupt", |_| {});
+    let onnx = path.parent().unwrap().join("dlbvs.onnx");
+    let mut bytes = common::read(&onnx);
+    bytes.truncate(bytes.len() / 3);
+    std::fs::write(&onnx, bytes).unwrap();
+    let err = load(&path).unwrap_err();
+    assert!(matches!(err, DlbvsError::Model { .. }), "{err}");
+    assert!(err.to_string().contains("dlbvs.onnx"), "{err}");
+}
+
+#[test]
+fn wrong_shape_fails_at_start_up() {
+    // A card for another image size: refused before tract runs.
+    let path = copy_model("size", |v| v["image_width_px"] = 448.into());
+    let err = load(&path).unwrap_err();
+    assert!(matches!(err, DlbvsError::ImageSize { .. }), "{err}");
+    // A card whose input size does not match the network: tract refuses the fixed shape.
+    let path = copy_model("shape", |v| v["downsample"] = 1.into());
+    let err = load(&path).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            DlbvsError::Model { .. } | DlbvsError::OutputShape { .. }
+        ),
+        "{err}"
+    );
+    // A nonsense normalisation is refused with the field named.
+    let path = copy_model("std", |v| v["std"] = 0.0.into());
+    assert!(load(&path).unwrap_err().to_string().contains("std"));
+}
+
+fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {
+    let scenario = Scenario::load(&common::scenario(file)).unwrap();
+    for spec in sim::run_specs(&scenario) {
+        let result = sim::run(&scenario, &spec, |_| {}).unwrap();
+        let best = result
+            .rows
+            .iter()
+            .map(|r| (nalgebra::Vector2::from(r.q_mm) - spec.target_q_mm).amax())
+            .fold(f64::INFINITY, f64::min)
+            .min(result.metrics.final_q_error_mm);
+        println!(
+            "{file} start {:?} target {:?}: final {:.3} mm, best {best:.3} mm",
+            spec.start_q_mm, spec.target_q_mm, result.metrics.final_q_error_mm
+        );
+        assert!(
+            result.metrics.final_q_error_mm <= tolerance_mm,
+            "{file}: start {:?} -> target {:?}: |q - q*|_inf = {} mm after {} iterations",
+            spec.start_q_mm,
+            spec.target_q_mm,
+            result.metrics.final_q_error_mm,
+            scenario.spec.iterations
+        );
+        assert!(result
+            .rows
+            .iter()
+            .all(|r| r.applied == Applied::Dlbvs || r.detail.starts_with("dlbvs")));
+    }
+}
+
+#[test]
+fn dlbvs_alone_reaches_the_target_from_the_scenario1_starts() {
+    assert_scenario_reaches("dlbvs-scenario1.toml", 0.5);
+}
+
+#[test]
+fn dlbvs_alone_reaches_the_target_through_the_occlusion() {
+    assert_scenario_reaches("dlbvs-occlusion.toml", 0.5);
+}
+
+#[test]
+fn dlbvs_alone_reaches_10_random_targets() {
+    assert_scenario_reaches("dlbvs-random-targets.toml", 0.5);
+}
