@@ -254,6 +254,12 @@ impl DlbvsModel {
 
     /// The raw network output (mapped labels) for a target and a current RGB8 image.
     pub fn infer(&mut self, target_rgb: &[u8], current_rgb: &[u8]) -> Result<[f32; 2], DlbvsError> {
+        self.load_input(target_rgb, current_rgb)?;
+        self.run_loaded()
+    }
+
+    /// Pre-processes a target and a current image into the preallocated input tensor.
+    pub fn load_input(&mut self, target_rgb: &[u8], current_rgb: &[u8]) -> Result<(), DlbvsError> {
         let plane = 3 * self.card.input_width() * self.card.input_height();
         let tensor = Arc::get_mut(&mut self.input)
             .ok_or_else(|| DlbvsError::Inference("input tensor still shared".into()))?;
@@ -266,6 +272,11 @@ impl DlbvsModel {
         let (t, c) = data.split_at_mut(plane);
         preprocess_into(target_rgb, &self.card, t);
         preprocess_into(current_rgb, &self.card, c);
+        Ok(())
+    }
+
+    /// Runs the network on the loaded input tensor.
+    pub fn run_loaded(&mut self) -> Result<[f32; 2], DlbvsError> {
         let out = self.run_input()?;
         let view = out
             .try_as_plain_ram()

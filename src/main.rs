@@ -438,16 +438,26 @@ fn cmd_bench_dlbvs(card: &Path, runs: usize, python: &str) -> Result<()> {
     for _ in 0..50 {
         model.infer(&a, &b)?;
     }
+    let mut pre_us = Vec::with_capacity(runs);
     let mut t_us = Vec::with_capacity(runs);
     for _ in 0..runs {
         let t0 = std::time::Instant::now();
-        std::hint::black_box(model.infer(&a, &b)?);
-        t_us.push(t0.elapsed().as_secs_f64() * 1e6);
+        model.load_input(&a, &b)?;
+        let t1 = std::time::Instant::now();
+        std::hint::black_box(model.run_loaded()?);
+        pre_us.push((t1 - t0).as_secs_f64() * 1e6);
+        t_us.push(t1.elapsed().as_secs_f64() * 1e6);
     }
     t_us.sort_by(f64::total_cmp);
+    pre_us.sort_by(f64::total_cmp);
     let (p50, p99) = (percentile(&t_us, 50.0), percentile(&t_us, 99.0));
     println!(
-        "tract (pre-processing + inference), {runs} runs: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
+        "pre-processing (two 224x224 images -> input tensor), {runs} runs: p50 {:.0} us, p99 {:.0} us",
+        percentile(&pre_us, 50.0),
+        percentile(&pre_us, 99.0)
+    );
+    println!(
+        "tract 0.23 (inference only), {runs} runs: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
         p50,
         p99,
         t_us.last().copied().unwrap_or(f64::NAN)

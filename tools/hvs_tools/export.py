@@ -26,7 +26,7 @@ REFERENCE_PAIRS = 4
 
 def load_trained(train_dir: Path) -> tuple[DlbvsNet, dict]:
     ckpt = torch.load(train_dir / "model.pt", map_location="cpu", weights_only=True)
-    model = DlbvsNet(ckpt["height"], ckpt["width"], ckpt["width_mult"])
+    model = DlbvsNet(ckpt["height"], ckpt["width"], ckpt["width_mult"], ckpt.get("unshuffle", 4))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     metrics = json.loads((train_dir / "metrics.json").read_text())
@@ -137,8 +137,13 @@ def main(argv: list[str] | None = None) -> int:
         f"Held out: {cfg['heldout_fraction']:.0%} of the spiral samples and of the targets (whole targets).",
         "",
         "## Training",
-        f"Compact CNN from scratch ({metrics['parameters']} parameters; CoordConv input, flattened head), "
-        f"MSE on the mapped labels, Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']}, "
+        f"Compact CNN trained from scratch ({metrics['parameters']} parameters): space-to-depth by 4, "
+        f"coordinate channels (CoordConv), four 3x3 conv + batch-norm + ReLU layers, flattened 7x7 map, "
+        f"two linear layers. One network serves every target: the fixed-target case of the paper is "
+        f"the same network given the q* = 0 target image (figures below). "
+        f"Trained with MSE on the mapped labels, "
+        f"Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']} (the paper: constant 1e-4 "
+        f"when fine-tuning VGG-16), "
         f"{a['epochs']} epochs, seed {a['seed']}, {a['threads']} CPU threads, wall time "
         f"{metrics['train_wall_time_s']:.0f} s.",
         "",

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
               f"({history[-1]['elapsed_s']:.0f} s)", flush=True)
 
     torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
-                "width_mult": args.width_mult}, out / "model.pt")
+                "width_mult": args.width_mult, "unshuffle": model.unshuffle}, out / "model.pt")
     metrics = {
         "data": str(args.data),
         "dataset_meta": ds.meta,
