@@ -10,6 +10,7 @@ pub mod config;
 pub mod dataset;
 pub mod dlbvs;
 pub mod features;
+pub mod hybrid;
 pub mod ibvs;
 pub mod kinematics;
 pub mod metrics;

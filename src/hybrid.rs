@@ -1,0 +1,383 @@
+//! Hybrid visual servoing: the paper's Algorithm 1 and the freshness arbiter of DESIGN.md
+//! ("HVS switching and the deadline"). Pure: time, estimates and the setpoint are passed in.
+//!
+//! Algorithm 1 prefers IBVS while `SAD < threshold` and the four features are detected, DLBVS
+//! otherwise. The arbiter then decides at each control deadline what to apply:
+//! - an estimate is applied at most once, and never one whose frame is not newer than the last
+//!   applied frame (duplicates and reordered arrivals are dropped);
+//! - never one whose frame is older than the deadline (`now - t_capture > max_age`);
+//! - never a non-finite one, one marked invalid, one with a step beyond `max_step_mm` or one that
+//!   would take the setpoint outside the tendon limits;
+//! - if the preferred method has no usable estimate, the other method's usable estimate is applied
+//!   (fallback); if neither has one, the setpoint is held and a miss is counted;
+//! - after `max_consecutive_misses` misses in a row the arbiter enters a safe stop (hold, flagged)
+//!   and leaves it as soon as a usable estimate arrives.
+
+use crate::kinematics::TendonMm;
+
+/// Which estimator produced an estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MethodId {
+    Ibvs = 1,
+    Dlbvs = 2,
+}
+
+impl MethodId {
+    pub fn other(self) -> Self {
+        match self {
+            MethodId::Ibvs => MethodId::Dlbvs,
+            MethodId::Dlbvs => MethodId::Ibvs,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MethodId::Ibvs => "ibvs",
+            MethodId::Dlbvs => "dlbvs",
+        }
+    }
+}
+
+/// One estimator output for one frame (plain data: the same in the lockstep loop and over IPC).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C)]
+pub struct Estimate {
+    pub method: MethodId,
+    /// Sequence number and capture time of the frame the estimate was computed from.
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    /// When the estimator finished.
+    pub t_done_ns: u64,
+    /// The tendon step it proposes.
+    pub dq_mm: [f64; 2],
+    /// SAD of the frame against the target and whether the four features were found.
+    pub sad: f64,
+    pub features_found: bool,
+    /// False when the estimator could not produce a step (features lost, invalid network output).
+    pub valid: bool,
+}
+
+/// Algorithm 1: IBVS when `SAD < threshold` and the features are detected, else DLBVS.
+pub fn preferred_method(sad: f64, features_found: bool, threshold: f64) -> MethodId {
+    if sad < threshold && features_found {
+        MethodId::Ibvs
+    } else {
+        MethodId::Dlbvs
+    }
+}
+
+/// Limits of the arbiter.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ArbiterConfig {
+    /// Algorithm 1's SAD threshold.
+    pub sad_threshold: f64,
+    /// Oldest frame (capture time) an applied estimate may come from.
+    pub max_age_ns: u64,
+    /// Largest applied step, |dq|_inf.
+    pub max_step_mm: f64,
+    /// |q_i| limit of the setpoint.
+    pub tendon_limit_mm: f64,
+    /// Misses in a row before the safe stop.
+    pub max_consecutive_misses: u32,
+}
+
+/// Why an estimate was applied, or why nothing was.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Reason {
+    /// Algorithm 1's choice had a usable estimate.
+    Preferred,
+    /// Algorithm 1's choice had none; the other method's was used.
+    Fallback,
+    /// Nothing usable: the setpoint is held and a miss counted.
+    Hold,
+    /// Safe stop after too many misses in a row (hold, flagged).
+    Stop,
+}
+
+impl Reason {
+    pub fn name(self) -> &'static str {
+        match self {
+            Reason::Preferred => "preferred",
+            Reason::Fallback => "fallback",
+            Reason::Hold => "hold",
+            Reason::Stop => "stop",
+        }
+    }
+}
+
+/// Why a candidate estimate was not usable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rejection {
+    Missing,
+    AlreadyApplied,
+    Stale,
+    Invalid,
+    NonFinite,
+    StepTooLarge,
+    OutOfLimits,
+}
+
+impl Rejection {
+    pub fn name(self) -> &'static str {
+        match self {
+            Rejection::Missing => "missing",
+            Rejection::AlreadyApplied => "already-applied",
+            Rejection::Stale => "stale",
+            Rejection::Invalid => "invalid",
+            Rejection::NonFinite => "non-finite",
+            Rejection::StepTooLarge => "step-too-large",
+            Rejection::OutOfLimits => "out-of-limits",
+        }
+    }
+}
+
+/// The arbiter's decision at one deadline.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// The estimate applied, if any.
+    pub applied: Option<Estimate>,
+    /// Algorithm 1's choice for this deadline.
+    pub preferred: MethodId,
+    pub reason: Reason,
+    /// Why the preferred method's estimate was not used (None when it was).
+    pub preferred_rejection: Option<Rejection>,
+    /// The new setpoint (unchanged unless an estimate was applied).
+    pub q_mm: TendonMm,
+}
+
+/// State of the freshness arbiter.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Arbiter {
+    pub cfg: ArbiterConfig,
+    last_applied_frame: Option<u64>,
+    consecutive_misses: u32,
+    total_misses: u64,
+    stopped: bool,
+}
+
+impl Arbiter {
+    pub fn new(cfg: ArbiterConfig) -> Self {
+        Self {
+            cfg,
+            last_applied_frame: None,
+            consecutive_misses: 0,
+            total_misses: 0,
+            stopped: false,
+        }
+    }
+
+    pub fn total_misses(&self) -> u64 {
+        self.total_misses
+    }
+
+    pub fn consecutive_misses(&self) -> u32 {
+        self.consecutive_misses
+    }
+
+    pub fn stopped(&self) -> bool {
+        self.stopped
+    }
+
+    /// Checks one candidate against the freshness and bounds rules.
+    pub fn check(
+        &self,
+        e: Option<&Estimate>,
+        now_ns: u64,
+        q_mm: &TendonMm,
+    ) -> Result<Estimate, Rejection> {
+        let e = *e.ok_or(Rejection::Missing)?;
+        if self
+            .last_applied_frame
+            .is_some_and(|seq| e.frame_seq <= seq)
+        {
+            return Err(Rejection::AlreadyApplied);
+        }
+        if e.t_capture_ns > now_ns || now_ns - e.t_capture_ns > self.cfg.max_age_ns {
+            return Err(Rejection::Stale);
+        }
+        if !e.valid {
+            return Err(Rejection::Invalid);
+        }
+        if !e.dq_mm.iter().all(|v| v.is_finite()) {
+            return Err(Rejection::NonFinite);
+        }
+        if e.dq_mm.iter().any(|v| v.abs() > self.cfg.max_step_mm) {
+            return Err(Rejection::StepTooLarge);
+        }
+        let next = q_mm + TendonMm::from(e.dq_mm);
+        if !next
+            .iter()
+            .all(|v| v.is_finite() && v.abs() <= self.cfg.tendon_limit_mm)
+        {
+            return Err(Rejection::OutOfLimits);
+        }
+        Ok(e)
+    }
+
+    /// The decision at deadline `now_ns` for setpoint `q_mm`, given the latest estimate of each
+    /// method (None if there is none). Algorithm 1 uses the SAD and feature flag of the newest
+    /// frame among the candidates.
+    pub fn decide(
+        &mut self,
+        now_ns: u64,
+        q_mm: &TendonMm,
+        ibvs: Option<&Estimate>,
+        dlbvs: Option<&Estimate>,
+    ) -> Decision {
+        let newest = match (ibvs, dlbvs) {
+            (Some(a), Some(b)) => Some(if b.frame_seq > a.frame_seq { b } else { a }),
+            (a, b) => a.or(b),
+        };
+        let preferred = newest.map_or(MethodId::Dlbvs, |e| {
+            preferred_method(e.sad, e.features_found, self.cfg.sad_threshold)
+        });
+        let pick = |m: MethodId| match m {
+            MethodId::Ibvs => ibvs,
+            MethodId::Dlbvs => dlbvs,
+        };
+        let first = self.check(pick(preferred), now_ns, q_mm);
+        let (chosen, reason) = match first {
+            Ok(e) => (Some(e), Reason::Preferred),
+            Err(_) => match self.check(pick(preferred.other()), now_ns, q_mm) {
+                Ok(e) => (Some(e), Reason::Fallback),
+                Err(_) => (None, Reason::Hold),
+            },
+        };
+        let preferred_rejection = first.err();
+        match chosen {
+            Some(e) => {
+                self.last_applied_frame = Some(e.frame_seq);
+                self.consecutive_misses = 0;
+                self.stopped = false;
+                Decision {
+                    applied: Some(e),
+                    preferred,
+                    reason,
+                    preferred_rejection,
+                    q_mm: q_mm + TendonMm::from(e.dq_mm),
+                }
+            }
+            None => {
+                self.consecutive_misses = self.consecutive_misses.saturating_add(1);
+                self.total_misses += 1;
+                if self.consecutive_misses >= self.cfg.max_consecutive_misses {
+                    self.stopped = true;
+                }
+                Decision {
+                    applied: None,
+                    preferred,
+                    reason: if self.stopped {
+                        Reason::Stop
+                    } else {
+                        Reason::Hold
+                    },
+                    preferred_rejection,
+                    q_mm: *q_mm,
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const CFG: ArbiterConfig = ArbiterConfig {
+        sad_threshold: 0.06,
+        max_age_ns: 100_000_000,
+        max_step_mm: 1.0,
+        tendon_limit_mm: 15.0,
+        max_consecutive_misses: 3,
+    };
+
+    fn est(method: MethodId, seq: u64, t_ns: u64, dq: [f64; 2], sad: f64, found: bool) -> Estimate {
+        Estimate {
+            method,
+            frame_seq: seq,
+            t_capture_ns: t_ns,
+            t_done_ns: t_ns + 1_000_000,
+            dq_mm: dq,
+            sad,
+            features_found: found,
+            valid: true,
+        }
+    }
+
+    #[test]
+    fn algorithm_1_prefers_ibvs_only_below_threshold_with_features() {
+        assert_eq!(preferred_method(0.05, true, 0.06), MethodId::Ibvs);
+        assert_eq!(preferred_method(0.05, false, 0.06), MethodId::Dlbvs);
+        assert_eq!(preferred_method(0.07, true, 0.06), MethodId::Dlbvs);
+        assert_eq!(preferred_method(f64::NAN, true, 0.06), MethodId::Dlbvs);
+    }
+
+    #[test]
+    fn falls_back_then_holds_then_stops_and_resumes() {
+        let mut a = Arbiter::new(CFG);
+        let q = TendonMm::zeros();
+        let i = est(MethodId::Ibvs, 1, 0, [0.1, 0.0], 0.03, true);
+        let mut d = est(MethodId::Dlbvs, 1, 0, [0.2, 0.0], 0.03, true);
+        let r = a.decide(10, &q, Some(&i), Some(&d));
+        assert_eq!((r.preferred, r.reason), (MethodId::Ibvs, Reason::Preferred));
+        assert_eq!(r.q_mm, TendonMm::new(0.1, 0.0));
+        // Same frame again: nothing new -> hold, one miss.
+        let r = a.decide(20, &r.q_mm, Some(&i), Some(&d));
+        assert_eq!(r.reason, Reason::Hold);
+        assert_eq!(a.total_misses(), 1);
+        // IBVS missing for frame 2, DLBVS has it: fallback.
+        d.frame_seq = 2;
+        let r = a.decide(30, &q, None, Some(&d));
+        assert_eq!((r.preferred, r.reason), (MethodId::Ibvs, Reason::Fallback));
+        assert_eq!(r.preferred_rejection, Some(Rejection::Missing));
+        // Three misses in a row -> safe stop; fresh data resumes.
+        for k in 0..3 {
+            let r = a.decide(40 + k, &q, None, None);
+            assert_eq!(r.reason, if k < 2 { Reason::Hold } else { Reason::Stop });
+        }
+        assert!(a.stopped());
+        d.frame_seq = 3;
+        let r = a.decide(50, &q, None, Some(&d));
+        assert_eq!(r.reason, Reason::Fallback);
+        assert!(r.applied.is_some() && !a.stopped());
+        assert_eq!(a.consecutive_misses(), 0);
+    }
+
+    #[test]
+    fn rejects_stale_non_finite_large_and_out_of_limit_steps() {
+        let a = Arbiter::new(CFG);
+        let q = TendonMm::new(14.5, 0.0);
+        let base = est(MethodId::Dlbvs, 5, 1_000, [0.1, 0.0], 0.1, false);
+        assert_eq!(
+            a.check(Some(&base), 1_000 + CFG.max_age_ns + 1, &q),
+            Err(Rejection::Stale)
+        );
+        let nan = Estimate {
+            dq_mm: [f64::NAN, 0.0],
+            ..base
+        };
+        assert_eq!(a.check(Some(&nan), 2_000, &q), Err(Rejection::NonFinite));
+        let big = Estimate {
+            dq_mm: [0.0, 1.5],
+            ..base
+        };
+        assert_eq!(a.check(Some(&big), 2_000, &q), Err(Rejection::StepTooLarge));
+        let out = Estimate {
+            dq_mm: [0.6, 0.0],
+            ..base
+        };
+        assert_eq!(a.check(Some(&out), 2_000, &q), Err(Rejection::OutOfLimits));
+        let invalid = Estimate {
+            valid: false,
+            ..base
+        };
+        assert_eq!(a.check(Some(&invalid), 2_000, &q), Err(Rejection::Invalid));
+        let future = Estimate {
+            t_capture_ns: 3_000,
+            ..base
+        };
+        assert_eq!(a.check(Some(&future), 2_000, &q), Err(Rejection::Stale));
+        assert!(a.check(Some(&base), 2_000, &q).is_ok());
+    }
+}

@@ -1,0 +1,104 @@
+//! Property tests of the freshness arbiter: for random streams of estimates (late, duplicated,
+//! reordered, NaN, out of bounds, missing), no applied estimate is stale, repeated, non-finite or
+//! outside the limits, a usable estimate is never passed over, and misses are counted exactly.
+
+use hvs::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Reason};
+use hvs::kinematics::TendonMm;
+use proptest::prelude::*;
+
+const CFG: ArbiterConfig = ArbiterConfig {
+    sad_threshold: 0.06,
+    max_age_ns: 50_000_000,
+    max_step_mm: 1.0,
+    tendon_limit_mm: 15.0,
+    max_consecutive_misses: 4,
+};
+const PERIOD_NS: u64 = 33_000_000;
+
+fn dq_value() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        8 => -1.2f64..1.2,
+        1 => Just(f64::NAN),
+        1 => Just(f64::INFINITY),
+        1 => -40.0f64..40.0,
+    ]
+}
+
+/// A candidate relative to the deadline's newest frame `k`: its frame lags 0..4 frames behind
+/// (lag 0 = the newest; older ones are late, duplicated or reordered arrivals), or is missing.
+fn candidate() -> impl Strategy<Value = Option<(u64, [f64; 2], f64, bool, bool)>> {
+    prop::option::weighted(
+        0.8,
+        (
+            0u64..4,
+            [dq_value(), dq_value()],
+            0.0f64..0.2,
+            any::<bool>(),
+            prop::bool::weighted(0.9),
+        ),
+    )
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn applied_estimates_are_fresh_unique_finite_and_within_limits(
+        stream in prop::collection::vec((candidate(), candidate(), 0u64..40_000_000), 1..120),
+        q0 in (-14.0f64..14.0, -14.0f64..14.0),
+    ) {
+        let mut arbiter = Arbiter::new(CFG);
+        let mut q = TendonMm::new(q0.0, q0.1);
+        let mut last_applied: Option<u64> = None;
+        let mut misses = 0u64;
+        let mut run = 0u32;
+        for (k, (ibvs, dlbvs, jitter_ns)) in stream.iter().enumerate() {
+            let newest = k as u64 + 10;
+            let now = newest * PERIOD_NS + jitter_ns;
+            let make = |method, c: &Option<(u64, [f64; 2], f64, bool, bool)>| {
+                c.map(|(lag, dq, sad, found, valid)| {
+                    let seq = newest - lag;
+                    Estimate {
+                        method,
+                        frame_seq: seq,
+                        t_capture_ns: seq * PERIOD_NS,
+                        t_done_ns: seq * PERIOD_NS + 5_000_000,
+                        dq_mm: dq,
+                        sad,
+                        features_found: found,
+                        valid,
+                    }
+                })
+            };
+            let (i, d) = (make(MethodId::Ibvs, ibvs), make(MethodId::Dlbvs, dlbvs));
+            let usable = arbiter.check(i.as_ref(), now, &q).is_ok()
+                || arbiter.check(d.as_ref(), now, &q).is_ok();
+            let decision = arbiter.decide(now, &q, i.as_ref(), d.as_ref());
+            match decision.applied {
+                Some(e) => {
+                    prop_assert!(last_applied.is_none_or(|s| e.frame_seq > s), "repeated or older frame");
+                    prop_assert!(e.t_capture_ns <= now && now - e.t_capture_ns <= CFG.max_age_ns, "stale");
+                    prop_assert!(e.valid);
+                    prop_assert!(e.dq_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.max_step_mm));
+                    prop_assert!(decision.q_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.tendon_limit_mm));
+                    prop_assert_eq!(decision.q_mm, q + TendonMm::from(e.dq_mm));
+                    prop_assert!(matches!(decision.reason, Reason::Preferred | Reason::Fallback));
+                    prop_assert_eq!(decision.reason == Reason::Preferred, e.method == decision.preferred);
+                    last_applied = Some(e.frame_seq);
+                    run = 0;
+                }
+                None => {
+                    prop_assert!(!usable, "a usable estimate was passed over");
+                    prop_assert_eq!(decision.q_mm, q, "a hold must keep the setpoint");
+                    misses += 1;
+                    run += 1;
+                    let expect = if run >= CFG.max_consecutive_misses { Reason::Stop } else { Reason::Hold };
+                    prop_assert_eq!(decision.reason, expect);
+                }
+            }
+            prop_assert_eq!(arbiter.total_misses(), misses);
+            prop_assert_eq!(arbiter.consecutive_misses(), run);
+            q = decision.q_mm;
+        }
+    }
+}
