@@ -206,11 +206,6 @@ impl Scene {
         ]
     }
 
-    /// Depth of the block's top face from the camera of the straight robot.
-    pub fn block_top_z_mm(&self) -> f64 {
-        self.block_top_z_mm
-    }
-
     /// Nearest surface hit by the ray (origin inside the room): (t, surface id, normal).
     fn intersect(
         &self,

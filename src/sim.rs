@@ -99,7 +99,6 @@ pub struct Lockstep {
     light: Light,
     occlusions: Vec<OcclusionConfig>,
     method: Method,
-    target_q_mm: TendonMm,
     target_rgb: Vec<u8>,
     /// Features of the target view (None if the target view does not show the block).
     target_corners: Option<Corners>,
@@ -156,7 +155,6 @@ impl Lockstep {
             light,
             occlusions: scenario.spec.occlusions.clone(),
             method: scenario.spec.method,
-            target_q_mm,
             target_rgb,
             target_corners,
             dlbvs,
@@ -177,19 +175,6 @@ impl Lockstep {
 
     pub fn q_mm(&self) -> TendonMm {
         self.q_mm
-    }
-
-    pub fn target_q_mm(&self) -> TendonMm {
-        self.target_q_mm
-    }
-
-    /// The last rendered frame (RGB8).
-    pub fn frame(&self) -> &[u8] {
-        &self.frame
-    }
-
-    pub fn target_frame(&self) -> &[u8] {
-        &self.target_rgb
     }
 
     /// One lockstep iteration at simulated time `t_s` (iteration is 1-based).
