@@ -5,9 +5,9 @@
 
 use serde::Serialize;
 
-use crate::config::Scenario;
+use crate::config::{Method, Scenario};
 use crate::kinematics::TendonMm;
-use crate::sim::{self, RunSpec, SimError};
+use crate::sim::{self, Lockstep, RunSpec, SimError};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BasinDirection {
@@ -21,6 +21,7 @@ pub struct BasinDirection {
 #[derive(Debug, Clone, Serialize)]
 pub struct BasinReport {
     pub scenario: String,
+    pub method: String,
     pub target_q_mm: [f64; 2],
     pub step_mm: f64,
     pub max_radius_mm: f64,
@@ -31,9 +32,10 @@ pub struct BasinReport {
     pub directions: Vec<BasinDirection>,
 }
 
-/// Measures the basin of the scenario's method around its target (`progress` after each run).
+/// Measures the basin of `method` around the scenario's target (`progress` after each run).
 pub fn measure(
     scenario: &Scenario,
+    method: Method,
     directions: usize,
     step_mm: f64,
     max_radius_mm: f64,
@@ -42,6 +44,7 @@ pub fn measure(
     let target = TendonMm::from(scenario.spec.target_q_mm);
     let tol = scenario.config.controller.metrics.completion_tolerance_mm;
     let mut out = Vec::with_capacity(directions);
+    let mut lockstep = Lockstep::new(scenario, method)?;
     for d in 0..directions {
         let angle = std::f64::consts::TAU * d as f64 / directions as f64;
         let mut converged_radius_mm = 0.0;
@@ -54,7 +57,7 @@ pub fn measure(
                 start_q_mm: target + TendonMm::new(r * angle.cos(), r * angle.sin()),
                 target_q_mm: target,
             };
-            let result = sim::run(scenario, &spec, |_| {})?;
+            let result = sim::run(&mut lockstep, scenario, &spec, |_| {})?;
             progress();
             if result.metrics.final_q_error_mm < tol {
                 converged_radius_mm = r;
@@ -72,6 +75,7 @@ pub fn measure(
     }
     Ok(BasinReport {
         scenario: scenario.spec.name.clone(),
+        method: method.name().to_string(),
         target_q_mm: scenario.spec.target_q_mm,
         step_mm,
         max_radius_mm,

@@ -369,8 +369,25 @@ impl Validate for SceneConfig {
 pub struct ControllerConfig {
     pub ibvs: IbvsConfig,
     pub dlbvs: DlbvsConfig,
+    pub hybrid: HybridConfig,
     pub features: FeatureConfig,
     pub metrics: MetricsConfig,
+}
+
+/// The hybrid switch (paper Algorithm 1) and the freshness arbiter (DESIGN.md "HVS switching
+/// and the deadline").
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HybridConfig {
+    /// Algorithm 1: IBVS while SAD < sad_threshold and the features are detected (`hvs
+    /// calibrate` measures it).
+    pub sad_threshold: f64,
+    /// Oldest frame (capture time before the deadline) whose estimate may still be applied.
+    pub max_age_ms: f64,
+    /// Largest step the arbiter applies (|dq|_inf); at least each estimator's own step limit.
+    pub max_step_mm: f64,
+    /// Misses (deadlines without a usable estimate) in a row before the safe stop.
+    pub max_consecutive_misses: u32,
 }
 
 /// Which feature set the interaction matrix is evaluated at.
@@ -475,6 +492,30 @@ impl Validate for ControllerConfig {
             self.metrics.completion_tolerance_mm,
             0.0,
             10.0,
+        )?;
+        c.range_open_min("dlbvs.alpha", self.dlbvs.alpha, 0.0, 2.0)?;
+        c.range_open_min("dlbvs.max_step_mm", self.dlbvs.max_step_mm, 0.0, 20.0)?;
+        c.range_open_min("hybrid.sad_threshold", self.hybrid.sad_threshold, 0.0, 1.0)?;
+        c.range_open_min("hybrid.max_age_ms", self.hybrid.max_age_ms, 0.0, 60_000.0)?;
+        let steps = self.ibvs.max_step_mm.max(self.dlbvs.max_step_mm);
+        if !(self.hybrid.max_step_mm.is_finite()
+            && self.hybrid.max_step_mm >= steps
+            && self.hybrid.max_step_mm <= 20.0)
+        {
+            return Err(c.error(
+                "hybrid.max_step_mm",
+                self.hybrid.max_step_mm,
+                format!(
+                    "{steps} ..= 20 (at least ibvs.max_step_mm and dlbvs.max_step_mm, or every step \
+                     of those estimators would be rejected)"
+                ),
+            ));
+        }
+        c.range_u64(
+            "hybrid.max_consecutive_misses",
+            self.hybrid.max_consecutive_misses.into(),
+            1,
+            1_000_000,
         )
     }
 }
@@ -509,20 +550,45 @@ impl Config {
 // ---------------------------------------------------------------------------------------------
 // scenarios/*.toml
 
-/// Which controller a scenario runs. Later methods (DLBVS, HVS) join this list when they exist.
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+/// Which controller a scenario runs.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Hash)]
 #[serde(rename_all = "lowercase")]
 pub enum Method {
+    /// IBVS alone (paper Sec. 2.1).
     Ibvs,
+    /// DLBVS alone (paper Sec. 2.2).
     Dlbvs,
+    /// The hybrid of Algorithm 1 (paper Sec. 2.3).
+    Hvs,
 }
 
 impl Method {
+    pub const ALL: [Method; 3] = [Method::Hvs, Method::Dlbvs, Method::Ibvs];
+
     pub fn name(self) -> &'static str {
         match self {
             Method::Ibvs => "ibvs",
             Method::Dlbvs => "dlbvs",
+            Method::Hvs => "hvs",
         }
+    }
+
+    pub fn uses_ibvs(self) -> bool {
+        self != Method::Dlbvs
+    }
+
+    pub fn uses_dlbvs(self) -> bool {
+        self != Method::Ibvs
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown method `{s}` (expected hvs, dlbvs or ibvs)"))
     }
 }
 
@@ -534,6 +600,30 @@ pub struct OcclusionConfig {
     pub to_iteration: u32,
     /// x, y, width, height in pixels (top-left origin).
     pub rect_px: [u32; 4],
+}
+
+/// Lights switched between the scene's light and another level: within the inclusive iteration
+/// range the light alternates every `period_iterations / 2` iterations, starting switched.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LightChangeConfig {
+    pub from_iteration: u32,
+    pub to_iteration: u32,
+    /// Full on/off cycle in iterations (>= 2).
+    pub period_iterations: u32,
+    /// Point-light intensity and ambient level while switched (0 = off; above the scene's =
+    /// overexposed).
+    pub intensity: f64,
+    pub ambient: f64,
+}
+
+/// A physical impact: from `iteration` on, the robot sits displaced by `displacement_mm` from
+/// where the actuators put it (the controller must servo the view back).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ImpactConfig {
+    pub iteration: u32,
+    pub displacement_mm: [f64; 2],
 }
 
 /// Random starts: `count` starts drawn uniformly in the disk `|q - q*| <= max_radius_mm`.
@@ -561,7 +651,8 @@ pub struct ScenarioFile {
     pub name: String,
     #[serde(default)]
     pub description: String,
-    pub method: Method,
+    /// Controllers to run; every start is run with each of them.
+    pub methods: Vec<Method>,
     pub iterations: u32,
     /// Simulated time between two iterations (the frame period of the lockstep loop).
     pub period_s: f64,
@@ -576,6 +667,17 @@ pub struct ScenarioFile {
     pub random_pairs: Option<RandomPairsConfig>,
     #[serde(default)]
     pub occlusions: Vec<OcclusionConfig>,
+    #[serde(default)]
+    pub light_changes: Vec<LightChangeConfig>,
+    /// Standard deviation of white noise on the actuated tendon displacements (paper Sec. 3.3.3).
+    #[serde(default)]
+    pub actuator_noise_sigma_mm: f64,
+    #[serde(default)]
+    pub impacts: Vec<ImpactConfig>,
+    /// Camera sensor noise (standard deviation, digital numbers 0..255) on every frame and on the
+    /// target image, as a real camera adds it.
+    #[serde(default)]
+    pub image_noise_sigma_dn: f64,
     /// Directory of robot/camera/scene/controller.toml, relative to this file.
     #[serde(default = "default_config_dir")]
     pub config_dir: PathBuf,
@@ -624,6 +726,18 @@ impl ScenarioFile {
                 format!("{:?}", self.name),
                 "non-empty [A-Za-z0-9_-]",
             ));
+        }
+        if self.methods.is_empty() {
+            return Err(c.error(
+                "methods",
+                "[]",
+                "one or more of \"hvs\", \"dlbvs\", \"ibvs\"",
+            ));
+        }
+        for (i, m) in self.methods.iter().enumerate() {
+            if self.methods[..i].contains(m) {
+                return Err(c.error(&format!("methods[{i}]"), m.name(), "each method once"));
+            }
         }
         c.range_u64("iterations", self.iterations.into(), 1, 100_000)?;
         c.range_open_min("period_s", self.period_s, 0.0, 10.0)?;
@@ -687,6 +801,51 @@ impl ScenarioFile {
                         config.camera.width_px, config.camera.height_px
                     ),
                 ));
+            }
+        }
+        for (i, l) in self.light_changes.iter().enumerate() {
+            if l.to_iteration < l.from_iteration {
+                return Err(c.error(
+                    &format!("light_changes[{i}].to_iteration"),
+                    l.to_iteration,
+                    format!(">= from_iteration ({})", l.from_iteration),
+                ));
+            }
+            c.range_u64(
+                &format!("light_changes[{i}].period_iterations"),
+                l.period_iterations.into(),
+                2,
+                100_000,
+            )?;
+            c.range(
+                &format!("light_changes[{i}].intensity"),
+                l.intensity,
+                0.0,
+                4.0,
+            )?;
+            c.range(&format!("light_changes[{i}].ambient"), l.ambient, 0.0, 2.0)?;
+        }
+        c.range(
+            "actuator_noise_sigma_mm",
+            self.actuator_noise_sigma_mm,
+            0.0,
+            1.0,
+        )?;
+        c.range("image_noise_sigma_dn", self.image_noise_sigma_dn, 0.0, 64.0)?;
+        for (i, imp) in self.impacts.iter().enumerate() {
+            c.range_u64(
+                &format!("impacts[{i}].iteration"),
+                imp.iteration.into(),
+                1,
+                self.iterations.into(),
+            )?;
+            for (k, v) in imp.displacement_mm.iter().enumerate() {
+                c.range(
+                    &format!("impacts[{i}].displacement_mm[{k}]"),
+                    *v,
+                    -limit,
+                    limit,
+                )?;
             }
         }
         Ok(())

@@ -67,9 +67,19 @@ pub fn preferred_method(sad: f64, features_found: bool, threshold: f64) -> Metho
     }
 }
 
+/// Which estimates the arbiter may apply.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Policy {
+    /// HVS: Algorithm 1 picks the preferred method; the other one is the fallback.
+    Hybrid,
+    /// One method alone (IBVS or DLBVS baseline): always preferred, no fallback.
+    Only(MethodId),
+}
+
 /// Limits of the arbiter.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArbiterConfig {
+    pub policy: Policy,
     /// Algorithm 1's SAD threshold.
     pub sad_threshold: f64,
     /// Oldest frame (capture time) an applied estimate may come from.
@@ -215,6 +225,23 @@ impl Arbiter {
         Ok(e)
     }
 
+    /// The method the arbiter prefers given the estimate of the newest frame: Algorithm 1 under
+    /// [`Policy::Hybrid`], the only method otherwise. Estimators that run lazily (the lockstep
+    /// simulator computes the fallback only when needed) ask this first.
+    pub fn preferred(&self, newest: Option<&Estimate>) -> MethodId {
+        match self.cfg.policy {
+            Policy::Only(m) => m,
+            Policy::Hybrid => newest.map_or(MethodId::Dlbvs, |e| {
+                preferred_method(e.sad, e.features_found, self.cfg.sad_threshold)
+            }),
+        }
+    }
+
+    /// Returns to the initial state (no frame applied, no misses) for a new run.
+    pub fn reset(&mut self) {
+        *self = Self::new(self.cfg);
+    }
+
     /// The decision at deadline `now_ns` for setpoint `q_mm`, given the latest estimate of each
     /// method (None if there is none). Algorithm 1 uses the SAD and feature flag of the newest
     /// frame among the candidates.
@@ -229,9 +256,7 @@ impl Arbiter {
             (Some(a), Some(b)) => Some(if b.frame_seq > a.frame_seq { b } else { a }),
             (a, b) => a.or(b),
         };
-        let preferred = newest.map_or(MethodId::Dlbvs, |e| {
-            preferred_method(e.sad, e.features_found, self.cfg.sad_threshold)
-        });
+        let preferred = self.preferred(newest);
         let pick = |m: MethodId| match m {
             MethodId::Ibvs => ibvs,
             MethodId::Dlbvs => dlbvs,
@@ -239,6 +264,7 @@ impl Arbiter {
         let first = self.check(pick(preferred), now_ns, q_mm);
         let (chosen, reason) = match first {
             Ok(e) => (Some(e), Reason::Preferred),
+            Err(_) if self.cfg.policy != Policy::Hybrid => (None, Reason::Hold),
             Err(_) => match self.check(pick(preferred.other()), now_ns, q_mm) {
                 Ok(e) => (Some(e), Reason::Fallback),
                 Err(_) => (None, Reason::Hold),
@@ -285,6 +311,7 @@ mod tests {
     use super::*;
 
     const CFG: ArbiterConfig = ArbiterConfig {
+        policy: Policy::Hybrid,
         sad_threshold: 0.06,
         max_age_ns: 100_000_000,
         max_step_mm: 1.0,
@@ -342,6 +369,25 @@ mod tests {
         assert_eq!(r.reason, Reason::Fallback);
         assert!(r.applied.is_some() && !a.stopped());
         assert_eq!(a.consecutive_misses(), 0);
+    }
+
+    #[test]
+    fn a_single_method_policy_never_falls_back() {
+        let mut a = Arbiter::new(ArbiterConfig {
+            policy: Policy::Only(MethodId::Ibvs),
+            ..CFG
+        });
+        let q = TendonMm::zeros();
+        // Algorithm 1 would pick DLBVS (SAD above the threshold); the policy keeps IBVS.
+        let i = est(MethodId::Ibvs, 1, 0, [0.1, 0.0], 0.5, true);
+        let d = est(MethodId::Dlbvs, 2, 0, [0.2, 0.0], 0.5, true);
+        let r = a.decide(10, &q, Some(&i), Some(&d));
+        assert_eq!((r.preferred, r.reason), (MethodId::Ibvs, Reason::Preferred));
+        let r = a.decide(20, &r.q_mm, None, Some(&d));
+        assert_eq!(r.reason, Reason::Hold);
+        assert_eq!(r.applied, None);
+        a.reset();
+        assert_eq!((a.total_misses(), a.stopped()), (0, false));
     }
 
     #[test]

@@ -1,10 +1,11 @@
 //! hvs: hybrid visual servoing of tendon-driven continuum robots.
 //!
-//! The core (kinematics, camera, render, features, sad, ibvs, metrics) is pure and
+//! The core (kinematics, camera, render, features, sad, ibvs, dlbvs, hybrid, plant, metrics) is pure and
 //! deterministic; time is passed in. The shell (config files, the lockstep runner, reports, the
 //! CLI) calls it.
 
 pub mod basin;
+pub mod calibrate;
 pub mod camera;
 pub mod config;
 pub mod dataset;
@@ -15,6 +16,7 @@ pub mod ibvs;
 pub mod kinematics;
 pub mod metrics;
 pub mod num;
+pub mod plant;
 pub mod render;
 pub mod report;
 pub mod sad;

@@ -7,12 +7,13 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use hvs::camera::PinholeCamera;
-use hvs::config::{Config, Scenario};
+use hvs::config::{Config, Method, Scenario};
 use hvs::kinematics::{Tdcr, TendonMm};
 use hvs::render::{self, Light, Renderer, Scene};
 use hvs::{basin, report, sim};
 
-const DEFAULT_SCENARIO: &str = "rt-config/scenarios/ibvs-basin.toml";
+const DEFAULT_SCENARIO: &str = "rt-config/scenarios/simulation.toml";
+const BASIN_SCENARIO: &str = "rt-config/scenarios/ibvs-basin.toml";
 
 /// Hybrid visual servoing of a tendon-driven continuum robot.
 #[derive(Parser)]
@@ -33,6 +34,12 @@ enum Command {
         /// Output folder (default: runs/<scenario name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Run only these methods of the scenario (comma-separated: hvs,dlbvs,ibvs).
+        #[arg(long, value_delimiter = ',')]
+        methods: Option<Vec<Method>>,
+        /// Worker threads (runs are independent; 1 keeps the measured iteration times clean).
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
     },
     /// Render the tip camera's view at a tendon configuration to a PNG.
     Render {
@@ -83,10 +90,25 @@ enum Command {
         #[command(subcommand)]
         what: BenchCommand,
     },
+    /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
+    /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
+    Calibrate {
+        #[arg(long, default_value = "rt-config/calibrate.toml")]
+        config: PathBuf,
+        /// Worker threads.
+        #[arg(long, default_value_t = default_jobs())]
+        jobs: usize,
+        /// Write the report (every start) as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Measure the basin of IBVS alone (largest start distance that still converges).
     Basin {
-        #[arg(long, default_value = DEFAULT_SCENARIO)]
+        #[arg(long, default_value = BASIN_SCENARIO)]
         scenario: PathBuf,
+        /// Method whose basin is measured.
+        #[arg(long, default_value = "ibvs")]
+        method: Method,
         /// Number of start directions around the target.
         #[arg(long, default_value_t = 16)]
         directions: usize,
@@ -114,6 +136,10 @@ enum BenchCommand {
         #[arg(long, default_value = "python3")]
         python: String,
     },
+}
+
+fn default_jobs() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 fn parse_pair(s: &str) -> Result<(f64, f64), String> {
@@ -158,7 +184,12 @@ fn run() -> Result<()> {
         .with_writer(std::io::stderr)
         .init();
     match Cli::parse().command {
-        Command::Sim { scenario, out } => cmd_sim(&scenario, out),
+        Command::Sim {
+            scenario,
+            out,
+            methods,
+            jobs,
+        } => cmd_sim(&scenario, out, methods, jobs),
         Command::Render {
             q,
             config_dir,
@@ -176,13 +207,15 @@ fn run() -> Result<()> {
         Command::Bench {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
+        Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
         Command::Basin {
             scenario,
+            method,
             directions,
             step_mm,
             max_mm,
             out,
-        } => cmd_basin(&scenario, directions, step_mm, max_mm, out),
+        } => cmd_basin(&scenario, method, directions, step_mm, max_mm, out),
     }
 }
 
@@ -197,24 +230,59 @@ fn progress_bar(len: u64, what: &str) -> ProgressBar {
     bar
 }
 
-fn cmd_sim(scenario_path: &Path, out: Option<PathBuf>) -> Result<()> {
+/// The methods to run: the scenario's, or the subset asked for on the command line.
+fn selected_methods(scenario: &Scenario, only: Option<Vec<Method>>) -> Result<Vec<Method>> {
+    let all = &scenario.spec.methods;
+    match only {
+        None => Ok(all.clone()),
+        Some(only) => {
+            if let Some(m) = only.iter().find(|m| !all.contains(m)) {
+                bail!(
+                    "--methods {}: {} does not run it (methods = {:?})",
+                    m.name(),
+                    scenario.file.display(),
+                    all.iter().map(|m| m.name()).collect::<Vec<_>>()
+                );
+            }
+            Ok(only)
+        }
+    }
+}
+
+/// Folder of one run: `<out>[/<method>][/run-NNN]` (levels only where there are several).
+fn run_dir(out: &Path, method: Method, methods: usize, index: usize, runs: usize) -> PathBuf {
+    let mut dir = out.to_path_buf();
+    if methods > 1 {
+        dir.push(method.name());
+    }
+    if runs > 1 {
+        dir.push(format!("run-{index:03}"));
+    }
+    dir
+}
+
+fn cmd_sim(
+    scenario_path: &Path,
+    out: Option<PathBuf>,
+    only: Option<Vec<Method>>,
+    jobs: usize,
+) -> Result<()> {
     let scenario = Scenario::load(scenario_path)?;
+    let methods = selected_methods(&scenario, only)?;
     let runs = sim::run_specs(&scenario);
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
-    let per_run = u64::from(scenario.spec.iterations);
-    let bar = progress_bar(per_run * runs.len() as u64, &scenario.spec.name);
-    let mut summaries = Vec::with_capacity(runs.len());
-    for spec in &runs {
-        let result = sim::run(&scenario, spec, |_| bar.inc(1))?;
-        let dir = if runs.len() == 1 {
-            out.clone()
-        } else {
-            out.join(format!("run-{:03}", spec.index))
-        };
-        summaries.push(report::write_run(&dir, &scenario, &result)?);
+    let total = u64::from(scenario.spec.iterations) * (runs.len() * methods.len()) as u64;
+    let bar = progress_bar(total, &scenario.spec.name);
+    let mut summaries = Vec::with_capacity(runs.len() * methods.len());
+    for &method in &methods {
+        let results = sim::run_many(&scenario, method, &runs, jobs, &|| bar.inc(1))?;
+        for result in &results {
+            let dir = run_dir(&out, method, methods.len(), result.spec.index, runs.len());
+            summaries.push(report::write_run(&dir, &scenario, result)?);
+        }
     }
     bar.finish_and_clear();
-    if runs.len() > 1 {
+    if summaries.len() > 1 {
         report::write_json(&out.join("scenario-summary.json"), &summaries)?;
     }
     print_summary(&scenario, &summaries, &out);
@@ -227,15 +295,15 @@ fn fmt_opt(v: Option<usize>) -> String {
 
 fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path) {
     println!(
-        "scenario {} ({}), method {}, {} iterations, {} run(s)",
+        "scenario {} ({}), {} iterations, {} run(s)",
         scenario.spec.name,
         scenario.file.display(),
-        scenario.spec.method.name(),
         scenario.spec.iterations,
         summaries.len()
     );
     println!(
-        "{:>4} {:>17} {:>9} {:>10} {:>10} {:>9} {:>12} {:>10}",
+        "{:>6} {:>4} {:>17} {:>9} {:>10} {:>10} {:>9} {:>12} {:>10} {:>9}",
+        "method",
         "run",
         "start q (mm)",
         "complete",
@@ -243,11 +311,13 @@ fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path)
         "tol. it.",
         "final SAD",
         "|q-q*| (mm)",
-        "it. (ms)"
+        "it. (ms)",
+        "switches"
     );
     for s in summaries.iter().take(40) {
         println!(
-            "{:>4} {:>17} {:>9} {:>10} {:>10} {:>9.4} {:>12.4} {:>10.2}",
+            "{:>6} {:>4} {:>17} {:>9} {:>10} {:>10} {:>9.4} {:>12.4} {:>10.2} {:>9}",
+            s.method,
             s.run,
             format!("({:.2}, {:.2})", s.start_q_mm[0], s.start_q_mm[1]),
             if s.metrics.task_completed {
@@ -259,7 +329,8 @@ fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path)
             fmt_opt(s.metrics.tolerance_iteration),
             s.metrics.final_sad,
             s.metrics.final_q_error_mm,
-            s.mean_iteration_time_s * 1e3
+            s.mean_iteration_time_s * 1e3,
+            s.switches
         );
     }
     if summaries.len() > 40 {
@@ -330,6 +401,7 @@ fn cmd_render(
 
 fn cmd_basin(
     scenario_path: &Path,
+    method: Method,
     directions: usize,
     step_mm: f64,
     max_mm: f64,
@@ -342,7 +414,9 @@ fn cmd_basin(
     let scenario = Scenario::load(scenario_path)?;
     let steps = (max_mm / step_mm).floor() as u64;
     let bar = progress_bar(directions as u64 * steps, "basin (runs, upper bound)");
-    let report = basin::measure(&scenario, directions, step_mm, max_mm, || bar.inc(1))?;
+    let report = basin::measure(&scenario, method, directions, step_mm, max_mm, || {
+        bar.inc(1)
+    })?;
     bar.finish_and_clear();
     for d in &report.directions {
         println!(
@@ -356,13 +430,65 @@ fn cmd_basin(
         );
     }
     println!(
-        "IBVS basin around q* = {:?} mm: {:.2} mm ({} directions, step {} mm, {} iterations, tolerance {} mm)",
+        "{} basin around q* = {:?} mm: {:.2} mm ({} directions, step {} mm, {} iterations, tolerance {} mm)",
+        method.name(),
         report.target_q_mm,
         report.basin_radius_mm,
         directions,
         step_mm,
         report.iterations,
         report.tolerance_mm
+    );
+    if let Some(path) = out {
+        report::write_json(&path, &report)?;
+    }
+    Ok(())
+}
+
+fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()> {
+    let cfg: hvs::calibrate::CalibrationConfig = hvs::config::load_validated(config)?;
+    let scenario_path = config
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join(&cfg.scenario);
+    let scenario = Scenario::load(&scenario_path)?;
+    let radii = (cfg.max_radius_mm / cfg.step_mm + 1e-9).floor() as u64;
+    let bar = progress_bar(
+        u64::from(cfg.directions) * radii * u64::from(scenario.spec.iterations),
+        "calibrate (IBVS runs)",
+    );
+    let report = hvs::calibrate::calibrate(&scenario, &cfg, jobs, &|| bar.inc(1))?;
+    bar.finish_and_clear();
+    let found = report
+        .starts
+        .iter()
+        .filter(|s| s.start_features_found)
+        .count();
+    let converged = report.starts.iter().filter(|s| s.converged).count();
+    println!(
+        "{} IBVS starts ({} directions, radii {}..={} mm step {} mm, {} iterations): {} show the features, {} converge (|q - q*|_inf < {} mm)",
+        report.starts.len(),
+        cfg.directions,
+        cfg.step_mm,
+        cfg.max_radius_mm,
+        cfg.step_mm,
+        report.iterations,
+        found,
+        converged,
+        report.tolerance_mm
+    );
+    match report.smallest_failing_sad {
+        Some(f) => println!("smallest start SAD of a failed IBVS run: {f:.4}"),
+        None => println!("no IBVS run failed within {} mm", cfg.max_radius_mm),
+    }
+    println!(
+        "largest start SAD of a converged run below it: {:.4}",
+        report.largest_converged_sad
+    );
+    let current = scenario.config.controller.hybrid.sad_threshold;
+    println!(
+        "proposed threshold ({} x): sad_threshold = {:.4}   (controller.toml [hybrid] now has {current})",
+        report.margin, report.proposed_threshold
     );
     if let Some(path) = out {
         report::write_json(&path, &report)?;

@@ -10,7 +10,7 @@
 use nalgebra::{Isometry3, Point3, Vector3};
 
 use crate::camera::PinholeCamera;
-use crate::config::{LightConfig, OcclusionConfig, SceneConfig};
+use crate::config::{LightChangeConfig, LightConfig, OcclusionConfig, SceneConfig};
 use crate::num::floor_i64;
 
 /// Albedo of the block's top face (the feature surface).
@@ -62,6 +62,26 @@ impl From<&LightConfig> for Light {
             ambient: cfg.ambient,
         }
     }
+}
+
+/// The light at `iteration` (1-based) under a schedule of light switches (Scenario 3): inside a
+/// change's range the light is switched for the first half of each period and normal for the
+/// second; the first change whose range contains the iteration wins.
+pub fn light_at(base: &Light, changes: &[LightChangeConfig], iteration: u32) -> Light {
+    for c in changes {
+        if (c.from_iteration..=c.to_iteration).contains(&iteration) {
+            let phase = (iteration - c.from_iteration) % c.period_iterations;
+            if phase < c.period_iterations / 2 {
+                return Light {
+                    intensity: c.intensity,
+                    ambient: c.ambient,
+                    ..*base
+                };
+            }
+            return *base;
+        }
+    }
+    *base
 }
 
 /// A black image-space rectangle (pixels, top-left origin).
@@ -708,6 +728,23 @@ pub fn apply_occluders(camera: &PinholeCamera, rgb: &mut [u8], occluders: &[Occl
     }
 }
 
+/// Adds camera sensor noise: zero-mean, standard deviation `sigma_dn` (digital numbers, 0..255)
+/// per channel, clamped to 0..=255. Each value uses the Irwin-Hall sum of four 16-bit uniforms
+/// from one 64-bit draw, `(u1 + u2 + u3 + u4 - 2) * sqrt(3)`, a close and cheap normal
+/// approximation (tails end at 3.5 sigma).
+pub fn add_sensor_noise(rgb: &mut [u8], sigma_dn: f64, rng: &mut impl rand::RngCore) {
+    if sigma_dn <= 0.0 {
+        return;
+    }
+    let scale = sigma_dn * 3f64.sqrt() / 65536.0;
+    for v in rgb.iter_mut() {
+        let bits = rng.next_u64();
+        let sum: u64 = (0..4).map(|k| (bits >> (16 * k)) & 0xffff).sum();
+        let n = (sum as f64 - 2.0 * 65535.0) * scale;
+        *v = (f64::from(*v) + n).round().clamp(0.0, 255.0) as u8;
+    }
+}
+
 /// Writes an RGB8 frame as PNG.
 pub fn save_png(
     path: &std::path::Path,
@@ -834,5 +871,51 @@ mod tests {
         r.render(&pose, &off, &mut b);
         let mean = |v: &[u8]| v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
         assert!(mean(&b) < 0.6 * mean(&a), "light off must darken the frame");
+    }
+
+    #[test]
+    fn light_schedule_switches_for_half_of_each_period() {
+        let base = Light {
+            position_mm: Vector3::new(0.0, 0.0, 100.0),
+            intensity: 0.8,
+            ambient: 0.35,
+        };
+        let off = LightChangeConfig {
+            from_iteration: 10,
+            to_iteration: 17,
+            period_iterations: 4,
+            intensity: 0.0,
+            ambient: 0.1,
+        };
+        let switched: Vec<bool> = (8..=19)
+            .map(|k| light_at(&base, &[off], k).intensity == 0.0)
+            .collect();
+        let expect = [
+            false, false, true, true, false, false, true, true, false, false, false, false,
+        ];
+        assert_eq!(switched, expect);
+        assert_eq!(light_at(&base, &[off], 10).ambient, 0.1);
+        assert_eq!(light_at(&base, &[off], 10).position_mm, base.position_mm);
+    }
+
+    #[test]
+    fn sensor_noise_has_the_configured_spread() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut rgb = vec![128u8; 200_000];
+        add_sensor_noise(&mut rgb, 3.0, &mut rng);
+        let n = rgb.len() as f64;
+        let mean = rgb.iter().map(|&v| f64::from(v)).sum::<f64>() / n;
+        let var = rgb
+            .iter()
+            .map(|&v| (f64::from(v) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        assert!((mean - 128.0).abs() < 0.05, "mean {mean}");
+        // Rounding to integers adds 1/12 to the variance.
+        assert!((var - 9.0 - 1.0 / 12.0).abs() < 0.3, "var {var}");
+        let mut clean = vec![7u8; 16];
+        add_sensor_noise(&mut clean, 0.0, &mut rng);
+        assert_eq!(clean, vec![7u8; 16]);
     }
 }

@@ -10,8 +10,9 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use crate::config::Scenario;
+use crate::hybrid::{MethodId, Reason};
 use crate::metrics::RunMetrics;
-use crate::sim::{Applied, RunResult, TelemetryRow};
+use crate::sim::{RunResult, TelemetryRow};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -46,17 +47,26 @@ pub struct Summary {
     /// tpl, final_q_error_mm, tolerance_iteration), flattened into the summary.
     #[serde(flatten)]
     pub metrics: RunMetrics,
-    /// Measured wall-clock compute time per iteration (render + estimate + apply).
+    /// Measured wall-clock time per iteration: simulated camera (render) + controller.
     pub mean_iteration_time_s: f64,
+    /// Measured wall-clock time of the controller alone (SAD, features, estimators, arbiter).
+    pub mean_control_time_s: f64,
     pub completion_tolerance_mm: f64,
+    /// Iterations that applied IBVS, DLBVS, or nothing (hold or safe stop).
+    pub ibvs_iterations: usize,
+    pub dlbvs_iterations: usize,
     pub hold_iterations: usize,
+    pub stop_iterations: usize,
+    pub fallback_iterations: usize,
+    /// Changes of the applied method.
+    pub switches: usize,
 }
 
 impl Summary {
     pub fn new(scenario: &Scenario, result: &RunResult) -> Self {
         Self {
             scenario: scenario.spec.name.clone(),
-            method: scenario.spec.method.name().to_string(),
+            method: result.method.name().to_string(),
             run: result.spec.index,
             seed: scenario.spec.seed,
             start_q_mm: result.spec.start_q_mm.into(),
@@ -64,18 +74,25 @@ impl Summary {
             final_q_mm: result.final_q_mm.into(),
             metrics: result.metrics.clone(),
             mean_iteration_time_s: result.mean_iteration_time_s(),
+            mean_control_time_s: result.mean_control_time_s(),
             completion_tolerance_mm: scenario.config.controller.metrics.completion_tolerance_mm,
-            hold_iterations: result
-                .rows
-                .iter()
-                .filter(|r| r.applied == Applied::None)
-                .count(),
+            ibvs_iterations: result.applied_count(Some(MethodId::Ibvs)),
+            dlbvs_iterations: result.applied_count(Some(MethodId::Dlbvs)),
+            hold_iterations: result.applied_count(None),
+            stop_iterations: count_reason(result, Reason::Stop),
+            fallback_iterations: count_reason(result, Reason::Fallback),
+            switches: result.switches(),
         }
     }
 }
 
-pub const TELEMETRY_HEADER: &str = "iteration,t_s,frame_seq,q1_mm,q2_mm,dq1_mm,dq2_mm,sad,\
-features_found,feature_error_px,applied,reason,detail";
+fn count_reason(result: &RunResult, reason: Reason) -> usize {
+    result.rows.iter().filter(|r| r.reason == reason).count()
+}
+
+pub const TELEMETRY_HEADER: &str = "iteration,t_s,frame_seq,q1_mm,q2_mm,q1_plant_mm,q2_plant_mm,\
+dq1_mm,dq2_mm,sad,features_found,feature_error_px,light_intensity,occluded,preferred,applied,reason,\
+detail";
 
 /// One CSV line per row; floats in shortest round-trip form, so the file is bit-exact.
 pub fn telemetry_csv(rows: &[TelemetryRow]) -> String {
@@ -84,18 +101,23 @@ pub fn telemetry_csv(rows: &[TelemetryRow]) -> String {
     out.push('\n');
     for r in rows {
         out.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.iteration,
             r.t_s,
             r.frame_seq,
             r.q_mm[0],
             r.q_mm[1],
+            r.q_plant_mm[0],
+            r.q_plant_mm[1],
             r.dq_mm[0],
             r.dq_mm[1],
             r.sad,
             u8::from(r.features_found),
             r.feature_error_px,
-            r.applied.name(),
+            r.light_intensity,
+            u8::from(r.occluded),
+            r.preferred.name(),
+            r.applied_name(),
             r.reason.name(),
             r.detail,
         ));
@@ -114,9 +136,14 @@ pub fn write_run(
     std::fs::write(&telemetry, telemetry_csv(&result.rows)).map_err(io_err(&telemetry))?;
 
     let timing = dir.join("timing.csv");
-    let mut t = String::from("iteration,compute_time_s\n");
-    for (row, dt) in result.rows.iter().zip(&result.compute_time_s) {
-        t.push_str(&format!("{},{dt:.9}\n", row.iteration));
+    let mut t = String::from("iteration,capture_time_s,control_time_s\n");
+    for ((row, capture), control) in result
+        .rows
+        .iter()
+        .zip(&result.capture_time_s)
+        .zip(&result.control_time_s)
+    {
+        t.push_str(&format!("{},{capture:.9},{control:.9}\n", row.iteration));
     }
     std::fs::write(&timing, t).map_err(io_err(&timing))?;
 
@@ -235,11 +262,11 @@ fn draw_panel<DB: DrawingBackend>(
 }
 
 /// Numeric code of the applied estimator for the controller panel.
-fn applied_level(a: Applied) -> f64 {
+fn applied_level(a: Option<MethodId>) -> f64 {
     match a {
-        Applied::None => 0.0,
-        Applied::Ibvs => 1.0,
-        Applied::Dlbvs => 2.0,
+        None => 0.0,
+        Some(MethodId::Ibvs) => 1.0,
+        Some(MethodId::Dlbvs) => 2.0,
     }
 }
 

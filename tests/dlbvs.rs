@@ -6,9 +6,10 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use hvs::config::Scenario;
+use hvs::config::{Method, Scenario};
 use hvs::dlbvs::{self, DlbvsError, DlbvsModel};
-use hvs::sim::{self, Applied};
+use hvs::hybrid::MethodId;
+use hvs::sim::{self, Lockstep};
 
 fn card() -> PathBuf {
     common::repo().join("models/dlbvs.json")
@@ -99,8 +100,9 @@ fn wrong_shape_fails_at_start_up() {
 
 fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {
     let scenario = Scenario::load(&common::scenario(file)).unwrap();
+    let mut lockstep = Lockstep::new(&scenario, Method::Dlbvs).unwrap();
     for spec in sim::run_specs(&scenario) {
-        let result = sim::run(&scenario, &spec, |_| {}).unwrap();
+        let result = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
         let best = result
             .rows
             .iter()
@@ -122,7 +124,7 @@ fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {
         assert!(result
             .rows
             .iter()
-            .all(|r| r.applied == Applied::Dlbvs || r.detail.starts_with("dlbvs")));
+            .all(|r| r.applied == Some(MethodId::Dlbvs) || r.detail.starts_with("dlbvs")));
     }
 }
 

@@ -2,11 +2,12 @@
 //! reordered, NaN, out of bounds, missing), no applied estimate is stale, repeated, non-finite or
 //! outside the limits, a usable estimate is never passed over, and misses are counted exactly.
 
-use hvs::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Reason};
+use hvs::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
 use hvs::kinematics::TendonMm;
 use proptest::prelude::*;
 
 const CFG: ArbiterConfig = ArbiterConfig {
+    policy: Policy::Hybrid,
     sad_threshold: 0.06,
     max_age_ns: 50_000_000,
     max_step_mm: 1.0,
@@ -46,8 +47,13 @@ proptest! {
     fn applied_estimates_are_fresh_unique_finite_and_within_limits(
         stream in prop::collection::vec((candidate(), candidate(), 0u64..40_000_000), 1..120),
         q0 in (-14.0f64..14.0, -14.0f64..14.0),
+        policy in prop_oneof![
+            2 => Just(Policy::Hybrid),
+            1 => Just(Policy::Only(MethodId::Ibvs)),
+            1 => Just(Policy::Only(MethodId::Dlbvs)),
+        ],
     ) {
-        let mut arbiter = Arbiter::new(CFG);
+        let mut arbiter = Arbiter::new(ArbiterConfig { policy, ..CFG });
         let mut q = TendonMm::new(q0.0, q0.1);
         let mut last_applied: Option<u64> = None;
         let mut misses = 0u64;
@@ -71,14 +77,17 @@ proptest! {
                 })
             };
             let (i, d) = (make(MethodId::Ibvs, ibvs), make(MethodId::Dlbvs, dlbvs));
-            let usable = arbiter.check(i.as_ref(), now, &q).is_ok()
-                || arbiter.check(d.as_ref(), now, &q).is_ok();
+            // Under a single-method policy only that method's estimates count as usable.
+            let allowed = |m| policy == Policy::Hybrid || policy == Policy::Only(m);
+            let usable = (allowed(MethodId::Ibvs) && arbiter.check(i.as_ref(), now, &q).is_ok())
+                || (allowed(MethodId::Dlbvs) && arbiter.check(d.as_ref(), now, &q).is_ok());
             let decision = arbiter.decide(now, &q, i.as_ref(), d.as_ref());
             match decision.applied {
                 Some(e) => {
                     prop_assert!(last_applied.is_none_or(|s| e.frame_seq > s), "repeated or older frame");
                     prop_assert!(e.t_capture_ns <= now && now - e.t_capture_ns <= CFG.max_age_ns, "stale");
                     prop_assert!(e.valid);
+                    prop_assert!(allowed(e.method), "a method outside the policy was applied");
                     prop_assert!(e.dq_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.max_step_mm));
                     prop_assert!(decision.q_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.tendon_limit_mm));
                     prop_assert_eq!(decision.q_mm, q + TendonMm::from(e.dq_mm));

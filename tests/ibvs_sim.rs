@@ -5,10 +5,11 @@ mod common;
 
 use std::process::Command;
 
-use hvs::config::Scenario;
+use hvs::config::{Method, Scenario};
+use hvs::hybrid::MethodId;
 use hvs::kinematics::TendonMm;
 use hvs::report::telemetry_csv;
-use hvs::sim::{self, Applied, RunSpec};
+use hvs::sim::{self, Lockstep, RunSpec};
 
 #[test]
 fn converges_from_20_seeded_starts_inside_the_basin() {
@@ -16,8 +17,9 @@ fn converges_from_20_seeded_starts_inside_the_basin() {
     let runs = sim::run_specs(&scenario);
     assert_eq!(runs.len(), 20);
     assert!(scenario.spec.iterations <= 100);
+    let mut lockstep = Lockstep::new(&scenario, Method::Ibvs).unwrap();
     for spec in &runs {
-        let result = sim::run(&scenario, spec, |_| {}).unwrap();
+        let result = sim::run(&mut lockstep, &scenario, spec, |_| {}).unwrap();
         let err = (result.final_q_mm - spec.target_q_mm).amax();
         assert!(
             err < 0.05,
@@ -26,7 +28,10 @@ fn converges_from_20_seeded_starts_inside_the_basin() {
             scenario.spec.iterations
         );
         assert!(result.metrics.task_completed);
-        assert!(result.rows.iter().all(|r| r.applied == Applied::Ibvs));
+        assert!(result
+            .rows
+            .iter()
+            .all(|r| r.applied == Some(MethodId::Ibvs)));
     }
 }
 
@@ -35,6 +40,7 @@ fn basin_is_at_least_3_mm() {
     // Eight directions at 3 mm (`hvs basin` measures 3.25 mm over 16 directions; the issue asks
     // for at least 2 mm).
     let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    let mut lockstep = Lockstep::new(&scenario, Method::Ibvs).unwrap();
     for d in 0..8 {
         let a = std::f64::consts::TAU * d as f64 / 8.0;
         let spec = RunSpec {
@@ -42,7 +48,7 @@ fn basin_is_at_least_3_mm() {
             start_q_mm: TendonMm::new(3.0 * a.cos(), 3.0 * a.sin()),
             target_q_mm: TendonMm::zeros(),
         };
-        let result = sim::run(&scenario, &spec, |_| {}).unwrap();
+        let result = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
         assert!(
             result.metrics.task_completed,
             "start {:?} did not converge: {:?}",
@@ -60,15 +66,10 @@ fn holds_when_the_block_is_occluded_and_resumes() {
         rect_px: [60, 60, 100, 100],
     }];
     let spec = sim::run_specs(&scenario)[0];
-    let result = sim::run(&scenario, &spec, |_| {}).unwrap();
+    let result = sim::run_one(&scenario, Method::Ibvs, &spec).unwrap();
     for r in &result.rows {
         let occluded = (3..=6).contains(&r.iteration);
-        assert_eq!(
-            r.applied == Applied::None,
-            occluded,
-            "iteration {}",
-            r.iteration
-        );
+        assert_eq!(r.applied.is_none(), occluded, "iteration {}", r.iteration);
         if occluded {
             assert_eq!(r.dq_mm, [0.0, 0.0]);
             assert!(!r.features_found);
@@ -81,9 +82,17 @@ fn holds_when_the_block_is_occluded_and_resumes() {
 fn telemetry_is_byte_identical_across_runs() {
     let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
     let spec = sim::run_specs(&scenario)[0];
-    let a = telemetry_csv(&sim::run(&scenario, &spec, |_| {}).unwrap().rows);
-    let b = telemetry_csv(&sim::run(&scenario, &spec, |_| {}).unwrap().rows);
-    assert_eq!(a, b);
+    let a = telemetry_csv(&sim::run_one(&scenario, Method::Ibvs, &spec).unwrap().rows);
+    // A reused simulator gives the same bytes as a fresh one.
+    let mut lockstep = Lockstep::new(&scenario, Method::Ibvs).unwrap();
+    for _ in 0..2 {
+        let b = telemetry_csv(
+            &sim::run(&mut lockstep, &scenario, &spec, |_| {})
+                .unwrap()
+                .rows,
+        );
+        assert_eq!(a, b);
+    }
 
     // And through the CLI, which also writes the summary and the figure.
     let dir = common::tmpdir("determinism");
