@@ -54,6 +54,7 @@ pub fn measure(
             let r = k as f64 * step_mm;
             let spec = RunSpec {
                 index: 0,
+                kind: sim::RunKind::Fixed,
                 start_q_mm: target + TendonMm::new(r * angle.cos(), r * angle.sin()),
                 target_q_mm: target,
             };

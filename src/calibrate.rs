@@ -100,6 +100,7 @@ pub fn calibrate(
             let r = k as f64 * cfg.step_mm;
             specs.push(RunSpec {
                 index: specs.len(),
+                kind: sim::RunKind::Fixed,
                 start_q_mm: target + TendonMm::new(r * angle.cos(), r * angle.sin()),
                 target_q_mm: target,
             });

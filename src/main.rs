@@ -10,6 +10,7 @@ use hvs::camera::PinholeCamera;
 use hvs::config::{Config, Method, Scenario};
 use hvs::kinematics::{Tdcr, TendonMm};
 use hvs::render::{self, Light, Renderer, Scene};
+use hvs::report::percentile;
 use hvs::{basin, report, sim};
 
 const DEFAULT_SCENARIO: &str = "rt-config/scenarios/simulation.toml";
@@ -89,6 +90,39 @@ enum Command {
     Bench {
         #[command(subcommand)]
         what: BenchCommand,
+    },
+    /// Table 2 (Markdown) and the paper-style figure of each scenario from saved runs: every
+    /// folder at or below RUN that holds a summary.json and telemetry.csv.
+    Report {
+        /// Run folders or folders of runs (e.g. runs/scenario2-table2).
+        #[arg(required = true)]
+        runs: Vec<PathBuf>,
+        /// The paper's Table 2, printed beside ours.
+        #[arg(long, default_value = "rt-config/paper-table2.toml")]
+        paper: PathBuf,
+        /// Output folder for report.md and one figure per scenario.
+        #[arg(long, default_value = "runs/report")]
+        out: PathBuf,
+    },
+    /// Seeded random starts and start/target pairs run with every method of the scenario;
+    /// completion rate per method (sweep.md, sweep.json; no per-run files).
+    Sweep {
+        #[arg(long, default_value = "rt-config/scenarios/sweep.toml")]
+        scenario: PathBuf,
+        /// Override the number of random starts (random_starts.count).
+        #[arg(long)]
+        starts: Option<u32>,
+        /// Override the number of random start/target pairs (random_pairs.count).
+        #[arg(long)]
+        pairs: Option<u32>,
+        /// Run only these methods (comma-separated).
+        #[arg(long, value_delimiter = ',')]
+        methods: Option<Vec<Method>>,
+        #[arg(long, default_value_t = default_jobs())]
+        jobs: usize,
+        /// Output folder (default: runs/<scenario name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
@@ -208,6 +242,15 @@ fn run() -> Result<()> {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
+        Command::Report { runs, paper, out } => cmd_report(&runs, &paper, &out),
+        Command::Sweep {
+            scenario,
+            starts,
+            pairs,
+            methods,
+            jobs,
+            out,
+        } => cmd_sweep(&scenario, starts, pairs, methods, jobs, out),
         Command::Basin {
             scenario,
             method,
@@ -445,6 +488,138 @@ fn cmd_basin(
     Ok(())
 }
 
+fn cmd_report(roots: &[PathBuf], paper_path: &Path, out: &Path) -> Result<()> {
+    let mut runs = Vec::new();
+    for root in roots {
+        let found = report::find_runs(root)?;
+        if found.is_empty() {
+            bail!(
+                "{}: no run folders (summary.json + telemetry.csv) found",
+                root.display()
+            );
+        }
+        for dir in found {
+            runs.push(report::read_run(&dir)?);
+        }
+    }
+    let paper: report::PaperTable = hvs::config::load_toml(paper_path)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let summaries: Vec<report::Summary> = runs.iter().map(|r| r.summary.clone()).collect();
+    let mut md = String::from(
+        "# Table 2
+
+",
+    );
+    md.push_str(&report::table2_markdown(&summaries, Some(&paper)));
+    md.push_str(
+        "
+# Figures
+
+",
+    );
+    let mut scenarios: Vec<&str> = Vec::new();
+    for r in &runs {
+        if !scenarios.contains(&r.summary.scenario.as_str()) {
+            scenarios.push(&r.summary.scenario);
+        }
+    }
+    for name in scenarios {
+        let group: Vec<report::PlotRun> = runs
+            .iter()
+            .filter(|r| r.summary.scenario == name)
+            .map(|r| report::PlotRun {
+                label: format!("{} run {}", r.summary.method.to_uppercase(), r.summary.run),
+                target_q_mm: r.summary.target_q_mm,
+                rows: r.rows.clone(),
+            })
+            .collect();
+        let file = format!("{name}.png");
+        report::plot_runs(&out.join(&file), name, &group)?;
+        md.push_str(&format!("![{name}]({file})\n\n"));
+    }
+    let path = out.join("report.md");
+    std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
+    print!("{}", report::table2_markdown(&summaries, Some(&paper)));
+    println!(
+        "\nwrote {} and {} figure(s)",
+        path.display(),
+        md.matches("![").count()
+    );
+    Ok(())
+}
+
+fn cmd_sweep(
+    scenario_path: &Path,
+    starts: Option<u32>,
+    pairs: Option<u32>,
+    only: Option<Vec<Method>>,
+    jobs: usize,
+    out: Option<PathBuf>,
+) -> Result<()> {
+    let mut scenario = Scenario::load(scenario_path)?;
+    for (what, n, slot) in [
+        (
+            "--starts",
+            starts,
+            scenario.spec.random_starts.as_mut().map(|r| &mut r.count),
+        ),
+        (
+            "--pairs",
+            pairs,
+            scenario.spec.random_pairs.as_mut().map(|r| &mut r.count),
+        ),
+    ] {
+        match (n, slot) {
+            (Some(n), Some(count)) => *count = n,
+            (Some(_), None) => bail!(
+                "{what}: {} has no {} section to resize",
+                scenario_path.display(),
+                if what == "--starts" {
+                    "random_starts"
+                } else {
+                    "random_pairs"
+                }
+            ),
+            _ => {}
+        }
+    }
+    let methods = selected_methods(&scenario, only)?;
+    let specs = sim::run_specs(&scenario);
+    if specs.is_empty() {
+        bail!("{}: the sweep has no runs", scenario_path.display());
+    }
+    let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
+    let total = u64::from(scenario.spec.iterations) * (specs.len() * methods.len()) as u64;
+    let bar = progress_bar(total, &scenario.spec.name);
+    let mut summaries = Vec::new();
+    for &method in &methods {
+        for result in sim::run_many(&scenario, method, &specs, jobs, &|| bar.inc(1))? {
+            summaries.push(report::Summary::new(&scenario, &result));
+        }
+    }
+    bar.finish_and_clear();
+    let rows = report::sweep_rows(&summaries);
+    let tolerance = scenario.config.controller.metrics.completion_tolerance_mm;
+    let md = format!(
+        "# Sweep `{}`\n\n{} runs per method, seed {}, {} iterations each.\n\n{}",
+        scenario.spec.name,
+        specs.len(),
+        scenario.spec.seed,
+        scenario.spec.iterations,
+        report::sweep_markdown(&rows, tolerance)
+    );
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let md_path = out.join("sweep.md");
+    std::fs::write(&md_path, &md).with_context(|| format!("writing {}", md_path.display()))?;
+    report::write_json(
+        &out.join("sweep.json"),
+        &serde_json::json!({ "groups": rows, "runs": summaries }),
+    )?;
+    print!("{md}");
+    println!("outputs in {}", out.display());
+    Ok(())
+}
+
 fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()> {
     let cfg: hvs::calibrate::CalibrationConfig = hvs::config::load_validated(config)?;
     let scenario_path = config
@@ -544,15 +719,6 @@ max |pre-processing difference| = {:.3e}",
         bail!("parity check failed (tolerance {tolerance:e}, pre-processing 1e-6)");
     }
     Ok(())
-}
-
-/// p-th percentile (nearest rank) of sorted values.
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.clamp(1, sorted.len()) - 1]
 }
 
 fn cmd_bench_dlbvs(card: &Path, runs: usize, python: &str) -> Result<()> {

@@ -1,7 +1,7 @@
 //! The paper's Table 2 metrics (Sec. 3.3.2), computed from a run's telemetry (DESIGN.md
 //! "Metrics and reports").
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// What the metrics need of each iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -13,7 +13,7 @@ pub struct IterationSample {
 }
 
 /// Table 2 for one run, plus the final tendon error.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunMetrics {
     pub iterations: usize,
     /// First iteration (1-based) after which SAD stays below the threshold; None if never.

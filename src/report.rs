@@ -7,12 +7,12 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use plotters::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::config::Scenario;
 use crate::hybrid::{MethodId, Reason};
 use crate::metrics::RunMetrics;
-use crate::sim::{RunResult, TelemetryRow};
+use crate::sim::{RunKind, RunResult, TelemetryRow};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -24,6 +24,8 @@ pub enum ReportError {
     },
     #[error("{path}: cannot draw plot: {message}")]
     Plot { path: PathBuf, message: String },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
@@ -34,11 +36,12 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
 }
 
 /// `summary.json` of one run.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Summary {
     pub scenario: String,
     pub method: String,
     pub run: usize,
+    pub kind: RunKind,
     pub seed: u64,
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
@@ -68,6 +71,7 @@ impl Summary {
             scenario: scenario.spec.name.clone(),
             method: result.method.name().to_string(),
             run: result.spec.index,
+            kind: result.spec.kind,
             seed: scenario.spec.seed,
             start_q_mm: result.spec.start_q_mm.into(),
             target_q_mm: result.spec.target_q_mm.into(),
@@ -186,13 +190,13 @@ fn ensure_font() -> Result<(), String> {
     .clone()
 }
 
-struct Series<'a> {
-    label: &'a str,
+struct Series {
+    label: String,
     points: Vec<(f64, f64)>,
     color: RGBColor,
 }
 
-fn y_range(series: &[Series<'_>], extra: &[f64]) -> (f64, f64) {
+fn y_range(series: &[Series], extra: &[f64]) -> (f64, f64) {
     let values = series
         .iter()
         .flat_map(|s| s.points.iter().map(|p| p.1))
@@ -212,7 +216,7 @@ fn draw_panel<DB: DrawingBackend>(
     area: &DrawingArea<DB, plotters::coord::Shift>,
     title: &str,
     x_max: f64,
-    series: &[Series<'_>],
+    series: &[Series],
     hline: Option<(f64, &str)>,
     fixed_y: Option<(f64, f64)>,
 ) -> Result<(), String> {
@@ -239,7 +243,7 @@ fn draw_panel<DB: DrawingBackend>(
                 color.stroke_width(2),
             ))
             .map_err(|e| e.to_string())?
-            .label(s.label)
+            .label(s.label.as_str())
             .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], color.stroke_width(2)));
     }
     if let Some((y, label)) = hline {
@@ -270,20 +274,79 @@ fn applied_level(a: Option<MethodId>) -> f64 {
     }
 }
 
-/// The paper's figure layout: controller, SAD, q1, q2, dq1, dq2 vs iteration.
+/// What a figure needs of one iteration (from a run in memory or from its telemetry.csv).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlotRow {
+    pub iteration: u32,
+    pub sad: f64,
+    pub q_mm: [f64; 2],
+    pub dq_mm: [f64; 2],
+    pub applied: Option<MethodId>,
+}
+
+impl From<&TelemetryRow> for PlotRow {
+    fn from(r: &TelemetryRow) -> Self {
+        Self {
+            iteration: r.iteration,
+            sad: r.sad,
+            q_mm: r.q_mm,
+            dq_mm: r.dq_mm,
+            applied: r.applied,
+        }
+    }
+}
+
+/// One run in a figure.
+#[derive(Debug, Clone)]
+pub struct PlotRun {
+    pub label: String,
+    pub target_q_mm: [f64; 2],
+    pub rows: Vec<PlotRow>,
+}
+
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(23, 190, 207),
+];
+
+/// The figure of one run.
 pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), ReportError> {
+    let run = PlotRun {
+        label: result.method.name().to_string(),
+        target_q_mm: result.spec.target_q_mm.into(),
+        rows: result.rows.iter().map(PlotRow::from).collect(),
+    };
+    plot_runs(path, title, &[run])
+}
+
+/// The paper's figure layout for one or more runs overlaid: controller, SAD, q1, q2, dq1, dq2
+/// vs iteration.
+pub fn plot_runs(path: &Path, title: &str, runs: &[PlotRun]) -> Result<(), ReportError> {
     let plot_err = |message: String| ReportError::Plot {
         path: path.to_path_buf(),
         message,
     };
     ensure_font().map_err(plot_err)?;
-    let rows = &result.rows;
-    let it = |r: &TelemetryRow| f64::from(r.iteration);
-    let x_max = rows.len().max(1) as f64;
-    let line = |label, f: &dyn Fn(&TelemetryRow) -> f64, color| Series {
-        label,
-        points: rows.iter().map(|r| (it(r), f(r))).collect(),
-        color,
+    let x_max = runs.iter().map(|r| r.rows.len()).max().unwrap_or(0).max(1) as f64;
+    let lines = |f: &dyn Fn(&PlotRow) -> f64| -> Vec<Series> {
+        runs.iter()
+            .enumerate()
+            .map(|(k, run)| Series {
+                label: run.label.clone(),
+                points: run
+                    .rows
+                    .iter()
+                    .map(|r| (f64::from(r.iteration), f(r)))
+                    .collect(),
+                color: PALETTE[k % PALETTE.len()],
+            })
+            .collect()
     };
     let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(e.to_string()))?;
@@ -291,13 +354,17 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
         .titled(title, ("sans-serif", 22))
         .map_err(|e| plot_err(e.to_string()))?;
     let panels = root.split_evenly((3, 2));
-    let target = result.spec.target_q_mm;
+    // The target line only when every run shares one target.
+    let target = runs
+        .first()
+        .map(|r| r.target_q_mm)
+        .filter(|t| runs.iter().all(|r| r.target_q_mm == *t));
     let draw = || -> Result<(), String> {
         draw_panel(
             &panels[0],
             "controller (0 hold, 1 IBVS, 2 DLBVS)",
             x_max,
-            &[line("applied", &|r| applied_level(r.applied), BLUE)],
+            &lines(&|r| applied_level(r.applied)),
             None,
             Some((-0.2, 2.2)),
         )?;
@@ -305,43 +372,346 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
             &panels[1],
             "SAD",
             x_max,
-            &[line("SAD", &|r| r.sad, RED)],
+            &lines(&|r| r.sad),
             Some((0.06, "0.06")),
             None,
         )?;
-        draw_panel(
-            &panels[2],
-            "q1 (mm)",
-            x_max,
-            &[line("q1", &|r| r.q_mm[0], BLUE)],
-            Some((target.x, "q1*")),
-            None,
-        )?;
-        draw_panel(
-            &panels[3],
-            "q2 (mm)",
-            x_max,
-            &[line("q2", &|r| r.q_mm[1], BLUE)],
-            Some((target.y, "q2*")),
-            None,
-        )?;
-        draw_panel(
-            &panels[4],
-            "dq1 (mm)",
-            x_max,
-            &[line("dq1", &|r| r.dq_mm[0], GREEN)],
-            None,
-            None,
-        )?;
-        draw_panel(
-            &panels[5],
-            "dq2 (mm)",
-            x_max,
-            &[line("dq2", &|r| r.dq_mm[1], GREEN)],
-            None,
-            None,
-        )
+        for k in 0..2 {
+            draw_panel(
+                &panels[2 + k],
+                &format!("q{} (mm)", k + 1),
+                x_max,
+                &lines(&|r| r.q_mm[k]),
+                target.map(|t| (t[k], if k == 0 { "q1*" } else { "q2*" })),
+                None,
+            )?;
+            draw_panel(
+                &panels[4 + k],
+                &format!("dq{} (mm)", k + 1),
+                x_max,
+                &lines(&|r| r.dq_mm[k]),
+                None,
+                None,
+            )?;
+        }
+        Ok(())
     };
     draw().map_err(plot_err)?;
     root.present().map_err(|e| plot_err(e.to_string()))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Reading runs back: `hvs report`
+
+/// A run read back from its folder.
+#[derive(Debug, Clone)]
+pub struct SavedRun {
+    pub dir: PathBuf,
+    pub summary: Summary,
+    pub rows: Vec<PlotRow>,
+}
+
+fn parse_err(path: &Path, message: impl Into<String>) -> ReportError {
+    ReportError::Parse {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Parses the columns a figure needs from `telemetry.csv` text; errors name line and column.
+pub fn parse_telemetry(path: &Path, text: &str) -> Result<Vec<PlotRow>, ReportError> {
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines
+        .next()
+        .ok_or_else(|| parse_err(path, "empty file (no header)"))?
+        .split(',')
+        .collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| parse_err(path, format!("header lacks column `{name}`")))
+    };
+    let idx = [
+        col("iteration")?,
+        col("sad")?,
+        col("q1_mm")?,
+        col("q2_mm")?,
+        col("dq1_mm")?,
+        col("dq2_mm")?,
+        col("applied")?,
+    ];
+    let mut rows = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let fields: Vec<&str> = line.split(',').collect();
+        let line_no = n + 2;
+        let get = |k: usize| -> Result<&str, ReportError> {
+            fields.get(idx[k]).copied().ok_or_else(|| {
+                parse_err(
+                    path,
+                    format!(
+                        "line {line_no}: {} fields, expected {}",
+                        fields.len(),
+                        header.len()
+                    ),
+                )
+            })
+        };
+        let num = |k: usize| -> Result<f64, ReportError> {
+            let v = get(k)?;
+            v.parse::<f64>().map_err(|_| {
+                parse_err(
+                    path,
+                    format!(
+                        "line {line_no}: column `{}` = `{v}` is not a number",
+                        header[idx[k]]
+                    ),
+                )
+            })
+        };
+        let iteration = get(0)?.parse::<u32>().map_err(|_| {
+            parse_err(
+                path,
+                format!(
+                    "line {line_no}: column `iteration` = `{}` is not an integer",
+                    fields[idx[0]]
+                ),
+            )
+        })?;
+        let applied = match get(6)? {
+            "ibvs" => Some(MethodId::Ibvs),
+            "dlbvs" => Some(MethodId::Dlbvs),
+            "none" => None,
+            other => return Err(parse_err(
+                path,
+                format!(
+                    "line {line_no}: column `applied` = `{other}` (expected ibvs, dlbvs or none)"
+                ),
+            )),
+        };
+        rows.push(PlotRow {
+            iteration,
+            sad: num(1)?,
+            q_mm: [num(2)?, num(3)?],
+            dq_mm: [num(4)?, num(5)?],
+            applied,
+        });
+    }
+    Ok(rows)
+}
+
+/// Every run folder (one holding `summary.json` and `telemetry.csv`) at or below `root`, sorted.
+pub fn find_runs(root: &Path) -> Result<Vec<PathBuf>, ReportError> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        if dir.join("summary.json").is_file() {
+            out.push(dir.clone());
+        }
+        let entries = std::fs::read_dir(&dir).map_err(io_err(&dir))?;
+        for e in entries {
+            let e = e.map_err(io_err(&dir))?;
+            if e.file_type().map_err(io_err(&dir))?.is_dir() {
+                stack.push(e.path());
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// Reads one run folder back.
+pub fn read_run(dir: &Path) -> Result<SavedRun, ReportError> {
+    let summary_path = dir.join("summary.json");
+    let text = std::fs::read_to_string(&summary_path).map_err(io_err(&summary_path))?;
+    let summary: Summary = serde_json::from_str(&text)
+        .map_err(|e| parse_err(&summary_path, format!("not a run summary: {e}")))?;
+    let telemetry = dir.join("telemetry.csv");
+    let text = std::fs::read_to_string(&telemetry).map_err(io_err(&telemetry))?;
+    Ok(SavedRun {
+        dir: dir.to_path_buf(),
+        summary,
+        rows: parse_telemetry(&telemetry, &text)?,
+    })
+}
+
+/// One row of the paper's Table 2 (`rt-config/paper-table2.toml`).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PaperRow {
+    pub controller: String,
+    pub task_completed: bool,
+    pub iteration_time_s: f64,
+    pub convergence_iteration: u32,
+    pub final_sad: f64,
+    pub dq_std: [f64; 2],
+    pub tpl: [f64; 2],
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PaperTable {
+    /// Where the figures come from.
+    pub source: String,
+    pub rows: Vec<PaperRow>,
+}
+
+fn yes_no(v: bool) -> &'static str {
+    if v {
+        "Yes"
+    } else {
+        "No"
+    }
+}
+
+fn pair(v: [f64; 2], digits: usize) -> String {
+    format!("[{:.digits$}, {:.digits$}]", v[0], v[1])
+}
+
+/// Table 2 as Markdown for any set of runs, the paper's rows after ours.
+pub fn table2_markdown(runs: &[Summary], paper: Option<&PaperTable>) -> String {
+    let mut md = String::from(
+        "| scenario | controller | run | start q (mm) | task completion | iteration time (s) | \
+controller time (s) | convergence (iterations) | final SAD | std dq (mm) | TPL dq (mm) | switches |\n\
+|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for s in runs {
+        md.push_str(&format!(
+            "| {} | {} | {} | ({:.2}, {:.2}) | {} | {:.4} | {:.4} | {} | {:.4} | {} | {} | {} |\n",
+            s.scenario,
+            s.method.to_uppercase(),
+            s.run,
+            s.start_q_mm[0],
+            s.start_q_mm[1],
+            yes_no(s.metrics.task_completed),
+            s.mean_iteration_time_s,
+            s.mean_control_time_s,
+            s.metrics
+                .convergence_iteration
+                .map_or_else(|| "never".to_string(), |v| v.to_string()),
+            s.metrics.final_sad,
+            pair(s.metrics.dq_std, 4),
+            pair(s.metrics.tpl, 3),
+            s.switches,
+        ));
+    }
+    if let Some(p) = paper {
+        for r in &p.rows {
+            md.push_str(&format!(
+                "| paper | {} | - | (10, -8) | {} | {:.4} | - | {} | {:.4} | {} | {} | - |\n",
+                r.controller,
+                yes_no(r.task_completed),
+                r.iteration_time_s,
+                r.convergence_iteration,
+                r.final_sad,
+                pair(r.dq_std, 4),
+                pair(r.tpl, 3),
+            ));
+        }
+        md.push_str(&format!("\nPaper rows: {}.\n", p.source));
+    }
+    md
+}
+
+/// Completion of many runs per method (`hvs sweep`).
+#[derive(Debug, Clone, Serialize)]
+pub struct SweepRow {
+    pub method: String,
+    pub kind: RunKind,
+    pub runs: usize,
+    pub completed: usize,
+    pub completion_rate: f64,
+    /// |q - q*|_inf at the end: median, 95th percentile, maximum.
+    pub final_error_p50_mm: f64,
+    pub final_error_p95_mm: f64,
+    pub final_error_max_mm: f64,
+    pub mean_convergence_iteration: Option<f64>,
+}
+
+/// p-th percentile (nearest rank) of sorted values.
+pub fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let rank = ((p / 100.0) * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+/// Groups summaries by method and run kind.
+pub fn sweep_rows(runs: &[Summary]) -> Vec<SweepRow> {
+    let mut keys: Vec<(String, RunKind)> = Vec::new();
+    for s in runs {
+        if !keys.contains(&(s.method.clone(), s.kind)) {
+            keys.push((s.method.clone(), s.kind));
+        }
+    }
+    keys.into_iter()
+        .map(|(method, kind)| {
+            let group: Vec<&Summary> = runs
+                .iter()
+                .filter(|s| s.method == method && s.kind == kind)
+                .collect();
+            let mut err: Vec<f64> = group.iter().map(|s| s.metrics.final_q_error_mm).collect();
+            err.sort_by(f64::total_cmp);
+            let completed = group.iter().filter(|s| s.metrics.task_completed).count();
+            let conv: Vec<f64> = group
+                .iter()
+                .filter_map(|s| s.metrics.convergence_iteration.map(|v| v as f64))
+                .collect();
+            SweepRow {
+                runs: group.len(),
+                completed,
+                completion_rate: completed as f64 / group.len() as f64,
+                final_error_p50_mm: percentile(&err, 50.0),
+                final_error_p95_mm: percentile(&err, 95.0),
+                final_error_max_mm: err.last().copied().unwrap_or(f64::NAN),
+                mean_convergence_iteration: (!conv.is_empty())
+                    .then(|| conv.iter().sum::<f64>() / conv.len() as f64),
+                method,
+                kind,
+            }
+        })
+        .collect()
+}
+
+fn kind_name(kind: RunKind) -> &'static str {
+    match kind {
+        RunKind::Fixed => "fixed starts",
+        RunKind::RandomStart => "random starts -> scenario target",
+        RunKind::RandomPair => "random start/target pairs",
+    }
+}
+
+/// The sweep table as Markdown.
+pub fn sweep_markdown(rows: &[SweepRow], tolerance_mm: f64) -> String {
+    let header = format!(
+        "| controller | runs | completed (‖q − q*‖∞ < {tolerance_mm} mm at the end) | rate | final ‖q − q*‖∞ p50 / p95 / max (mm) | mean convergence iteration (converged runs) |\n|---|---|---|---|---|---|\n"
+    );
+    let mut kinds: Vec<RunKind> = Vec::new();
+    for r in rows {
+        if !kinds.contains(&r.kind) {
+            kinds.push(r.kind);
+        }
+    }
+    let mut out = String::new();
+    for kind in kinds {
+        out.push_str(&format!("**{}**\n\n", kind_name(kind)));
+        out.push_str(&header);
+        for r in rows.iter().filter(|r| r.kind == kind) {
+            out.push_str(&format!(
+                "| {} | {} | {} | {:.1} % | {:.4} / {:.4} / {:.4} | {} |\n",
+                r.method.to_uppercase(),
+                r.runs,
+                r.completed,
+                100.0 * r.completion_rate,
+                r.final_error_p50_mm,
+                r.final_error_p95_mm,
+                r.final_error_max_mm,
+                r.mean_convergence_iteration
+                    .map_or_else(|| "never".to_string(), |v| format!("{v:.1}")),
+            ));
+        }
+        out.push('\n');
+    }
+    out
 }

@@ -418,11 +418,24 @@ fn run_seed(seed: u64, index: usize) -> u64 {
     seed ^ (index as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
+/// Where a run's start and target come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunKind {
+    /// A fixed start of `start_q_mm`.
+    Fixed,
+    /// A seeded random start around the scenario's target.
+    RandomStart,
+    /// A seeded random start and a seeded random target.
+    RandomPair,
+}
+
 /// One start of a scenario.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RunSpec {
     /// Short name, used as the run's folder when a scenario has several.
     pub index: usize,
+    pub kind: RunKind,
     pub start_q_mm: TendonMm,
     pub target_q_mm: TendonMm,
 }
@@ -431,28 +444,31 @@ pub struct RunSpec {
 pub fn run_specs(scenario: &Scenario) -> Vec<RunSpec> {
     let spec = &scenario.spec;
     let target = TendonMm::from(spec.target_q_mm);
-    let mut pairs: Vec<(TendonMm, TendonMm)> = spec
+    let mut pairs: Vec<(RunKind, TendonMm, TendonMm)> = spec
         .start_q_mm
         .iter()
-        .map(|s| (TendonMm::from(*s), target))
+        .map(|s| (RunKind::Fixed, TendonMm::from(*s), target))
         .collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed);
     if let Some(r) = &spec.random_starts {
         for _ in 0..r.count {
-            pairs.push((target + uniform_disk(&mut rng, r.max_radius_mm), target));
+            let start = target + uniform_disk(&mut rng, r.max_radius_mm);
+            pairs.push((RunKind::RandomStart, start, target));
         }
     }
     if let Some(r) = &spec.random_pairs {
         for _ in 0..r.count {
             let t = uniform_disk(&mut rng, r.target_radius_mm);
-            pairs.push((uniform_disk(&mut rng, r.start_radius_mm), t));
+            let start = uniform_disk(&mut rng, r.start_radius_mm);
+            pairs.push((RunKind::RandomPair, start, t));
         }
     }
     pairs
         .into_iter()
         .enumerate()
-        .map(|(index, (start_q_mm, target_q_mm))| RunSpec {
+        .map(|(index, (kind, start_q_mm, target_q_mm))| RunSpec {
             index,
+            kind,
             start_q_mm,
             target_q_mm,
         })

@@ -45,6 +45,7 @@ fn basin_is_at_least_3_mm() {
         let a = std::f64::consts::TAU * d as f64 / 8.0;
         let spec = RunSpec {
             index: d,
+            kind: sim::RunKind::Fixed,
             start_q_mm: TendonMm::new(3.0 * a.cos(), 3.0 * a.sin()),
             target_q_mm: TendonMm::zeros(),
         };

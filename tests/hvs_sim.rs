@@ -1,0 +1,285 @@
+//! HVS in the lockstep simulator: the paper's simulation (switching sequence), Scenario 1,
+//! Scenario 2 / Table 2 relations, Scenario 3 disturbances, determinism, and the `report`,
+//! `sweep` and `calibrate` commands.
+
+mod common;
+
+use std::process::Command;
+
+use hvs::config::{Method, Scenario};
+use hvs::hybrid::{MethodId, Reason};
+use hvs::report::telemetry_csv;
+use hvs::sim::{self, Lockstep, RunResult};
+
+fn run_all(file: &str, method: Method) -> (Scenario, Vec<RunResult>) {
+    let scenario = Scenario::load(&common::scenario(file)).unwrap();
+    let mut lockstep = Lockstep::new(&scenario, method).unwrap();
+    let results = sim::run_specs(&scenario)
+        .iter()
+        .map(|spec| sim::run(&mut lockstep, &scenario, spec, |_| {}).unwrap())
+        .collect();
+    (scenario, results)
+}
+
+fn only(file: &str) -> RunResult {
+    run_all(file, Method::Hvs).1.remove(0)
+}
+
+#[test]
+fn simulation_starts_in_dlbvs_switches_to_ibvs_and_falls_back_during_each_occlusion() {
+    let (scenario, mut results) = run_all("simulation.toml", Method::Hvs);
+    let result = results.remove(0);
+    let segments = result.segments();
+    let methods: Vec<Option<MethodId>> = segments.iter().map(|s| s.0).collect();
+    let (i, d) = (Some(MethodId::Ibvs), Some(MethodId::Dlbvs));
+    assert_eq!(methods, [d, i, d, i, d, i, d, i], "segments {segments:?}");
+    // DLBVS first, because the start view is far from the target (SAD above the threshold).
+    assert!(result.rows[0].sad >= scenario.config.controller.hybrid.sad_threshold);
+    assert!(segments[0].2 < scenario.spec.occlusions[0].from_iteration);
+    // Each fallback to DLBVS spans exactly one occlusion, with the features lost.
+    for (seg, occ) in segments[2..]
+        .iter()
+        .step_by(2)
+        .zip(&scenario.spec.occlusions)
+    {
+        assert_eq!((seg.1, seg.2), (occ.from_iteration, occ.to_iteration));
+    }
+    for r in &result.rows {
+        if r.occluded {
+            assert!(
+                !r.features_found && r.applied == d,
+                "iteration {}",
+                r.iteration
+            );
+        }
+    }
+    assert!(result
+        .rows
+        .iter()
+        .all(|r| r.reason == Reason::Preferred && r.preferred == r.applied.unwrap()));
+    assert!(result.metrics.task_completed, "{:?}", result.metrics);
+    assert_eq!(result.segments().last().unwrap().2, 300);
+}
+
+#[test]
+fn scenario1_completes_from_all_four_quadrants() {
+    let (_, results) = run_all("scenario1.toml", Method::Hvs);
+    assert_eq!(results.len(), 4);
+    for r in &results {
+        assert!(
+            r.metrics.task_completed,
+            "{:?}: {:?}",
+            r.spec.start_q_mm, r.metrics
+        );
+        // DLBVS brings the view close, IBVS finishes.
+        let m: Vec<_> = r.segments().iter().map(|s| s.0).collect();
+        assert_eq!(m, [Some(MethodId::Dlbvs), Some(MethodId::Ibvs)]);
+    }
+}
+
+#[test]
+fn table2_relations_hold_for_scenario2() {
+    let (_, hvs) = run_all("scenario2-table2.toml", Method::Hvs);
+    let (_, dlbvs) = run_all("scenario2-table2.toml", Method::Dlbvs);
+    let (h, d) = (&hvs[0].metrics, &dlbvs[0].metrics);
+    assert!(h.task_completed && d.task_completed, "{h:?} {d:?}");
+    assert!(h.final_sad < d.final_sad, "final SAD {h:?} {d:?}");
+    assert!(
+        h.tpl[0] < d.tpl[0] && h.tpl[1] < d.tpl[1],
+        "TPL {h:?} {d:?}"
+    );
+    assert!(
+        h.convergence_iteration.unwrap() <= d.convergence_iteration.unwrap(),
+        "{h:?} {d:?}"
+    );
+    // HVS runs the network only until IBVS takes over: the source of its shorter iteration time
+    // (the times themselves are measured by `hvs sim` and `cargo bench`, not asserted here).
+    let network_iterations = hvs[0].applied_count(Some(MethodId::Dlbvs));
+    assert!(network_iterations * 5 < dlbvs[0].applied_count(Some(MethodId::Dlbvs)));
+}
+
+#[test]
+fn scenario3_each_disturbance_completes_with_hvs() {
+    let occlusion = only("scenario3-occlusion.toml");
+    assert!(occlusion.metrics.task_completed, "{:?}", occlusion.metrics);
+    // The occlusion over the block during IBVS hands control to DLBVS and back.
+    let during: Vec<_> = occlusion.rows[59..90].iter().map(|r| r.applied).collect();
+    assert!(during.iter().all(|a| *a == Some(MethodId::Dlbvs)));
+    assert_eq!(occlusion.rows[95].applied, Some(MethodId::Ibvs));
+
+    let lights = only("scenario3-lights.toml");
+    assert!(lights.metrics.task_completed, "{:?}", lights.metrics);
+    let switched = lights.rows.iter().filter(|r| r.light_intensity != 0.8);
+    assert!(switched.clone().count() > 40);
+    assert!(switched.clone().any(|r| r.applied == Some(MethodId::Dlbvs)));
+    assert!(lights.switches() >= 4);
+
+    let noise = only("scenario3-noise.toml");
+    assert!(noise.metrics.task_completed, "{:?}", noise.metrics);
+    let jitter: Vec<f64> = noise
+        .rows
+        .iter()
+        .map(|r| r.q_plant_mm[0] - r.q_mm[0])
+        .collect();
+    let rms = (jitter.iter().map(|v| v * v).sum::<f64>() / jitter.len() as f64).sqrt();
+    assert!((rms - 0.03).abs() < 0.006, "actuator noise RMS {rms}");
+
+    let impacts = only("scenario3-impacts.toml");
+    assert!(impacts.metrics.task_completed, "{:?}", impacts.metrics);
+    // The hard knock at iteration 140 throws the block out of the IBVS range: DLBVS recovers.
+    assert_eq!(impacts.rows[138].applied, Some(MethodId::Ibvs));
+    assert!(impacts.rows[140..150]
+        .iter()
+        .any(|r| r.applied == Some(MethodId::Dlbvs)));
+}
+
+#[test]
+fn scenario_runs_are_byte_identical() {
+    for file in ["simulation.toml", "scenario3-noise.toml"] {
+        let a = telemetry_csv(&only(file).rows);
+        let b = telemetry_csv(&only(file).rows);
+        assert_eq!(a, b, "{file}");
+    }
+}
+
+#[test]
+fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
+    let dir = common::tmpdir("report");
+    let hvs = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(args)
+            .current_dir(common::repo())
+            .output()
+            .unwrap()
+    };
+    let runs = dir.join("runs");
+    let scenario = common::scenario("scenario2-table2.toml");
+    let out = hvs(&[
+        "sim",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--methods",
+        "hvs,dlbvs",
+        "--out",
+        runs.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report_dir = dir.join("report");
+    let out = hvs(&[
+        "report",
+        runs.to_str().unwrap(),
+        "--out",
+        report_dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let md = String::from_utf8(common::read(&report_dir.join("report.md"))).unwrap();
+    assert!(
+        md.contains("| scenario2-table2 | HVS | 0 | (10.00, -8.00) | Yes |"),
+        "{md}"
+    );
+    assert!(md.contains("| scenario2-table2 | DLBVS | 0 |"));
+    assert!(md.contains("| paper | HVS | - | (10, -8) | Yes | 0.0932 |"));
+    assert!(md.contains("| paper | DLBVS | - | (10, -8) | Yes | 0.1443 |"));
+    assert_eq!(
+        &common::read(&report_dir.join("scenario2-table2.png"))[1..4],
+        b"PNG"
+    );
+
+    // A damaged telemetry file is refused with its path and line.
+    let telemetry = runs.join("hvs/telemetry.csv");
+    let text = String::from_utf8(common::read(&telemetry)).unwrap();
+    let broken = text.replacen("\n2,", "\n2x,", 1);
+    std::fs::write(&telemetry, broken).unwrap();
+    let out = hvs(&[
+        "report",
+        runs.to_str().unwrap(),
+        "--out",
+        report_dir.to_str().unwrap(),
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("telemetry.csv") && err.contains("line 3"),
+        "{err}"
+    );
+}
+
+#[test]
+fn sweep_reports_completion_per_method() {
+    let dir = common::tmpdir("sweep");
+    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args([
+            "sweep",
+            "--starts",
+            "2",
+            "--pairs",
+            "1",
+            "--methods",
+            "hvs,ibvs",
+        ])
+        .arg("--scenario")
+        .arg(common::scenario("sweep.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&common::read(&dir.join("sweep.json"))).unwrap();
+    let groups = json["groups"].as_array().unwrap();
+    assert_eq!(groups.len(), 4, "{groups:?}");
+    assert_eq!(json["runs"].as_array().unwrap().len(), 6);
+    for g in groups {
+        let (runs, done) = (
+            g["runs"].as_u64().unwrap(),
+            g["completed"].as_u64().unwrap(),
+        );
+        assert!(done <= runs);
+        if g["method"] == "hvs" {
+            assert_eq!(done, runs, "{g}");
+        }
+    }
+    assert!(String::from_utf8(common::read(&dir.join("sweep.md")))
+        .unwrap()
+        .contains("| HVS |"));
+}
+
+#[test]
+fn committed_threshold_is_below_every_sampled_ibvs_failure() {
+    // A coarse version of `hvs calibrate`: every start whose first frame shows the features and
+    // whose SAD is below the committed threshold must converge with IBVS alone.
+    let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    let cfg = hvs::calibrate::CalibrationConfig {
+        scenario: "unused".into(),
+        directions: 6,
+        step_mm: 1.0,
+        max_radius_mm: 5.0,
+        margin: 1.0,
+    };
+    let report = hvs::calibrate::calibrate(&scenario, &cfg, 2, &|| {}).unwrap();
+    let threshold = scenario.config.controller.hybrid.sad_threshold;
+    let handed_to_ibvs: Vec<_> = report
+        .starts
+        .iter()
+        .filter(|s| s.start_features_found && s.start_sad < threshold)
+        .collect();
+    assert!(handed_to_ibvs.len() >= 12, "{:?}", report.starts);
+    for s in handed_to_ibvs {
+        assert!(s.converged, "{s:?}");
+    }
+    if let Some(f) = report.smallest_failing_sad {
+        assert!(threshold < f);
+    }
+}
