@@ -1,5 +1,8 @@
-//! Core benchmarks at 224x224 (criterion, one thread): render, features + SAD, the IBVS law.
-//! Targets (issue 2): render <= 5 ms, features + SAD <= 0.3 ms, IBVS law <= 20 us.
+//! Core benchmarks at 224x224 (criterion, one thread): render, features + SAD, the IBVS law, and
+//! one controller iteration of the lockstep loop per method (Table 2's iteration time without
+//! the simulated camera; DLBVS alone is the baseline HVS is compared with in the same run).
+//! Targets (issue 2): render <= 5 ms, features + SAD <= 0.3 ms, IBVS law <= 20 us; (issue 4): HVS
+//! controller iteration below DLBVS's.
 
 use std::hint::black_box;
 use std::path::Path;
@@ -75,5 +78,37 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-criterion_group!(core, benches);
+/// One controller iteration (SAD, features, estimator(s), arbiter) on a freshly captured frame
+/// near the target, where Algorithm 1 hands HVS to IBVS; the capture is not timed.
+fn controller_iteration(c: &mut Criterion) {
+    use hvs::config::{Method, Scenario};
+    use hvs::sim::{Lockstep, RunKind, RunSpec};
+    let file =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/scenarios/scenario2-table2.toml");
+    let scenario = Scenario::load(&file).expect("scenario loads");
+    let spec = RunSpec {
+        index: 0,
+        kind: RunKind::Fixed,
+        start_q_mm: TendonMm::new(1.2, -0.8),
+        target_q_mm: TendonMm::zeros(),
+    };
+    for method in [Method::Hvs, Method::Dlbvs] {
+        let mut sim = Lockstep::new(&scenario, method).expect("simulator builds");
+        c.bench_function(&format!("controller_iteration_{}", method.name()), |b| {
+            b.iter_custom(|iters| {
+                let mut total = std::time::Duration::ZERO;
+                for _ in 0..iters {
+                    sim.reset(&spec).expect("target view has features");
+                    sim.capture(1);
+                    let t0 = std::time::Instant::now();
+                    black_box(sim.control(1, 0));
+                    total += t0.elapsed();
+                }
+                total
+            })
+        });
+    }
+}
+
+criterion_group!(core, benches, controller_iteration);
 criterion_main!(core);

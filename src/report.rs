@@ -482,12 +482,14 @@ pub fn parse_telemetry(path: &Path, text: &str) -> Result<Vec<PlotRow>, ReportEr
             "ibvs" => Some(MethodId::Ibvs),
             "dlbvs" => Some(MethodId::Dlbvs),
             "none" => None,
-            other => return Err(parse_err(
-                path,
-                format!(
+            other => {
+                return Err(parse_err(
+                    path,
+                    format!(
                     "line {line_no}: column `applied` = `{other}` (expected ibvs, dlbvs or none)"
                 ),
-            )),
+                ))
+            }
         };
         rows.push(PlotRow {
             iteration,
