@@ -12,6 +12,7 @@ pub mod dataset;
 pub mod dlbvs;
 pub mod features;
 pub mod hybrid;
+pub mod ipc;
 pub mod ibvs;
 pub mod kinematics;
 pub mod metrics;

@@ -1,0 +1,277 @@
+//! iceoryx2 services of the real-time runtime (DESIGN.md "Real-time runtime"): fixed-size
+//! `#[repr(C)]` payloads written in place into shared memory and read in place by subscribers;
+//! no serialisation, no copy.
+//!
+//! Services are named `hvs/<instance>/<topic>` so that several runtimes (and parallel tests) can
+//! share a machine. Frames and estimates are latest-only: a subscriber keeps one sample and a
+//! consumer that falls behind sees the newest frame, never a queue of old ones.
+
+use iceoryx2::prelude::*;
+
+use crate::hybrid::{Estimate, MethodId};
+
+/// Largest frame the frame service carries: 224 x 224 RGB (camera.toml is checked against it at
+/// start-up, see [`check_frame_size`]).
+pub const FRAME_CAPACITY_BYTES: usize = 224 * 224 * 3;
+
+/// One camera frame: sequence number, capture time and RGB8 pixels (row-major).
+#[derive(Debug, ZeroCopySend)]
+#[type_name("hvs::Frame")]
+#[repr(C)]
+pub struct Frame {
+    pub seq: u64,
+    /// Monotonic capture time (CLOCK_MONOTONIC, ns).
+    pub t_capture_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub pixels: [u8; FRAME_CAPACITY_BYTES],
+}
+
+impl Frame {
+    /// The valid part of the pixel buffer.
+    pub fn rgb(&self) -> &[u8] {
+        let len = (self.width_px as usize * self.height_px as usize * 3).min(FRAME_CAPACITY_BYTES);
+        &self.pixels[..len]
+    }
+}
+
+/// An estimate on the wire ([`Estimate`] with its method as a byte, checked on receipt).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::EstimateMsg")]
+#[repr(C)]
+pub struct EstimateMsg {
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    pub t_done_ns: u64,
+    pub dq_mm: [f64; 2],
+    pub sad: f64,
+    /// 1 = IBVS, 2 = DLBVS ([`MethodId`]).
+    pub method: u8,
+    pub features_found: u8,
+    pub valid: u8,
+    pub _reserved: [u8; 5],
+}
+
+impl From<&Estimate> for EstimateMsg {
+    fn from(e: &Estimate) -> Self {
+        Self {
+            frame_seq: e.frame_seq,
+            t_capture_ns: e.t_capture_ns,
+            t_done_ns: e.t_done_ns,
+            dq_mm: e.dq_mm,
+            sad: e.sad,
+            method: e.method as u8,
+            features_found: u8::from(e.features_found),
+            valid: u8::from(e.valid),
+            _reserved: [0; 5],
+        }
+    }
+}
+
+/// A wire estimate that does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("estimate of frame {frame_seq}: method byte {method} is neither 1 (IBVS) nor 2 (DLBVS)")]
+pub struct BadEstimate {
+    pub frame_seq: u64,
+    pub method: u8,
+}
+
+impl TryFrom<&EstimateMsg> for Estimate {
+    type Error = BadEstimate;
+    fn try_from(m: &EstimateMsg) -> Result<Self, BadEstimate> {
+        let method = match m.method {
+            1 => MethodId::Ibvs,
+            2 => MethodId::Dlbvs,
+            other => {
+                return Err(BadEstimate {
+                    frame_seq: m.frame_seq,
+                    method: other,
+                })
+            }
+        };
+        Ok(Estimate {
+            method,
+            frame_seq: m.frame_seq,
+            t_capture_ns: m.t_capture_ns,
+            t_done_ns: m.t_done_ns,
+            dq_mm: m.dq_mm,
+            sad: m.sad,
+            features_found: m.features_found != 0,
+            valid: m.valid != 0,
+        })
+    }
+}
+
+/// The tendon configuration of the (simulated or real) robot.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::PlantStateMsg")]
+#[repr(C)]
+pub struct PlantStateMsg {
+    pub t_ns: u64,
+    pub q_mm: [f64; 2],
+}
+
+/// Errors of the IPC layer; each names the service.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("iceoryx2 service `{service}`: {message}")]
+    Service { service: String, message: String },
+    #[error("camera.toml gives {width_px}x{height_px} RGB ({bytes} bytes), more than the frame service carries ({FRAME_CAPACITY_BYTES} bytes)")]
+    FrameTooLarge {
+        width_px: u32,
+        height_px: u32,
+        bytes: usize,
+    },
+}
+
+fn service_err(service: &str) -> impl FnOnce(String) -> IpcError + '_ {
+    move |message| IpcError::Service {
+        service: service.to_string(),
+        message,
+    }
+}
+
+/// Refuses a camera whose frames do not fit [`Frame`].
+pub fn check_frame_size(width_px: u32, height_px: u32) -> Result<(), IpcError> {
+    let bytes = width_px as usize * height_px as usize * 3;
+    if bytes > FRAME_CAPACITY_BYTES {
+        return Err(IpcError::FrameTooLarge {
+            width_px,
+            height_px,
+            bytes,
+        });
+    }
+    Ok(())
+}
+
+/// `hvs/<instance>/<topic>`.
+pub fn service_name(instance: &str, topic: &str) -> String {
+    format!("hvs/{instance}/{topic}")
+}
+
+/// Creates this process's node after removing the resources of nodes whose processes died
+/// (a `kill -9` leaves them behind). Returns the node and how many dead nodes were cleaned.
+pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
+    let mut cleaned = 0;
+    let list = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(view) = state {
+            if view.try_remove_stale_resources().is_ok() {
+                cleaned += 1;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    list.map_err(|e| service_err("node list")(format!("{e:?}")))?;
+    let node = NodeBuilder::new()
+        .create::<ipc::Service>()
+        .map_err(|e| service_err("node")(format!("{e:?}")))?;
+    Ok((node, cleaned))
+}
+
+/// Opens (or creates) a latest-only publish-subscribe service of `T`.
+pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError>
+{
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    node.service_builder(&service_name)
+        .publish_subscribe::<T>()
+        .history_size(1)
+        .subscriber_max_buffer_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| service_err(name)(format!("{e:?}")))
+}
+
+/// Publishes one frame, writing it in place into the loaned shared-memory sample: `fill`
+/// receives the pixel buffer; nothing of the frame passes through the stack.
+pub fn publish_frame(
+    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, Frame, ()>,
+    seq: u64,
+    t_capture_ns: u64,
+    width_px: u32,
+    height_px: u32,
+    fill: impl FnOnce(&mut [u8]),
+) -> Result<(), IpcError> {
+    let mut sample = publisher
+        .loan_uninit()
+        .map_err(|e| service_err("frames")(format!("loan: {e:?}")))?;
+    let frame = sample.payload_mut().as_mut_ptr();
+    // SAFETY: `frame` points to a sample of the right size and alignment owned by us until
+    // `send`; every field is written (header fields directly, the whole pixel array through a
+    // slice over it) before `assume_init`. u8 has no invalid bit patterns, so exposing the
+    // uninitialised pixel memory as a slice to be overwritten is the documented in-place use.
+    unsafe {
+        core::ptr::addr_of_mut!((*frame).seq).write(seq);
+        core::ptr::addr_of_mut!((*frame).t_capture_ns).write(t_capture_ns);
+        core::ptr::addr_of_mut!((*frame).width_px).write(width_px);
+        core::ptr::addr_of_mut!((*frame).height_px).write(height_px);
+        let pixels = core::ptr::addr_of_mut!((*frame).pixels).cast::<u8>();
+        core::ptr::write_bytes(pixels, 0, FRAME_CAPACITY_BYTES);
+        fill(core::slice::from_raw_parts_mut(pixels, FRAME_CAPACITY_BYTES));
+        sample
+            .assume_init()
+            .send()
+            .map_err(|e| service_err("frames")(format!("send: {e:?}")))?;
+    }
+    Ok(())
+}
+
+/// Whether `addr` lies in a shared (`s`) mapping of this process, and that mapping's path
+/// (Linux `/proc/self/maps`). The zero-copy test uses it on a received payload.
+pub fn shared_mapping_of(addr: usize) -> Option<String> {
+    let maps = std::fs::read_to_string("/proc/self/maps").ok()?;
+    maps.lines().find_map(|line| {
+        let mut parts = line.split_whitespace();
+        let range = parts.next()?;
+        let perms = parts.next()?;
+        let (lo, hi) = range.split_once('-')?;
+        let (lo, hi) = (
+            usize::from_str_radix(lo, 16).ok()?,
+            usize::from_str_radix(hi, 16).ok()?,
+        );
+        if !(lo..hi).contains(&addr) || perms.as_bytes().get(3) != Some(&b's') {
+            return None;
+        }
+        Some(parts.nth(3).unwrap_or("").to_string())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn estimates_round_trip_and_bad_method_bytes_are_refused() {
+        let e = Estimate {
+            method: MethodId::Dlbvs,
+            frame_seq: 7,
+            t_capture_ns: 100,
+            t_done_ns: 250,
+            dq_mm: [0.25, -0.5],
+            sad: 0.07,
+            features_found: true,
+            valid: false,
+        };
+        let msg = EstimateMsg::from(&e);
+        assert_eq!(Estimate::try_from(&msg), Ok(e));
+        let bad = EstimateMsg { method: 9, ..msg };
+        assert_eq!(
+            Estimate::try_from(&bad),
+            Err(BadEstimate {
+                frame_seq: 7,
+                method: 9
+            })
+        );
+    }
+
+    #[test]
+    fn frame_size_is_checked_against_the_capacity() {
+        assert!(check_frame_size(224, 224).is_ok());
+        let err = check_frame_size(640, 480).unwrap_err().to_string();
+        assert!(err.contains("640x480"), "{err}");
+    }
+}
