@@ -24,6 +24,9 @@ pub struct Frame {
     pub t_capture_ns: u64,
     pub width_px: u32,
     pub height_px: u32,
+    /// Tendon configuration when the frame was taken (plant state or servo readback): the IBVS
+    /// Jacobian is evaluated there.
+    pub q_mm: [f64; 2],
     pub pixels: [u8; FRAME_CAPACITY_BYTES],
 }
 
@@ -172,8 +175,10 @@ pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
 pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
     node: &Node<ipc::Service>,
     name: &str,
-) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>, IpcError>
-{
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    IpcError,
+> {
     let service_name: ServiceName = name
         .try_into()
         .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
@@ -188,12 +193,19 @@ pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
 
 /// Publishes one frame, writing it in place into the loaned shared-memory sample: `fill`
 /// receives the pixel buffer; nothing of the frame passes through the stack.
+/// The header of a frame (everything but the pixels).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameHeader {
+    pub seq: u64,
+    pub t_capture_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub q_mm: [f64; 2],
+}
+
 pub fn publish_frame(
     publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, Frame, ()>,
-    seq: u64,
-    t_capture_ns: u64,
-    width_px: u32,
-    height_px: u32,
+    header: FrameHeader,
     fill: impl FnOnce(&mut [u8]),
 ) -> Result<(), IpcError> {
     let mut sample = publisher
@@ -205,13 +217,17 @@ pub fn publish_frame(
     // slice over it) before `assume_init`. u8 has no invalid bit patterns, so exposing the
     // uninitialised pixel memory as a slice to be overwritten is the documented in-place use.
     unsafe {
-        core::ptr::addr_of_mut!((*frame).seq).write(seq);
-        core::ptr::addr_of_mut!((*frame).t_capture_ns).write(t_capture_ns);
-        core::ptr::addr_of_mut!((*frame).width_px).write(width_px);
-        core::ptr::addr_of_mut!((*frame).height_px).write(height_px);
+        core::ptr::addr_of_mut!((*frame).seq).write(header.seq);
+        core::ptr::addr_of_mut!((*frame).t_capture_ns).write(header.t_capture_ns);
+        core::ptr::addr_of_mut!((*frame).width_px).write(header.width_px);
+        core::ptr::addr_of_mut!((*frame).height_px).write(header.height_px);
+        core::ptr::addr_of_mut!((*frame).q_mm).write(header.q_mm);
         let pixels = core::ptr::addr_of_mut!((*frame).pixels).cast::<u8>();
         core::ptr::write_bytes(pixels, 0, FRAME_CAPACITY_BYTES);
-        fill(core::slice::from_raw_parts_mut(pixels, FRAME_CAPACITY_BYTES));
+        fill(core::slice::from_raw_parts_mut(
+            pixels,
+            FRAME_CAPACITY_BYTES,
+        ));
         sample
             .assume_init()
             .send()

@@ -12,14 +12,16 @@ pub mod dataset;
 pub mod dlbvs;
 pub mod features;
 pub mod hybrid;
-pub mod ipc;
 pub mod ibvs;
+pub mod ipc;
 pub mod kinematics;
 pub mod metrics;
 pub mod num;
 pub mod plant;
 pub mod render;
 pub mod report;
+pub mod rt;
+pub mod runtime;
 pub mod sad;
 pub mod sim;
 

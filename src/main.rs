@@ -124,6 +124,19 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Runtime process: the camera. Renders the view at the newest plant state (iceoryx2 service
+    /// hvs/<instance>/plant) straight into shared memory and publishes it (hvs/<instance>/frames)
+    /// at camera_fps. Stops on SIGINT/SIGTERM or after --frames.
+    Capture {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        /// Override the instance name of rt.toml (service prefix).
+        #[arg(long)]
+        instance: Option<String>,
+        /// Stop after this many frames.
+        #[arg(long)]
+        frames: Option<u64>,
+    },
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate {
@@ -242,6 +255,16 @@ fn run() -> Result<()> {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
+        Command::Capture {
+            config,
+            instance,
+            frames,
+        } => {
+            let runtime = load_runtime(&config, instance)?;
+            let n = hvs::runtime::capture_render(&runtime, frames)?;
+            tracing::info!("capture: published {n} frames");
+            Ok(())
+        }
         Command::Report { runs, paper, out } => cmd_report(&runs, &paper, &out),
         Command::Sweep {
             scenario,
@@ -486,6 +509,21 @@ fn cmd_basin(
         report::write_json(&path, &report)?;
     }
     Ok(())
+}
+
+fn load_runtime(config: &Path, instance: Option<String>) -> Result<hvs::runtime::Runtime> {
+    let mut runtime = hvs::runtime::Runtime::load(config)?;
+    if let Some(name) = instance {
+        if name.is_empty()
+            || !name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            bail!("--instance {name:?}: use [A-Za-z0-9_-]");
+        }
+        runtime.rt.instance = name;
+    }
+    Ok(runtime)
 }
 
 fn cmd_report(roots: &[PathBuf], paper_path: &Path, out: &Path) -> Result<()> {

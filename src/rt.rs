@@ -1,0 +1,329 @@
+//! Real-time setup and timing of the runtime's processes (DESIGN.md "Real-time runtime"):
+//! `mlockall`, SCHED_FIFO priority and CPU affinity from `rt-config/rt.toml`, absolute-time
+//! periodic wake-ups (`clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), and a preallocated
+//! latency histogram. Without the privileges the process runs best-effort and says so once.
+
+use serde::Deserialize;
+
+/// How a process asks to be scheduled (one section of rt.toml).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SchedConfig {
+    /// SCHED_FIFO priority 1..=99; 0 = leave the default scheduler.
+    pub fifo_priority: i32,
+    /// CPU to pin to; None = any.
+    pub cpu: Option<usize>,
+    /// Lock current and future memory (mlockall) so the loop never page-faults.
+    pub lock_memory: bool,
+}
+
+/// What the setup achieved; `best_effort` lists what could not be had.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtStatus {
+    pub memory_locked: bool,
+    pub fifo_priority: Option<i32>,
+    pub cpu: Option<usize>,
+    pub best_effort: Vec<String>,
+}
+
+impl RtStatus {
+    /// One line for the log.
+    pub fn describe(&self) -> String {
+        let mut s = format!(
+            "memory locked: {}, SCHED_FIFO: {}, CPU: {}",
+            self.memory_locked,
+            self.fifo_priority
+                .map_or_else(|| "no".to_string(), |p| format!("priority {p}")),
+            self.cpu
+                .map_or_else(|| "any".to_string(), |c| c.to_string())
+        );
+        if !self.best_effort.is_empty() {
+            s.push_str(&format!(
+                "; timing is BEST-EFFORT ({})",
+                self.best_effort.join("; ")
+            ));
+        }
+        s
+    }
+}
+
+fn os_error(what: &str) -> String {
+    format!("{what}: {}", std::io::Error::last_os_error())
+}
+
+/// Applies `cfg` to the calling thread and process; never fails, reports what it could not do.
+pub fn setup(cfg: &SchedConfig) -> RtStatus {
+    let mut status = RtStatus::default();
+    if cfg.lock_memory {
+        // SAFETY: plain syscall with constant flags.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+            status.memory_locked = true;
+        } else {
+            status.best_effort.push(os_error("mlockall"));
+        }
+    }
+    if let Some(cpu) = cfg.cpu {
+        // SAFETY: cpu_set_t is plain data; CPU_SET indexes within it (checked below).
+        unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            if cpu < 8 * core::mem::size_of::<libc::cpu_set_t>() {
+                libc::CPU_SET(cpu, &mut set);
+                if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+                    status.cpu = Some(cpu);
+                } else {
+                    status
+                        .best_effort
+                        .push(os_error(&format!("pin to CPU {cpu}")));
+                }
+            } else {
+                status
+                    .best_effort
+                    .push(format!("CPU {cpu} is beyond the CPU set"));
+            }
+        }
+    }
+    if cfg.fifo_priority > 0 {
+        let param = libc::sched_param {
+            sched_priority: cfg.fifo_priority,
+        };
+        // SAFETY: valid pointer to an initialised sched_param.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            status.fifo_priority = Some(cfg.fifo_priority);
+        } else {
+            status.best_effort.push(os_error(&format!(
+                "SCHED_FIFO priority {}",
+                cfg.fifo_priority
+            )));
+        }
+    }
+    status
+}
+
+/// The calling thread's scheduling policy and priority (for tests and logs).
+pub fn current_policy() -> (i32, i32) {
+    // SAFETY: plain syscalls on the calling thread.
+    unsafe {
+        let policy = libc::sched_getscheduler(0);
+        let mut param = libc::sched_param { sched_priority: 0 };
+        libc::sched_getparam(0, &mut param);
+        (policy, param.sched_priority)
+    }
+}
+
+/// CLOCK_MONOTONIC in nanoseconds.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid pointer; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until the absolute CLOCK_MONOTONIC time `t_ns` (returns at once if it has passed).
+pub fn sleep_until_ns(t_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: valid timespec; a null remainder is allowed with TIMER_ABSTIME.
+        let rc = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                core::ptr::null_mut(),
+            )
+        };
+        if rc != libc::EINTR {
+            return;
+        }
+    }
+}
+
+/// A fixed-rate schedule of absolute wake-up times.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Periodic {
+    pub period_ns: u64,
+    next_ns: u64,
+}
+
+impl Periodic {
+    /// First wake-up one period after `start_ns`.
+    pub fn new(start_ns: u64, period_ns: u64) -> Self {
+        Self {
+            period_ns,
+            next_ns: start_ns + period_ns,
+        }
+    }
+
+    /// The next wake-up time.
+    pub fn next_ns(&self) -> u64 {
+        self.next_ns
+    }
+
+    /// Moves to the following period; if `now_ns` is already past it (an overrun), skips the
+    /// missed periods and returns how many were skipped.
+    pub fn advance(&mut self, now_ns: u64) -> u64 {
+        self.next_ns += self.period_ns;
+        if now_ns < self.next_ns {
+            return 0;
+        }
+        let missed = (now_ns - self.next_ns) / self.period_ns + 1;
+        self.next_ns += missed * self.period_ns;
+        missed
+    }
+}
+
+/// Latency histogram with 1 us bins, allocated once; recording never allocates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Histogram {
+    bins: Vec<u64>,
+    overflow: u64,
+    count: u64,
+    sum_ns: u128,
+    min_ns: u64,
+    max_ns: u64,
+}
+
+impl Histogram {
+    /// Bins for 0..`range_us` microseconds; larger values count as overflow (max still exact).
+    pub fn new(range_us: usize) -> Self {
+        Self {
+            bins: vec![0; range_us.max(1)],
+            overflow: 0,
+            count: 0,
+            sum_ns: 0,
+            min_ns: u64::MAX,
+            max_ns: 0,
+        }
+    }
+
+    pub fn record_ns(&mut self, v_ns: u64) {
+        let us = (v_ns / 1_000) as usize;
+        match self.bins.get_mut(us) {
+            Some(b) => *b += 1,
+            None => self.overflow += 1,
+        }
+        self.count += 1;
+        self.sum_ns += u128::from(v_ns);
+        self.min_ns = self.min_ns.min(v_ns);
+        self.max_ns = self.max_ns.max(v_ns);
+    }
+
+    pub fn count(&self) -> u64 {
+        self.count
+    }
+
+    pub fn overflow(&self) -> u64 {
+        self.overflow
+    }
+
+    pub fn max_ns(&self) -> u64 {
+        self.max_ns
+    }
+
+    pub fn min_ns(&self) -> u64 {
+        if self.count == 0 {
+            0
+        } else {
+            self.min_ns
+        }
+    }
+
+    pub fn mean_ns(&self) -> f64 {
+        if self.count == 0 {
+            0.0
+        } else {
+            self.sum_ns as f64 / self.count as f64
+        }
+    }
+
+    /// Upper edge (us) of the bin holding the p-th percentile (nearest rank); overflowed values
+    /// report the exact maximum.
+    pub fn percentile_us(&self, p: f64) -> f64 {
+        if self.count == 0 {
+            return f64::NAN;
+        }
+        let rank = ((p / 100.0) * self.count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (us, n) in self.bins.iter().enumerate() {
+            seen += n;
+            if seen >= rank {
+                return (us + 1) as f64;
+            }
+        }
+        self.max_ns as f64 / 1_000.0
+    }
+
+    /// Values at or above `threshold_ns` (counted from the bins; exact when the threshold is a
+    /// whole microsecond).
+    pub fn count_at_or_above_ns(&self, threshold_ns: u64) -> u64 {
+        let first = (threshold_ns / 1_000) as usize;
+        self.bins.iter().skip(first).sum::<u64>() + self.overflow
+    }
+
+    /// Non-empty bins as (us, count), for JSON output.
+    pub fn nonzero_bins(&self) -> Vec<(usize, u64)> {
+        self.bins
+            .iter()
+            .enumerate()
+            .filter(|(_, n)| **n > 0)
+            .map(|(us, n)| (us, *n))
+            .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn periodic_skips_missed_periods() {
+        let mut p = Periodic::new(0, 1_000);
+        assert_eq!(p.next_ns(), 1_000);
+        assert_eq!(p.advance(1_100), 0);
+        assert_eq!(p.next_ns(), 2_000);
+        // Woken at 5.5 periods: 2, 3, 4, 5 were missed... next is 6.
+        assert_eq!(p.advance(5_500), 3);
+        assert_eq!(p.next_ns(), 6_000);
+    }
+
+    #[test]
+    fn histogram_percentiles_and_overflow() {
+        let mut h = Histogram::new(100);
+        for v in 0..100u64 {
+            h.record_ns(v * 1_000 + 500);
+        }
+        h.record_ns(250_000);
+        assert_eq!(h.count(), 101);
+        assert_eq!(h.overflow(), 1);
+        assert_eq!(h.percentile_us(50.0), 51.0);
+        assert_eq!(h.percentile_us(100.0), 250.0);
+        assert_eq!(h.max_ns(), 250_000);
+        assert_eq!(h.min_ns(), 500);
+        assert_eq!(h.count_at_or_above_ns(99_000), 2);
+    }
+
+    #[test]
+    fn sleep_until_is_absolute() {
+        let t0 = monotonic_ns();
+        sleep_until_ns(t0 + 2_000_000);
+        assert!(monotonic_ns() >= t0 + 2_000_000);
+        // A past deadline returns at once.
+        sleep_until_ns(t0);
+    }
+
+    #[test]
+    fn best_effort_setup_reports_instead_of_failing() {
+        let status = setup(&SchedConfig {
+            fifo_priority: 0,
+            cpu: None,
+            lock_memory: false,
+        });
+        assert!(status.best_effort.is_empty());
+        assert!(status.describe().contains("SCHED_FIFO: no"));
+    }
+}
