@@ -14,17 +14,16 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::camera::PinholeCamera;
 use crate::config::{LightChangeConfig, Method, OcclusionConfig, Scenario};
-use crate::dlbvs::{self, DlbvsError, DlbvsModel};
-use crate::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
+use crate::dlbvs::DlbvsError;
+use crate::estimators::Estimators;
+use crate::features::NotDetected;
 use crate::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason, Rejection};
-use crate::ibvs::Ibvs;
-use crate::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::kinematics::{Tdcr, TendonMm};
 use crate::metrics::{self, IterationSample, RunMetrics};
 use crate::plant::{LockstepPlant, PlantPose};
 use crate::render::{
     add_sensor_noise, apply_occluders, light_at, Light, Occluder, Renderer, Scene,
 };
-use crate::sad::sad;
 
 /// One telemetry row: everything deterministic about an iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -100,23 +99,12 @@ pub fn arbiter_config(scenario: &Scenario, method: Method) -> ArbiterConfig {
     }
 }
 
-/// An estimator output with the cause of an invalid one and the IBVS feature error.
-struct Computed {
-    estimate: Estimate,
-    detail: &'static str,
-    feature_error_px: f64,
-}
-
 /// Everything a lockstep run needs, with its buffers allocated once; reused across runs.
 pub struct Lockstep {
     pub robot: Tdcr,
     pub camera: PinholeCamera,
     renderer: Renderer,
-    detector: FeatureDetector,
-    ibvs: Ibvs,
-    dlbvs: Option<DlbvsModel>,
-    dlbvs_alpha: f64,
-    dlbvs_max_step_mm: f64,
+    estimators: Estimators,
     method: Method,
     arbiter: Arbiter,
     base_light: Light,
@@ -128,9 +116,6 @@ pub struct Lockstep {
     image_rng: ChaCha8Rng,
     seed: u64,
     target_q_mm: TendonMm,
-    target_rgb: Vec<u8>,
-    /// Features of the target view (None if the target view does not show the block).
-    target_corners: Option<Corners>,
     frame: Vec<u8>,
     setpoint_mm: TendonMm,
     pose: PlantPose,
@@ -147,31 +132,14 @@ impl Lockstep {
         let robot = Tdcr::from_config(&cfg.robot);
         let camera = PinholeCamera::from_config(&cfg.camera);
         let renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
-        let detector = FeatureDetector::new(
-            FeatureParams::from(&cfg.controller.features),
-            camera.width_px,
-            camera.height_px,
-        );
-        let dlbvs = if method.uses_dlbvs() {
-            Some(DlbvsModel::load(
-                &cfg.dir.join(&cfg.controller.dlbvs.model_card),
-                camera.width_px,
-                camera.height_px,
-            )?)
-        } else {
-            None
-        };
+        let estimators = Estimators::new(cfg, method.uses_dlbvs())?;
         let base_light = Light::from(&cfg.scene.light);
         let frame_len = renderer.frame_len();
         Ok(Self {
-            ibvs: Ibvs::new(&cfg.controller.ibvs, camera),
             robot,
             camera,
             renderer,
-            detector,
-            dlbvs,
-            dlbvs_alpha: cfg.controller.dlbvs.alpha,
-            dlbvs_max_step_mm: cfg.controller.dlbvs.max_step_mm,
+            estimators,
             method,
             arbiter: Arbiter::new(arbiter_config(scenario, method)),
             base_light,
@@ -188,8 +156,6 @@ impl Lockstep {
             image_rng: ChaCha8Rng::seed_from_u64(spec.seed),
             seed: spec.seed,
             target_q_mm: TendonMm::zeros(),
-            target_rgb: vec![0; frame_len],
-            target_corners: None,
             frame: vec![0; frame_len],
             setpoint_mm: TendonMm::zeros(),
             pose: PlantPose {
@@ -212,26 +178,22 @@ impl Lockstep {
         self.plant.reset(run_seed(self.seed, run.index));
         // Image noise has its own stream so that it does not shift the actuator noise.
         self.image_rng = ChaCha8Rng::seed_from_u64(!run_seed(self.seed, run.index));
+        let target = self.estimators.target_rgb_mut();
         self.renderer.render(
             &self.robot.camera_pose(&run.target_q_mm),
             &self.base_light,
-            &mut self.target_rgb,
+            target,
         );
-        add_sensor_noise(
-            &mut self.target_rgb,
-            self.image_noise_sigma_dn,
-            &mut self.image_rng,
-        );
-        self.target_corners = match self.detector.detect(&self.target_rgb) {
-            Ok(c) => Some(c),
+        add_sensor_noise(target, self.image_noise_sigma_dn, &mut self.image_rng);
+        match self.estimators.refresh_target() {
             Err(reason) if self.method == Method::Ibvs => {
                 return Err(SimError::TargetFeatures {
                     target_q_mm: run.target_q_mm.into(),
                     reason,
                 })
             }
-            Err(_) => None,
-        };
+            _ => {}
+        }
         self.setpoint_mm = self.robot.clamp_to_limits(&run.start_q_mm);
         self.arbiter.reset();
         self.frame_seq = 0;
@@ -288,85 +250,27 @@ impl Lockstep {
         }
     }
 
-    fn run_ibvs(&self, detection: &Result<Corners, NotDetected>, base: Estimate) -> Computed {
-        let mut out = Computed {
-            estimate: base,
-            detail: "",
-            feature_error_px: f64::NAN,
-        };
-        match (detection, &self.target_corners) {
-            (Ok(corners), Some(target)) => {
-                match self
-                    .ibvs
-                    .step(&self.robot, &self.setpoint_mm, corners, target)
-                {
-                    Ok(step) => {
-                        out.estimate.dq_mm = step.dq_mm.into();
-                        out.estimate.valid = true;
-                        out.feature_error_px = step.error_rms_px;
-                    }
-                    Err(_) => out.detail = "ibvs-degenerate",
-                }
-            }
-            (Err(e), _) => out.detail = e.code(),
-            (Ok(_), None) => out.detail = "no-target-features",
-        }
-        out
-    }
-
-    fn run_dlbvs(&mut self, base: Estimate) -> Computed {
-        let mut out = Computed {
-            estimate: base,
-            detail: "",
-            feature_error_px: f64::NAN,
-        };
-        let Some(model) = &mut self.dlbvs else {
-            out.detail = "dlbvs-missing";
-            return out;
-        };
-        match model.estimate_error_mm(&self.target_rgb, &self.frame) {
-            Ok(Some(error_mm)) => {
-                let dq = limit_step(
-                    dlbvs::control_law(&error_mm, self.dlbvs_alpha),
-                    self.dlbvs_max_step_mm,
-                );
-                out.estimate.dq_mm = dq.into();
-                out.estimate.valid = true;
-            }
-            Ok(None) => out.detail = "dlbvs-invalid",
-            Err(_) => out.detail = "dlbvs-failed",
-        }
-        out
-    }
-
-    fn run_method(
-        &mut self,
-        method: MethodId,
-        detection: &Result<Corners, NotDetected>,
-        base: Estimate,
-    ) -> Computed {
-        let base = Estimate { method, ..base };
-        match method {
-            MethodId::Ibvs => self.run_ibvs(detection, base),
-            MethodId::Dlbvs => self.run_dlbvs(base),
-        }
-    }
-
     /// The controller on the captured frame at simulated time `t_ns`: SAD, features, the
     /// preferred estimate (and the other one if needed), the arbiter's decision, the new setpoint.
     pub fn control(&mut self, iteration: u32, t_ns: u64) -> TelemetryRow {
         let q = self.setpoint_mm;
-        let sad = sad(&self.target_rgb, &self.frame);
-        let detection = self.detector.detect(&self.frame);
-        let found = detection.is_ok();
+        let obs = self.estimators.observe(&self.frame);
+        let (sad, found) = (obs.sad, obs.detection.is_ok());
         let base = self.estimate(MethodId::Dlbvs, sad, found, t_ns);
         let preferred = self.arbiter.preferred(Some(&base));
-        let first = self.run_method(preferred, &detection, base);
+        let first = self
+            .estimators
+            .estimate(preferred, &q, &self.frame, &obs, base);
         let other = match (
             self.arbiter.cfg.policy,
             self.arbiter.check(Some(&first.estimate), t_ns, &q),
         ) {
-            (Policy::Hybrid, Err(_)) => Some(self.run_method(preferred.other(), &detection, base)),
+            (Policy::Hybrid, Err(_)) => {
+                Some(
+                    self.estimators
+                        .estimate(preferred.other(), &q, &self.frame, &obs, base),
+                )
+            }
             _ => None,
         };
         let (ibvs, dlbvs) = match preferred {

@@ -1,0 +1,151 @@
+//! The two estimators of a frame, shared by the lockstep simulator and the real-time `infer`
+//! processes (one data path): SAD and features of the frame against the target view, then the
+//! IBVS step (paper eq. (5)) or the DLBVS step (eq. (7)) as an [`Estimate`].
+
+use crate::config::Config;
+use crate::dlbvs::{self, DlbvsError, DlbvsModel};
+use crate::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
+use crate::hybrid::{Estimate, MethodId};
+use crate::ibvs::Ibvs;
+use crate::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::sad::sad;
+
+/// An estimator output with the cause of an invalid one and the IBVS feature error.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Computed {
+    pub estimate: Estimate,
+    /// Why the estimate is invalid (empty when valid).
+    pub detail: &'static str,
+    /// RMS feature error (px) when IBVS ran on found features, NaN otherwise.
+    pub feature_error_px: f64,
+}
+
+/// SAD and feature detection of one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub sad: f64,
+    pub detection: Result<Corners, NotDetected>,
+}
+
+/// Detector, IBVS, and (when asked for) the DLBVS network, with the target view.
+pub struct Estimators {
+    robot: Tdcr,
+    detector: FeatureDetector,
+    ibvs: Ibvs,
+    dlbvs: Option<DlbvsModel>,
+    dlbvs_alpha: f64,
+    dlbvs_max_step_mm: f64,
+    target_rgb: Vec<u8>,
+    target_corners: Option<Corners>,
+}
+
+impl Estimators {
+    /// Builds the estimators; the DLBVS model is loaded and optimised once when `with_dlbvs`.
+    pub fn new(cfg: &Config, with_dlbvs: bool) -> Result<Self, DlbvsError> {
+        let camera = crate::camera::PinholeCamera::from_config(&cfg.camera);
+        let dlbvs = if with_dlbvs {
+            Some(DlbvsModel::load(
+                &cfg.dir.join(&cfg.controller.dlbvs.model_card),
+                camera.width_px,
+                camera.height_px,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            robot: Tdcr::from_config(&cfg.robot),
+            detector: FeatureDetector::new(
+                FeatureParams::from(&cfg.controller.features),
+                camera.width_px,
+                camera.height_px,
+            ),
+            ibvs: Ibvs::new(&cfg.controller.ibvs, camera),
+            dlbvs,
+            dlbvs_alpha: cfg.controller.dlbvs.alpha,
+            dlbvs_max_step_mm: cfg.controller.dlbvs.max_step_mm,
+            target_rgb: vec![0; (camera.width_px * camera.height_px * 3) as usize],
+            target_corners: None,
+        })
+    }
+
+    /// The target image buffer, to be filled in place; call [`Estimators::refresh_target`] after.
+    pub fn target_rgb_mut(&mut self) -> &mut [u8] {
+        &mut self.target_rgb
+    }
+
+    pub fn target_rgb(&self) -> &[u8] {
+        &self.target_rgb
+    }
+
+    /// Detects the target features (IBVS needs them); the reason when the block is not seen.
+    pub fn refresh_target(&mut self) -> Result<(), NotDetected> {
+        let detected = self.detector.detect(&self.target_rgb);
+        self.target_corners = detected.ok();
+        detected.map(|_| ())
+    }
+
+    /// SAD against the target and the four features of `frame`.
+    pub fn observe(&mut self, frame: &[u8]) -> Observation {
+        Observation {
+            sad: sad(&self.target_rgb, frame),
+            detection: self.detector.detect(frame),
+        }
+    }
+
+    /// The estimate of `method` for `frame`, taken at configuration `q_mm`; `base` carries the
+    /// frame's sequence number, times, SAD and feature flag.
+    pub fn estimate(
+        &mut self,
+        method: MethodId,
+        q_mm: &TendonMm,
+        frame: &[u8],
+        obs: &Observation,
+        base: Estimate,
+    ) -> Computed {
+        let mut out = Computed {
+            estimate: Estimate {
+                method,
+                valid: false,
+                dq_mm: [0.0; 2],
+                ..base
+            },
+            detail: "",
+            feature_error_px: f64::NAN,
+        };
+        match method {
+            MethodId::Ibvs => match (&obs.detection, &self.target_corners) {
+                (Ok(corners), Some(target)) => {
+                    match self.ibvs.step(&self.robot, q_mm, corners, target) {
+                        Ok(step) => {
+                            out.estimate.dq_mm = step.dq_mm.into();
+                            out.estimate.valid = true;
+                            out.feature_error_px = step.error_rms_px;
+                        }
+                        Err(_) => out.detail = "ibvs-degenerate",
+                    }
+                }
+                (Err(e), _) => out.detail = e.code(),
+                (Ok(_), None) => out.detail = "no-target-features",
+            },
+            MethodId::Dlbvs => {
+                let Some(model) = &mut self.dlbvs else {
+                    out.detail = "dlbvs-missing";
+                    return out;
+                };
+                match model.estimate_error_mm(&self.target_rgb, frame) {
+                    Ok(Some(error_mm)) => {
+                        let dq = limit_step(
+                            dlbvs::control_law(&error_mm, self.dlbvs_alpha),
+                            self.dlbvs_max_step_mm,
+                        );
+                        out.estimate.dq_mm = dq.into();
+                        out.estimate.valid = true;
+                    }
+                    Ok(None) => out.detail = "dlbvs-invalid",
+                    Err(_) => out.detail = "dlbvs-failed",
+                }
+            }
+        }
+        out
+    }
+}
