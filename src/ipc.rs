@@ -114,6 +114,46 @@ pub struct PlantStateMsg {
     pub q_mm: [f64; 2],
 }
 
+/// The command to the actuators, published every control cycle.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::CommandMsg")]
+#[repr(C)]
+pub struct CommandMsg {
+    pub cycle: u64,
+    pub t_ns: u64,
+    pub q_mm: [f64; 2],
+}
+
+/// One control decision (one per frame, or per missed frame), for the recorder. `seq` counts
+/// decisions so the recorder can prove nothing was lost.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::TelemetryMsg")]
+#[repr(C)]
+pub struct TelemetryMsg {
+    pub seq: u64,
+    pub t_ns: u64,
+    /// Frame of the newest estimate at the decision (0 if none yet).
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    pub t_estimate_done_ns: u64,
+    /// The setpoint the decision leads to, and the step applied (0 when holding).
+    pub q_target_mm: [f64; 2],
+    pub dq_mm: [f64; 2],
+    pub sad: f64,
+    pub total_misses: u64,
+    /// Control-loop wake-up latency and compute time of the deciding cycle.
+    pub wake_latency_ns: u64,
+    pub cycle_time_ns: u64,
+    pub features_found: u8,
+    /// 1 IBVS, 2 DLBVS.
+    pub preferred: u8,
+    /// 0 none, 1 IBVS, 2 DLBVS.
+    pub applied: u8,
+    /// 0 preferred, 1 fallback, 2 hold, 3 stop.
+    pub reason: u8,
+    pub _reserved: [u8; 4],
+}
+
 /// Errors of the IPC layer; each names the service.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
@@ -155,6 +195,9 @@ pub fn service_name(instance: &str, topic: &str) -> String {
 /// Creates this process's node after removing the resources of nodes whose processes died
 /// (a `kill -9` leaves them behind). Returns the node and how many dead nodes were cleaned.
 pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
+    // iceoryx2 warns on every start that no config file exists; the defaults are what we use.
+    // IOX2_LOG_LEVEL still overrides.
+    set_log_level_from_env_or(LogLevel::Error);
     let mut cleaned = 0;
     let list = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -186,6 +229,28 @@ pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
         .publish_subscribe::<T>()
         .history_size(1)
         .subscriber_max_buffer_size(1)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| service_err(name)(format!("{e:?}")))
+}
+
+/// Opens (or creates) a queued publish-subscribe service of `T` (telemetry: nothing may be
+/// dropped while the recorder keeps up; `depth` samples of slack).
+pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    depth: usize,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    IpcError,
+> {
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    node.service_builder(&service_name)
+        .publish_subscribe::<T>()
+        .history_size(0)
+        .subscriber_max_buffer_size(depth)
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(|e| service_err(name)(format!("{e:?}")))

@@ -137,6 +137,54 @@ enum Command {
         #[arg(long)]
         frames: Option<u64>,
     },
+    /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
+    Plant {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        instance: Option<String>,
+    },
+    /// Runtime process: one estimator on every new frame (read in place), estimates out.
+    Infer {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        instance: Option<String>,
+        /// ibvs or dlbvs.
+        #[arg(long)]
+        method: Method,
+    },
+    /// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
+    Control {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        instance: Option<String>,
+        /// hvs, ibvs or dlbvs (the arbiter's policy).
+        #[arg(long, default_value = "hvs")]
+        method: Method,
+        /// Stop after this many cycles.
+        #[arg(long)]
+        cycles: Option<u64>,
+        /// Write the loop's timing (latency histogram figures, overruns) as JSON here.
+        #[arg(long)]
+        timing_out: Option<PathBuf>,
+    },
+    /// Launch and supervise plant, capture, the estimators and control as separate processes;
+    /// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
+    Run {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        #[arg(long)]
+        instance: Option<String>,
+        #[arg(long, default_value = "hvs")]
+        method: Method,
+        #[arg(long, default_value_t = 15.0)]
+        duration_s: f64,
+        /// Output folder (default runs/rt-<method>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate {
@@ -255,6 +303,76 @@ fn run() -> Result<()> {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
+        Command::Plant { config, instance } => {
+            let runtime = load_runtime(&config, instance)?;
+            hvs::runtime::plant(&runtime, None)?;
+            Ok(())
+        }
+        Command::Infer {
+            config,
+            instance,
+            method,
+        } => {
+            let runtime = load_runtime(&config, instance)?;
+            let id = match method {
+                Method::Ibvs => hvs::hybrid::MethodId::Ibvs,
+                Method::Dlbvs => hvs::hybrid::MethodId::Dlbvs,
+                Method::Hvs => bail!("--method: infer runs one estimator (ibvs or dlbvs)"),
+            };
+            hvs::runtime::infer(&runtime, id, None)?;
+            Ok(())
+        }
+        Command::Control {
+            config,
+            instance,
+            method,
+            cycles,
+            timing_out,
+        } => {
+            let runtime = load_runtime(&config, instance)?;
+            let timing = hvs::runtime::control(&runtime, method, cycles)?;
+            tracing::info!(
+                "control: {} cycles, wake-up p50 {} us p99 {} us max {:.0} us, {} overruns",
+                timing.cycles,
+                timing.wake_latency_us.p50,
+                timing.wake_latency_us.p99,
+                timing.wake_latency_us.max,
+                timing.overruns
+            );
+            if let Some(path) = timing_out {
+                report::write_json(&path, &timing)?;
+            }
+            Ok(())
+        }
+        Command::Run {
+            config,
+            instance,
+            method,
+            duration_s,
+            out,
+        } => {
+            if !(duration_s.is_finite() && duration_s > 0.0) {
+                bail!("--duration-s {duration_s}: must be a positive number of seconds");
+            }
+            let runtime = load_runtime(&config, instance)?;
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/rt-{}", method.name())));
+            let r = hvs::runtime::run(&runtime, method, duration_s, &out)?;
+            println!(
+                "hvs run ({}): {} decisions in {:.1} s, telemetry lost {}, estimator restarts {}, final |q - q*|_inf {:.4} mm: {}",
+                r.method,
+                r.decisions,
+                r.duration_s,
+                r.telemetry_lost,
+                r.estimator_restarts,
+                r.final_q_error_mm,
+                if r.task_completed { "completed" } else { "NOT completed" }
+            );
+            for (m, p50, p99) in &r.capture_to_command_ms {
+                println!("capture -> command ({m}): p50 {p50:.2} ms, p99 {p99:.2} ms");
+            }
+            println!("outputs in {}", out.display());
+            Ok(())
+        }
         Command::Capture {
             config,
             instance,

@@ -23,8 +23,16 @@ pub struct RuntimeConfig {
     pub config_dir: PathBuf,
     pub camera_fps: f64,
     pub control_rate_hz: f64,
+    /// The target configuration q* (its view is rendered once by each estimator at start-up).
+    pub target_q_mm: [f64; 2],
+    /// Latest time after a frame's capture at which the controller still waits for Algorithm
+    /// 1's choice before it falls back or holds.
+    pub estimate_deadline_ms: f64,
+    /// Telemetry samples of slack between the control loop and the recorder.
+    pub telemetry_depth: usize,
     pub plant: PlantConfig,
     pub capture: SchedConfig,
+    pub infer: SchedConfig,
     pub control: SchedConfig,
 }
 
@@ -33,6 +41,8 @@ pub struct RuntimeConfig {
 pub struct PlantConfig {
     pub start_q_mm: [f64; 2],
     pub rate_hz: f64,
+    /// First-order lag of the position-controlled servos.
+    pub servo_time_constant_ms: f64,
 }
 
 fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), ConfigError> {
@@ -72,6 +82,19 @@ impl Validate for RuntimeConfig {
         c.range_open_min("camera_fps", self.camera_fps, 0.0, 1000.0)?;
         c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 20_000.0)?;
         c.range_open_min("plant.rate_hz", self.plant.rate_hz, 0.0, 20_000.0)?;
+        c.range(
+            "plant.servo_time_constant_ms",
+            self.plant.servo_time_constant_ms,
+            0.0,
+            10_000.0,
+        )?;
+        c.range_open_min(
+            "estimate_deadline_ms",
+            self.estimate_deadline_ms,
+            0.0,
+            10_000.0,
+        )?;
+        c.range_u64("telemetry_depth", self.telemetry_depth as u64, 1, 1 << 16)?;
         for k in 0..2 {
             c.range(
                 &format!("plant.start_q_mm[{k}]"),
@@ -81,6 +104,7 @@ impl Validate for RuntimeConfig {
             )?;
         }
         check_sched(c, "capture", &self.capture)?;
+        check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)
     }
 }
@@ -115,6 +139,12 @@ impl Runtime {
             checker.range(
                 &format!("plant.start_q_mm[{k}]"),
                 rt.plant.start_q_mm[k],
+                -limit,
+                limit,
+            )?;
+            checker.range(
+                &format!("target_q_mm[{k}]"),
+                rt.target_q_mm[k],
                 -limit,
                 limit,
             )?;
@@ -200,4 +230,683 @@ pub fn capture_render(rt_cfg: &Runtime, max_frames: Option<u64>) -> Result<u64, 
         clock.advance(rt::monotonic_ns());
     }
     Ok(seq)
+}
+
+fn publisher<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + 'static>(
+    factory: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        iceoryx2::prelude::ipc::Service,
+        T,
+        (),
+    >,
+    what: &str,
+) -> Result<
+    iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, T, ()>,
+    RuntimeError,
+> {
+    factory
+        .publisher_builder()
+        .create()
+        .map_err(|e| port_err(what)(format!("{e:?}")))
+}
+
+fn subscriber<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + 'static>(
+    factory: &iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+        iceoryx2::prelude::ipc::Service,
+        T,
+        (),
+    >,
+    what: &str,
+) -> Result<
+    iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, T, ()>,
+    RuntimeError,
+> {
+    factory
+        .subscriber_builder()
+        .create()
+        .map_err(|e| port_err(what)(format!("{e:?}")))
+}
+
+/// `hvs plant`: the simulated TDCR. Position-controlled servos follow the newest command with a
+/// first-order lag; the pose is published at `plant.rate_hz`. Commands that are not finite or
+/// outside the tendon limits are refused (the servos keep their last setpoint).
+pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
+    let robot = Tdcr::from_config(&rt_cfg.config.robot);
+    let (node, _) = ipc::node()?;
+    let commands = ipc::latest_only::<ipc::CommandMsg>(&node, &rt_cfg.service("command"))?;
+    let states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let sub = subscriber(&commands, "command subscriber")?;
+    let publ = publisher(&states, "plant publisher")?;
+    let mut q = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
+    let mut setpoint = q;
+    let period = period_ns(rt_cfg.rt.plant.rate_hz);
+    let tau_ns = rt_cfg.rt.plant.servo_time_constant_ms * 1e6;
+    // Exact discretisation of the first-order lag over one period.
+    let blend = if tau_ns > 0.0 {
+        1.0 - (-(period as f64) / tau_ns).exp()
+    } else {
+        1.0
+    };
+    let mut clock = Periodic::new(rt::monotonic_ns(), period);
+    let mut cycles = 0u64;
+    let mut refused = 0u64;
+    while node.wait(Duration::ZERO).is_ok() && max_cycles.is_none_or(|n| cycles < n) {
+        while let Some(c) = sub
+            .receive()
+            .map_err(|e| port_err("command receive")(format!("{e:?}")))?
+        {
+            let cmd = TendonMm::from(c.q_mm);
+            if robot.within_limits(&cmd) {
+                setpoint = cmd;
+            } else {
+                refused += 1;
+            }
+        }
+        q += (setpoint - q) * blend;
+        publ.send_copy(PlantStateMsg {
+            t_ns: rt::monotonic_ns(),
+            q_mm: q.into(),
+        })
+        .map_err(|e| port_err("plant send")(format!("{e:?}")))?;
+        cycles += 1;
+        rt::sleep_until_ns(clock.next_ns());
+        clock.advance(rt::monotonic_ns());
+    }
+    if refused > 0 {
+        tracing::warn!("plant: refused {refused} invalid command(s)");
+    }
+    Ok(cycles)
+}
+
+/// `hvs infer --method ibvs|dlbvs`: for every new frame, read in place from shared memory, the
+/// method's estimate (with the frame's SAD and feature flag for Algorithm 1) is published on
+/// `estimate-<method>`. Returns the number of estimates.
+pub fn infer(
+    rt_cfg: &Runtime,
+    method: crate::hybrid::MethodId,
+    max_estimates: Option<u64>,
+) -> Result<u64, RuntimeError> {
+    use crate::estimators::Estimators;
+    use crate::hybrid::Estimate;
+    let cfg = &rt_cfg.config;
+    let robot = Tdcr::from_config(&cfg.robot);
+    let camera = PinholeCamera::from_config(&cfg.camera);
+    let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+    let mut est = Estimators::new(cfg, method == crate::hybrid::MethodId::Dlbvs)
+        .map_err(|e| RuntimeError::Other(e.to_string()))?;
+    let target_q = TendonMm::from(rt_cfg.rt.target_q_mm);
+    renderer.render(
+        &robot.camera_pose(&target_q),
+        &Light::from(&cfg.scene.light),
+        est.target_rgb_mut(),
+    );
+    if let Err(reason) = est.refresh_target() {
+        if method == crate::hybrid::MethodId::Ibvs {
+            return Err(RuntimeError::Other(format!(
+                "{}: the target view at q* = {:?} mm does not show the feature block ({reason})",
+                rt_cfg.file.display(),
+                rt_cfg.rt.target_q_mm
+            )));
+        }
+    }
+    let status = rt::setup(&rt_cfg.rt.infer);
+    tracing::info!("infer {}: {}", method.name(), status.describe());
+    let (node, _) = ipc::node()?;
+    let frames = ipc::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
+    let topic = format!("estimate-{}", method.name());
+    let estimates = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service(&topic))?;
+    let sub = subscriber(&frames, "frames subscriber")?;
+    let publ = publisher(&estimates, "estimate publisher")?;
+    let mut last_seq = 0u64;
+    let mut count = 0u64;
+    while node.wait(Duration::ZERO).is_ok() && max_estimates.is_none_or(|n| count < n) {
+        let Some(sample) = sub
+            .receive()
+            .map_err(|e| port_err("frames receive")(format!("{e:?}")))?
+        else {
+            // Frames come at camera rate; a short poll keeps the hop latency well below a frame.
+            std::thread::sleep(Duration::from_micros(200));
+            continue;
+        };
+        let frame: &Frame = sample.payload();
+        let q = TendonMm::from(frame.q_mm);
+        let rgb = frame.rgb();
+        if frame.seq <= last_seq || rgb.len() != est.target_rgb().len() || !robot.within_limits(&q)
+        {
+            // Repeated, reordered, wrongly sized or implausible frames never reach the estimator.
+            continue;
+        }
+        last_seq = frame.seq;
+        let obs = est.observe(rgb);
+        let base = Estimate {
+            method,
+            frame_seq: frame.seq,
+            t_capture_ns: frame.t_capture_ns,
+            t_done_ns: 0,
+            dq_mm: [0.0; 2],
+            sad: obs.sad,
+            features_found: obs.detection.is_ok(),
+            valid: false,
+        };
+        let mut e = est.estimate(method, &q, rgb, &obs, base).estimate;
+        e.t_done_ns = rt::monotonic_ns();
+        publ.send_copy(ipc::EstimateMsg::from(&e))
+            .map_err(|err| port_err("estimate send")(format!("{err:?}")))?;
+        count += 1;
+    }
+    Ok(count)
+}
+
+/// Timing of a control-loop run (`control-timing.json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LoopTiming {
+    pub cycles: u64,
+    pub period_ns: u64,
+    /// Cycles woken later than one period (missed periods were skipped).
+    pub overruns: u64,
+    pub wake_latency_us: LatencySummary,
+    pub cycle_time_us: LatencySummary,
+    pub rt_status: String,
+    pub sched_fifo_priority: Option<i32>,
+    pub bad_estimates: u64,
+}
+
+/// cyclictest-style figures of a histogram (microseconds).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LatencySummary {
+    pub min: f64,
+    pub mean: f64,
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+    pub overflow: u64,
+}
+
+impl LatencySummary {
+    pub fn of(h: &rt::Histogram) -> Self {
+        Self {
+            min: h.min_ns() as f64 / 1e3,
+            mean: h.mean_ns() / 1e3,
+            p50: h.percentile_us(50.0),
+            p99: h.percentile_us(99.0),
+            p999: h.percentile_us(99.9),
+            max: h.max_ns() as f64 / 1e3,
+            overflow: h.overflow(),
+        }
+    }
+}
+
+/// Histogram range of the loop's latency figures (larger values are counted as overflow).
+const HISTOGRAM_RANGE_US: usize = 100_000;
+
+/// `hvs control`: the real-time loop. Every period (absolute wake-up) it drains the newest
+/// estimates, runs the [`crate::control::ControlTask`], publishes the command and, per decision, a
+/// telemetry sample. Everything is allocated before the loop.
+pub fn control(
+    rt_cfg: &Runtime,
+    method: crate::config::Method,
+    max_cycles: Option<u64>,
+) -> Result<LoopTiming, RuntimeError> {
+    use crate::control::{ControlTask, ControlTiming};
+    use crate::hybrid::{Estimate, Reason};
+    let cfg = &rt_cfg.config;
+    let h = &cfg.controller.hybrid;
+    let arbiter = crate::hybrid::ArbiterConfig {
+        policy: crate::sim::policy(method),
+        sad_threshold: h.sad_threshold,
+        max_age_ns: (h.max_age_ms * 1e6).round() as u64,
+        max_step_mm: h.max_step_mm,
+        tendon_limit_mm: cfg.robot.tendon_limit_mm,
+        max_consecutive_misses: h.max_consecutive_misses,
+    };
+    let timing = ControlTiming {
+        frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
+        deadline_ns: (rt_cfg.rt.estimate_deadline_ms * 1e6).round() as u64,
+    };
+    let (node, _) = ipc::node()?;
+    let est_ibvs = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-ibvs"))?;
+    let est_dlbvs = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-dlbvs"))?;
+    let commands = ipc::latest_only::<ipc::CommandMsg>(&node, &rt_cfg.service("command"))?;
+    let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let telemetry = ipc::queued::<ipc::TelemetryMsg>(
+        &node,
+        &rt_cfg.service("telemetry"),
+        rt_cfg.rt.telemetry_depth,
+    )?;
+    let sub_i = subscriber(&est_ibvs, "IBVS estimate subscriber")?;
+    let sub_d = subscriber(&est_dlbvs, "DLBVS estimate subscriber")?;
+    let sub_p = subscriber(&plant_states, "plant subscriber")?;
+    let pub_c = publisher(&commands, "command publisher")?;
+    let pub_t = publisher(&telemetry, "telemetry publisher")?;
+
+    // Start from where the robot is (the plant's newest state), else from rt.toml's start.
+    let mut start = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
+    let t_wait = rt::monotonic_ns();
+    while rt::monotonic_ns() - t_wait < 500_000_000 {
+        if let Ok(Some(s)) = sub_p.receive() {
+            start = TendonMm::from(s.q_mm);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut task = ControlTask::new(arbiter, timing, start);
+
+    let status = rt::setup(&rt_cfg.rt.control);
+    if status.best_effort.is_empty() {
+        tracing::info!("control: {}", status.describe());
+    } else {
+        tracing::warn!("control: {}", status.describe());
+    }
+    let period = period_ns(rt_cfg.rt.control_rate_hz);
+    let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
+    let mut compute = rt::Histogram::new(HISTOGRAM_RANGE_US);
+    let mut overruns = 0u64;
+    let mut bad = 0u64;
+    let mut cycles = 0u64;
+    let mut decisions = 0u64;
+    let mut clock = Periodic::new(rt::monotonic_ns(), period);
+    let port = |what: &'static str| move |e: String| RuntimeError::Other(format!("{what}: {e}"));
+    while max_cycles.is_none_or(|n| cycles < n) {
+        rt::sleep_until_ns(clock.next_ns());
+        let woke = rt::monotonic_ns();
+        let latency = woke.saturating_sub(clock.next_ns());
+        wake.record_ns(latency);
+        if latency > period {
+            overruns += 1;
+        }
+        if node.wait(Duration::ZERO).is_err() {
+            break;
+        }
+        for sub in [&sub_i, &sub_d] {
+            while let Some(s) = sub
+                .receive()
+                .map_err(|e| port("estimate receive")(format!("{e:?}")))?
+            {
+                match Estimate::try_from(s.payload()) {
+                    Ok(e) => task.offer(e),
+                    Err(_) => bad += 1,
+                }
+            }
+        }
+        let out = task.cycle(woke);
+        pub_c
+            .send_copy(ipc::CommandMsg {
+                cycle: cycles,
+                t_ns: woke,
+                q_mm: out.command_mm.into(),
+            })
+            .map_err(|e| port("command send")(format!("{e:?}")))?;
+        let done = rt::monotonic_ns();
+        if let Some(d) = out.decision {
+            decisions += 1;
+            let applied = d.applied;
+            let msg = ipc::TelemetryMsg {
+                seq: decisions,
+                t_ns: woke,
+                frame_seq: applied.map_or(0, |e| e.frame_seq),
+                t_capture_ns: applied.map_or(0, |e| e.t_capture_ns),
+                t_estimate_done_ns: applied.map_or(0, |e| e.t_done_ns),
+                q_target_mm: d.q_mm.into(),
+                dq_mm: applied.map_or([0.0; 2], |e| e.dq_mm),
+                sad: applied.map_or(f64::NAN, |e| e.sad),
+                total_misses: task.arbiter().total_misses(),
+                wake_latency_ns: latency,
+                cycle_time_ns: done - woke,
+                features_found: applied.map_or(0, |e| u8::from(e.features_found)),
+                preferred: d.preferred as u8,
+                applied: applied.map_or(0, |e| e.method as u8),
+                reason: match d.reason {
+                    Reason::Preferred => 0,
+                    Reason::Fallback => 1,
+                    Reason::Hold => 2,
+                    Reason::Stop => 3,
+                },
+                _reserved: [0; 4],
+            };
+            pub_t
+                .send_copy(msg)
+                .map_err(|e| port("telemetry send")(format!("{e:?}")))?;
+        }
+        compute.record_ns(rt::monotonic_ns() - woke);
+        cycles += 1;
+        clock.advance(rt::monotonic_ns());
+    }
+    Ok(LoopTiming {
+        cycles,
+        period_ns: period,
+        overruns,
+        wake_latency_us: LatencySummary::of(&wake),
+        cycle_time_us: LatencySummary::of(&compute),
+        rt_status: status.describe(),
+        sched_fifo_priority: status.fifo_priority,
+        bad_estimates: bad,
+    })
+}
+
+/// What `hvs run` recorded.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunRecord {
+    pub method: String,
+    pub duration_s: f64,
+    pub decisions: u64,
+    /// Telemetry samples missing from the sequence (0: nothing lost).
+    pub telemetry_lost: u64,
+    pub estimator_restarts: u64,
+    pub start_q_mm: [f64; 2],
+    pub target_q_mm: [f64; 2],
+    pub final_plant_q_mm: [f64; 2],
+    pub final_q_error_mm: f64,
+    pub task_completed: bool,
+    pub completion_tolerance_mm: f64,
+    /// Capture -> decision latency of applied estimates per method (ms): p50, p99.
+    pub capture_to_command_ms: Vec<(String, f64, f64)>,
+    #[serde(flatten)]
+    pub metrics: crate::metrics::RunMetrics,
+    pub control_timing: Option<serde_json::Value>,
+}
+
+/// One process of the runtime under supervision.
+struct Child {
+    name: &'static str,
+    args: Vec<String>,
+    /// Estimators are restarted when they die; the others end the run.
+    restart: bool,
+    proc: std::process::Child,
+}
+
+fn spawn(exe: &Path, args: &[String]) -> Result<std::process::Child, RuntimeError> {
+    std::process::Command::new(exe)
+        .args(args)
+        .spawn()
+        .map_err(|e| {
+            RuntimeError::Other(format!(
+                "cannot start {} {}: {e}",
+                exe.display(),
+                args.join(" ")
+            ))
+        })
+}
+
+fn stop_child(c: &mut Child, within: Duration) {
+    if c.proc.try_wait().ok().flatten().is_some() {
+        return;
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(c.proc.id() as i32, libc::SIGTERM) };
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < within {
+        if c.proc.try_wait().ok().flatten().is_some() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    tracing::warn!("{} did not stop within {within:?}; killing it", c.name);
+    let _ = c.proc.kill();
+    let _ = c.proc.wait();
+}
+
+/// `hvs run`: starts plant, capture, the estimators `method` needs and control as separate
+/// processes of this binary, records the telemetry until `duration_s` passes or SIGINT/SIGTERM
+/// arrives, restarts a crashed estimator, then stops everything (control first, so the robot
+/// holds its last command) and writes telemetry.csv, summary.json and plot.png into `out`.
+pub fn run(
+    rt_cfg: &Runtime,
+    method: crate::config::Method,
+    duration_s: f64,
+    out: &Path,
+) -> Result<RunRecord, RuntimeError> {
+    let exe = std::env::current_exe().map_err(|e| RuntimeError::Other(e.to_string()))?;
+    std::fs::create_dir_all(out)
+        .map_err(|e| RuntimeError::Other(format!("{}: {e}", out.display())))?;
+    let (node, cleaned) = ipc::node()?;
+    if cleaned > 0 {
+        tracing::warn!("run: removed the resources of {cleaned} dead node(s) of an earlier run");
+    }
+    let telemetry = ipc::queued::<ipc::TelemetryMsg>(
+        &node,
+        &rt_cfg.service("telemetry"),
+        rt_cfg.rt.telemetry_depth,
+    )?;
+    let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let sub_t = subscriber(&telemetry, "telemetry subscriber")?;
+    let sub_p = subscriber(&plant_states, "plant subscriber")?;
+
+    let base = |sub: &str| {
+        vec![
+            sub.to_string(),
+            "--config".to_string(),
+            rt_cfg.file.display().to_string(),
+            "--instance".to_string(),
+            rt_cfg.rt.instance.clone(),
+        ]
+    };
+    let timing_path = out.join("control-timing.json");
+    let mut specs: Vec<(&'static str, Vec<String>, bool)> = vec![
+        ("plant", base("plant"), false),
+        ("capture", base("capture"), false),
+    ];
+    if method.uses_ibvs() {
+        let mut a = base("infer");
+        a.extend(["--method".to_string(), "ibvs".to_string()]);
+        specs.push(("infer-ibvs", a, true));
+    }
+    if method.uses_dlbvs() {
+        let mut a = base("infer");
+        a.extend(["--method".to_string(), "dlbvs".to_string()]);
+        specs.push(("infer-dlbvs", a, true));
+    }
+    let mut a = base("control");
+    a.extend([
+        "--method".to_string(),
+        method.name().to_string(),
+        "--timing-out".to_string(),
+        timing_path.display().to_string(),
+    ]);
+    specs.push(("control", a, false));
+    let mut children = Vec::with_capacity(specs.len());
+    for (name, args, restart) in specs {
+        let proc = spawn(&exe, &args)?;
+        children.push(Child {
+            name,
+            args,
+            restart,
+            proc,
+        });
+    }
+
+    let t0 = rt::monotonic_ns();
+    let mut rows: Vec<ipc::TelemetryMsg> = Vec::new();
+    let mut plant_at: Vec<[f64; 2]> = Vec::new();
+    let mut last_q = rt_cfg.rt.plant.start_q_mm;
+    let (mut lost, mut restarts) = (0u64, 0u64);
+    let mut failure = None;
+    let drain = |rows: &mut Vec<ipc::TelemetryMsg>,
+                 plant_at: &mut Vec<[f64; 2]>,
+                 last_q: &mut [f64; 2],
+                 lost: &mut u64| {
+        while let Ok(Some(s)) = sub_p.receive() {
+            *last_q = s.q_mm;
+        }
+        while let Ok(Some(s)) = sub_t.receive() {
+            let m = *s.payload();
+            let expected = rows.last().map_or(1, |r| r.seq + 1);
+            *lost += m.seq.saturating_sub(expected);
+            rows.push(m);
+            plant_at.push(*last_q);
+        }
+    };
+    while node.wait(Duration::from_millis(2)).is_ok()
+        && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s
+    {
+        drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
+        for c in children.iter_mut() {
+            if let Ok(Some(status)) = c.proc.try_wait() {
+                if c.restart {
+                    tracing::warn!("run: {} exited ({status}); restarting it", c.name);
+                    c.proc = spawn(&exe, &c.args)?;
+                    restarts += 1;
+                } else if failure.is_none() {
+                    failure = Some(format!("{} exited ({status})", c.name));
+                }
+            }
+        }
+        if failure.is_some() {
+            break;
+        }
+    }
+    // Control first: the plant keeps the last command it received.
+    for name in ["control", "infer-ibvs", "infer-dlbvs", "capture", "plant"] {
+        if let Some(c) = children.iter_mut().find(|c| c.name == name) {
+            stop_child(c, Duration::from_secs(1));
+        }
+    }
+    drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
+    if let Some(f) = failure {
+        return Err(RuntimeError::Other(format!("run stopped: {f}")));
+    }
+    let record = record_run(
+        rt_cfg,
+        method,
+        &rows,
+        &plant_at,
+        last_q,
+        lost,
+        restarts,
+        duration_s,
+        &timing_path,
+        out,
+    )?;
+    Ok(record)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn record_run(
+    rt_cfg: &Runtime,
+    method: crate::config::Method,
+    rows: &[ipc::TelemetryMsg],
+    plant_at: &[[f64; 2]],
+    final_q: [f64; 2],
+    lost: u64,
+    restarts: u64,
+    duration_s: f64,
+    timing_path: &Path,
+    out: &Path,
+) -> Result<RunRecord, RuntimeError> {
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e: std::io::Error| RuntimeError::Other(format!("{}: {e}", p.display()))
+    };
+    let target = TendonMm::from(rt_cfg.rt.target_q_mm);
+    let name = |m: u8| match m {
+        1 => "ibvs",
+        2 => "dlbvs",
+        _ => "none",
+    };
+    let reason = |r: u8| match r {
+        0 => "preferred",
+        1 => "fallback",
+        2 => "hold",
+        _ => "stop",
+    };
+    let mut csv = String::from(
+        "seq,t_s,frame_seq,capture_to_decision_ms,q1_mm,q2_mm,dq1_mm,dq2_mm,sad,features_found,\
+preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,q2_plant_mm\n",
+    );
+    let t_first = rows.first().map_or(0, |r| r.t_ns);
+    let mut samples = Vec::with_capacity(rows.len());
+    let mut latency: Vec<(u8, f64)> = Vec::new();
+    let mut plot_rows = Vec::with_capacity(rows.len());
+    for (r, q_plant) in rows.iter().zip(plant_at) {
+        let lat_ms = if r.applied != 0 {
+            (r.t_ns.saturating_sub(r.t_capture_ns)) as f64 * 1e-6
+        } else {
+            f64::NAN
+        };
+        if r.applied != 0 {
+            latency.push((r.applied, lat_ms));
+        }
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            r.seq,
+            (r.t_ns - t_first) as f64 * 1e-9,
+            r.frame_seq,
+            lat_ms,
+            r.q_target_mm[0],
+            r.q_target_mm[1],
+            r.dq_mm[0],
+            r.dq_mm[1],
+            r.sad,
+            r.features_found,
+            name(r.preferred),
+            name(r.applied),
+            reason(r.reason),
+            r.total_misses,
+            r.wake_latency_ns as f64 * 1e-3,
+            r.cycle_time_ns as f64 * 1e-3,
+            q_plant[0],
+            q_plant[1],
+        ));
+        samples.push(crate::metrics::IterationSample {
+            sad: r.sad,
+            dq_mm: r.dq_mm,
+            q_error_after_mm: (TendonMm::from(*q_plant) - target).amax(),
+        });
+        plot_rows.push(crate::report::PlotRow {
+            iteration: r.seq as u32,
+            sad: r.sad,
+            q_mm: *q_plant,
+            dq_mm: r.dq_mm,
+            applied: match r.applied {
+                1 => Some(crate::hybrid::MethodId::Ibvs),
+                2 => Some(crate::hybrid::MethodId::Dlbvs),
+                _ => None,
+            },
+        });
+    }
+    let csv_path = out.join("telemetry.csv");
+    std::fs::write(&csv_path, csv).map_err(io(&csv_path))?;
+    let m = &rt_cfg.config.controller.metrics;
+    let metrics = crate::metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm);
+    let final_err = (TendonMm::from(final_q) - target).amax();
+    let mut per_method = Vec::new();
+    for (id, label) in [(1u8, "ibvs"), (2u8, "dlbvs")] {
+        let mut v: Vec<f64> = latency.iter().filter(|l| l.0 == id).map(|l| l.1).collect();
+        if !v.is_empty() {
+            v.sort_by(f64::total_cmp);
+            per_method.push((
+                label.to_string(),
+                crate::report::percentile(&v, 50.0),
+                crate::report::percentile(&v, 99.0),
+            ));
+        }
+    }
+    let control_timing = std::fs::read_to_string(timing_path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let record = RunRecord {
+        method: method.name().to_string(),
+        duration_s,
+        decisions: rows.len() as u64,
+        telemetry_lost: lost,
+        estimator_restarts: restarts,
+        start_q_mm: rt_cfg.rt.plant.start_q_mm,
+        target_q_mm: rt_cfg.rt.target_q_mm,
+        final_plant_q_mm: final_q,
+        final_q_error_mm: final_err,
+        task_completed: final_err < m.completion_tolerance_mm,
+        completion_tolerance_mm: m.completion_tolerance_mm,
+        capture_to_command_ms: per_method,
+        metrics,
+        control_timing,
+    };
+    crate::report::write_json(&out.join("summary.json"), &record)
+        .map_err(|e| RuntimeError::Other(e.to_string()))?;
+    let run = crate::report::PlotRun {
+        label: format!("{} (runtime)", method.name().to_uppercase()),
+        target_q_mm: rt_cfg.rt.target_q_mm,
+        rows: plot_rows,
+    };
+    crate::report::plot_runs(&out.join("plot.png"), "hvs run", &[run])
+        .map_err(|e| RuntimeError::Other(e.to_string()))?;
+    Ok(record)
 }
