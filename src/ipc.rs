@@ -214,6 +214,23 @@ pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
     Ok((node, cleaned))
 }
 
+/// Names of the iceoryx2 services of `instance` that exist on this machine (a clean shutdown
+/// leaves none).
+pub fn services_of(instance: &str) -> Result<Vec<String>, IpcError> {
+    use iceoryx2::service::Service as _;
+    let prefix = service_name(instance, "");
+    let mut out = Vec::new();
+    ipc::Service::list(Config::global_config(), |details| {
+        let name = details.static_details.name().to_string();
+        if name.starts_with(&prefix) {
+            out.push(name);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| service_err("service list")(format!("{e:?}")))?;
+    Ok(out)
+}
+
 /// Opens (or creates) a latest-only publish-subscribe service of `T`.
 pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
     node: &Node<ipc::Service>,

@@ -761,6 +761,7 @@ pub fn run(
         }
     }
     drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
+    let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
     if let Some(f) = failure {
         return Err(RuntimeError::Other(format!("run stopped: {f}")));
     }
@@ -772,7 +773,7 @@ pub fn run(
         last_q,
         lost,
         restarts,
-        duration_s,
+        elapsed_s,
         &timing_path,
         out,
     )?;

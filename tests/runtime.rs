@@ -1,0 +1,164 @@
+//! The multi-process runtime with real processes: `hvs run` servoes Scenario 2 in real time,
+//! survives `kill -9` of an estimator, and shuts everything down on SIGINT without leftovers.
+
+mod common;
+
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+fn hvs_run(instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
+    Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args([
+            "run",
+            "--instance",
+            instance,
+            "--duration-s",
+            &duration_s.to_string(),
+        ])
+        .arg("--config")
+        .arg(common::config_dir().join("rt.toml"))
+        .arg("--out")
+        .arg(out)
+        .spawn()
+        .unwrap()
+}
+
+fn summary(out: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&common::read(&out.join("summary.json"))).unwrap()
+}
+
+/// Pids of live processes whose command line contains all of `words`.
+fn pids_with(words: &[&str]) -> Vec<i32> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<String> = cmd
+            .split(|b| *b == 0)
+            .map(|a| String::from_utf8_lossy(a).into_owned())
+            .collect();
+        let zombie = std::fs::read_to_string(entry.path().join("stat"))
+            .map(|s| s.contains(") Z "))
+            .unwrap_or(true);
+        if !zombie && words.iter().all(|w| args.iter().any(|a| a == w)) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+fn is_root() -> bool {
+    // SAFETY: plain getter.
+    unsafe { libc::geteuid() == 0 }
+}
+
+#[test]
+fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
+    let instance = format!("test-run-{}", std::process::id());
+    let out = common::tmpdir("rt-run");
+    let status = hvs_run(&instance, 10.0, &out).wait().unwrap();
+    assert!(status.success());
+    let s = summary(&out);
+    assert_eq!(s["task_completed"], true, "{s}");
+    assert_eq!(s["telemetry_lost"], 0);
+    // 30 frames per second for 10 s, one decision each (minus start-up).
+    assert!(s["decisions"].as_u64().unwrap() >= 200, "{s}");
+    let timing = &s["control_timing"];
+    assert!(
+        timing["cycles"].as_u64().unwrap() >= 9_000,
+        "1 kHz loop: {timing}"
+    );
+    if is_root() {
+        assert_eq!(timing["sched_fifo_priority"], 80, "{timing}");
+    }
+    let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
+    assert!(csv.lines().any(|l| l.contains(",dlbvs,dlbvs,preferred,")));
+    assert!(csv.lines().any(|l| l.contains(",ibvs,ibvs,preferred,")));
+    assert_eq!(&common::read(&out.join("plot.png"))[1..4], b"PNG");
+    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+}
+
+#[test]
+fn a_killed_estimator_is_restarted_and_servoing_completes() {
+    let instance = format!("test-kill-{}", std::process::id());
+    let out = common::tmpdir("rt-kill");
+    let mut run = hvs_run(&instance, 12.0, &out);
+    let t0 = Instant::now();
+    let words = ["infer", "--instance", instance.as_str(), "dlbvs"];
+    let victim = loop {
+        if let Some(&pid) = pids_with(&words).first() {
+            break pid;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "no DLBVS estimator started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: kill(2) on a process this test's run started.
+    assert_eq!(unsafe { libc::kill(victim, libc::SIGKILL) }, 0);
+    let t1 = Instant::now();
+    let restarted = loop {
+        if let Some(&pid) = pids_with(&words).iter().find(|&&p| p != victim) {
+            break pid;
+        }
+        assert!(
+            t1.elapsed() < Duration::from_secs(5),
+            "the estimator was not restarted"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_ne!(restarted, victim);
+    assert!(run.wait().unwrap().success());
+    let s = summary(&out);
+    assert!(s["estimator_restarts"].as_u64().unwrap() >= 1, "{s}");
+    assert_eq!(s["task_completed"], true, "{s}");
+}
+
+#[test]
+fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
+    let instance = format!("test-sigint-{}", std::process::id());
+    let out = common::tmpdir("rt-sigint");
+    let mut run = hvs_run(&instance, 120.0, &out);
+    let t0 = Instant::now();
+    let control = ["control", "--instance", instance.as_str()];
+    while pids_with(&control).is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "control did not start"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    let children = pids_with(&["--instance", instance.as_str()]);
+    assert!(children.len() >= 5, "{children:?}");
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGINT) }, 0);
+    let t1 = Instant::now();
+    loop {
+        let alive: Vec<i32> = children
+            .iter()
+            .copied()
+            .filter(|p| *p != run.id() as i32 && pids_with(&[]).contains(p))
+            .collect();
+        if alive.is_empty() {
+            break;
+        }
+        assert!(
+            t1.elapsed() < Duration::from_secs(1),
+            "still running after 1 s: {alive:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(run.wait().unwrap().success());
+    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+    // And it starts again cleanly.
+    let again = common::tmpdir("rt-sigint-again");
+    let status = hvs_run(&instance, 3.0, &again).wait().unwrap();
+    assert!(status.success());
+}
