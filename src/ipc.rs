@@ -251,6 +251,40 @@ pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
         .map_err(|e| service_err(name)(format!("{e:?}")))
 }
 
+/// Key of the command entry on the command blackboard.
+pub const COMMAND_KEY: u64 = 0;
+
+/// The command blackboard: one [`CommandMsg`] entry in shared memory that the control loop
+/// overwrites in place every cycle (no sample loan, so no allocation) and the actuator side reads.
+pub type CommandBoard = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u64>;
+
+/// Creates the command blackboard (the control process owns it) with `initial` as its value.
+pub fn create_command_board(
+    node: &Node<ipc::Service>,
+    name: &str,
+    initial: CommandMsg,
+) -> Result<CommandBoard, IpcError> {
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    node.service_builder(&service_name)
+        .blackboard_creator::<u64>()
+        .add::<CommandMsg>(COMMAND_KEY, initial)
+        .create()
+        .map_err(|e| service_err(name)(format!("{e:?}")))
+}
+
+/// Opens the command blackboard (fails until the control process has created it).
+pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<CommandBoard, IpcError> {
+    let service_name: ServiceName = name
+        .try_into()
+        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    node.service_builder(&service_name)
+        .blackboard_opener::<u64>()
+        .open()
+        .map_err(|e| service_err(name)(format!("{e:?}")))
+}
+
 /// Opens (or creates) a queued publish-subscribe service of `T` (telemetry: nothing may be
 /// dropped while the recorder keeps up; `depth` samples of slack).
 pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(

@@ -94,7 +94,12 @@ impl Validate for RuntimeConfig {
             0.0,
             10_000.0,
         )?;
-        c.range_u64("telemetry_depth", self.telemetry_depth as u64, 1, 1 << 16)?;
+        c.range_u64(
+            "telemetry_depth",
+            self.telemetry_depth as u64,
+            1,
+            TELEMETRY_RING as u64,
+        )?;
         for k in 0..2 {
             c.range(
                 &format!("plant.start_q_mm[{k}]"),
@@ -266,16 +271,34 @@ fn subscriber<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + 'static>(
         .map_err(|e| port_err(what)(format!("{e:?}")))
 }
 
+type CommandReader = (
+    ipc::CommandBoard,
+    iceoryx2::port::reader::Reader<iceoryx2::prelude::ipc::Service, u64>,
+    iceoryx2::port::reader::EntryHandle<iceoryx2::prelude::ipc::Service, u64, ipc::CommandMsg>,
+);
+
+fn open_command_reader(
+    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    name: &str,
+) -> Option<CommandReader> {
+    let board = ipc::open_command_board(node, name).ok()?;
+    let reader = board.reader_builder().create().ok()?;
+    let entry = reader.entry::<ipc::CommandMsg>(&ipc::COMMAND_KEY).ok()?;
+    Some((board, reader, entry))
+}
+
 /// `hvs plant`: the simulated TDCR. Position-controlled servos follow the newest command with a
 /// first-order lag; the pose is published at `plant.rate_hz`. Commands that are not finite or
 /// outside the tendon limits are refused (the servos keep their last setpoint).
 pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
     let robot = Tdcr::from_config(&rt_cfg.config.robot);
     let (node, _) = ipc::node()?;
-    let commands = ipc::latest_only::<ipc::CommandMsg>(&node, &rt_cfg.service("command"))?;
     let states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
-    let sub = subscriber(&commands, "command subscriber")?;
     let publ = publisher(&states, "plant publisher")?;
+    // The command blackboard appears when the control process starts; until then (and if it
+    // never does) the servos hold the start pose.
+    let mut board: Option<CommandReader> = None;
+    let mut last_cycle = 0u64;
     let mut q = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
     let mut setpoint = q;
     let period = period_ns(rt_cfg.rt.plant.rate_hz);
@@ -290,15 +313,19 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
     let mut cycles = 0u64;
     let mut refused = 0u64;
     while node.wait(Duration::ZERO).is_ok() && max_cycles.is_none_or(|n| cycles < n) {
-        while let Some(c) = sub
-            .receive()
-            .map_err(|e| port_err("command receive")(format!("{e:?}")))?
-        {
-            let cmd = TendonMm::from(c.q_mm);
-            if robot.within_limits(&cmd) {
-                setpoint = cmd;
-            } else {
-                refused += 1;
+        if board.is_none() && cycles.is_multiple_of(50) {
+            board = open_command_reader(&node, &rt_cfg.service("command"));
+        }
+        if let Some((_, _, entry)) = &board {
+            let c: ipc::CommandMsg = *entry.get();
+            if c.cycle != last_cycle {
+                last_cycle = c.cycle;
+                let cmd = TendonMm::from(c.q_mm);
+                if robot.within_limits(&cmd) {
+                    setpoint = cmd;
+                } else {
+                    refused += 1;
+                }
             }
         }
         q += (setpoint - q) * blend;
@@ -408,6 +435,8 @@ pub struct LoopTiming {
     pub rt_status: String,
     pub sched_fifo_priority: Option<i32>,
     pub bad_estimates: u64,
+    /// Telemetry samples the ring to the publisher thread could not take.
+    pub telemetry_dropped: u64,
 }
 
 /// cyclictest-style figures of a histogram (microseconds).
@@ -439,119 +468,256 @@ impl LatencySummary {
 /// Histogram range of the loop's latency figures (larger values are counted as overflow).
 const HISTOGRAM_RANGE_US: usize = 100_000;
 
-/// `hvs control`: the real-time loop. Every period (absolute wake-up) it drains the newest
-/// estimates, runs the [`crate::control::ControlTask`], publishes the command and, per decision, a
-/// telemetry sample. Everything is allocated before the loop.
-pub fn control(
-    rt_cfg: &Runtime,
-    method: crate::config::Method,
-    max_cycles: Option<u64>,
-) -> Result<LoopTiming, RuntimeError> {
-    use crate::control::{ControlTask, ControlTiming};
-    use crate::hybrid::{Estimate, Reason};
-    let cfg = &rt_cfg.config;
-    let h = &cfg.controller.hybrid;
-    let arbiter = crate::hybrid::ArbiterConfig {
-        policy: crate::sim::policy(method),
-        sad_threshold: h.sad_threshold,
-        max_age_ns: (h.max_age_ms * 1e6).round() as u64,
-        max_step_mm: h.max_step_mm,
-        tendon_limit_mm: cfg.robot.tendon_limit_mm,
-        max_consecutive_misses: h.max_consecutive_misses,
-    };
-    let timing = ControlTiming {
-        frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
-        deadline_ns: (rt_cfg.rt.estimate_deadline_ms * 1e6).round() as u64,
-    };
-    let (node, _) = ipc::node()?;
-    let est_ibvs = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-ibvs"))?;
-    let est_dlbvs = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-dlbvs"))?;
-    let commands = ipc::latest_only::<ipc::CommandMsg>(&node, &rt_cfg.service("command"))?;
-    let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
-    let telemetry = ipc::queued::<ipc::TelemetryMsg>(
-        &node,
-        &rt_cfg.service("telemetry"),
-        rt_cfg.rt.telemetry_depth,
-    )?;
-    let sub_i = subscriber(&est_ibvs, "IBVS estimate subscriber")?;
-    let sub_d = subscriber(&est_dlbvs, "DLBVS estimate subscriber")?;
-    let sub_p = subscriber(&plant_states, "plant subscriber")?;
-    let pub_c = publisher(&commands, "command publisher")?;
-    let pub_t = publisher(&telemetry, "telemetry publisher")?;
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, T, ()>;
 
-    // Start from where the robot is (the plant's newest state), else from rt.toml's start.
-    let mut start = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
-    let t_wait = rt::monotonic_ns();
-    while rt::monotonic_ns() - t_wait < 500_000_000 {
-        if let Ok(Some(s)) = sub_p.receive() {
-            start = TendonMm::from(s.q_mm);
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(1));
-    }
-    let mut task = ControlTask::new(arbiter, timing, start);
+/// Capacity of the ring between the control loop and its telemetry publisher thread (one slot
+/// stays free in heapless's SPSC queue); rt.toml's telemetry_depth may not exceed it.
+pub const TELEMETRY_RING: usize = 1024;
 
-    let status = rt::setup(&rt_cfg.rt.control);
-    if status.best_effort.is_empty() {
-        tracing::info!("control: {}", status.describe());
-    } else {
-        tracing::warn!("control: {}", status.describe());
+/// Publishes the control loop's telemetry from a non-real-time thread: iceoryx2 0.10 allocates a
+/// small block per loaned sample, so samples are loaned here, never in the loop.
+struct TelemetryThread {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Drop for TelemetryThread {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Release);
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
     }
-    let period = period_ns(rt_cfg.rt.control_rate_hz);
-    let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
-    let mut compute = rt::Histogram::new(HISTOGRAM_RANGE_US);
-    let mut overruns = 0u64;
-    let mut bad = 0u64;
-    let mut cycles = 0u64;
-    let mut decisions = 0u64;
-    let mut clock = Periodic::new(rt::monotonic_ns(), period);
-    let port = |what: &'static str| move |e: String| RuntimeError::Other(format!("{what}: {e}"));
-    while max_cycles.is_none_or(|n| cycles < n) {
-        rt::sleep_until_ns(clock.next_ns());
-        let woke = rt::monotonic_ns();
-        let latency = woke.saturating_sub(clock.next_ns());
-        wake.record_ns(latency);
-        if latency > period {
-            overruns += 1;
+}
+
+fn telemetry_thread(
+    service: String,
+    depth: usize,
+    mut ring: heapless::spsc::Consumer<'static, ipc::TelemetryMsg, TELEMETRY_RING>,
+) -> Result<TelemetryThread, RuntimeError> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let flag = stop.clone();
+    let handle = std::thread::Builder::new()
+        .name("telemetry".into())
+        .spawn(move || {
+            let setup = || -> Result<_, IpcError> {
+                let node = iceoryx2::prelude::NodeBuilder::new()
+                    .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::Disabled)
+                    .create::<iceoryx2::prelude::ipc::Service>()
+                    .map_err(|e| IpcError::Service {
+                        service: service.clone(),
+                        message: format!("{e:?}"),
+                    })?;
+                let factory = ipc::queued::<ipc::TelemetryMsg>(&node, &service, depth)?;
+                let publ = factory
+                    .publisher_builder()
+                    .create()
+                    .map_err(|e| IpcError::Service {
+                        service: service.clone(),
+                        message: format!("{e:?}"),
+                    })?;
+                Ok((node, factory, publ))
+            };
+            let (_node, _factory, publ) = match setup() {
+                Ok(v) => {
+                    let _ = ready_tx.send(Ok(()));
+                    v
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    return;
+                }
+            };
+            loop {
+                let stopping = flag.load(std::sync::atomic::Ordering::Acquire);
+                while let Some(m) = ring.dequeue() {
+                    if let Err(e) = publ.send_copy(m) {
+                        tracing::error!("telemetry: send failed: {e:?}");
+                    }
+                }
+                if stopping {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        })
+        .map_err(|e| RuntimeError::Other(format!("telemetry thread: {e}")))?;
+    match ready_rx.recv() {
+        Ok(Ok(())) => Ok(TelemetryThread {
+            stop,
+            handle: Some(handle),
+        }),
+        Ok(Err(e)) => Err(RuntimeError::Other(e)),
+        Err(_) => Err(RuntimeError::Other("telemetry thread died".into())),
+    }
+}
+
+/// The control process's loop body with everything it touches allocated up front: ports,
+/// control task, histograms, the telemetry ring. [`ControlLoop::cycle`] allocates nothing
+/// (tests/zero_alloc.rs): commands are written in place into the command blackboard, telemetry
+/// goes through a lock-free ring to a publisher thread.
+pub struct ControlLoop {
+    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    sub_ibvs: Sub<ipc::EstimateMsg>,
+    sub_dlbvs: Sub<ipc::EstimateMsg>,
+    command: iceoryx2::port::writer::EntryHandleMut<
+        iceoryx2::prelude::ipc::Service,
+        u64,
+        ipc::CommandMsg,
+    >,
+    _command_writer: iceoryx2::port::writer::Writer<iceoryx2::prelude::ipc::Service, u64>,
+    _command_board: ipc::CommandBoard,
+    telemetry: heapless::spsc::Producer<'static, ipc::TelemetryMsg, TELEMETRY_RING>,
+    /// Decisions the ring could not take (the publisher thread fell behind).
+    pub telemetry_dropped: u64,
+    _telemetry_thread: TelemetryThread,
+    task: crate::control::ControlTask,
+    pub period_ns: u64,
+    wake: rt::Histogram,
+    compute: rt::Histogram,
+    overruns: u64,
+    bad: u64,
+    cycles: u64,
+    decisions: u64,
+}
+
+impl ControlLoop {
+    /// Opens the services and builds the control task, starting from the plant's newest state
+    /// (waits up to 0.5 s for one, else rt.toml's start).
+    pub fn new(rt_cfg: &Runtime, method: crate::config::Method) -> Result<Self, RuntimeError> {
+        use crate::control::{ControlTask, ControlTiming};
+        let cfg = &rt_cfg.config;
+        let h = &cfg.controller.hybrid;
+        let arbiter = crate::hybrid::ArbiterConfig {
+            policy: crate::sim::policy(method),
+            sad_threshold: h.sad_threshold,
+            max_age_ns: (h.max_age_ms * 1e6).round() as u64,
+            max_step_mm: h.max_step_mm,
+            tendon_limit_mm: cfg.robot.tendon_limit_mm,
+            max_consecutive_misses: h.max_consecutive_misses,
+        };
+        let timing = ControlTiming {
+            frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
+            deadline_ns: (rt_cfg.rt.estimate_deadline_ms * 1e6).round() as u64,
+        };
+        let (node, _) = ipc::node()?;
+        let est_ibvs =
+            ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-ibvs"))?;
+        let est_dlbvs =
+            ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-dlbvs"))?;
+        let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+        let sub_plant = subscriber(&plant_states, "plant subscriber")?;
+        let mut start = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
+        let t_wait = rt::monotonic_ns();
+        while rt::monotonic_ns() - t_wait < 500_000_000 {
+            if let Ok(Some(s)) = sub_plant.receive() {
+                start = TendonMm::from(s.q_mm);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
         }
-        if node.wait(Duration::ZERO).is_err() {
-            break;
+        let board = ipc::create_command_board(
+            &node,
+            &rt_cfg.service("command"),
+            ipc::CommandMsg {
+                cycle: 0,
+                t_ns: rt::monotonic_ns(),
+                q_mm: start.into(),
+            },
+        )?;
+        let writer = board
+            .writer_builder()
+            .create()
+            .map_err(|e| port_err("command writer")(format!("{e:?}")))?;
+        let command = writer
+            .entry::<ipc::CommandMsg>(&ipc::COMMAND_KEY)
+            .map_err(|e| port_err("command entry")(format!("{e:?}")))?;
+        // One ring per control loop, alive for the process (the producer needs 'static).
+        let ring: &'static mut heapless::spsc::Queue<ipc::TelemetryMsg, TELEMETRY_RING> =
+            Box::leak(Box::new(heapless::spsc::Queue::new()));
+        let (producer, consumer) = ring.split();
+        let thread = telemetry_thread(
+            rt_cfg.service("telemetry"),
+            rt_cfg.rt.telemetry_depth,
+            consumer,
+        )?;
+        let sub_ibvs = subscriber(&est_ibvs, "IBVS estimate subscriber")?;
+        let sub_dlbvs = subscriber(&est_dlbvs, "DLBVS estimate subscriber")?;
+        // Warm-up: the first call of each port operation initialises lazily (allocates); do it
+        // here, before the loop, so that no cycle allocates.
+        let _ = node.wait(Duration::ZERO);
+        let _ = sub_ibvs.receive();
+        let _ = sub_dlbvs.receive();
+        command.update_with_copy(ipc::CommandMsg {
+            cycle: 0,
+            t_ns: rt::monotonic_ns(),
+            q_mm: start.into(),
+        });
+        Ok(Self {
+            sub_ibvs,
+            sub_dlbvs,
+            command,
+            _command_writer: writer,
+            _command_board: board,
+            telemetry: producer,
+            telemetry_dropped: 0,
+            _telemetry_thread: thread,
+            node,
+            task: ControlTask::new(arbiter, timing, start),
+            period_ns: period_ns(rt_cfg.rt.control_rate_hz),
+            wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
+            compute: rt::Histogram::new(HISTOGRAM_RANGE_US),
+            overruns: 0,
+            bad: 0,
+            cycles: 0,
+            decisions: 0,
+        })
+    }
+
+    /// One cycle woken at `woke_ns`, `latency_ns` after its scheduled time. Returns false when
+    /// SIGINT/SIGTERM asked the process to stop.
+    pub fn cycle(&mut self, woke_ns: u64, latency_ns: u64) -> Result<bool, RuntimeError> {
+        use crate::hybrid::{Estimate, Reason};
+        self.wake.record_ns(latency_ns);
+        if latency_ns > self.period_ns {
+            self.overruns += 1;
         }
-        for sub in [&sub_i, &sub_d] {
+        if self.node.wait(Duration::ZERO).is_err() {
+            return Ok(false);
+        }
+        for sub in [&self.sub_ibvs, &self.sub_dlbvs] {
             while let Some(s) = sub
                 .receive()
-                .map_err(|e| port("estimate receive")(format!("{e:?}")))?
+                .map_err(|e| port_err("estimate receive")(format!("{e:?}")))?
             {
                 match Estimate::try_from(s.payload()) {
-                    Ok(e) => task.offer(e),
-                    Err(_) => bad += 1,
+                    Ok(e) => self.task.offer(e),
+                    Err(_) => self.bad += 1,
                 }
             }
         }
-        let out = task.cycle(woke);
-        pub_c
-            .send_copy(ipc::CommandMsg {
-                cycle: cycles,
-                t_ns: woke,
-                q_mm: out.command_mm.into(),
-            })
-            .map_err(|e| port("command send")(format!("{e:?}")))?;
-        let done = rt::monotonic_ns();
+        let out = self.task.cycle(woke_ns);
+        self.command.update_with_copy(ipc::CommandMsg {
+            cycle: self.cycles + 1,
+            t_ns: woke_ns,
+            q_mm: out.command_mm.into(),
+        });
         if let Some(d) = out.decision {
-            decisions += 1;
+            self.decisions += 1;
             let applied = d.applied;
             let msg = ipc::TelemetryMsg {
-                seq: decisions,
-                t_ns: woke,
+                seq: self.decisions,
+                t_ns: woke_ns,
                 frame_seq: applied.map_or(0, |e| e.frame_seq),
                 t_capture_ns: applied.map_or(0, |e| e.t_capture_ns),
                 t_estimate_done_ns: applied.map_or(0, |e| e.t_done_ns),
                 q_target_mm: d.q_mm.into(),
                 dq_mm: applied.map_or([0.0; 2], |e| e.dq_mm),
                 sad: applied.map_or(f64::NAN, |e| e.sad),
-                total_misses: task.arbiter().total_misses(),
-                wake_latency_ns: latency,
-                cycle_time_ns: done - woke,
+                total_misses: self.task.arbiter().total_misses(),
+                wake_latency_ns: latency_ns,
+                cycle_time_ns: rt::monotonic_ns() - woke_ns,
                 features_found: applied.map_or(0, |e| u8::from(e.features_found)),
                 preferred: d.preferred as u8,
                 applied: applied.map_or(0, |e| e.method as u8),
@@ -563,24 +729,57 @@ pub fn control(
                 },
                 _reserved: [0; 4],
             };
-            pub_t
-                .send_copy(msg)
-                .map_err(|e| port("telemetry send")(format!("{e:?}")))?;
+            if self.telemetry.enqueue(msg).is_err() {
+                self.telemetry_dropped += 1;
+            }
         }
-        compute.record_ns(rt::monotonic_ns() - woke);
-        cycles += 1;
+        self.compute.record_ns(rt::monotonic_ns() - woke_ns);
+        self.cycles += 1;
+        Ok(true)
+    }
+
+    /// The loop's timing so far.
+    pub fn timing(&self, status: &rt::RtStatus) -> LoopTiming {
+        LoopTiming {
+            cycles: self.cycles,
+            period_ns: self.period_ns,
+            overruns: self.overruns,
+            wake_latency_us: LatencySummary::of(&self.wake),
+            cycle_time_us: LatencySummary::of(&self.compute),
+            rt_status: status.describe(),
+            sched_fifo_priority: status.fifo_priority,
+            bad_estimates: self.bad,
+            telemetry_dropped: self.telemetry_dropped,
+        }
+    }
+}
+
+/// `hvs control`: the real-time loop. RT setup (mlockall, SCHED_FIFO, affinity), then every
+/// period an absolute wake-up and one [`ControlLoop::cycle`].
+pub fn control(
+    rt_cfg: &Runtime,
+    method: crate::config::Method,
+    max_cycles: Option<u64>,
+) -> Result<LoopTiming, RuntimeError> {
+    let mut lp = ControlLoop::new(rt_cfg, method)?;
+    let status = rt::setup(&rt_cfg.rt.control);
+    if status.best_effort.is_empty() {
+        tracing::info!("control: {}", status.describe());
+    } else {
+        tracing::warn!("control: {}", status.describe());
+    }
+    let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
+    let mut n = 0u64;
+    while max_cycles.is_none_or(|m| n < m) {
+        rt::sleep_until_ns(clock.next_ns());
+        let woke = rt::monotonic_ns();
+        if !lp.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
+            break;
+        }
+        n += 1;
         clock.advance(rt::monotonic_ns());
     }
-    Ok(LoopTiming {
-        cycles,
-        period_ns: period,
-        overruns,
-        wake_latency_us: LatencySummary::of(&wake),
-        cycle_time_us: LatencySummary::of(&compute),
-        rt_status: status.describe(),
-        sched_fifo_priority: status.fifo_priority,
-        bad_estimates: bad,
-    })
+    Ok(lp.timing(&status))
 }
 
 /// What `hvs run` recorded.

@@ -1,0 +1,144 @@
+//! The control loop allocates nothing per cycle: a counting global allocator (counting on the
+//! loop's thread only) over 10,000 cycles of the real `ControlLoop` with real iceoryx2 services,
+//! estimates arriving at camera rate, the command written to its blackboard every cycle and
+//! telemetry handed to the publisher thread per decision. Connecting to a new publisher
+//! allocates inside iceoryx2 once per connection (start-up, estimator restart); the estimators
+//! connect before the counted cycles.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::Path;
+
+use hvs::hybrid::{Estimate, MethodId};
+use hvs::ipc::{self, EstimateMsg, TelemetryMsg};
+use hvs::runtime::{ControlLoop, Runtime};
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note() {
+    // `try_with`: the allocator also runs while thread-locals are being torn down.
+    let _ = COUNTING.try_with(|on| {
+        if on.get() {
+            let _ = COUNT.try_with(|c| c.set(c.get() + 1));
+        }
+    });
+}
+
+// SAFETY: forwards to the system allocator; only counts.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        System.realloc(ptr, layout, new_size)
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        System.alloc_zeroed(layout)
+    }
+}
+
+#[global_allocator]
+static ALLOC: Counting = Counting;
+
+#[test]
+fn ten_thousand_control_cycles_allocate_nothing() {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/rt.toml");
+    let mut runtime = Runtime::load(&file).unwrap();
+    runtime.rt.instance = format!("test-alloc-{}", std::process::id());
+    let mut lp = ControlLoop::new(&runtime, hvs::config::Method::Hvs).unwrap();
+
+    let (node, _) = ipc::node().unwrap();
+    let ibvs = ipc::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-ibvs")).unwrap();
+    let dlbvs = ipc::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-dlbvs")).unwrap();
+    let telemetry = ipc::queued::<TelemetryMsg>(
+        &node,
+        &runtime.service("telemetry"),
+        runtime.rt.telemetry_depth,
+    )
+    .unwrap();
+    let pub_i = ibvs.publisher_builder().create().unwrap();
+    let pub_d = dlbvs.publisher_builder().create().unwrap();
+    let sub_t = telemetry.subscriber_builder().create().unwrap();
+
+    let period_ns = 1_000_000u64;
+    let mut now = hvs::rt::monotonic_ns();
+    // Connecting to a new publisher allocates inside iceoryx2 (once per connection: at start-up
+    // and when an estimator is restarted), so the estimators connect before the counted cycles.
+    for p in [&pub_i, &pub_d] {
+        p.send_copy(EstimateMsg::from(&Estimate {
+            method: MethodId::Dlbvs,
+            frame_seq: 0,
+            t_capture_ns: now,
+            t_done_ns: now,
+            dq_mm: [0.0; 2],
+            sad: 0.3,
+            features_found: false,
+            valid: false,
+        }))
+        .unwrap();
+    }
+    assert!(lp.cycle(now, 0).unwrap());
+    let (mut counted, mut decisions) = (0u64, 0u64);
+    for cycle in 0..10_000u64 {
+        now += period_ns;
+        // A new frame every 33 cycles, alternating which estimator answers first; some frames
+        // get only the non-preferred estimate (fallback at the deadline), some none (miss).
+        if cycle % 33 == 0 {
+            let seq = cycle / 33 + 1;
+            let make = |method, sad| Estimate {
+                method,
+                frame_seq: seq,
+                t_capture_ns: now,
+                t_done_ns: now,
+                dq_mm: [0.001, -0.001],
+                sad,
+                features_found: true,
+                valid: true,
+            };
+            if seq % 5 != 0 {
+                pub_d
+                    .send_copy(EstimateMsg::from(&make(MethodId::Dlbvs, 0.3)))
+                    .unwrap();
+            }
+            if seq % 3 != 0 && seq % 5 != 0 {
+                pub_i
+                    .send_copy(EstimateMsg::from(&make(MethodId::Ibvs, 0.05)))
+                    .unwrap();
+            }
+        }
+        COUNT.with(|c| c.set(0));
+        COUNTING.with(|on| on.set(true));
+        let running = lp.cycle(now, 0);
+        COUNTING.with(|on| on.set(false));
+        counted += COUNT.with(|c| c.get());
+        assert!(running.unwrap());
+        while let Some(s) = sub_t.receive().unwrap() {
+            decisions += 1;
+            assert_eq!(s.payload().seq, decisions, "telemetry in order, none lost");
+        }
+    }
+    // The publisher thread forwards the last decisions a moment later.
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < std::time::Duration::from_secs(2) {
+        while let Some(s) = sub_t.receive().unwrap() {
+            decisions += 1;
+            assert_eq!(s.payload().seq, decisions);
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    // 304 frames: one decision each (some at the deadline, every 5th a miss).
+    assert!(decisions >= 300, "the loop decided {decisions} times");
+    assert_eq!(lp.telemetry_dropped, 0);
+    assert_eq!(counted, 0, "allocations inside 10,000 control cycles");
+}
