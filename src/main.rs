@@ -221,6 +221,19 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
+    /// with apt if missing) with the same priority and CPU, idle and with the other core loaded
+    /// (stress-ng): p50/p99/p99.9/max and the ratio.
+    Latency {
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        config: PathBuf,
+        /// Seconds per measurement (four measurements: ours and cyclictest, idle and loaded).
+        #[arg(long, default_value_t = 60.0)]
+        duration_s: f64,
+        /// Write the figures (and the environment) as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each).
     Dlbvs {
         #[arg(long, default_value = "models/dlbvs.json")]
@@ -302,6 +315,14 @@ fn run() -> Result<()> {
         Command::Bench {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
+        Command::Bench {
+            what:
+                BenchCommand::Latency {
+                    config,
+                    duration_s,
+                    out,
+                },
+        } => cmd_bench_latency(&config, duration_s, out),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
         Command::Plant { config, instance } => {
             let runtime = load_runtime(&config, instance)?;
@@ -873,6 +894,155 @@ max |pre-processing difference| = {:.3e}",
     );
     if p.pairs == 0 || p.max_diff_onnxruntime > tolerance || p.max_diff_input > 1e-6 {
         bail!("parity check failed (tolerance {tolerance:e}, pre-processing 1e-6)");
+    }
+    Ok(())
+}
+
+/// Installs Debian packages providing `tools` when one is missing.
+fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
+    let missing: Vec<&str> = tools
+        .iter()
+        .filter(|(bin, _)| {
+            !std::process::Command::new("sh")
+                .args(["-c", &format!("command -v {bin}")])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
+        .map(|(_, pkg)| *pkg)
+        .collect();
+    if missing.is_empty() {
+        return Ok(());
+    }
+    tracing::info!("installing {}", missing.join(" "));
+    let status = std::process::Command::new("apt-get")
+        .args(["install", "-y", "--no-install-recommends"])
+        .args(&missing)
+        .env("DEBIAN_FRONTEND", "noninteractive")
+        .status()
+        .context("running apt-get")?;
+    if !status.success() {
+        bail!(
+            "apt-get install {} failed ({status}); install them by hand",
+            missing.join(" ")
+        );
+    }
+    Ok(())
+}
+
+fn cmd_bench_latency(config: &Path, duration_s: f64, out: Option<PathBuf>) -> Result<()> {
+    if !(duration_s.is_finite() && duration_s >= 1.0) {
+        bail!("--duration-s {duration_s}: at least 1 second");
+    }
+    ensure_tools(&[("cyclictest", "rt-tests"), ("stress-ng", "stress-ng")])?;
+    let mut runtime = hvs::runtime::Runtime::load(config)?;
+    runtime.rt.instance = format!("bench-latency-{}", std::process::id());
+    let sched = runtime.rt.control;
+    let period_us = (1e6 / runtime.rt.control_rate_hz).round() as u64;
+    let cpus = default_jobs();
+    let loop_cpu = sched.cpu.unwrap_or(cpus.saturating_sub(1));
+    let other_cpu = if loop_cpu == 0 { 1 } else { 0 };
+    let mut results = Vec::new();
+    for phase in ["idle", "loaded"] {
+        let mut load = None;
+        if phase == "loaded" {
+            load = Some(
+                std::process::Command::new("stress-ng")
+                    .args([
+                        "--cpu",
+                        "1",
+                        "--taskset",
+                        &other_cpu.to_string(),
+                        "--timeout",
+                    ])
+                    .arg(format!("{}s", (2.0 * duration_s).ceil() as u64 + 5))
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .spawn()
+                    .context("starting stress-ng")?,
+            );
+            std::thread::sleep(std::time::Duration::from_millis(500));
+        }
+        println!(
+            "{phase}: control loop at {} Hz for {duration_s} s ...",
+            runtime.rt.control_rate_hz
+        );
+        let ours = hvs::runtime::measure_control_latency(&runtime, duration_s, phase)?;
+        println!("{phase}: cyclictest for {duration_s} s ...");
+        let mut args = vec![
+            "-m".to_string(),
+            "-q".to_string(),
+            "-t".to_string(),
+            "1".to_string(),
+            "-i".to_string(),
+            period_us.to_string(),
+            "-h".to_string(),
+            "100000".to_string(),
+            "-D".to_string(),
+            format!("{}", duration_s.ceil() as u64),
+            "-a".to_string(),
+            loop_cpu.to_string(),
+        ];
+        if sched.fifo_priority > 0 {
+            args.extend(["-p".to_string(), sched.fifo_priority.to_string()]);
+        }
+        let ct = std::process::Command::new("cyclictest")
+            .args(&args)
+            .output()
+            .context("running cyclictest")?;
+        if let Some(mut l) = load {
+            let _ = l.kill();
+            let _ = l.wait();
+        }
+        if !ct.status.success() {
+            bail!("cyclictest failed: {}", String::from_utf8_lossy(&ct.stderr));
+        }
+        let h = hvs::runtime::parse_cyclictest(&String::from_utf8_lossy(&ct.stdout))
+            .map_err(|e| anyhow::anyhow!("cyclictest output: {e}"))?;
+        let ct_summary = hvs::runtime::LatencySummary::of(&h);
+        let ct_late = h.count_at_or_above_ns((period_us + 1) * 1_000);
+        results.push(serde_json::json!({
+            "phase": phase,
+            "ours": ours,
+            "cyclictest": { "cycles": h.count(), "latency_us": ct_summary, "late_cycles": ct_late },
+            "ratio_p99": ours.wake_latency_us.p99 / ct_summary.p99,
+        }));
+        println!(
+            "{phase:>6}  ours: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {} / {}",
+            ours.wake_latency_us.p50,
+            ours.wake_latency_us.p99,
+            ours.wake_latency_us.p999,
+            ours.wake_latency_us.max,
+            ours.late_cycles,
+            ours.cycles
+        );
+        println!(
+            "{phase:>6}  cyclictest: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {} / {}",
+            ct_summary.p50, ct_summary.p99, ct_summary.p999, ct_summary.max, ct_late, h.count()
+        );
+        println!(
+            "{phase:>6}  ratio ours / cyclictest: p99 {:.2}x, p99.9 {:.2}x  ({})",
+            ours.wake_latency_us.p99 / ct_summary.p99,
+            ours.wake_latency_us.p999 / ct_summary.p999,
+            ours.rt_status
+        );
+    }
+    let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
+    let version = std::fs::read_to_string("/proc/version").unwrap_or_default();
+    let report = serde_json::json!({
+        "environment": {
+            "kernel": kernel.trim(),
+            "version": version.trim(),
+            "preempt_rt": version.contains("PREEMPT_RT"),
+            "cpus": cpus,
+            "loop_cpu": loop_cpu,
+            "fifo_priority": sched.fifo_priority,
+            "period_us": period_us,
+            "duration_s": duration_s,
+        },
+        "phases": results,
+    });
+    if let Some(path) = out {
+        report::write_json(&path, &report)?;
     }
     Ok(())
 }

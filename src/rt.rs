@@ -15,12 +15,17 @@ pub struct SchedConfig {
     pub cpu: Option<usize>,
     /// Lock current and future memory (mlockall) so the loop never page-faults.
     pub lock_memory: bool,
+    /// Ask the kernel (PM QoS, `/dev/cpu_dma_latency` = 0) to keep the CPUs out of deep idle
+    /// states for the life of the process, as cyclictest does by default.
+    #[serde(default)]
+    pub zero_dma_latency: bool,
 }
 
 /// What the setup achieved; `best_effort` lists what could not be had.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct RtStatus {
     pub memory_locked: bool,
+    pub zero_dma_latency: bool,
     pub fifo_priority: Option<i32>,
     pub cpu: Option<usize>,
     pub best_effort: Vec<String>,
@@ -30,8 +35,9 @@ impl RtStatus {
     /// One line for the log.
     pub fn describe(&self) -> String {
         let mut s = format!(
-            "memory locked: {}, SCHED_FIFO: {}, CPU: {}",
+            "memory locked: {}, zero DMA latency: {}, SCHED_FIFO: {}, CPU: {}",
             self.memory_locked,
+            self.zero_dma_latency,
             self.fifo_priority
                 .map_or_else(|| "no".to_string(), |p| format!("priority {p}")),
             self.cpu
@@ -54,6 +60,14 @@ fn os_error(what: &str) -> String {
 /// Applies `cfg` to the calling thread and process; never fails, reports what it could not do.
 pub fn setup(cfg: &SchedConfig) -> RtStatus {
     let mut status = RtStatus::default();
+    if cfg.zero_dma_latency {
+        match hold_zero_dma_latency() {
+            Ok(()) => status.zero_dma_latency = true,
+            Err(e) => status
+                .best_effort
+                .push(format!("/dev/cpu_dma_latency: {e}")),
+        }
+    }
     if cfg.lock_memory {
         // SAFETY: plain syscall with constant flags.
         if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
@@ -97,6 +111,21 @@ pub fn setup(cfg: &SchedConfig) -> RtStatus {
         }
     }
     status
+}
+
+/// The PM QoS request stays in force while the file is open: keep it for the process's life.
+fn hold_zero_dma_latency() -> std::io::Result<()> {
+    use std::io::Write;
+    static HELD: std::sync::OnceLock<std::fs::File> = std::sync::OnceLock::new();
+    if HELD.get().is_some() {
+        return Ok(());
+    }
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")?;
+    f.write_all(&0i32.to_ne_bytes())?;
+    let _ = HELD.set(f);
+    Ok(())
 }
 
 /// The calling thread's scheduling policy and priority (for tests and logs).
@@ -213,6 +242,11 @@ impl Histogram {
         self.max_ns = self.max_ns.max(v_ns);
     }
 
+    /// Raises the recorded maximum (for histograms built from binned data).
+    pub fn record_max_ns(&mut self, v_ns: u64) {
+        self.max_ns = self.max_ns.max(v_ns);
+    }
+
     pub fn count(&self) -> u64 {
         self.count
     }
@@ -322,6 +356,7 @@ mod tests {
             fifo_priority: 0,
             cpu: None,
             lock_memory: false,
+            zero_dma_latency: false,
         });
         assert!(status.best_effort.is_empty());
         assert!(status.describe().contains("SCHED_FIFO: no"));

@@ -1110,3 +1110,98 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
         .map_err(|e| RuntimeError::Other(e.to_string()))?;
     Ok(record)
 }
+
+/// One phase of `hvs bench latency`: the control loop's wake-up latency.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LatencyPhase {
+    pub phase: String,
+    pub cycles: u64,
+    pub wake_latency_us: LatencySummary,
+    /// Cycles woken later than one period.
+    pub late_cycles: u64,
+    pub rt_status: String,
+}
+
+/// Runs the real control loop (real services, no estimators) at `control_rate_hz` for
+/// `duration_s` on a thread scheduled per rt.toml's `[control]` section, and returns its wake-up
+/// latency (the figure cyclictest measures).
+pub fn measure_control_latency(
+    rt_cfg: &Runtime,
+    duration_s: f64,
+    phase: &str,
+) -> Result<LatencyPhase, RuntimeError> {
+    let rt_cfg = rt_cfg.clone();
+    let phase = phase.to_string();
+    std::thread::spawn(move || -> Result<LatencyPhase, RuntimeError> {
+        let mut lp = ControlLoop::new(&rt_cfg, crate::config::Method::Hvs)?;
+        let status = rt::setup(&rt_cfg.rt.control);
+        let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
+        let period = lp.period_ns;
+        let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
+        let mut clock = Periodic::new(rt::monotonic_ns(), period);
+        let mut late = 0u64;
+        while rt::monotonic_ns() < t_end {
+            rt::sleep_until_ns(clock.next_ns());
+            let woke = rt::monotonic_ns();
+            let latency = woke.saturating_sub(clock.next_ns());
+            wake.record_ns(latency);
+            if latency > period {
+                late += 1;
+            }
+            if !lp.cycle(woke, latency)? {
+                break;
+            }
+            clock.advance(rt::monotonic_ns());
+        }
+        Ok(LatencyPhase {
+            phase,
+            cycles: wake.count(),
+            wake_latency_us: LatencySummary::of(&wake),
+            late_cycles: late,
+            rt_status: status.describe(),
+        })
+    })
+    .join()
+    .map_err(|_| RuntimeError::Other("latency thread panicked".into()))?
+}
+
+/// Parses cyclictest's `-q -h N` output: histogram rows `usec count`, and the overflow and
+/// maximum lines. Returns a histogram in the same form as ours.
+pub fn parse_cyclictest(text: &str) -> Result<rt::Histogram, String> {
+    let mut h = rt::Histogram::new(HISTOGRAM_RANGE_US);
+    let mut max_us: Option<u64> = None;
+    let mut overflows = 0u64;
+    for line in text.lines() {
+        let line = line.trim();
+        if let Some(rest) = line.strip_prefix("# Max Latencies:") {
+            max_us = rest.split_whitespace().next().and_then(|v| v.parse().ok());
+        } else if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
+            overflows = rest
+                .split_whitespace()
+                .next()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0);
+        } else if !line.starts_with('#') && !line.is_empty() {
+            let mut f = line.split_whitespace();
+            let (Some(us), Some(n)) = (f.next(), f.next()) else {
+                continue;
+            };
+            let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>()) else {
+                continue;
+            };
+            for _ in 0..n {
+                // Bin centre: cyclictest counts whole microseconds.
+                h.record_ns(us * 1_000 + 500);
+            }
+        }
+    }
+    let max_us = max_us.ok_or("no `# Max Latencies` line in cyclictest's output")?;
+    for _ in 0..overflows {
+        h.record_ns(max_us * 1_000);
+    }
+    if h.count() == 0 {
+        return Err("cyclictest printed no histogram".into());
+    }
+    h.record_max_ns(max_us * 1_000);
+    Ok(h)
+}

@@ -6,6 +6,13 @@ mod common;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
+/// The runs share two cores; one at a time keeps each in real time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn hvs_run(instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
     Command::new(env!("CARGO_BIN_EXE_hvs"))
         .args([
@@ -58,6 +65,7 @@ fn is_root() -> bool {
 
 #[test]
 fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
+    let _serial = serial();
     let instance = format!("test-run-{}", std::process::id());
     let out = common::tmpdir("rt-run");
     let status = hvs_run(&instance, 10.0, &out).wait().unwrap();
@@ -84,6 +92,7 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
 
 #[test]
 fn a_killed_estimator_is_restarted_and_servoing_completes() {
+    let _serial = serial();
     let instance = format!("test-kill-{}", std::process::id());
     let out = common::tmpdir("rt-kill");
     let mut run = hvs_run(&instance, 12.0, &out);
@@ -122,6 +131,7 @@ fn a_killed_estimator_is_restarted_and_servoing_completes() {
 
 #[test]
 fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
+    let _serial = serial();
     let instance = format!("test-sigint-{}", std::process::id());
     let out = common::tmpdir("rt-sigint");
     let mut run = hvs_run(&instance, 120.0, &out);
