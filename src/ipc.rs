@@ -407,3 +407,171 @@ mod tests {
         assert!(err.contains("640x480"), "{err}");
     }
 }
+
+/// `hvs bench ipc`: one-way latency of a frame hop between two processes, iceoryx2 (read in
+/// place) against a Unix stream socket (copied through the kernel), for several payload sizes.
+pub mod hop {
+    use super::*;
+    use std::io::{Read, Write};
+
+    /// A payload of `N` bytes with the send time in front.
+    #[derive(Debug, ZeroCopySend)]
+    #[repr(C)]
+    pub struct Blob<const N: usize> {
+        pub t_send_ns: u64,
+        pub seq: u64,
+        pub data: [u8; N],
+    }
+
+    /// Latency figures of one transport and size (microseconds).
+    #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+    pub struct HopStats {
+        pub transport: String,
+        pub size_bytes: usize,
+        pub samples: usize,
+        pub p50_us: f64,
+        pub p99_us: f64,
+        pub max_us: f64,
+    }
+
+    pub fn stats(transport: &str, size: usize, mut lat_ns: Vec<u64>) -> HopStats {
+        lat_ns.sort_unstable();
+        let pick = |p: f64| {
+            if lat_ns.is_empty() {
+                return f64::NAN;
+            }
+            let rank = ((p / 100.0) * lat_ns.len() as f64).ceil().max(1.0) as usize;
+            lat_ns[rank.min(lat_ns.len()) - 1] as f64 / 1e3
+        };
+        HopStats {
+            transport: transport.to_string(),
+            size_bytes: size,
+            samples: lat_ns.len(),
+            p50_us: pick(50.0),
+            p99_us: pick(99.0),
+            max_us: lat_ns.last().map_or(f64::NAN, |v| *v as f64 / 1e3),
+        }
+    }
+
+    type BlobFactory<const N: usize> =
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Blob<N>, ()>;
+
+    fn blob_service<const N: usize>(
+        node: &Node<ipc::Service>,
+        name: &str,
+    ) -> Result<BlobFactory<N>, IpcError> {
+        let service_name: ServiceName = name
+            .try_into()
+            .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+        node.service_builder(&service_name)
+            .publish_subscribe::<Blob<N>>()
+            .history_size(0)
+            .subscriber_max_buffer_size(4)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| service_err(name)(format!("{e:?}")))
+    }
+
+    /// Sender side over iceoryx2: `count` payloads, one per `gap`, written in place (only the
+    /// header; the data is the loaned memory as it is).
+    pub fn send_iceoryx2<const N: usize>(
+        name: &str,
+        count: usize,
+        gap: std::time::Duration,
+    ) -> Result<(), IpcError> {
+        let (node, _) = node()?;
+        let factory = blob_service::<N>(&node, name)?;
+        let publ = factory
+            .publisher_builder()
+            .create()
+            .map_err(|e| service_err(name)(format!("{e:?}")))?;
+        for seq in 1..=count as u64 {
+            let mut sample = publ
+                .loan_uninit()
+                .map_err(|e| service_err(name)(format!("loan: {e:?}")))?;
+            let p = sample.payload_mut().as_mut_ptr();
+            // SAFETY: every field is written before `assume_init`: the data (the producer's
+            // frame, filled before the send time is taken, as the socket sender's buffer is),
+            // then the header.
+            unsafe {
+                core::ptr::addr_of_mut!((*p).data)
+                    .cast::<u8>()
+                    .write_bytes(seq as u8, N);
+                core::ptr::addr_of_mut!((*p).seq).write(seq);
+                core::ptr::addr_of_mut!((*p).t_send_ns).write(crate::rt::monotonic_ns());
+                sample
+                    .assume_init()
+                    .send()
+                    .map_err(|e| service_err(name)(format!("send: {e:?}")))?;
+            }
+            std::thread::sleep(gap);
+        }
+        Ok(())
+    }
+
+    /// Payloads the iceoryx2 receiver discards first (connection warm-up).
+    pub const WARMUP: usize = 50;
+
+    /// Receiver side over iceoryx2: busy-polls until `WARMUP + count` payloads or `timeout`;
+    /// returns the latencies of the last `count`.
+    pub fn receive_iceoryx2<const N: usize>(
+        name: &str,
+        count: usize,
+        timeout: std::time::Duration,
+    ) -> Result<Vec<u64>, IpcError> {
+        let count = count + WARMUP;
+        let (node, _) = node()?;
+        let factory = blob_service::<N>(&node, name)?;
+        let sub = factory
+            .subscriber_builder()
+            .create()
+            .map_err(|e| service_err(name)(format!("{e:?}")))?;
+        let mut lat = Vec::with_capacity(count);
+        let t0 = std::time::Instant::now();
+        while lat.len() < count && t0.elapsed() < timeout {
+            if let Some(s) = sub
+                .receive()
+                .map_err(|e| service_err(name)(format!("receive: {e:?}")))?
+            {
+                let now = crate::rt::monotonic_ns();
+                lat.push(now.saturating_sub(s.payload().t_send_ns));
+            }
+        }
+        Ok(lat.split_off(WARMUP.min(lat.len())))
+    }
+
+    /// Sender side over a Unix stream socket: header + `size` bytes per message.
+    pub fn send_socket(
+        stream: &mut std::os::unix::net::UnixStream,
+        size: usize,
+        count: usize,
+        gap: std::time::Duration,
+    ) -> std::io::Result<()> {
+        let mut buf = vec![0u8; 16 + size];
+        for seq in 1..=count as u64 {
+            buf[8..16].copy_from_slice(&seq.to_ne_bytes());
+            buf[..8].copy_from_slice(&crate::rt::monotonic_ns().to_ne_bytes());
+            stream.write_all(&buf)?;
+            std::thread::sleep(gap);
+        }
+        Ok(())
+    }
+
+    /// Receiver side over a Unix stream socket.
+    pub fn receive_socket(
+        stream: &mut std::os::unix::net::UnixStream,
+        size: usize,
+        count: usize,
+    ) -> std::io::Result<Vec<u64>> {
+        let mut buf = vec![0u8; 16 + size];
+        let mut lat = Vec::with_capacity(count);
+        for _ in 0..count {
+            stream.read_exact(&mut buf)?;
+            let now = crate::rt::monotonic_ns();
+            let mut t = [0u8; 8];
+            t.copy_from_slice(&buf[..8]);
+            lat.push(now.saturating_sub(u64::from_ne_bytes(t)));
+        }
+        Ok(lat)
+    }
+}

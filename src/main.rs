@@ -221,6 +221,28 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// One-way frame hop between two processes: iceoryx2 (read in place) against a Unix stream
+    /// socket (copied), for 1 KB, 150 KB and 1 MB payloads: p50/p99 and the ratio.
+    Ipc {
+        /// Messages per transport and size (one per millisecond).
+        #[arg(long, default_value_t = 2000)]
+        count: usize,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// The receiving process of `hvs bench ipc` (started by it).
+    #[command(hide = true)]
+    IpcPeer {
+        #[arg(long)]
+        transport: String,
+        #[arg(long)]
+        size: usize,
+        #[arg(long)]
+        count: usize,
+        /// iceoryx2 service name or socket path.
+        #[arg(long)]
+        at: String,
+    },
     /// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
     /// with apt if missing) with the same priority and CPU, idle and with the other core loaded
     /// (stress-ng): p50/p99/p99.9/max and the ratio.
@@ -315,6 +337,18 @@ fn run() -> Result<()> {
         Command::Bench {
             what: BenchCommand::Dlbvs { card, runs, python },
         } => cmd_bench_dlbvs(&card, runs, &python),
+        Command::Bench {
+            what: BenchCommand::Ipc { count, out },
+        } => cmd_bench_ipc(count, out),
+        Command::Bench {
+            what:
+                BenchCommand::IpcPeer {
+                    transport,
+                    size,
+                    count,
+                    at,
+                },
+        } => cmd_bench_ipc_peer(&transport, size, count, &at),
         Command::Bench {
             what:
                 BenchCommand::Latency {
@@ -894,6 +928,86 @@ max |pre-processing difference| = {:.3e}",
     );
     if p.pairs == 0 || p.max_diff_onnxruntime > tolerance || p.max_diff_input > 1e-6 {
         bail!("parity check failed (tolerance {tolerance:e}, pre-processing 1e-6)");
+    }
+    Ok(())
+}
+
+const HOP_SIZES: [usize; 3] = [1024, 150 * 1024, 1024 * 1024];
+
+fn cmd_bench_ipc_peer(transport: &str, size: usize, count: usize, at: &str) -> Result<()> {
+    use hvs::ipc::hop;
+    let timeout = std::time::Duration::from_secs(60);
+    let lat = match transport {
+        "iceoryx2" => match size {
+            1024 => hop::receive_iceoryx2::<1024>(at, count, timeout)?,
+            153_600 => hop::receive_iceoryx2::<153_600>(at, count, timeout)?,
+            1_048_576 => hop::receive_iceoryx2::<1_048_576>(at, count, timeout)?,
+            other => bail!("--size {other}: one of {HOP_SIZES:?}"),
+        },
+        "socket" => {
+            let mut s = std::os::unix::net::UnixStream::connect(at)
+                .with_context(|| format!("connecting to {at}"))?;
+            hop::receive_socket(&mut s, size, count)?
+        }
+        other => bail!("--transport {other}: iceoryx2 or socket"),
+    };
+    println!(
+        "{}",
+        serde_json::to_string(&hop::stats(transport, size, lat))?
+    );
+    Ok(())
+}
+
+fn cmd_bench_ipc(count: usize, out: Option<PathBuf>) -> Result<()> {
+    use hvs::ipc::hop;
+    let exe = std::env::current_exe()?;
+    let gap = std::time::Duration::from_millis(1);
+    let peer = |transport: &str, size: usize, at: &str| {
+        std::process::Command::new(&exe)
+            .args(["bench", "ipc-peer", "--transport", transport, "--at", at])
+            .args(["--size", &size.to_string(), "--count", &count.to_string()])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .context("starting the receiving process")
+    };
+    let collect = |child: std::process::Child| -> Result<hop::HopStats> {
+        let out = child.wait_with_output()?;
+        if !out.status.success() {
+            bail!("receiving process failed ({})", out.status);
+        }
+        Ok(serde_json::from_slice(&out.stdout)?)
+    };
+    let mut rows = Vec::new();
+    for size in HOP_SIZES {
+        let name = format!("hvs/bench-{}/hop-{size}", std::process::id());
+        let child = peer("iceoryx2", size, &name)?;
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        // The receiver counts only the last `count`; the first ones warm up the connection.
+        let n = count + hop::WARMUP;
+        match size {
+            1024 => hop::send_iceoryx2::<1024>(&name, n, gap)?,
+            153_600 => hop::send_iceoryx2::<153_600>(&name, n, gap)?,
+            _ => hop::send_iceoryx2::<1_048_576>(&name, n, gap)?,
+        }
+        let ice = collect(child)?;
+        let path =
+            std::env::temp_dir().join(format!("hvs-bench-{}-{size}.sock", std::process::id()));
+        let _ = std::fs::remove_file(&path);
+        let listener = std::os::unix::net::UnixListener::bind(&path)?;
+        let child = peer("socket", size, &path.display().to_string())?;
+        let (mut stream, _) = listener.accept()?;
+        hop::send_socket(&mut stream, size, count, gap)?;
+        let sock = collect(child)?;
+        let _ = std::fs::remove_file(&path);
+        println!(
+            "{:>8} B  iceoryx2 p50 {:>7.1} us p99 {:>7.1} us | Unix socket p50 {:>7.1} us p99 {:>7.1} us | socket / iceoryx2: p50 {:.1}x, p99 {:.1}x",
+            size, ice.p50_us, ice.p99_us, sock.p50_us, sock.p99_us,
+            sock.p50_us / ice.p50_us, sock.p99_us / ice.p99_us
+        );
+        rows.push(serde_json::json!({ "iceoryx2": ice, "socket": sock }));
+    }
+    if let Some(path) = out {
+        report::write_json(&path, &rows)?;
     }
     Ok(())
 }
