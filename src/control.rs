@@ -81,7 +81,8 @@ impl ControlTask {
         }
     }
 
-    fn newest(&self) -> Option<Estimate> {
+    /// The estimate of the newest frame offered so far (either method).
+    pub fn newest(&self) -> Option<Estimate> {
         match (self.latest[0], self.latest[1]) {
             (Some(a), Some(b)) => Some(if b.frame_seq > a.frame_seq { b } else { a }),
             (a, b) => a.or(b),

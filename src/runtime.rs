@@ -714,7 +714,8 @@ impl ControlLoop {
                 t_estimate_done_ns: applied.map_or(0, |e| e.t_done_ns),
                 q_target_mm: d.q_mm.into(),
                 dq_mm: applied.map_or([0.0; 2], |e| e.dq_mm),
-                sad: applied.map_or(f64::NAN, |e| e.sad),
+                // When holding, the SAD of the newest frame seen (NaN before any).
+                sad: applied.or(self.task.newest()).map_or(f64::NAN, |e| e.sad),
                 total_misses: self.task.arbiter().total_misses(),
                 wake_latency_ns: latency_ns,
                 cycle_time_ns: rt::monotonic_ns() - woke_ns,
