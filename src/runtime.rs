@@ -718,7 +718,7 @@ impl ControlLoop {
                 sad: applied.or(self.task.newest()).map_or(f64::NAN, |e| e.sad),
                 total_misses: self.task.arbiter().total_misses(),
                 wake_latency_ns: latency_ns,
-                cycle_time_ns: rt::monotonic_ns() - woke_ns,
+                cycle_time_ns: rt::monotonic_ns().saturating_sub(woke_ns),
                 features_found: applied.map_or(0, |e| u8::from(e.features_found)),
                 preferred: d.preferred as u8,
                 applied: applied.map_or(0, |e| e.method as u8),
@@ -734,7 +734,8 @@ impl ControlLoop {
                 self.telemetry_dropped += 1;
             }
         }
-        self.compute.record_ns(rt::monotonic_ns() - woke_ns);
+        self.compute
+            .record_ns(rt::monotonic_ns().saturating_sub(woke_ns));
         self.cycles += 1;
         Ok(true)
     }
