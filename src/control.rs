@@ -5,7 +5,7 @@
 //! (fallback or hold) — and spreads each applied step over one frame period (rate-limited
 //! interpolation), so the servos see a smooth command (DESIGN.md "HVS switching and the deadline").
 
-use crate::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId, Policy};
+use crate::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId};
 use crate::kinematics::TendonMm;
 
 /// Timing of the control task.
@@ -147,17 +147,12 @@ impl ControlTask {
             decision,
         }
     }
-
-    /// The single-method or hybrid policy in force.
-    pub fn policy(&self) -> Policy {
-        self.arbiter.cfg.policy
-    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hybrid::Reason;
+    use crate::hybrid::{Policy, Reason};
 
     const CFG: ArbiterConfig = ArbiterConfig {
         policy: Policy::Hybrid,

@@ -214,6 +214,11 @@ pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
     Ok((node, cleaned))
 }
 
+fn to_service_name(name: &str) -> Result<ServiceName, IpcError> {
+    name.try_into()
+        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))
+}
+
 /// Names of the iceoryx2 services of `instance` that exist on this machine (a clean shutdown
 /// leaves none).
 pub fn services_of(instance: &str) -> Result<Vec<String>, IpcError> {
@@ -239,9 +244,7 @@ pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
     IpcError,
 > {
-    let service_name: ServiceName = name
-        .try_into()
-        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
         .history_size(1)
@@ -264,9 +267,7 @@ pub fn create_command_board(
     name: &str,
     initial: CommandMsg,
 ) -> Result<CommandBoard, IpcError> {
-    let service_name: ServiceName = name
-        .try_into()
-        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .blackboard_creator::<u64>()
         .add::<CommandMsg>(COMMAND_KEY, initial)
@@ -276,9 +277,7 @@ pub fn create_command_board(
 
 /// Opens the command blackboard (fails until the control process has created it).
 pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<CommandBoard, IpcError> {
-    let service_name: ServiceName = name
-        .try_into()
-        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .blackboard_opener::<u64>()
         .open()
@@ -295,9 +294,7 @@ pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
     IpcError,
 > {
-    let service_name: ServiceName = name
-        .try_into()
-        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
+    let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
         .history_size(0)

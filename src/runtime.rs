@@ -46,13 +46,7 @@ pub struct PlantConfig {
 }
 
 fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), ConfigError> {
-    c.range_u64(
-        &format!("{section}.fifo_priority"),
-        s.fifo_priority.max(0) as u64,
-        0,
-        99,
-    )?;
-    if s.fifo_priority < 0 {
+    if !(0..=99).contains(&s.fifo_priority) {
         return Err(c.error(
             &format!("{section}.fifo_priority"),
             s.fifo_priority,
@@ -588,15 +582,7 @@ impl ControlLoop {
     pub fn new(rt_cfg: &Runtime, method: crate::config::Method) -> Result<Self, RuntimeError> {
         use crate::control::{ControlTask, ControlTiming};
         let cfg = &rt_cfg.config;
-        let h = &cfg.controller.hybrid;
-        let arbiter = crate::hybrid::ArbiterConfig {
-            policy: crate::sim::policy(method),
-            sad_threshold: h.sad_threshold,
-            max_age_ns: (h.max_age_ms * 1e6).round() as u64,
-            max_step_mm: h.max_step_mm,
-            tendon_limit_mm: cfg.robot.tendon_limit_mm,
-            max_consecutive_misses: h.max_consecutive_misses,
-        };
+        let arbiter = crate::sim::arbiter_config(cfg, method);
         let timing = ControlTiming {
             frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
             deadline_ns: (rt_cfg.rt.estimate_deadline_ms * 1e6).round() as u64,

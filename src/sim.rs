@@ -86,15 +86,16 @@ pub fn policy(method: Method) -> Policy {
     }
 }
 
-/// The arbiter limits of a scenario.
-pub fn arbiter_config(scenario: &Scenario, method: Method) -> ArbiterConfig {
-    let h = &scenario.config.controller.hybrid;
+/// The arbiter limits of `method` from the controller and robot configuration (the same in the
+/// lockstep simulator and the real-time control loop).
+pub fn arbiter_config(cfg: &crate::config::Config, method: Method) -> ArbiterConfig {
+    let h = &cfg.controller.hybrid;
     ArbiterConfig {
         policy: policy(method),
         sad_threshold: h.sad_threshold,
         max_age_ns: (h.max_age_ms * 1e6).round() as u64,
         max_step_mm: h.max_step_mm,
-        tendon_limit_mm: scenario.config.robot.tendon_limit_mm,
+        tendon_limit_mm: cfg.robot.tendon_limit_mm,
         max_consecutive_misses: h.max_consecutive_misses,
     }
 }
@@ -141,7 +142,7 @@ impl Lockstep {
             renderer,
             estimators,
             method,
-            arbiter: Arbiter::new(arbiter_config(scenario, method)),
+            arbiter: Arbiter::new(arbiter_config(&scenario.config, method)),
             base_light,
             light_changes: spec.light_changes.clone(),
             occlusions: spec.occlusions.clone(),
