@@ -111,7 +111,11 @@ impl TryFrom<&EstimateMsg> for Estimate {
 #[repr(C)]
 pub struct PlantStateMsg {
     pub t_ns: u64,
+    /// Where the tendons are (what the camera sees), actuator noise included.
     pub q_mm: [f64; 2],
+    /// Where the robot rests without the noise (servo output plus impact displacements): the
+    /// pose task completion is judged on, as in the lockstep simulator.
+    pub q_rest_mm: [f64; 2],
 }
 
 /// The command to the actuators, published every control cycle.
@@ -244,14 +248,43 @@ pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
     IpcError,
 > {
+    pubsub(node, name, 1, 1)
+}
+
+/// A publish-subscribe service of `T` keeping `history` samples for late subscribers and
+/// `buffer` per subscriber; a full buffer drops its oldest sample (never blocks the publisher).
+fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    history: usize,
+    buffer: usize,
+) -> Result<
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+    IpcError,
+> {
     let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
-        .history_size(1)
-        .subscriber_max_buffer_size(1)
+        .history_size(history)
+        .subscriber_max_buffer_size(buffer)
         .enable_safe_overflow(true)
         .open_or_create()
         .map_err(|e| service_err(name)(format!("{e:?}")))
+}
+
+/// The event service `<name>/ready`: the producer of `name` notifies after each publish, and
+/// consumers that have nothing else to do block on its listener instead of polling (DESIGN.md:
+/// events wake the estimators and the recorder; the control loop keeps its own clock).
+pub fn wakeup(
+    node: &Node<ipc::Service>,
+    name: &str,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+    let event_name = format!("{name}/ready");
+    let service_name = to_service_name(&event_name)?;
+    node.service_builder(&service_name)
+        .event()
+        .open_or_create()
+        .map_err(|e| service_err(&event_name)(format!("{e:?}")))
 }
 
 /// Key of the command entry on the command blackboard.
@@ -284,6 +317,19 @@ pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<Comma
         .map_err(|e| service_err(name)(format!("{e:?}")))
 }
 
+/// Blocks until `listener` is notified or `timeout` passes. A signal interrupting the wait
+/// (SIGINT/SIGTERM) is not an error: the caller's next `Node::wait` reports the stop request.
+pub fn wait_for_event(
+    listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    timeout: core::time::Duration,
+) -> Result<(), IpcError> {
+    use iceoryx2::port::listener::ListenerWaitError;
+    match listener.timed_wait(|_| {}, timeout) {
+        Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
+        Err(e) => Err(service_err("listener")(format!("wait: {e:?}"))),
+    }
+}
+
 /// Opens (or creates) a queued publish-subscribe service of `T` (telemetry: nothing may be
 /// dropped while the recorder keeps up; `depth` samples of slack).
 pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(
@@ -294,18 +340,9 @@ pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
     IpcError,
 > {
-    let service_name = to_service_name(name)?;
-    node.service_builder(&service_name)
-        .publish_subscribe::<T>()
-        .history_size(0)
-        .subscriber_max_buffer_size(depth)
-        .enable_safe_overflow(true)
-        .open_or_create()
-        .map_err(|e| service_err(name)(format!("{e:?}")))
+    pubsub(node, name, 0, depth)
 }
 
-/// Publishes one frame, writing it in place into the loaned shared-memory sample: `fill`
-/// receives the pixel buffer; nothing of the frame passes through the stack.
 /// The header of a frame (everything but the pixels).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameHeader {
@@ -316,37 +353,41 @@ pub struct FrameHeader {
     pub q_mm: [f64; 2],
 }
 
-pub fn publish_frame(
+/// Publishes one frame, writing it in place into the loaned shared-memory sample: `fill`
+/// receives the header (to complete, e.g. with the camera's timestamp) and the pixel buffer
+/// (zeroed); nothing of the frame passes through the stack. When `fill` returns `Ok(false)` or
+/// an error, nothing is published. Returns the header as sent, if sent.
+pub fn publish_frame<E: From<IpcError>>(
     publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, Frame, ()>,
-    header: FrameHeader,
-    fill: impl FnOnce(&mut [u8]),
-) -> Result<(), IpcError> {
+    mut header: FrameHeader,
+    fill: impl FnOnce(&mut FrameHeader, &mut [u8]) -> Result<bool, E>,
+) -> Result<Option<FrameHeader>, E> {
     let mut sample = publisher
         .loan_uninit()
         .map_err(|e| service_err("frames")(format!("loan: {e:?}")))?;
     let frame = sample.payload_mut().as_mut_ptr();
     // SAFETY: `frame` points to a sample of the right size and alignment owned by us until
-    // `send`; every field is written (header fields directly, the whole pixel array through a
-    // slice over it) before `assume_init`. u8 has no invalid bit patterns, so exposing the
-    // uninitialised pixel memory as a slice to be overwritten is the documented in-place use.
+    // `send` or drop; the pixel array is zeroed before it is exposed as a slice (u8 has no
+    // invalid bit patterns), and every header field is written before `assume_init`. A sample
+    // dropped unsent goes back to the pool uninitialised, which is allowed.
     unsafe {
+        let pixels = core::ptr::addr_of_mut!((*frame).pixels).cast::<u8>();
+        core::ptr::write_bytes(pixels, 0, FRAME_CAPACITY_BYTES);
+        let buf = core::slice::from_raw_parts_mut(pixels, FRAME_CAPACITY_BYTES);
+        if !fill(&mut header, buf)? {
+            return Ok(None);
+        }
         core::ptr::addr_of_mut!((*frame).seq).write(header.seq);
         core::ptr::addr_of_mut!((*frame).t_capture_ns).write(header.t_capture_ns);
         core::ptr::addr_of_mut!((*frame).width_px).write(header.width_px);
         core::ptr::addr_of_mut!((*frame).height_px).write(header.height_px);
         core::ptr::addr_of_mut!((*frame).q_mm).write(header.q_mm);
-        let pixels = core::ptr::addr_of_mut!((*frame).pixels).cast::<u8>();
-        core::ptr::write_bytes(pixels, 0, FRAME_CAPACITY_BYTES);
-        fill(core::slice::from_raw_parts_mut(
-            pixels,
-            FRAME_CAPACITY_BYTES,
-        ));
         sample
             .assume_init()
             .send()
             .map_err(|e| service_err("frames")(format!("send: {e:?}")))?;
     }
-    Ok(())
+    Ok(Some(header))
 }
 
 /// Whether `addr` lies in a shared (`s`) mapping of this process, and that mapping's path
@@ -457,16 +498,7 @@ pub mod hop {
         node: &Node<ipc::Service>,
         name: &str,
     ) -> Result<BlobFactory<N>, IpcError> {
-        let service_name: ServiceName = name
-            .try_into()
-            .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))?;
-        node.service_builder(&service_name)
-            .publish_subscribe::<Blob<N>>()
-            .history_size(0)
-            .subscriber_max_buffer_size(4)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| service_err(name)(format!("{e:?}")))
+        super::pubsub::<Blob<N>>(node, name, 0, 4)
     }
 
     /// Sender side over iceoryx2: `count` payloads, one per `gap`, written in place (only the

@@ -21,11 +21,13 @@ pub mod metrics;
 pub mod num;
 pub mod plant;
 pub mod render;
+pub mod replay;
 pub mod report;
 pub mod rt;
 pub mod runtime;
 pub mod sad;
 pub mod sim;
+pub mod v4l2;
 
 #[cfg(test)]
 pub(crate) mod testutil {

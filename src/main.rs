@@ -124,9 +124,10 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-    /// Runtime process: the camera. Renders the view at the newest plant state (iceoryx2 service
-    /// hvs/<instance>/plant) straight into shared memory and publishes it (hvs/<instance>/frames)
-    /// at camera_fps. Stops on SIGINT/SIGTERM or after --frames.
+    /// Runtime process: the camera. By default renders the view at the newest plant state
+    /// (iceoryx2 service hvs/<instance>/plant) straight into shared memory and publishes it
+    /// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
+    /// end of a replay.
     Capture {
         #[arg(long, default_value = "rt-config/rt.toml")]
         config: PathBuf,
@@ -136,6 +137,15 @@ enum Command {
         /// Stop after this many frames.
         #[arg(long)]
         frames: Option<u64>,
+        /// Publish a recording made with --record instead of rendering.
+        #[arg(long, conflicts_with = "v4l2")]
+        replay: Option<PathBuf>,
+        /// Capture from this V4L2 device (e.g. /dev/video0); needs a build with --features v4l2.
+        #[arg(long)]
+        v4l2: Option<PathBuf>,
+        /// Also append every published frame to this recording (replay it with --replay).
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
     /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
     Plant {
@@ -245,13 +255,21 @@ enum BenchCommand {
     },
     /// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
     /// with apt if missing) with the same priority and CPU, idle and with the other core loaded
-    /// (stress-ng): p50/p99/p99.9/max and the ratio.
+    /// (stress-ng): p50/p99/p99.9/max and the ratio; then the end-to-end latency capture ->
+    /// command per method from a real `hvs run`.
     Latency {
         #[arg(long, default_value = "rt-config/rt.toml")]
         config: PathBuf,
-        /// Seconds per measurement (four measurements: ours and cyclictest, idle and loaded).
+        /// Seconds of each of ours and cyclictest per phase (idle, loaded). The two alternate in
+        /// rounds of `--round-s` so that the VM's slow drifts hit both alike.
         #[arg(long, default_value_t = 60.0)]
         duration_s: f64,
+        /// Length of one round of alternation.
+        #[arg(long, default_value_t = 10.0)]
+        round_s: f64,
+        /// Seconds of `hvs run` (HVS, all processes) for the end-to-end latency; 0 skips it.
+        #[arg(long, default_value_t = 15.0)]
+        end_to_end_s: f64,
         /// Write the figures (and the environment) as JSON here.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -354,9 +372,11 @@ fn run() -> Result<()> {
                 BenchCommand::Latency {
                     config,
                     duration_s,
+                    round_s,
+                    end_to_end_s,
                     out,
                 },
-        } => cmd_bench_latency(&config, duration_s, out),
+        } => cmd_bench_latency(&config, duration_s, round_s, end_to_end_s, out),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
         Command::Plant { config, instance } => {
             let runtime = load_runtime(&config, instance)?;
@@ -432,9 +452,17 @@ fn run() -> Result<()> {
             config,
             instance,
             frames,
+            replay,
+            v4l2,
+            record,
         } => {
             let runtime = load_runtime(&config, instance)?;
-            let n = hvs::runtime::capture_render(&runtime, frames)?;
+            let source = match (replay, v4l2) {
+                (Some(file), _) => hvs::runtime::CaptureSource::Replay(file),
+                (None, Some(device)) => hvs::runtime::CaptureSource::V4l2(device),
+                (None, None) => hvs::runtime::CaptureSource::Render,
+            };
+            let n = hvs::runtime::capture(&runtime, &source, record.as_deref(), frames)?;
             tracing::info!("capture: published {n} frames");
             Ok(())
         }
@@ -1043,18 +1071,68 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
     Ok(())
 }
 
-fn cmd_bench_latency(config: &Path, duration_s: f64, out: Option<PathBuf>) -> Result<()> {
+/// cyclictest for `duration_s` on `cpu` (priority `prio` if > 0), parsed into our histogram.
+fn cyclictest(
+    period_us: u64,
+    duration_s: f64,
+    cpu: usize,
+    prio: i32,
+) -> Result<hvs::rt::Histogram> {
+    let mut args = vec![
+        "-m".to_string(),
+        "-q".to_string(),
+        "-t".to_string(),
+        "1".to_string(),
+        "-i".to_string(),
+        period_us.to_string(),
+        "-h".to_string(),
+        "100000".to_string(),
+        "-D".to_string(),
+        format!("{}", duration_s.ceil().max(1.0) as u64),
+        "-a".to_string(),
+        cpu.to_string(),
+    ];
+    if prio > 0 {
+        args.extend(["-p".to_string(), prio.to_string()]);
+    }
+    let ct = std::process::Command::new("cyclictest")
+        .args(&args)
+        .output()
+        .context("running cyclictest")?;
+    if !ct.status.success() {
+        bail!("cyclictest failed: {}", String::from_utf8_lossy(&ct.stderr));
+    }
+    hvs::runtime::parse_cyclictest(&String::from_utf8_lossy(&ct.stdout))
+        .map_err(|e| anyhow::anyhow!("cyclictest output: {e}"))
+}
+
+fn cmd_bench_latency(
+    config: &Path,
+    duration_s: f64,
+    round_s: f64,
+    end_to_end_s: f64,
+    out: Option<PathBuf>,
+) -> Result<()> {
     if !(duration_s.is_finite() && duration_s >= 1.0) {
         bail!("--duration-s {duration_s}: at least 1 second");
+    }
+    if !(round_s.is_finite() && round_s >= 1.0) {
+        bail!("--round-s {round_s}: at least 1 second");
+    }
+    if !(end_to_end_s.is_finite() && end_to_end_s >= 0.0) {
+        bail!("--end-to-end-s {end_to_end_s}: 0 or more seconds");
     }
     ensure_tools(&[("cyclictest", "rt-tests"), ("stress-ng", "stress-ng")])?;
     let mut runtime = hvs::runtime::Runtime::load(config)?;
     runtime.rt.instance = format!("bench-latency-{}", std::process::id());
     let sched = runtime.rt.control;
     let period_us = (1e6 / runtime.rt.control_rate_hz).round() as u64;
+    let late_ns = (period_us + 1) * 1_000; // woken later than one period (whole microseconds)
     let cpus = default_jobs();
     let loop_cpu = sched.cpu.unwrap_or(cpus.saturating_sub(1));
     let other_cpu = if loop_cpu == 0 { 1 } else { 0 };
+    let rounds = (duration_s / round_s).ceil().max(1.0) as usize;
+    let chunk_s = duration_s / rounds as f64;
     let mut results = Vec::new();
     for phase in ["idle", "loaded"] {
         let mut load = None;
@@ -1068,7 +1146,7 @@ fn cmd_bench_latency(config: &Path, duration_s: f64, out: Option<PathBuf>) -> Re
                         &other_cpu.to_string(),
                         "--timeout",
                     ])
-                    .arg(format!("{}s", (2.0 * duration_s).ceil() as u64 + 5))
+                    .arg(format!("{}s", (2.0 * duration_s).ceil() as u64 + 30))
                     .stdout(std::process::Stdio::null())
                     .stderr(std::process::Stdio::null())
                     .spawn()
@@ -1077,68 +1155,79 @@ fn cmd_bench_latency(config: &Path, duration_s: f64, out: Option<PathBuf>) -> Re
             std::thread::sleep(std::time::Duration::from_millis(500));
         }
         println!(
-            "{phase}: control loop at {} Hz for {duration_s} s ...",
+            "{phase}: control loop and cyclictest at {} Hz, {duration_s} s each in {rounds} alternating rounds ...",
             runtime.rt.control_rate_hz
         );
-        let ours = hvs::runtime::measure_control_latency(&runtime, duration_s, phase)?;
-        println!("{phase}: cyclictest for {duration_s} s ...");
-        let mut args = vec![
-            "-m".to_string(),
-            "-q".to_string(),
-            "-t".to_string(),
-            "1".to_string(),
-            "-i".to_string(),
-            period_us.to_string(),
-            "-h".to_string(),
-            "100000".to_string(),
-            "-D".to_string(),
-            format!("{}", duration_s.ceil() as u64),
-            "-a".to_string(),
-            loop_cpu.to_string(),
-        ];
-        if sched.fifo_priority > 0 {
-            args.extend(["-p".to_string(), sched.fifo_priority.to_string()]);
-        }
-        let ct = std::process::Command::new("cyclictest")
-            .args(&args)
-            .output()
-            .context("running cyclictest")?;
+        let mut ours = hvs::rt::Histogram::new(100_000);
+        let mut ct = hvs::rt::Histogram::new(100_000);
+        let mut rt_status = String::new();
+        let measured = (|| -> Result<()> {
+            for _ in 0..rounds {
+                let run = hvs::runtime::measure_control_latency(&runtime, chunk_s)?;
+                ours.merge(&run.wake);
+                rt_status = run.rt_status;
+                ct.merge(&cyclictest(
+                    period_us,
+                    chunk_s,
+                    loop_cpu,
+                    sched.fifo_priority,
+                )?);
+            }
+            Ok(())
+        })();
         if let Some(mut l) = load {
             let _ = l.kill();
             let _ = l.wait();
         }
-        if !ct.status.success() {
-            bail!("cyclictest failed: {}", String::from_utf8_lossy(&ct.stderr));
-        }
-        let h = hvs::runtime::parse_cyclictest(&String::from_utf8_lossy(&ct.stdout))
-            .map_err(|e| anyhow::anyhow!("cyclictest output: {e}"))?;
-        let ct_summary = hvs::runtime::LatencySummary::of(&h);
-        let ct_late = h.count_at_or_above_ns((period_us + 1) * 1_000);
+        measured?;
+        let o = hvs::runtime::LatencySummary::of(&ours);
+        let c = hvs::runtime::LatencySummary::of(&ct);
+        let (o_late, c_late) = (
+            ours.count_at_or_above_ns(late_ns),
+            ct.count_at_or_above_ns(late_ns),
+        );
         results.push(serde_json::json!({
             "phase": phase,
-            "ours": ours,
-            "cyclictest": { "cycles": h.count(), "latency_us": ct_summary, "late_cycles": ct_late },
-            "ratio_p99": ours.wake_latency_us.p99 / ct_summary.p99,
+            "rounds": rounds,
+            "ours": { "cycles": ours.count(), "latency_us": o, "late_cycles": o_late,
+                      "rt_status": rt_status, "histogram_us": ours.nonzero_bins() },
+            "cyclictest": { "cycles": ct.count(), "latency_us": c, "late_cycles": c_late,
+                            "histogram_us": ct.nonzero_bins() },
+            "ratio_p99": o.p99 / c.p99,
         }));
+        for (who, l, late, n) in [
+            ("ours", &o, o_late, ours.count()),
+            ("cyclictest", &c, c_late, ct.count()),
+        ] {
+            println!(
+                "{phase:>6}  {who:>10}: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {late} / {n}",
+                l.p50, l.p99, l.p999, l.max
+            );
+        }
         println!(
-            "{phase:>6}  ours: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {} / {}",
-            ours.wake_latency_us.p50,
-            ours.wake_latency_us.p99,
-            ours.wake_latency_us.p999,
-            ours.wake_latency_us.max,
-            ours.late_cycles,
-            ours.cycles
+            "{phase:>6}  ratio ours / cyclictest: p99 {:.2}x, p99.9 {:.2}x  ({rt_status})",
+            o.p99 / c.p99,
+            o.p999 / c.p999,
         );
-        println!(
-            "{phase:>6}  cyclictest: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {} / {}",
-            ct_summary.p50, ct_summary.p99, ct_summary.p999, ct_summary.max, ct_late, h.count()
-        );
-        println!(
-            "{phase:>6}  ratio ours / cyclictest: p99 {:.2}x, p99.9 {:.2}x  ({})",
-            ours.wake_latency_us.p99 / ct_summary.p99,
-            ours.wake_latency_us.p999 / ct_summary.p999,
-            ours.rt_status
-        );
+    }
+    let mut end_to_end = serde_json::Value::Null;
+    if end_to_end_s > 0.0 {
+        println!("end-to-end: hvs run (HVS) for {end_to_end_s} s ...");
+        let dir = std::env::temp_dir().join(format!("hvs-bench-e2e-{}", std::process::id()));
+        let record = hvs::runtime::run(&runtime, Method::Hvs, end_to_end_s, &dir)?;
+        for (method, p50, p99) in &record.capture_to_command_ms {
+            println!("end-to-end capture -> command, {method}: p50 {p50:.1} ms, p99 {p99:.1} ms");
+        }
+        end_to_end = serde_json::json!({
+            "duration_s": end_to_end_s,
+            "decisions": record.decisions,
+            "task_completed": record.task_completed,
+            "capture_to_command_ms": record.capture_to_command_ms
+                .iter()
+                .map(|(m, p50, p99)| serde_json::json!({ "method": m, "p50": p50, "p99": p99 }))
+                .collect::<Vec<_>>(),
+        });
+        let _ = std::fs::remove_dir_all(&dir);
     }
     let kernel = std::fs::read_to_string("/proc/sys/kernel/osrelease").unwrap_or_default();
     let version = std::fs::read_to_string("/proc/version").unwrap_or_default();
@@ -1152,8 +1241,10 @@ fn cmd_bench_latency(config: &Path, duration_s: f64, out: Option<PathBuf>) -> Re
             "fifo_priority": sched.fifo_priority,
             "period_us": period_us,
             "duration_s": duration_s,
+            "round_s": chunk_s,
         },
         "phases": results,
+        "end_to_end": end_to_end,
     });
     if let Some(path) = out {
         report::write_json(&path, &report)?;

@@ -43,6 +43,37 @@ pub struct PlantConfig {
     pub rate_hz: f64,
     /// First-order lag of the position-controlled servos.
     pub servo_time_constant_ms: f64,
+    /// White actuator noise on q (standard deviation per tendon, drawn every plant cycle;
+    /// Scenario 3 uses 0.03 mm).
+    #[serde(default)]
+    pub actuator_noise_sigma_mm: f64,
+    /// Seed of the noise stream.
+    #[serde(default)]
+    pub noise_seed: u64,
+    /// Physical impacts: sudden displacements of the robot that persist (Scenario 3).
+    #[serde(default)]
+    pub impacts: Vec<TimedImpact>,
+}
+
+/// An impact `at_s` seconds after the plant process started.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TimedImpact {
+    pub at_s: f64,
+    pub displacement_mm: [f64; 2],
+}
+
+impl PlantConfig {
+    /// The impacts keyed by plant cycle (1-based), the clock of [`crate::plant::LockstepPlant`].
+    fn impacts_by_cycle(&self) -> Vec<crate::config::ImpactConfig> {
+        self.impacts
+            .iter()
+            .map(|i| crate::config::ImpactConfig {
+                iteration: ((i.at_s * self.rate_hz).round() as u32).max(1),
+                displacement_mm: i.displacement_mm,
+            })
+            .collect()
+    }
 }
 
 fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), ConfigError> {
@@ -101,6 +132,24 @@ impl Validate for RuntimeConfig {
                 -100.0,
                 100.0,
             )?;
+        }
+        c.range(
+            "plant.actuator_noise_sigma_mm",
+            self.plant.actuator_noise_sigma_mm,
+            0.0,
+            1.0,
+        )?;
+        for (i, imp) in self.plant.impacts.iter().enumerate() {
+            // u32 plant cycles at rate_hz: a day is far inside.
+            c.range(&format!("plant.impacts[{i}].at_s"), imp.at_s, 0.0, 86_400.0)?;
+            for k in 0..2 {
+                c.range(
+                    &format!("plant.impacts[{i}].displacement_mm[{k}]"),
+                    imp.displacement_mm[k],
+                    -100.0,
+                    100.0,
+                )?;
+            }
         }
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
@@ -161,6 +210,9 @@ impl Runtime {
     }
 }
 
+/// Longest a waiting consumer sleeps on its wake-up event before it checks for a stop request.
+const WAKEUP_TIMEOUT: Duration = Duration::from_millis(50);
+
 fn period_ns(rate_hz: f64) -> u64 {
     (1e9 / rate_hz).round() as u64
 }
@@ -169,15 +221,142 @@ fn port_err(what: &str) -> impl FnOnce(String) -> RuntimeError + '_ {
     move |e| RuntimeError::Other(format!("{what}: {e}"))
 }
 
-/// `hvs capture` with the renderer as the camera: every frame period, render the view at the
-/// newest plant state straight into a loaned shared-memory frame and publish it. Stops after
-/// `max_frames` (if given) or on SIGINT/SIGTERM. Returns the number of frames published.
-pub fn capture_render(rt_cfg: &Runtime, max_frames: Option<u64>) -> Result<u64, RuntimeError> {
+/// Where `hvs capture` gets its frames.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CaptureSource {
+    /// Render the view at the newest plant state (the simulated camera).
+    Render,
+    /// Publish a recording of `hvs capture --record` again, at camera rate, with its pixels and
+    /// poses; sequence numbers as recorded, capture times from this clock (so the control loop
+    /// judges their freshness as live frames). Stops after the last frame.
+    Replay(PathBuf),
+    /// A V4L2 camera (`/dev/videoN`; the binary must be built with `--features v4l2`), paced
+    /// by the camera; frames carry the driver's capture time and the newest plant state.
+    V4l2(PathBuf),
+}
+
+/// The camera side of one frame: fills the pixels and completes the header.
+enum Camera {
+    Render {
+        renderer: Box<Renderer>,
+        light: Light,
+    },
+    Replay(crate::replay::FrameReplay),
+    #[cfg(feature = "v4l2")]
+    V4l2(crate::v4l2::V4l2Camera),
+}
+
+impl Camera {
+    fn open(rt_cfg: &Runtime, source: &CaptureSource) -> Result<Self, RuntimeError> {
+        let cfg = &rt_cfg.config;
+        let camera = PinholeCamera::from_config(&cfg.camera);
+        match source {
+            CaptureSource::Render => {
+                let robot = Tdcr::from_config(&cfg.robot);
+                Ok(Self::Render {
+                    renderer: Box::new(Renderer::new(
+                        Scene::from_config(&cfg.scene, robot.length_mm),
+                        camera,
+                    )),
+                    light: Light::from(&cfg.scene.light),
+                })
+            }
+            CaptureSource::Replay(path) => {
+                let r = crate::replay::FrameReplay::open(path)
+                    .map_err(|e| RuntimeError::Other(e.to_string()))?;
+                if (r.width_px, r.height_px) != (camera.width_px, camera.height_px) {
+                    return Err(RuntimeError::Other(format!(
+                        "{}: frames of {} x {} px, but camera.toml has {} x {} px",
+                        path.display(),
+                        r.width_px,
+                        r.height_px,
+                        camera.width_px,
+                        camera.height_px
+                    )));
+                }
+                Ok(Self::Replay(r))
+            }
+            #[cfg(feature = "v4l2")]
+            CaptureSource::V4l2(device) => Ok(Self::V4l2(
+                crate::v4l2::V4l2Camera::open(device, camera.width_px, camera.height_px, 4)
+                    .map_err(|e| RuntimeError::Other(e.to_string()))?,
+            )),
+            #[cfg(not(feature = "v4l2"))]
+            CaptureSource::V4l2(device) => Err(RuntimeError::Other(format!(
+                "{}: this hvs was built without V4L2 support (cargo build --release --features v4l2)",
+                device.display()
+            ))),
+        }
+    }
+
+    /// Whether the source paces itself (a real camera) or needs the camera_fps clock.
+    fn self_paced(&self) -> bool {
+        match self {
+            Self::Render { .. } | Self::Replay(_) => false,
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(_) => true,
+        }
+    }
+
+    /// Fills `rgb` (width x height x 3) and the header's pose and time; `Ok(false)` when the
+    /// source has no more frames.
+    fn fill(
+        &mut self,
+        robot: &Tdcr,
+        header: &mut FrameHeader,
+        rgb: &mut [u8],
+    ) -> Result<bool, RuntimeError> {
+        match self {
+            Self::Render { renderer, light } => {
+                let pose = robot.camera_pose(&TendonMm::from(header.q_mm));
+                renderer.render(&pose, light, rgb);
+                header.t_capture_ns = rt::monotonic_ns();
+                Ok(true)
+            }
+            Self::Replay(r) => match r.next_into(rgb) {
+                Ok(Some(f)) => {
+                    header.seq = f.seq;
+                    header.q_mm = f.q_mm;
+                    header.t_capture_ns = rt::monotonic_ns();
+                    Ok(true)
+                }
+                Ok(None) => Ok(false),
+                Err(e) => Err(RuntimeError::Other(e.to_string())),
+            },
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(cam) => {
+                let f = cam
+                    .capture_into(rgb, header.width_px, header.height_px, V4L2_TIMEOUT_MS)
+                    .map_err(|e| RuntimeError::Other(e.to_string()))?;
+                header.t_capture_ns = f.t_capture_ns;
+                Ok(true)
+            }
+        }
+    }
+}
+
+/// Longest wait for a V4L2 frame before capture reports the camera as stalled.
+#[cfg(feature = "v4l2")]
+const V4L2_TIMEOUT_MS: i32 = 1_000;
+
+/// `hvs capture`: every frame (camera_fps, or the camera's own pace) the source writes straight
+/// into a loaned shared-memory frame, which is published and announced on the frames event.
+/// Optionally every published frame is also appended to a recording (`record`). Stops after
+/// `max_frames`, at the end of a replay, or on SIGINT/SIGTERM. Returns the frames published.
+pub fn capture(
+    rt_cfg: &Runtime,
+    source: &CaptureSource,
+    record: Option<&Path>,
+    max_frames: Option<u64>,
+) -> Result<u64, RuntimeError> {
     let cfg = &rt_cfg.config;
     let robot = Tdcr::from_config(&cfg.robot);
     let camera = PinholeCamera::from_config(&cfg.camera);
-    let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
-    let light = Light::from(&cfg.scene.light);
+    let mut cam = Camera::open(rt_cfg, source)?;
+    let mut recorder = record
+        .map(|p| crate::replay::FrameRecorder::create(p, camera.width_px, camera.height_px))
+        .transpose()
+        .map_err(|e| RuntimeError::Other(e.to_string()))?;
     let status = rt::setup(&rt_cfg.rt.capture);
     tracing::info!("capture: {}", status.describe());
 
@@ -187,20 +366,19 @@ pub fn capture_render(rt_cfg: &Runtime, max_frames: Option<u64>) -> Result<u64, 
     }
     let frames = ipc::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
     let plant = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
-    let publisher = frames
-        .publisher_builder()
+    let publisher = publisher(&frames, "frames publisher")?;
+    let subscriber = subscriber(&plant, "plant subscriber")?;
+    let frames_ready = ipc::wakeup(&node, &rt_cfg.service("frames"))?;
+    let notifier = frames_ready
+        .notifier_builder()
         .create()
-        .map_err(|e| port_err("frames publisher")(format!("{e:?}")))?;
-    let subscriber = plant
-        .subscriber_builder()
-        .create()
-        .map_err(|e| port_err("plant subscriber")(format!("{e:?}")))?;
+        .map_err(|e| port_err("frames notifier")(format!("{e:?}")))?;
 
     let mut q_mm = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
-    let frame_len = renderer.frame_len();
+    let frame_len = camera.width_px as usize * camera.height_px as usize * 3;
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(rt_cfg.rt.camera_fps));
-    let mut seq = 0u64;
-    while node.wait(Duration::ZERO).is_ok() && max_frames.is_none_or(|n| seq < n) {
+    let mut published = 0u64;
+    while node.wait(Duration::ZERO).is_ok() && max_frames.is_none_or(|n| published < n) {
         while let Some(sample) = subscriber
             .receive()
             .map_err(|e| port_err("plant receive")(format!("{e:?}")))?
@@ -213,22 +391,47 @@ pub fn capture_render(rt_cfg: &Runtime, max_frames: Option<u64>) -> Result<u64, 
                 tracing::warn!("capture: ignoring plant state {:?} mm", sample.q_mm);
             }
         }
-        seq += 1;
         let header = FrameHeader {
-            seq,
-            t_capture_ns: rt::monotonic_ns(),
+            seq: published + 1,
+            t_capture_ns: 0,
             width_px: camera.width_px,
             height_px: camera.height_px,
             q_mm: q_mm.into(),
         };
-        let pose = robot.camera_pose(&q_mm);
-        ipc::publish_frame(&publisher, header, |pixels| {
-            renderer.render(&pose, &light, &mut pixels[..frame_len]);
+        let sent = ipc::publish_frame(&publisher, header, |h, pixels| {
+            let rgb = &mut pixels[..frame_len];
+            if !cam.fill(&robot, h, rgb)? {
+                return Ok(false);
+            }
+            if let Some(r) = recorder.as_mut() {
+                let f = crate::replay::RecordedFrame {
+                    seq: h.seq,
+                    t_capture_ns: h.t_capture_ns,
+                    q_mm: h.q_mm,
+                };
+                r.append(&f, rgb)
+                    .map_err(|e| RuntimeError::Other(e.to_string()))?;
+            }
+            Ok::<bool, RuntimeError>(true)
         })?;
-        rt::sleep_until_ns(clock.next_ns());
-        clock.advance(rt::monotonic_ns());
+        if sent.is_none() {
+            tracing::info!("capture: end of the recording");
+            break;
+        }
+        published += 1;
+        notifier
+            .notify()
+            .map_err(|e| port_err("frames notify")(format!("{e:?}")))?;
+        if !cam.self_paced() {
+            rt::sleep_until_ns(clock.next_ns());
+            clock.advance(rt::monotonic_ns());
+        }
     }
-    Ok(seq)
+    if let Some(r) = recorder {
+        let n = r.finish().map_err(|e| RuntimeError::Other(e.to_string()))?;
+        tracing::info!("capture: recorded {n} frames");
+    }
+    Ok(published)
 }
 
 fn publisher<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + 'static>(
@@ -282,8 +485,10 @@ fn open_command_reader(
 }
 
 /// `hvs plant`: the simulated TDCR. Position-controlled servos follow the newest command with a
-/// first-order lag; the pose is published at `plant.rate_hz`. Commands that are not finite or
-/// outside the tendon limits are refused (the servos keep their last setpoint).
+/// first-order lag; actuator noise and impacts are added as in the lockstep simulator
+/// ([`crate::plant::LockstepPlant`], clocked by plant cycles); the pose is published at
+/// `plant.rate_hz`. Commands that are not finite or outside the tendon limits are refused (the
+/// servos keep their last setpoint).
 pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
     let robot = Tdcr::from_config(&rt_cfg.config.robot);
     let (node, _) = ipc::node()?;
@@ -303,6 +508,13 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
     } else {
         1.0
     };
+    let pc = &rt_cfg.rt.plant;
+    let mut disturbances = crate::plant::LockstepPlant::new(
+        pc.actuator_noise_sigma_mm,
+        &pc.impacts_by_cycle(),
+        robot.tendon_limit_mm,
+        pc.noise_seed,
+    );
     let mut clock = Periodic::new(rt::monotonic_ns(), period);
     let mut cycles = 0u64;
     let mut refused = 0u64;
@@ -323,9 +535,12 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
             }
         }
         q += (setpoint - q) * blend;
+        let cycle = u32::try_from(cycles + 1).unwrap_or(u32::MAX);
+        let pose = disturbances.pose(&q, cycle);
         publ.send_copy(PlantStateMsg {
             t_ns: rt::monotonic_ns(),
-            q_mm: q.into(),
+            q_mm: pose.q_mm.into(),
+            q_rest_mm: pose.q_rest_mm.into(),
         })
         .map_err(|e| port_err("plant send")(format!("{e:?}")))?;
         cycles += 1;
@@ -377,6 +592,11 @@ pub fn infer(
     let estimates = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service(&topic))?;
     let sub = subscriber(&frames, "frames subscriber")?;
     let publ = publisher(&estimates, "estimate publisher")?;
+    let frames_ready = ipc::wakeup(&node, &rt_cfg.service("frames"))?;
+    let listener = frames_ready
+        .listener_builder()
+        .create()
+        .map_err(|e| port_err("frames listener")(format!("{e:?}")))?;
     let mut last_seq = 0u64;
     let mut count = 0u64;
     while node.wait(Duration::ZERO).is_ok() && max_estimates.is_none_or(|n| count < n) {
@@ -384,8 +604,8 @@ pub fn infer(
             .receive()
             .map_err(|e| port_err("frames receive")(format!("{e:?}")))?
         else {
-            // Frames come at camera rate; a short poll keeps the hop latency well below a frame.
-            std::thread::sleep(Duration::from_micros(200));
+            // Sleep until capture announces a frame; the timeout keeps SIGINT/SIGTERM prompt.
+            ipc::wait_for_event(&listener, WAKEUP_TIMEOUT)?;
             continue;
         };
         let frame: &Frame = sample.payload();
@@ -511,9 +731,18 @@ fn telemetry_thread(
                         service: service.clone(),
                         message: format!("{e:?}"),
                     })?;
-                Ok((node, factory, publ))
+                let ready = ipc::wakeup(&node, &service)?;
+                let notifier =
+                    ready
+                        .notifier_builder()
+                        .create()
+                        .map_err(|e| IpcError::Service {
+                            service: format!("{service}/ready"),
+                            message: format!("{e:?}"),
+                        })?;
+                Ok((node, factory, publ, ready, notifier))
             };
-            let (_node, _factory, publ) = match setup() {
+            let (_node, _factory, publ, _ready, notifier) = match setup() {
                 Ok(v) => {
                     let _ = ready_tx.send(Ok(()));
                     v
@@ -525,9 +754,16 @@ fn telemetry_thread(
             };
             loop {
                 let stopping = flag.load(std::sync::atomic::Ordering::Acquire);
+                let mut sent = 0usize;
                 while let Some(m) = ring.dequeue() {
-                    if let Err(e) = publ.send_copy(m) {
-                        tracing::error!("telemetry: send failed: {e:?}");
+                    match publ.send_copy(m) {
+                        Ok(_) => sent += 1,
+                        Err(e) => tracing::error!("telemetry: send failed: {e:?}"),
+                    }
+                }
+                if sent > 0 {
+                    if let Err(e) = notifier.notify() {
+                        tracing::error!("telemetry: notify failed: {e:?}");
                     }
                 }
                 if stopping {
@@ -598,7 +834,7 @@ impl ControlLoop {
         let t_wait = rt::monotonic_ns();
         while rt::monotonic_ns() - t_wait < 500_000_000 {
             if let Ok(Some(s)) = sub_plant.receive() {
-                start = TendonMm::from(s.q_mm);
+                start = TendonMm::from(s.q_rest_mm);
                 break;
             }
             std::thread::sleep(Duration::from_millis(1));
@@ -857,6 +1093,11 @@ pub fn run(
     let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
     let sub_t = subscriber(&telemetry, "telemetry subscriber")?;
     let sub_p = subscriber(&plant_states, "plant subscriber")?;
+    let telemetry_ready = ipc::wakeup(&node, &rt_cfg.service("telemetry"))?;
+    let listener = telemetry_ready
+        .listener_builder()
+        .create()
+        .map_err(|e| port_err("telemetry listener")(format!("{e:?}")))?;
 
     let base = |sub: &str| {
         vec![
@@ -912,7 +1153,7 @@ pub fn run(
                  last_q: &mut [f64; 2],
                  lost: &mut u64| {
         while let Ok(Some(s)) = sub_p.receive() {
-            *last_q = s.q_mm;
+            *last_q = s.q_rest_mm;
         }
         while let Ok(Some(s)) = sub_t.receive() {
             let m = *s.payload();
@@ -922,9 +1163,11 @@ pub fn run(
             plant_at.push(*last_q);
         }
     };
-    while node.wait(Duration::from_millis(2)).is_ok()
-        && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s
+    while node.wait(Duration::ZERO).is_ok() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s
     {
+        // Woken by the control process's telemetry; the timeout bounds how late a crashed
+        // child or SIGINT is noticed.
+        ipc::wait_for_event(&listener, WAKEUP_TIMEOUT)?;
         drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
         for c in children.iter_mut() {
             if let Ok(Some(status)) = c.proc.try_wait() {
@@ -1099,53 +1342,39 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
     Ok(record)
 }
 
-/// One phase of `hvs bench latency`: the control loop's wake-up latency.
-#[derive(Debug, Clone, serde::Serialize)]
-pub struct LatencyPhase {
-    pub phase: String,
-    pub cycles: u64,
-    pub wake_latency_us: LatencySummary,
-    /// Cycles woken later than one period.
-    pub late_cycles: u64,
+/// What [`measure_control_latency`] measured.
+pub struct LatencyRun {
+    /// Wake-up latency of every cycle (the figure cyclictest measures).
+    pub wake: rt::Histogram,
     pub rt_status: String,
 }
 
 /// Runs the real control loop (real services, no estimators) at `control_rate_hz` for
 /// `duration_s` on a thread scheduled per rt.toml's `[control]` section, and returns its wake-up
-/// latency (the figure cyclictest measures).
+/// latency.
 pub fn measure_control_latency(
     rt_cfg: &Runtime,
     duration_s: f64,
-    phase: &str,
-) -> Result<LatencyPhase, RuntimeError> {
+) -> Result<LatencyRun, RuntimeError> {
     let rt_cfg = rt_cfg.clone();
-    let phase = phase.to_string();
-    std::thread::spawn(move || -> Result<LatencyPhase, RuntimeError> {
+    std::thread::spawn(move || -> Result<LatencyRun, RuntimeError> {
         let mut lp = ControlLoop::new(&rt_cfg, crate::config::Method::Hvs)?;
         let status = rt::setup(&rt_cfg.rt.control);
         let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
-        let period = lp.period_ns;
         let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
-        let mut clock = Periodic::new(rt::monotonic_ns(), period);
-        let mut late = 0u64;
+        let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
         while rt::monotonic_ns() < t_end {
             rt::sleep_until_ns(clock.next_ns());
             let woke = rt::monotonic_ns();
             let latency = woke.saturating_sub(clock.next_ns());
             wake.record_ns(latency);
-            if latency > period {
-                late += 1;
-            }
             if !lp.cycle(woke, latency)? {
                 break;
             }
             clock.advance(rt::monotonic_ns());
         }
-        Ok(LatencyPhase {
-            phase,
-            cycles: wake.count(),
-            wake_latency_us: LatencySummary::of(&wake),
-            late_cycles: late,
+        Ok(LatencyRun {
+            wake,
             rt_status: status.describe(),
         })
     })

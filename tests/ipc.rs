@@ -19,6 +19,13 @@ fn spawn_capture(instance: &str, frames: Option<u64>) -> Child {
     cmd.spawn().unwrap()
 }
 
+/// Tests that time things, or start many processes, run one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn wait_exit(child: &mut Child, within: Duration) -> Option<std::process::ExitStatus> {
     let t0 = Instant::now();
     while t0.elapsed() < within {
@@ -32,6 +39,7 @@ fn wait_exit(child: &mut Child, within: Duration) -> Option<std::process::ExitSt
 
 #[test]
 fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
+    let _serial = serial();
     let instance = format!("test-capture-{}", std::process::id());
     let (node, _) = ipc::node().unwrap();
     let plant =
@@ -41,7 +49,11 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
     let sub = frames.subscriber_builder().create().unwrap();
     let q1 = [1.2, -0.8];
     plant_pub
-        .send_copy(PlantStateMsg { t_ns: 0, q_mm: q1 })
+        .send_copy(PlantStateMsg {
+            t_ns: 0,
+            q_mm: q1,
+            q_rest_mm: q1,
+        })
         .unwrap();
 
     let mut child = spawn_capture(&instance, Some(90));
@@ -56,6 +68,7 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
             .send_copy(PlantStateMsg {
                 t_ns: 0,
                 q_mm: q_now,
+                q_rest_mm: q_now,
             })
             .unwrap();
         let Some(sample) = sub.receive().unwrap() else {
@@ -112,4 +125,167 @@ fn capture_exits_cleanly_on_sigterm_within_one_second() {
     assert_eq!(unsafe { libc::kill(child.id() as i32, libc::SIGTERM) }, 0);
     let status = wait_exit(&mut child, Duration::from_secs(1)).expect("exits within 1 s");
     assert!(status.success(), "{status:?}");
+}
+
+/// `hvs capture --record` then `hvs capture --replay`: the replayed stream carries the recorded
+/// pixels and poses bit for bit, and a consumer blocked on the frames event is woken for each.
+#[test]
+fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
+    use hvs::replay::FrameReplay;
+    let _serial = serial();
+    let instance = format!("test-replay-{}", std::process::id());
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("stream.hvsframes");
+    let (node, _) = ipc::node().unwrap();
+    let plant =
+        ipc::latest_only::<PlantStateMsg>(&node, &ipc::service_name(&instance, "plant")).unwrap();
+    let plant_pub = plant.publisher_builder().create().unwrap();
+    let frames = ipc::latest_only::<Frame>(&node, &ipc::service_name(&instance, "frames")).unwrap();
+    let sub = frames.subscriber_builder().create().unwrap();
+    let ready = ipc::wakeup(&node, &ipc::service_name(&instance, "frames")).unwrap();
+    let listener = ready.listener_builder().create().unwrap();
+
+    // Record 24 frames while the pose moves.
+    let n = 24u64;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["capture", "--instance", &instance, "--config"])
+        .arg(common::config_dir().join("rt.toml"))
+        .args(["--frames", &n.to_string(), "--record"])
+        .arg(&file)
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(20), "recording stalls");
+        let k = t0.elapsed().as_millis() as f64 / 1000.0;
+        let q = [2.0 * k.sin(), -1.5 * k.cos()];
+        plant_pub
+            .send_copy(PlantStateMsg {
+                t_ns: 0,
+                q_mm: q,
+                q_rest_mm: q,
+            })
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(child.wait().unwrap().success());
+    drop(plant_pub);
+
+    // The recording holds the renderer's view at each recorded pose.
+    let mut recording = FrameReplay::open(&file).unwrap();
+    assert_eq!(recording.frames(), n);
+    let mut world = common::World::new();
+    let mut recorded = Vec::new();
+    let mut rgb = vec![0u8; recording.frame_bytes()];
+    while let Some(f) = recording.next_into(&mut rgb).unwrap() {
+        world.render(&TendonMm::from(f.q_mm));
+        assert_eq!(rgb, world.rgb, "recorded frame {}", f.seq);
+        recorded.push((f, rgb.clone()));
+    }
+    let distinct_poses = recorded
+        .windows(2)
+        .filter(|w| w[0].0.q_mm != w[1].0.q_mm)
+        .count();
+    assert!(distinct_poses > 10, "the pose moved during the recording");
+    while sub.receive().unwrap().is_some() {} // the last live frame
+
+    // Replay: woken by the event, compare every frame we get with the recording.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["capture", "--instance", &instance, "--config"])
+        .arg(common::config_dir().join("rt.toml"))
+        .arg("--replay")
+        .arg(&file)
+        .spawn()
+        .unwrap();
+    let (mut got, mut last_seq) = (0usize, 0u64);
+    let t0 = Instant::now();
+    while got < recorded.len() && t0.elapsed() < Duration::from_secs(20) {
+        listener
+            .timed_wait(|_| {}, Duration::from_millis(500))
+            .unwrap();
+        while let Some(sample) = sub.receive().unwrap() {
+            let frame: &Frame = sample.payload();
+            assert!(frame.seq > last_seq, "replayed frames in order");
+            last_seq = frame.seq;
+            let (f, pixels) = recorded
+                .iter()
+                .find(|(f, _)| f.seq == frame.seq)
+                .expect("a replayed frame is a recorded one");
+            assert_eq!(frame.q_mm, f.q_mm);
+            assert_eq!(frame.rgb(), &pixels[..], "replayed frame {}", frame.seq);
+            got += 1;
+        }
+    }
+    // At 30 fps a consumer woken by the event keeps up with (nearly) every frame.
+    assert!(
+        got * 10 >= recorded.len() * 9,
+        "received {got} of {}",
+        recorded.len()
+    );
+    let status = wait_exit(&mut child, Duration::from_secs(5)).expect("replay ends by itself");
+    assert!(status.success(), "{status:?}");
+
+    // A corrupt recording is refused with the file, frame and field named.
+    let mut bytes = std::fs::read(&file).unwrap();
+    bytes.truncate(bytes.len() - 7);
+    std::fs::write(&file, &bytes).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["capture", "--instance", &instance, "--config"])
+        .arg(common::config_dir().join("rt.toml"))
+        .arg("--replay")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("stream.hvsframes") && err.contains("frame 23") && err.contains("truncated"),
+        "{err}"
+    );
+}
+
+/// Zero-copy, measured: the median hop of a 1 MB sample through iceoryx2 (`hvs bench ipc`,
+/// separate processes) costs about what a 1 KB one does; a single copy of 1 MB, timed in this
+/// process as the baseline, costs far more than the difference. Both figures come from this run
+/// (machine speed cancels); the other tests of this file wait meanwhile.
+#[test]
+fn frame_hop_latency_does_not_grow_with_payload_size() {
+    let _serial = serial();
+    let json = std::env::temp_dir().join(format!("hvs-hop-{}.json", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["bench", "ipc", "--count", "300", "--out"])
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&json);
+    let p50 = |i: usize| rows[i]["iceoryx2"]["p50_us"].as_f64().unwrap();
+    assert_eq!(rows[0]["iceoryx2"]["size_bytes"].as_u64(), Some(1024));
+    assert_eq!(rows[2]["iceoryx2"]["size_bytes"].as_u64(), Some(1_048_576));
+    let (hop_1k, hop_150k, hop_1m) = (p50(0), p50(1), p50(2));
+
+    // Baseline: one copy of the 1 MB payload between preallocated buffers.
+    let src: Vec<u8> = (0..1_048_576u32).map(|i| i as u8).collect();
+    let mut dst = vec![0u8; src.len()];
+    let mut copy_us: Vec<f64> = (0..200)
+        .map(|_| {
+            let t = Instant::now();
+            dst.copy_from_slice(std::hint::black_box(&src));
+            std::hint::black_box(&dst);
+            t.elapsed().as_secs_f64() * 1e6
+        })
+        .collect();
+    copy_us.sort_by(f64::total_cmp);
+    let copy_1m = copy_us[copy_us.len() / 2];
+    let growth = hop_1m.max(hop_150k) - hop_1k;
+    assert!(
+        growth < 0.5 * copy_1m,
+        "hop p50: 1 KB {hop_1k} us, 150 KB {hop_150k} us, 1 MB {hop_1m} us; one 1 MB copy {copy_1m} us"
+    );
 }

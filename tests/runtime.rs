@@ -14,6 +14,10 @@ fn serial() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn hvs_run(instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
+    hvs_run_with("rt.toml", instance, duration_s, out)
+}
+
+fn hvs_run_with(config: &str, instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
     Command::new(env!("CARGO_BIN_EXE_hvs"))
         .args([
             "run",
@@ -23,7 +27,7 @@ fn hvs_run(instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
             &duration_s.to_string(),
         ])
         .arg("--config")
-        .arg(common::config_dir().join("rt.toml"))
+        .arg(common::config_dir().join(config))
         .arg("--out")
         .arg(out)
         .spawn()
@@ -87,6 +91,49 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     assert!(csv.lines().any(|l| l.contains(",dlbvs,dlbvs,preferred,")));
     assert!(csv.lines().any(|l| l.contains(",ibvs,ibvs,preferred,")));
     assert_eq!(&common::read(&out.join("plot.png"))[1..4], b"PNG");
+    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+}
+
+/// Scenario 3 in real time: actuator noise on every plant cycle, a small knock at 4 s and a hard
+/// one at 8 s that takes the block out of view. HVS falls back to DLBVS, returns to IBVS and
+/// completes.
+#[test]
+fn run_recovers_from_impacts_under_actuator_noise() {
+    let _serial = serial();
+    let instance = format!("test-s3-{}", std::process::id());
+    let out = common::tmpdir("rt-s3");
+    let status = hvs_run_with("rt-scenario3.toml", &instance, 14.0, &out)
+        .wait()
+        .unwrap();
+    assert!(status.success());
+    let s = summary(&out);
+    assert_eq!(s["task_completed"], true, "{s}");
+    assert_eq!(s["telemetry_lost"], 0);
+    let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
+    // The applied method over the run, collapsed into segments: IBVS before the hard knock,
+    // DLBVS after it, IBVS again at the end.
+    let mut segments: Vec<String> = Vec::new();
+    let mut jump_mm = 0.0f64;
+    let mut last_q: Option<(f64, f64)> = None;
+    for line in csv.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let applied = f[11];
+        if applied != "none" && segments.last().is_none_or(|m| m != applied) {
+            segments.push(applied.to_string());
+        }
+        let q = (f[16].parse::<f64>().unwrap(), f[17].parse::<f64>().unwrap());
+        if let Some(p) = last_q {
+            jump_mm = jump_mm.max((q.0 - p.0).abs().max((q.1 - p.1).abs()));
+        }
+        last_q = Some(q);
+    }
+    let ibvs_dlbvs_ibvs = segments
+        .windows(3)
+        .any(|w| w[0] == "ibvs" && w[1] == "dlbvs" && w[2] == "ibvs");
+    assert!(ibvs_dlbvs_ibvs, "segments {segments:?}");
+    assert_eq!(segments.last().map(String::as_str), Some("ibvs"));
+    // The hard knock is in the plant's pose: one decision to the next moved it by ~6 mm.
+    assert!(jump_mm > 4.0, "largest jump between decisions {jump_mm} mm");
     assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
 }
 

@@ -19,6 +19,7 @@ python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
 
 cargo fmt --check
 cargo clippy --all-targets -- -D warnings
+cargo clippy --all-targets --features v4l2 -- -D warnings   # the V4L2 camera source compiles
 cargo bench --no-run          # benchmarks must keep compiling
 cargo test
 # The DLBVS pipeline smoke test (tiny dataset, training, export, tract parity) uses target/debug/hvs.
