@@ -414,6 +414,21 @@ pub struct IbvsConfig {
     /// Largest tendon step per iteration (|dq|_inf); larger steps are scaled down.
     pub max_step_mm: f64,
     pub interaction: InteractionAt,
+    /// When set, lambda varies with the error instead of being `gain` (ViSP's adaptive gain).
+    #[serde(default)]
+    pub adaptive_gain: Option<AdaptiveGainConfig>,
+}
+
+/// lambda(x) = (at_zero - at_infinity) exp(-slope_at_zero x / (at_zero - at_infinity)) +
+/// at_infinity, x = |L_e^+ (s - s*)|_inf (mm): large near the target (fast final convergence), small
+/// far from it (no jump when IBVS takes over from a slower DLBVS).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptiveGainConfig {
+    pub at_zero: f64,
+    pub at_infinity: f64,
+    /// -d lambda / dx at x = 0 (1/mm).
+    pub slope_at_zero_per_mm: f64,
 }
 
 /// DLBVS, paper eqs. (6)-(7).
@@ -457,6 +472,35 @@ impl Validate for ControllerConfig {
         c.range("ibvs.depth_mm", self.ibvs.depth_mm, 1.0, 10_000.0)?;
         c.range_open_min("ibvs.svd_cutoff", self.ibvs.svd_cutoff, 0.0, 0.5)?;
         c.range_open_min("ibvs.max_step_mm", self.ibvs.max_step_mm, 0.0, 20.0)?;
+        if let Some(a) = &self.ibvs.adaptive_gain {
+            c.range_open_min("ibvs.adaptive_gain.at_zero", a.at_zero, 0.0, 2.0)?;
+            c.range_open_min(
+                "ibvs.adaptive_gain.at_infinity",
+                a.at_infinity,
+                0.0,
+                a.at_zero,
+            )?;
+            c.range_open_min(
+                "ibvs.adaptive_gain.slope_at_zero_per_mm",
+                a.slope_at_zero_per_mm,
+                0.0,
+                1_000.0,
+            )?;
+            // The step lambda(x) x must grow with x (a smaller error never asks for a larger
+            // step): its slope is smallest at k x = 2, where it is at_inf - (at_0 - at_inf) e^-2.
+            let min_slope = a.at_infinity - (a.at_zero - a.at_infinity) * (-2.0f64).exp();
+            if min_slope <= 0.0 {
+                return Err(c.error(
+                    "ibvs.adaptive_gain.at_infinity",
+                    a.at_infinity,
+                    format!(
+                        "> (at_zero - at_infinity) e^-2, i.e. at least {:.4} for at_zero {}, so that the step shrinks with the error",
+                        a.at_zero / (1.0 + (2.0f64).exp()),
+                        a.at_zero
+                    ),
+                ));
+            }
+        }
         c.range(
             "features.min_blueness",
             self.features.min_blueness,

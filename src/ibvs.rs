@@ -86,6 +86,16 @@ pub fn control_law(
     dq.iter().all(|v| v.is_finite()).then_some(dq)
 }
 
+/// ViSP's adaptive gain (vpAdaptiveGain): `lambda(x) = (l0 - linf) exp(-l0' x / (l0 - linf)) +
+/// linf`, from `l0` at x = 0 down to `linf` for large x, with slope `-l0'` at 0.
+pub fn adaptive_gain(x: f64, at_zero: f64, at_infinity: f64, slope_at_zero: f64) -> f64 {
+    let span = at_zero - at_infinity;
+    if span <= 0.0 {
+        return at_zero;
+    }
+    span * (-slope_at_zero * x / span).exp() + at_infinity
+}
+
 /// Feature vector of detected corners, relative to the principal point.
 pub fn feature_vector(corners: &Corners, camera: &PinholeCamera) -> FeatureVector {
     let mut s = FeatureVector::zeros();
@@ -117,6 +127,7 @@ pub struct IbvsStep {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ibvs {
     pub gain: f64,
+    pub adaptive_gain: Option<crate::config::AdaptiveGainConfig>,
     pub depth_mm: f64,
     pub svd_cutoff: f64,
     pub max_step_mm: f64,
@@ -128,6 +139,7 @@ impl Ibvs {
     pub fn new(cfg: &IbvsConfig, camera: PinholeCamera) -> Self {
         Self {
             gain: cfg.gain,
+            adaptive_gain: cfg.adaptive_gain,
             depth_mm: cfg.depth_mm,
             svd_cutoff: cfg.svd_cutoff,
             max_step_mm: cfg.max_step_mm,
@@ -160,8 +172,13 @@ impl Ibvs {
         let h = twist_to_camera(&pose.rotation.to_rotation_matrix());
         let l_e = task_jacobian(&j_img, &h, &robot.camera_jacobian(q_mm));
         let error = s - s_star;
-        let dq =
+        let mut dq =
             control_law(&l_e, &error, self.gain, self.svd_cutoff).ok_or(IbvsError::Degenerate)?;
+        if let Some(a) = &self.adaptive_gain {
+            // eq. (5) with lambda(|L_e^+ e|_inf): the unit-gain step is the tendon error estimate.
+            let x_mm = dq.amax() / self.gain;
+            dq *= adaptive_gain(x_mm, a.at_zero, a.at_infinity, a.slope_at_zero_per_mm) / self.gain;
+        }
         let dq = limit_step(dq, self.max_step_mm);
         Ok(IbvsStep {
             dq_mm: dq,
@@ -180,6 +197,24 @@ mod tests {
     fn project(cam: &PinholeCamera, pose: &Isometry3<f64>, p: &Point3<f64>) -> Vector2<f64> {
         let q = cam.project(&pose.inverse_transform_point(p)).unwrap();
         cam.centered(&q).coords
+    }
+
+    #[test]
+    fn adaptive_gain_runs_from_its_value_at_zero_to_its_value_at_infinity() {
+        let (l0, linf, slope) = (0.5, 0.1, 0.4);
+        assert!((adaptive_gain(0.0, l0, linf, slope) - l0).abs() < 1e-12);
+        assert!((adaptive_gain(1e3, l0, linf, slope) - linf).abs() < 1e-9);
+        let h = 1e-6;
+        let d0 = (adaptive_gain(h, l0, linf, slope) - adaptive_gain(0.0, l0, linf, slope)) / h;
+        assert!((d0 + slope).abs() < 1e-5, "slope at 0: {d0}");
+        // The step lambda(x) x grows with x for these parameters (validated in config).
+        let mut last = 0.0;
+        for k in 1..2000 {
+            let x = k as f64 * 0.01;
+            let step = adaptive_gain(x, l0, linf, slope) * x;
+            assert!(step > last, "x {x}");
+            last = step;
+        }
     }
 
     #[test]

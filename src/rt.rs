@@ -19,6 +19,11 @@ pub struct SchedConfig {
     /// states for the life of the process, as cyclictest does by default.
     #[serde(default)]
     pub zero_dma_latency: bool,
+    /// Sleep until this long before each wake-up time, then spin on the clock to it (0 = sleep
+    /// all the way). Trades CPU time (spin_us / period) for the timer's wake-up latency; on a
+    /// VM it also keeps the vCPU from halting right before the deadline.
+    #[serde(default)]
+    pub spin_us: u32,
 }
 
 /// What the setup achieved; `best_effort` lists what could not be had.
@@ -151,6 +156,23 @@ pub fn monotonic_ns() -> u64 {
 }
 
 /// Sleeps until the absolute CLOCK_MONOTONIC time `t_ns` (returns at once if it has passed).
+/// Waits until `t_ns` (CLOCK_MONOTONIC): sleeps until `spin_ns` before it, then spins on the
+/// clock. Returns the monotonic time read at the end (>= `t_ns`).
+pub fn wait_until_ns(t_ns: u64, spin_ns: u64) -> u64 {
+    if spin_ns > 0 {
+        sleep_until_ns(t_ns.saturating_sub(spin_ns));
+        loop {
+            let now = monotonic_ns();
+            if now >= t_ns {
+                return now;
+            }
+            core::hint::spin_loop();
+        }
+    }
+    sleep_until_ns(t_ns);
+    monotonic_ns()
+}
+
 pub fn sleep_until_ns(t_ns: u64) {
     let ts = libc::timespec {
         tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
@@ -388,6 +410,7 @@ mod tests {
     #[test]
     fn best_effort_setup_reports_instead_of_failing() {
         let status = setup(&SchedConfig {
+            spin_us: 0,
             fifo_priority: 0,
             cpu: None,
             lock_memory: false,

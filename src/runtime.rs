@@ -151,6 +151,14 @@ impl Validate for RuntimeConfig {
                 )?;
             }
         }
+        let period_us = 1e6 / self.control_rate_hz;
+        if f64::from(self.control.spin_us) >= period_us {
+            return Err(c.error(
+                "control.spin_us",
+                self.control.spin_us,
+                format!("less than the control period ({period_us:.0} us)"),
+            ));
+        }
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)
@@ -209,6 +217,11 @@ impl Runtime {
         ipc::service_name(&self.rt.instance, topic)
     }
 }
+
+/// How often the telemetry thread drains the control loop's ring. Decisions come at camera
+/// rate, so the ring (TELEMETRY_RING deep) holds tens of seconds; rare wake-ups keep the other
+/// CPU quiet (on a VM every busy vCPU competes with the control loop's for the host).
+const TELEMETRY_POLL: Duration = Duration::from_millis(20);
 
 /// Longest a waiting consumer sleeps on its wake-up event before it checks for a stop request.
 const WAKEUP_TIMEOUT: Duration = Duration::from_millis(50);
@@ -769,7 +782,7 @@ fn telemetry_thread(
                 if stopping {
                     return;
                 }
-                std::thread::sleep(Duration::from_millis(1));
+                std::thread::sleep(TELEMETRY_POLL);
             }
         })
         .map_err(|e| RuntimeError::Other(format!("telemetry thread: {e}")))?;
@@ -993,10 +1006,10 @@ pub fn control(
         tracing::warn!("control: {}", status.describe());
     }
     let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
+    let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
     let mut n = 0u64;
     while max_cycles.is_none_or(|m| n < m) {
-        rt::sleep_until_ns(clock.next_ns());
-        let woke = rt::monotonic_ns();
+        let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
         if !lp.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
             break;
         }
@@ -1363,16 +1376,23 @@ pub fn measure_control_latency(
         let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
         let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
         let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
+        let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
+        let mut late_at: heapless::Vec<(u64, u64), 256> = heapless::Vec::new();
+        let mut cycle = 0u64;
         while rt::monotonic_ns() < t_end {
-            rt::sleep_until_ns(clock.next_ns());
-            let woke = rt::monotonic_ns();
+            let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
             let latency = woke.saturating_sub(clock.next_ns());
             wake.record_ns(latency);
+            if latency > lp.period_ns {
+                let _ = late_at.push((cycle, latency / 1_000));
+            }
+            cycle += 1;
             if !lp.cycle(woke, latency)? {
                 break;
             }
             clock.advance(rt::monotonic_ns());
         }
+        tracing::debug!("late cycles (index, latency us): {late_at:?}");
         Ok(LatencyRun {
             wake,
             rt_status: status.describe(),

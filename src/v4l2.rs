@@ -1,4 +1,4 @@
-//! A V4L2 camera as a frame source (open issue 5).
+//! A V4L2 camera as a frame source (DESIGN.md "Real-time runtime": capture sources).
 //!
 //! Two parts:
 //!
