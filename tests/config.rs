@@ -130,3 +130,69 @@ fn missing_field_is_rejected() {
     let msg = Config::load_dir(&dir).unwrap_err().to_string();
     assert_names(&msg, &["controller.toml", "depth_mm", "missing field"]);
 }
+
+#[test]
+fn an_adaptive_ibvs_gain_must_shrink_the_step_with_the_error() {
+    let edit = |gain: &'static str| {
+        move |t: &str| {
+            t.replace(
+                "interaction = \"current\"",
+                &format!("interaction = \"current\"\nadaptive_gain = {gain}"),
+            )
+        }
+    };
+    // lambda(x) x would fall again past x = 2 / k: a smaller error asking for a larger step.
+    let dir = config_with(
+        "adaptive-bad",
+        "controller.toml",
+        edit("{ at_zero = 0.9, at_infinity = 0.05, slope_at_zero_per_mm = 1.0 }"),
+    );
+    let msg = Config::load_dir(&dir).unwrap_err().to_string();
+    assert_names(
+        &msg,
+        &["controller.toml", "ibvs.adaptive_gain.at_infinity", "0.05"],
+    );
+    let dir = config_with(
+        "adaptive-ok",
+        "controller.toml",
+        edit("{ at_zero = 0.6, at_infinity = 0.25, slope_at_zero_per_mm = 0.5 }"),
+    );
+    let cfg = Config::load_dir(&dir).unwrap();
+    assert_eq!(cfg.controller.ibvs.adaptive_gain.unwrap().at_zero, 0.6);
+}
+
+#[test]
+fn runtime_config_names_a_bad_spin_or_impact() {
+    let src = common::config_dir();
+    let check = |tag: &str, from: &str, to: &str, parts: &[&str]| {
+        let dir = common::tmpdir(tag);
+        for name in ["robot.toml", "camera.toml", "scene.toml", "controller.toml"] {
+            std::fs::copy(src.join(name), dir.join(name)).unwrap();
+        }
+        let text = std::fs::read_to_string(src.join("rt-scenario3.toml")).unwrap();
+        assert!(text.contains(from), "{from}");
+        std::fs::write(dir.join("rt.toml"), text.replace(from, to)).unwrap();
+        let msg = hvs::runtime::Runtime::load(&dir.join("rt.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert_names(&msg, parts);
+    };
+    check(
+        "rt-spin",
+        "spin_us = 100 ",
+        "spin_us = 1000 ",
+        &["rt.toml", "control.spin_us", "1000"],
+    );
+    check(
+        "rt-impact",
+        "at_s = 8.0",
+        "at_s = -1.0",
+        &["rt.toml", "plant.impacts[1].at_s", "-1"],
+    );
+    check(
+        "rt-noise",
+        "actuator_noise_sigma_mm = 0.03",
+        "actuator_noise_sigma_mm = nan",
+        &["rt.toml", "plant.actuator_noise_sigma_mm", "NaN"],
+    );
+}
