@@ -757,14 +757,17 @@ impl Scenario {
     }
 }
 
+/// A name that is safe as a folder and an iceoryx2 service segment: non-empty `[A-Za-z0-9_-]`.
+pub fn valid_name(name: &str) -> bool {
+    !name.is_empty()
+        && name
+            .chars()
+            .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_')
+}
+
 impl ScenarioFile {
     fn validate_against(&self, c: &Checker<'_>, config: &Config) -> Result<(), ConfigError> {
-        if self.name.is_empty()
-            || !self
-                .name
-                .chars()
-                .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_')
-        {
+        if !valid_name(&self.name) {
             return Err(c.error(
                 "name",
                 format!("{:?}", self.name),

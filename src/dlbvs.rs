@@ -137,6 +137,8 @@ pub struct DlbvsModel {
     /// One reused execution state (tract: spawn once, run many).
     state: TypedSimpleState,
     input: Arc<Tensor>,
+    /// The target image whose pre-processed planes the input tensor holds.
+    loaded_target: Vec<u8>,
 }
 
 impl std::fmt::Debug for DlbvsModel {
@@ -229,6 +231,7 @@ impl DlbvsModel {
             path: path.clone(),
             state,
             input,
+            loaded_target: Vec::new(),
         };
         // One dry run proves the output shape before anything relies on it.
         let out = model.run_input().map_err(|e| DlbvsError::Model {
@@ -270,7 +273,12 @@ impl DlbvsModel {
             .as_slice_mut::<f32>()
             .map_err(|e| DlbvsError::Inference(e.to_string()))?;
         let (t, c) = data.split_at_mut(plane);
-        preprocess_into(target_rgb, &self.card, t);
+        // The target rarely changes (once per run): its planes stay in the tensor until it does.
+        if self.loaded_target != target_rgb {
+            preprocess_into(target_rgb, &self.card, t);
+            self.loaded_target.clear();
+            self.loaded_target.extend_from_slice(target_rgb);
+        }
         preprocess_into(current_rgb, &self.card, c);
         Ok(())
     }

@@ -715,11 +715,7 @@ fn cmd_basin(
 fn load_runtime(config: &Path, instance: Option<String>) -> Result<hvs::runtime::Runtime> {
     let mut runtime = hvs::runtime::Runtime::load(config)?;
     if let Some(name) = instance {
-        if name.is_empty()
-            || !name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
-        {
+        if !hvs::config::valid_name(&name) {
             bail!("--instance {name:?}: use [A-Za-z0-9_-]");
         }
         runtime.rt.instance = name;

@@ -92,12 +92,7 @@ fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), Co
 
 impl Validate for RuntimeConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        if self.instance.is_empty()
-            || !self
-                .instance
-                .chars()
-                .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_')
-        {
+        if !config::valid_name(&self.instance) {
             return Err(c.error(
                 "instance",
                 format!("{:?}", self.instance),

@@ -55,6 +55,19 @@ fn inference_is_deterministic() {
     assert!(first.iter().all(|v| v.is_finite()));
 }
 
+/// The model keeps the pre-processed target between frames; switching targets back and forth
+/// gives exactly what a fresh model gives for each pair.
+#[test]
+fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
+    let mut model = load(&card()).unwrap();
+    let img = |k: usize| -> Vec<u8> { (0..224 * 224 * 3).map(|i| ((i * k) % 251) as u8).collect() };
+    let (t1, t2, c1, c2) = (img(7), img(11), img(13), img(17));
+    let fresh = |t: &[u8], c: &[u8]| load(&card()).unwrap().infer(t, c).unwrap();
+    for (t, c) in [(&t1, &c1), (&t1, &c2), (&t2, &c2), (&t1, &c1), (&t2, &c1)] {
+        assert_eq!(model.infer(t, c).unwrap(), fresh(t, c));
+    }
+}
+
 #[test]
 fn missing_model_fails_at_start_up() {
     let path = copy_model("missing-onnx", |v| v["onnx"] = "nowhere.onnx".into());
