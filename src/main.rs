@@ -1271,7 +1271,7 @@ fn cmd_bench_dlbvs(card: &Path, runs: usize, python: &str) -> Result<()> {
     pre_us.sort_by(f64::total_cmp);
     let (p50, p99) = (percentile(&t_us, 50.0), percentile(&t_us, 99.0));
     println!(
-        "pre-processing (two 224x224 images -> input tensor), {runs} runs: p50 {:.0} us, p99 {:.0} us",
+        "pre-processing (the current 224x224 image -> input tensor; the target stays cached), {runs} runs: p50 {:.0} us, p99 {:.0} us",
         percentile(&pre_us, 50.0),
         percentile(&pre_us, 99.0)
     );
