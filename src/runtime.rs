@@ -316,9 +316,10 @@ impl Camera {
     ) -> Result<bool, RuntimeError> {
         match self {
             Self::Render { renderer, light } => {
+                // The exposure is the moment the pose was sampled, before the render.
+                header.t_capture_ns = rt::monotonic_ns();
                 let pose = robot.camera_pose(&TendonMm::from(header.q_mm));
                 renderer.render(&pose, light, rgb);
-                header.t_capture_ns = rt::monotonic_ns();
                 Ok(true)
             }
             Self::Replay(r) => match r.next_into(rgb) {
