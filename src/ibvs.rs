@@ -172,13 +172,18 @@ impl Ibvs {
         let h = twist_to_camera(&pose.rotation.to_rotation_matrix());
         let l_e = task_jacobian(&j_img, &h, &robot.camera_jacobian(q_mm));
         let error = s - s_star;
-        let mut dq =
-            control_law(&l_e, &error, self.gain, self.svd_cutoff).ok_or(IbvsError::Degenerate)?;
-        if let Some(a) = &self.adaptive_gain {
-            // eq. (5) with lambda(|L_e^+ e|_inf): the unit-gain step is the tendon error estimate.
-            let x_mm = dq.amax() / self.gain;
-            dq *= adaptive_gain(x_mm, a.at_zero, a.at_infinity, a.slope_at_zero_per_mm) / self.gain;
-        }
+        // eq. (5) at unit gain: -L_e^+ (s - s*), the tendon error estimate (mm).
+        let unit = control_law(&l_e, &error, 1.0, self.svd_cutoff).ok_or(IbvsError::Degenerate)?;
+        let gain = match &self.adaptive_gain {
+            Some(a) => adaptive_gain(
+                unit.amax(),
+                a.at_zero,
+                a.at_infinity,
+                a.slope_at_zero_per_mm,
+            ),
+            None => self.gain,
+        };
+        let dq = unit * gain;
         let dq = limit_step(dq, self.max_step_mm);
         Ok(IbvsStep {
             dq_mm: dq,

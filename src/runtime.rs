@@ -213,6 +213,9 @@ impl Runtime {
     }
 }
 
+/// Late cycles whose index and latency the control loop keeps (in preallocated space).
+const LATE_CYCLES_KEPT: usize = 256;
+
 /// How often the telemetry thread drains the control loop's ring. Decisions come at camera
 /// rate, so the ring (TELEMETRY_RING deep) holds tens of seconds; rare wake-ups keep the other
 /// CPU quiet (on a VM every busy vCPU competes with the control loop's for the host).
@@ -653,6 +656,8 @@ pub struct LoopTiming {
     pub period_ns: u64,
     /// Cycles woken later than one period (missed periods were skipped).
     pub overruns: u64,
+    /// The first of them: (cycle index, wake-up latency in us).
+    pub late_cycles_at: Vec<(u64, u64)>,
     pub wake_latency_us: LatencySummary,
     pub cycle_time_us: LatencySummary,
     pub rt_status: String,
@@ -816,6 +821,7 @@ pub struct ControlLoop {
     wake: rt::Histogram,
     compute: rt::Histogram,
     overruns: u64,
+    late_at: heapless::Vec<(u64, u64), LATE_CYCLES_KEPT>,
     bad: u64,
     cycles: u64,
     decisions: u64,
@@ -900,6 +906,7 @@ impl ControlLoop {
             wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
             compute: rt::Histogram::new(HISTOGRAM_RANGE_US),
             overruns: 0,
+            late_at: heapless::Vec::new(),
             bad: 0,
             cycles: 0,
             decisions: 0,
@@ -913,6 +920,8 @@ impl ControlLoop {
         self.wake.record_ns(latency_ns);
         if latency_ns > self.period_ns {
             self.overruns += 1;
+            // Full after LATE_CYCLES_KEPT: the count goes on, the list stops.
+            let _ = self.late_at.push((self.cycles, latency_ns / 1_000));
         }
         if self.node.wait(Duration::ZERO).is_err() {
             return Ok(false);
@@ -971,12 +980,34 @@ impl ControlLoop {
         Ok(true)
     }
 
+    /// The periodic loop: an absolute wake-up every period (sleep, then spin the last
+    /// `spin_ns`), one [`Self::cycle`] each, while `keep_going(cycles_run, now_ns)` and no stop
+    /// request. Missed periods are skipped.
+    pub fn run_periodic(
+        &mut self,
+        spin_ns: u64,
+        mut keep_going: impl FnMut(u64, u64) -> bool,
+    ) -> Result<(), RuntimeError> {
+        let mut clock = Periodic::new(rt::monotonic_ns(), self.period_ns);
+        let mut n = 0u64;
+        while keep_going(n, rt::monotonic_ns()) {
+            let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
+            if !self.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
+                break;
+            }
+            n += 1;
+            clock.advance(rt::monotonic_ns());
+        }
+        Ok(())
+    }
+
     /// The loop's timing so far.
     pub fn timing(&self, status: &rt::RtStatus) -> LoopTiming {
         LoopTiming {
             cycles: self.cycles,
             period_ns: self.period_ns,
             overruns: self.overruns,
+            late_cycles_at: self.late_at.to_vec(),
             wake_latency_us: LatencySummary::of(&self.wake),
             cycle_time_us: LatencySummary::of(&self.compute),
             rt_status: status.describe(),
@@ -1001,17 +1032,8 @@ pub fn control(
     } else {
         tracing::warn!("control: {}", status.describe());
     }
-    let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
     let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
-    let mut n = 0u64;
-    while max_cycles.is_none_or(|m| n < m) {
-        let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
-        if !lp.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
-            break;
-        }
-        n += 1;
-        clock.advance(rt::monotonic_ns());
-    }
+    lp.run_periodic(spin_ns, |n, _| max_cycles.is_none_or(|m| n < m))?;
     Ok(lp.timing(&status))
 }
 
@@ -1369,28 +1391,15 @@ pub fn measure_control_latency(
     std::thread::spawn(move || -> Result<LatencyRun, RuntimeError> {
         let mut lp = ControlLoop::new(&rt_cfg, crate::config::Method::Hvs)?;
         let status = rt::setup(&rt_cfg.rt.control);
-        let mut wake = rt::Histogram::new(HISTOGRAM_RANGE_US);
         let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
-        let mut clock = Periodic::new(rt::monotonic_ns(), lp.period_ns);
         let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
-        let mut late_at: heapless::Vec<(u64, u64), 256> = heapless::Vec::new();
-        let mut cycle = 0u64;
-        while rt::monotonic_ns() < t_end {
-            let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
-            let latency = woke.saturating_sub(clock.next_ns());
-            wake.record_ns(latency);
-            if latency > lp.period_ns {
-                let _ = late_at.push((cycle, latency / 1_000));
-            }
-            cycle += 1;
-            if !lp.cycle(woke, latency)? {
-                break;
-            }
-            clock.advance(rt::monotonic_ns());
-        }
-        tracing::debug!("late cycles (index, latency us): {late_at:?}");
+        lp.run_periodic(spin_ns, |_, now| now < t_end)?;
+        tracing::debug!(
+            "late cycles (index, latency us): {:?}",
+            lp.late_at.as_slice()
+        );
         Ok(LatencyRun {
-            wake,
+            wake: lp.wake,
             rt_status: status.describe(),
         })
     })

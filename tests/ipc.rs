@@ -9,10 +9,16 @@ use std::time::{Duration, Instant};
 use hvs::ipc::{self, Frame, PlantStateMsg};
 use hvs::kinematics::TendonMm;
 
-fn spawn_capture(instance: &str, frames: Option<u64>) -> Child {
+/// `hvs capture` of `instance` with the shipped rt.toml; more arguments can follow.
+fn capture_cmd(instance: &str) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_hvs"));
     cmd.args(["capture", "--instance", instance, "--config"])
         .arg(common::config_dir().join("rt.toml"));
+    cmd
+}
+
+fn spawn_capture(instance: &str, frames: Option<u64>) -> Child {
+    let mut cmd = capture_cmd(instance);
     if let Some(n) = frames {
         cmd.args(["--frames", &n.to_string()]);
     }
@@ -147,9 +153,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
 
     // Record 24 frames while the pose moves.
     let n = 24u64;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args(["capture", "--instance", &instance, "--config"])
-        .arg(common::config_dir().join("rt.toml"))
+    let mut child = capture_cmd(&instance)
         .args(["--frames", &n.to_string(), "--record"])
         .arg(&file)
         .spawn()
@@ -190,9 +194,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
     while sub.receive().unwrap().is_some() {} // the last live frame
 
     // Replay: woken by the event, compare every frame we get with the recording.
-    let mut child = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args(["capture", "--instance", &instance, "--config"])
-        .arg(common::config_dir().join("rt.toml"))
+    let mut child = capture_cmd(&instance)
         .arg("--replay")
         .arg(&file)
         .spawn()
@@ -229,9 +231,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
     let mut bytes = std::fs::read(&file).unwrap();
     bytes.truncate(bytes.len() - 7);
     std::fs::write(&file, &bytes).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args(["capture", "--instance", &instance, "--config"])
-        .arg(common::config_dir().join("rt.toml"))
+    let out = capture_cmd(&instance)
         .arg("--replay")
         .arg(&file)
         .output()
