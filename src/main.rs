@@ -254,19 +254,16 @@ enum BenchCommand {
         at: String,
     },
     /// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
-    /// with apt if missing) with the same priority and CPU, idle and with the other core loaded
-    /// (stress-ng): p50/p99/p99.9/max and the ratio; then the end-to-end latency capture ->
-    /// command per method from a real `hvs run`.
+    /// with apt if missing) running at the same time on the same CPU, one FIFO priority above
+    /// ours, idle and with the other core loaded (stress-ng): p50/p99/p99.9/max, late cycles and
+    /// the ratio; then the end-to-end latency capture -> command per method from a real `hvs run`.
     Latency {
         #[arg(long, default_value = "rt-config/rt.toml")]
         config: PathBuf,
-        /// Seconds of each of ours and cyclictest per phase (idle, loaded). The two alternate in
-        /// rounds of `--round-s` so that the VM's slow drifts hit both alike.
+        /// Seconds per phase (idle, loaded); ours and cyclictest run side by side, so the VM's
+        /// stalls hit both alike.
         #[arg(long, default_value_t = 60.0)]
         duration_s: f64,
-        /// Length of one round of alternation.
-        #[arg(long, default_value_t = 10.0)]
-        round_s: f64,
         /// Seconds of `hvs run` (HVS, all processes) for the end-to-end latency; 0 skips it.
         #[arg(long, default_value_t = 15.0)]
         end_to_end_s: f64,
@@ -372,11 +369,10 @@ fn run() -> Result<()> {
                 BenchCommand::Latency {
                     config,
                     duration_s,
-                    round_s,
                     end_to_end_s,
                     out,
                 },
-        } => cmd_bench_latency(&config, duration_s, round_s, end_to_end_s, out),
+        } => cmd_bench_latency(&config, duration_s, end_to_end_s, out),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
         Command::Plant { config, instance } => {
             let runtime = load_runtime(&config, instance)?;
@@ -1067,53 +1063,71 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
     Ok(())
 }
 
-/// cyclictest for `duration_s` on `cpu` (priority `prio` if > 0), parsed into our histogram.
-fn cyclictest(
-    period_us: u64,
-    duration_s: f64,
-    cpu: usize,
-    prio: i32,
-) -> Result<hvs::rt::Histogram> {
-    let mut args = vec![
-        "-m".to_string(),
-        "-q".to_string(),
-        "-t".to_string(),
-        "1".to_string(),
-        "-i".to_string(),
-        period_us.to_string(),
-        "-h".to_string(),
-        "100000".to_string(),
-        "-D".to_string(),
-        format!("{}", duration_s.ceil().max(1.0) as u64),
-        "-a".to_string(),
-        cpu.to_string(),
-    ];
-    if prio > 0 {
-        args.extend(["-p".to_string(), prio.to_string()]);
-    }
-    let ct = std::process::Command::new("cyclictest")
-        .args(&args)
-        .output()
-        .context("running cyclictest")?;
-    if !ct.status.success() {
-        bail!("cyclictest failed: {}", String::from_utf8_lossy(&ct.stderr));
-    }
-    hvs::runtime::parse_cyclictest(&String::from_utf8_lossy(&ct.stdout))
-        .map_err(|e| anyhow::anyhow!("cyclictest output: {e}"))
+/// cyclictest running beside our loop: one thread on `cpu` at FIFO `prio` (if > 0), memory
+/// locked, a histogram printed when it is stopped with SIGINT. `second_aligned`: its wake-ups
+/// fall on whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`).
+struct Cyclictest {
+    child: std::process::Child,
 }
+
+impl Cyclictest {
+    fn start(period_us: u64, cpu: usize, prio: i32, second_aligned: bool) -> Result<Self> {
+        let mut cmd = std::process::Command::new("cyclictest");
+        cmd.args(["-m", "-q", "-t", "1", "-h", "100000"]).args([
+            "-i",
+            &period_us.to_string(),
+            "-a",
+            &cpu.to_string(),
+        ]);
+        if prio > 0 {
+            cmd.args(["-p", &prio.to_string()]);
+        }
+        if second_aligned {
+            cmd.arg("--secaligned");
+        }
+        let child = cmd
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .context("starting cyclictest")?;
+        Ok(Self { child })
+    }
+
+    /// Stops it (SIGINT, as a user's Ctrl-C) and parses its histogram.
+    fn finish(self) -> Result<hvs::rt::Histogram> {
+        let pid = libc::pid_t::try_from(self.child.id()).context("cyclictest pid")?;
+        // SAFETY: plain kill(2) on our own child, which has not been waited for yet.
+        unsafe { libc::kill(pid, libc::SIGINT) };
+        let out = self
+            .child
+            .wait_with_output()
+            .context("waiting for cyclictest")?;
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        hvs::runtime::parse_cyclictest(&stdout).map_err(|e| {
+            anyhow::anyhow!(
+                "cyclictest output: {e} ({}; stderr: {})",
+                out.status,
+                String::from_utf8_lossy(&out.stderr).trim()
+            )
+        })
+    }
+}
+
+const NS_PER_S: u64 = 1_000_000_000;
+/// cyclictest is spawned in the first 0.3 s of a second, so its thread is up (and, with
+/// `--secaligned`, starts) at the next whole second, after our loop's set-up (~0.5 s).
+const CYCLICTEST_SPAWN_BY_NS: u64 = 300_000_000;
+/// Our loop starts this long after cyclictest's start, so cyclictest covers all of its window.
+const CYCLICTEST_LEAD_NS: u64 = 20_000_000;
 
 fn cmd_bench_latency(
     config: &Path,
     duration_s: f64,
-    round_s: f64,
     end_to_end_s: f64,
     out: Option<PathBuf>,
 ) -> Result<()> {
     if !(duration_s.is_finite() && duration_s >= 1.0) {
         bail!("--duration-s {duration_s}: at least 1 second");
-    }
-    if !(round_s.is_finite() && round_s >= 1.0) {
-        bail!("--round-s {round_s}: at least 1 second");
     }
     if !(end_to_end_s.is_finite() && end_to_end_s >= 0.0) {
         bail!("--end-to-end-s {end_to_end_s}: 0 or more seconds");
@@ -1127,8 +1141,20 @@ fn cmd_bench_latency(
     let cpus = default_jobs();
     let loop_cpu = sched.cpu.unwrap_or(cpus.saturating_sub(1));
     let other_cpu = if loop_cpu == 0 { 1 } else { 0 };
-    let rounds = (duration_s / round_s).ceil().max(1.0) as usize;
-    let chunk_s = duration_s / rounds as f64;
+    // cyclictest one priority above our loop, so our loop (and its spin) can never delay it;
+    // it can delay ours. It starts first and stops last, so it sees every stall ours sees.
+    let ct_prio = if sched.fifo_priority > 0 {
+        (sched.fifo_priority + 1).min(99)
+    } else {
+        0
+    };
+    // With rt.toml's control.phase_us, cyclictest wakes on whole periods and ours that phase
+    // later: a VM stall then delays both at the same instant, and a wake-up of ours can be late
+    // only if cyclictest's just before it was.
+    let aligned = sched.phase_us.is_some() && 1_000_000 % period_us == 0;
+    if sched.phase_us.is_some() && !aligned {
+        println!("note: a {period_us} us period does not divide a second; cyclictest runs at its own phase");
+    }
     let mut results = Vec::new();
     for phase in ["idle", "loaded"] {
         let mut load = None;
@@ -1151,31 +1177,49 @@ fn cmd_bench_latency(
             std::thread::sleep(std::time::Duration::from_millis(500));
         }
         println!(
-            "{phase}: control loop and cyclictest at {} Hz, {duration_s} s each in {rounds} alternating rounds ...",
-            runtime.rt.control_rate_hz
-        );
-        let mut ours = hvs::rt::Histogram::new(100_000);
-        let mut ct = hvs::rt::Histogram::new(100_000);
-        let mut rt_status = String::new();
-        let measured = (|| -> Result<()> {
-            for _ in 0..rounds {
-                let run = hvs::runtime::measure_control_latency(&runtime, chunk_s)?;
-                ours.merge(&run.wake);
-                rt_status = run.rt_status;
-                ct.merge(&cyclictest(
-                    period_us,
-                    chunk_s,
-                    loop_cpu,
-                    sched.fifo_priority,
-                )?);
+            "{phase}: control loop (FIFO {}) and cyclictest (FIFO {ct_prio}) side by side on CPU {loop_cpu} at {} Hz for {duration_s} s{} ...",
+            sched.fifo_priority,
+            runtime.rt.control_rate_hz,
+            match (aligned, sched.phase_us) {
+                (true, Some(p)) => format!(", ours {p} us after cyclictest's wake-ups"),
+                _ => String::new(),
             }
-            Ok(())
+        );
+        let measured = (|| -> Result<_> {
+            let start_ns = if aligned {
+                // --secaligned starts on the next whole second after cyclictest's thread is
+                // up; spawn early in a second so that this is the one after now.
+                let now = hvs::rt::monotonic_ns();
+                let mut second = now / NS_PER_S + 1;
+                if now % NS_PER_S > CYCLICTEST_SPAWN_BY_NS {
+                    hvs::rt::sleep_until_ns(second * NS_PER_S);
+                    second += 1;
+                }
+                second * NS_PER_S
+            } else {
+                // Its own phase: it is up well within half a second.
+                hvs::rt::monotonic_ns() + NS_PER_S / 2
+            };
+            let ct = Cyclictest::start(period_us, loop_cpu, ct_prio, aligned)?;
+            let run = hvs::runtime::measure_control_latency(
+                &runtime,
+                duration_s,
+                Some(start_ns + CYCLICTEST_LEAD_NS),
+            );
+            let ct = ct.finish()?;
+            Ok((run?, ct))
         })();
         if let Some(mut l) = load {
             let _ = l.kill();
             let _ = l.wait();
         }
-        measured?;
+        let (run, ct) = measured?;
+        let (ours, rt_status, late_at, cycle_time) = (
+            run.wake,
+            run.rt_status,
+            run.late_cycles_at,
+            run.cycle_time_us,
+        );
         let o = hvs::runtime::LatencySummary::of(&ours);
         let c = hvs::runtime::LatencySummary::of(&ct);
         let (o_late, c_late) = (
@@ -1184,8 +1228,8 @@ fn cmd_bench_latency(
         );
         results.push(serde_json::json!({
             "phase": phase,
-            "rounds": rounds,
             "ours": { "cycles": ours.count(), "latency_us": o, "late_cycles": o_late,
+                      "late_cycles_at": late_at, "cycle_time_us": cycle_time,
                       "rt_status": rt_status, "histogram_us": ours.nonzero_bins() },
             "cyclictest": { "cycles": ct.count(), "latency_us": c, "late_cycles": c_late,
                             "histogram_us": ct.nonzero_bins() },
@@ -1237,7 +1281,9 @@ fn cmd_bench_latency(
             "fifo_priority": sched.fifo_priority,
             "period_us": period_us,
             "duration_s": duration_s,
-            "round_s": chunk_s,
+            "side_by_side": true,
+            "phase_us_after_cyclictest": if aligned { sched.phase_us } else { None },
+            "cyclictest_priority": ct_prio,
         },
         "phases": results,
         "end_to_end": end_to_end,

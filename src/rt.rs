@@ -24,6 +24,11 @@ pub struct SchedConfig {
     /// VM it also keeps the vCPU from halting right before the deadline.
     #[serde(default)]
     pub spin_us: u32,
+    /// Wake at whole multiples of the period plus this phase on CLOCK_MONOTONIC (None = one
+    /// period after start-up). A fixed phase keeps the loop in step with other periodic work on
+    /// the same clock, e.g. a bus cycle, or cyclictest `--secaligned` in `hvs bench latency`.
+    #[serde(default)]
+    pub phase_us: Option<u32>,
 }
 
 /// What the setup achieved; `best_effort` lists what could not be had.
@@ -155,7 +160,6 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
-/// Sleeps until the absolute CLOCK_MONOTONIC time `t_ns` (returns at once if it has passed).
 /// Waits until `t_ns` (CLOCK_MONOTONIC): sleeps until `spin_ns` before it, then spins on the
 /// clock. Returns the monotonic time read at the end (>= `t_ns`).
 pub fn wait_until_ns(t_ns: u64, spin_ns: u64) -> u64 {
@@ -173,6 +177,7 @@ pub fn wait_until_ns(t_ns: u64, spin_ns: u64) -> u64 {
     monotonic_ns()
 }
 
+/// Sleeps until the absolute CLOCK_MONOTONIC time `t_ns` (returns at once if it has passed).
 pub fn sleep_until_ns(t_ns: u64) {
     let ts = libc::timespec {
         tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
@@ -208,6 +213,20 @@ impl Periodic {
             period_ns,
             next_ns: start_ns + period_ns,
         }
+    }
+
+    /// First wake-up at the earliest time at least one period after `start_ns` that lies
+    /// `phase_ns` after a whole multiple of the period.
+    pub fn aligned(start_ns: u64, period_ns: u64, phase_ns: u64) -> Self {
+        let earliest = start_ns + period_ns;
+        let phase = phase_ns % period_ns;
+        let base = earliest - earliest % period_ns + phase;
+        let next_ns = if base >= earliest {
+            base
+        } else {
+            base + period_ns
+        };
+        Self { period_ns, next_ns }
     }
 
     /// The next wake-up time.
@@ -383,6 +402,26 @@ mod tests {
     }
 
     #[test]
+    fn aligned_periodic_keeps_its_phase_at_least_a_period_ahead() {
+        // Start 3_400 ns, period 1_000, phase 50: earliest 4_400, so 5_050.
+        let mut p = Periodic::aligned(3_400, 1_000, 50);
+        assert_eq!(p.next_ns(), 5_050);
+        assert_eq!(p.advance(5_060), 0);
+        assert_eq!(p.next_ns(), 6_050);
+        // Exactly on phase: the earliest time itself.
+        assert_eq!(Periodic::aligned(3_050, 1_000, 50).next_ns(), 4_050);
+        // Just past it: the next one.
+        assert_eq!(Periodic::aligned(3_051, 1_000, 50).next_ns(), 5_050);
+        // A phase of a period or more wraps.
+        assert_eq!(Periodic::aligned(3_400, 1_000, 1_050).next_ns(), 5_050);
+        for start in [0u64, 1, 999, 123_456_789] {
+            let q = Periodic::aligned(start, 1_000_000, 20_000);
+            assert_eq!(q.next_ns() % 1_000_000, 20_000);
+            assert!(q.next_ns() >= start + 1_000_000 && q.next_ns() < start + 2_000_000);
+        }
+    }
+
+    #[test]
     fn histogram_percentiles_and_overflow() {
         let mut h = Histogram::new(100);
         for v in 0..100u64 {
@@ -411,6 +450,7 @@ mod tests {
     fn best_effort_setup_reports_instead_of_failing() {
         let status = setup(&SchedConfig {
             spin_us: 0,
+            phase_us: None,
             fifo_priority: 0,
             cpu: None,
             lock_memory: false,

@@ -154,6 +154,15 @@ impl Validate for RuntimeConfig {
                 format!("less than the control period ({period_us:.0} us)"),
             ));
         }
+        if let Some(phase_us) = self.control.phase_us {
+            if f64::from(phase_us) >= period_us {
+                return Err(c.error(
+                    "control.phase_us",
+                    phase_us,
+                    format!("less than the control period ({period_us:.0} us)"),
+                ));
+            }
+        }
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)
@@ -818,6 +827,8 @@ pub struct ControlLoop {
     _telemetry_thread: TelemetryThread,
     task: crate::control::ControlTask,
     pub period_ns: u64,
+    /// Wake-up phase within the period (rt.toml `control.phase_us`).
+    phase_ns: Option<u64>,
     wake: rt::Histogram,
     compute: rt::Histogram,
     overruns: u64,
@@ -903,6 +914,7 @@ impl ControlLoop {
             node,
             task: ControlTask::new(arbiter, timing, start),
             period_ns: period_ns(rt_cfg.rt.control_rate_hz),
+            phase_ns: rt_cfg.rt.control.phase_us.map(|us| u64::from(us) * 1_000),
             wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
             compute: rt::Histogram::new(HISTOGRAM_RANGE_US),
             overruns: 0,
@@ -988,7 +1000,11 @@ impl ControlLoop {
         spin_ns: u64,
         mut keep_going: impl FnMut(u64, u64) -> bool,
     ) -> Result<(), RuntimeError> {
-        let mut clock = Periodic::new(rt::monotonic_ns(), self.period_ns);
+        let now = rt::monotonic_ns();
+        let mut clock = match self.phase_ns {
+            Some(phase_ns) => Periodic::aligned(now, self.period_ns, phase_ns),
+            None => Periodic::new(now, self.period_ns),
+        };
         let mut n = 0u64;
         while keep_going(n, rt::monotonic_ns()) {
             let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
@@ -1377,28 +1393,35 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
 pub struct LatencyRun {
     /// Wake-up latency of every cycle (the figure cyclictest measures).
     pub wake: rt::Histogram,
+    /// The first late cycles: (cycle index, wake-up latency in us).
+    pub late_cycles_at: Vec<(u64, u64)>,
+    /// Compute time of the cycles (us).
+    pub cycle_time_us: LatencySummary,
     pub rt_status: String,
 }
 
 /// Runs the real control loop (real services, no estimators) at `control_rate_hz` for
 /// `duration_s` on a thread scheduled per rt.toml's `[control]` section, and returns its wake-up
-/// latency.
+/// latency. With `start_at_ns` the loop starts at that CLOCK_MONOTONIC time (after its set-up),
+/// so its window can be lined up with another measurement's.
 pub fn measure_control_latency(
     rt_cfg: &Runtime,
     duration_s: f64,
+    start_at_ns: Option<u64>,
 ) -> Result<LatencyRun, RuntimeError> {
     let rt_cfg = rt_cfg.clone();
     std::thread::spawn(move || -> Result<LatencyRun, RuntimeError> {
         let mut lp = ControlLoop::new(&rt_cfg, crate::config::Method::Hvs)?;
         let status = rt::setup(&rt_cfg.rt.control);
+        if let Some(t) = start_at_ns {
+            rt::sleep_until_ns(t);
+        }
         let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
         let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
         lp.run_periodic(spin_ns, |_, now| now < t_end)?;
-        tracing::debug!(
-            "late cycles (index, latency us): {:?}",
-            lp.late_at.as_slice()
-        );
         Ok(LatencyRun {
+            late_cycles_at: lp.late_at.to_vec(),
+            cycle_time_us: LatencySummary::of(&lp.compute),
             wake: lp.wake,
             rt_status: status.describe(),
         })

@@ -184,6 +184,12 @@ fn runtime_config_names_a_bad_spin_or_impact() {
         &["rt.toml", "control.spin_us", "1000"],
     );
     check(
+        "rt-phase",
+        "phase_us = 50 ",
+        "phase_us = 1000 ",
+        &["rt.toml", "control.phase_us", "1000"],
+    );
+    check(
         "rt-impact",
         "at_s = 8.0",
         "at_s = -1.0",
