@@ -388,6 +388,10 @@ pub struct HybridConfig {
     pub max_step_mm: f64,
     /// Misses (deadlines without a usable estimate) in a row before the safe stop.
     pub max_consecutive_misses: u32,
+    /// Bumpless switch DLBVS -> IBVS (`src/hybrid.rs`): IBVS's steps after a switch are no
+    /// larger than the last DLBVS step, nor smaller than this floor. Absent = off.
+    #[serde(default)]
+    pub bumpless_floor_mm: Option<f64>,
 }
 
 /// Which feature set the interaction matrix is evaluated at.
@@ -554,6 +558,14 @@ impl Validate for ControllerConfig {
                      of those estimators would be rejected)"
                 ),
             ));
+        }
+        if let Some(floor) = self.hybrid.bumpless_floor_mm {
+            c.range_open_min(
+                "hybrid.bumpless_floor_mm",
+                floor,
+                0.0,
+                self.hybrid.max_step_mm,
+            )?;
         }
         c.range_u64(
             "hybrid.max_consecutive_misses",

@@ -161,6 +161,7 @@ mod tests {
         max_step_mm: 1.0,
         tendon_limit_mm: 15.0,
         max_consecutive_misses: 3,
+        bumpless_floor_mm: None,
     };
     const TIMING: ControlTiming = ControlTiming {
         frame_period_ns: 33_000_000,

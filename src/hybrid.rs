@@ -11,7 +11,12 @@
 //! - if the preferred method has no usable estimate, the other method's usable estimate is applied
 //!   (fallback); if neither has one, the setpoint is held and a miss is counted;
 //! - after `max_consecutive_misses` misses in a row the arbiter enters a safe stop (hold, flagged)
-//!   and leaves it as soon as a usable estimate arrives.
+//!   and leaves it as soon as a usable estimate arrives;
+//! - bumpless switch (optional): when IBVS takes over from DLBVS, its steps are scaled down to no
+//!   more than the last applied DLBVS step (|dq|_inf, at least `bumpless_floor_mm`), so the
+//!   tendon velocity does not jump up at the switch; the cap holds for that IBVS segment until
+//!   the step IBVS asks for exceeds the one it asked for at the switch (the error grew: a
+//!   disturbance, which is then corrected at full gain).
 
 use crate::kinematics::TendonMm;
 
@@ -90,6 +95,8 @@ pub struct ArbiterConfig {
     pub tendon_limit_mm: f64,
     /// Misses in a row before the safe stop.
     pub max_consecutive_misses: u32,
+    /// Bumpless switch DLBVS -> IBVS (see the module docs); None = off.
+    pub bumpless_floor_mm: Option<f64>,
 }
 
 /// Why an estimate was applied, or why nothing was.
@@ -154,6 +161,8 @@ pub struct Decision {
     pub preferred_rejection: Option<Rejection>,
     /// The new setpoint (unchanged unless an estimate was applied).
     pub q_mm: TendonMm,
+    /// Factor in (0, 1] the applied estimate's step was scaled by (bumpless switch), 1 if not.
+    pub step_scale: f64,
 }
 
 /// State of the freshness arbiter.
@@ -164,6 +173,10 @@ pub struct Arbiter {
     consecutive_misses: u32,
     total_misses: u64,
     stopped: bool,
+    /// Method and |dq|_inf of the last applied step.
+    last_step: Option<(MethodId, f64)>,
+    /// Bumpless cap of the current IBVS segment: (cap, step IBVS asked for at the switch).
+    ibvs_cap: Option<(f64, f64)>,
 }
 
 impl Arbiter {
@@ -174,6 +187,8 @@ impl Arbiter {
             consecutive_misses: 0,
             total_misses: 0,
             stopped: false,
+            last_step: None,
+            ibvs_cap: None,
         }
     }
 
@@ -237,6 +252,38 @@ impl Arbiter {
         }
     }
 
+    /// The bumpless switch: caps the step of a checked IBVS estimate in a segment entered from
+    /// DLBVS. Scaling by a factor in (0, 1] keeps a checked step finite, within the step limit
+    /// and (the limits being a box around the origin that holds q) within the tendon limits.
+    fn bumpless(&mut self, mut e: Estimate) -> (Estimate, f64) {
+        let Some(floor_mm) = self.cfg.bumpless_floor_mm else {
+            return (e, 1.0);
+        };
+        if e.method != MethodId::Ibvs || self.cfg.policy != Policy::Hybrid {
+            self.ibvs_cap = None;
+            return (e, 1.0);
+        }
+        let asked = amax(&e.dq_mm);
+        if self.ibvs_cap.is_none() {
+            if let Some((MethodId::Dlbvs, last)) = self.last_step {
+                self.ibvs_cap = Some((last.max(floor_mm), asked));
+            }
+        }
+        let Some((cap, asked_at_switch)) = self.ibvs_cap else {
+            return (e, 1.0);
+        };
+        if asked > asked_at_switch {
+            self.ibvs_cap = None;
+            return (e, 1.0);
+        }
+        if asked <= cap {
+            return (e, 1.0);
+        }
+        let scale = cap / asked;
+        e.dq_mm = [e.dq_mm[0] * scale, e.dq_mm[1] * scale];
+        (e, scale)
+    }
+
     /// Returns to the initial state (no frame applied, no misses) for a new run.
     pub fn reset(&mut self) {
         *self = Self::new(self.cfg);
@@ -273,6 +320,8 @@ impl Arbiter {
         let preferred_rejection = first.err();
         match chosen {
             Some(e) => {
+                let (e, step_scale) = self.bumpless(e);
+                self.last_step = Some((e.method, amax(&e.dq_mm)));
                 self.last_applied_frame = Some(e.frame_seq);
                 self.consecutive_misses = 0;
                 self.stopped = false;
@@ -282,6 +331,7 @@ impl Arbiter {
                     reason,
                     preferred_rejection,
                     q_mm: q_mm + TendonMm::from(e.dq_mm),
+                    step_scale,
                 }
             }
             None => {
@@ -300,10 +350,16 @@ impl Arbiter {
                     },
                     preferred_rejection,
                     q_mm: *q_mm,
+                    step_scale: 1.0,
                 }
             }
         }
     }
+}
+
+/// |v|_inf of a step.
+fn amax(v: &[f64; 2]) -> f64 {
+    v[0].abs().max(v[1].abs())
 }
 
 #[cfg(test)]
@@ -317,7 +373,80 @@ mod tests {
         max_step_mm: 1.0,
         tendon_limit_mm: 15.0,
         max_consecutive_misses: 3,
+        bumpless_floor_mm: None,
     };
+
+    #[test]
+    fn bumpless_switch_caps_ibvs_at_the_last_dlbvs_step_until_the_error_grows() {
+        let mut a = Arbiter::new(ArbiterConfig {
+            bumpless_floor_mm: Some(0.01),
+            sad_threshold: 0.5,
+            ..CFG
+        });
+        let mut q = TendonMm::new(5.0, -4.0);
+        let mut seq = 0;
+        let mut step = |a: &mut Arbiter, q: &mut TendonMm, m: MethodId, dq: [f64; 2]| {
+            seq += 1;
+            let t = seq * 33_000_000;
+            let e = est(
+                m,
+                seq,
+                t,
+                dq,
+                if m == MethodId::Ibvs { 0.1 } else { 0.9 },
+                true,
+            );
+            let (i, d) = match m {
+                MethodId::Ibvs => (Some(e), None),
+                MethodId::Dlbvs => (None, Some(e)),
+            };
+            let dec = a.decide(t + 1_000_000, q, i.as_ref(), d.as_ref());
+            assert_eq!(dec.applied.unwrap().method, m);
+            *q = dec.q_mm;
+            (dec.applied.unwrap().dq_mm, dec.step_scale)
+        };
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Dlbvs, [-0.3, 0.2]),
+            ([-0.3, 0.2], 1.0)
+        );
+        // The switch: IBVS asks for 0.9, gets the DLBVS step's 0.3 in its own direction.
+        let (dq, s) = step(&mut a, &mut q, MethodId::Ibvs, [-0.9, 0.6]);
+        assert!(
+            (s - 1.0 / 3.0).abs() < 1e-12 && (dq[0] + 0.3).abs() < 1e-12,
+            "{dq:?} {s}"
+        );
+        // Still capped while IBVS asks for less than at the switch ...
+        let (dq, _) = step(&mut a, &mut q, MethodId::Ibvs, [-0.6, 0.5]);
+        assert!((dq[0] + 0.3).abs() < 1e-12);
+        // ... and untouched once it asks for less than the cap.
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Ibvs, [-0.2, 0.1]),
+            ([-0.2, 0.1], 1.0)
+        );
+        // The error grew past the switch's (a knock): full step, and the cap is gone.
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Ibvs, [0.95, 0.0]),
+            ([0.95, 0.0], 1.0)
+        );
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Ibvs, [0.7, 0.0]),
+            ([0.7, 0.0], 1.0)
+        );
+        // A switch after a zero DLBVS step is capped at the floor, not frozen.
+        step(&mut a, &mut q, MethodId::Dlbvs, [0.0, 0.0]);
+        let (dq, _) = step(&mut a, &mut q, MethodId::Ibvs, [0.5, 0.0]);
+        assert!((dq[0] - 0.01).abs() < 1e-12, "{dq:?}");
+        // Off: nothing is scaled.
+        let mut off = Arbiter::new(ArbiterConfig {
+            sad_threshold: 0.5,
+            ..CFG
+        });
+        step(&mut off, &mut q, MethodId::Dlbvs, [-0.3, 0.2]);
+        assert_eq!(
+            step(&mut off, &mut q, MethodId::Ibvs, [-0.9, 0.6]),
+            ([-0.9, 0.6], 1.0)
+        );
+    }
 
     fn est(method: MethodId, seq: u64, t_ns: u64, dq: [f64; 2], sad: f64, found: bool) -> Estimate {
         Estimate {

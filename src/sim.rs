@@ -97,6 +97,7 @@ pub fn arbiter_config(cfg: &crate::config::Config, method: Method) -> ArbiterCon
         max_step_mm: h.max_step_mm,
         tendon_limit_mm: cfg.robot.tendon_limit_mm,
         max_consecutive_misses: h.max_consecutive_misses,
+        bumpless_floor_mm: h.bumpless_floor_mm,
     }
 }
 

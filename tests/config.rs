@@ -162,6 +162,27 @@ fn an_adaptive_ibvs_gain_must_shrink_the_step_with_the_error() {
 }
 
 #[test]
+fn a_bumpless_floor_must_lie_within_the_step_limit() {
+    for (name, value) in [("bumpless-zero", "0.0"), ("bumpless-big", "2.5")] {
+        let dir = config_with(name, "controller.toml", |t| {
+            t.replace(
+                "bumpless_floor_mm = 0.01 ",
+                &format!("bumpless_floor_mm = {value} "),
+            )
+        });
+        let msg = Config::load_dir(&dir).unwrap_err().to_string();
+        assert_names(
+            &msg,
+            &[
+                "controller.toml",
+                "hybrid.bumpless_floor_mm",
+                value.trim_end_matches(".0"),
+            ],
+        );
+    }
+}
+
+#[test]
 fn runtime_config_names_a_bad_spin_or_impact() {
     let src = common::config_dir();
     let check = |tag: &str, from: &str, to: &str, parts: &[&str]| {

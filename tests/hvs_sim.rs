@@ -88,8 +88,9 @@ fn table2_relations_hold_for_scenario2() {
         h.tpl[0] < d.tpl[0] && h.tpl[1] < d.tpl[1],
         "TPL {h:?} {d:?}"
     );
+    // Issue 4's bar: HVS needs at most 0.7x DLBVS's convergence iterations.
     assert!(
-        h.convergence_iteration.unwrap() <= d.convergence_iteration.unwrap(),
+        h.convergence_iteration.unwrap() as f64 <= 0.7 * d.convergence_iteration.unwrap() as f64,
         "{h:?} {d:?}"
     );
     // HVS runs the network only until IBVS takes over: the source of its shorter iteration time

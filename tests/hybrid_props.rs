@@ -1,6 +1,8 @@
 //! Property tests of the freshness arbiter: for random streams of estimates (late, duplicated,
 //! reordered, NaN, out of bounds, missing), no applied estimate is stale, repeated, non-finite or
-//! outside the limits, a usable estimate is never passed over, and misses are counted exactly.
+//! outside the limits, a usable estimate is never passed over, and misses are counted exactly;
+//! with the bumpless switch, an applied step is its estimate's scaled by a factor in (0, 1], and
+//! the first IBVS step after a DLBVS step is no larger than it (or than the floor).
 
 use hvs::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
 use hvs::kinematics::TendonMm;
@@ -13,6 +15,7 @@ const CFG: ArbiterConfig = ArbiterConfig {
     max_step_mm: 1.0,
     tendon_limit_mm: 15.0,
     max_consecutive_misses: 4,
+    bumpless_floor_mm: None,
 };
 const PERIOD_NS: u64 = 33_000_000;
 
@@ -52,8 +55,10 @@ proptest! {
             1 => Just(Policy::Only(MethodId::Ibvs)),
             1 => Just(Policy::Only(MethodId::Dlbvs)),
         ],
+        bumpless_floor_mm in prop::option::of(0.001f64..0.5),
     ) {
-        let mut arbiter = Arbiter::new(ArbiterConfig { policy, ..CFG });
+        let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, ..CFG });
+        let mut last_step: Option<(MethodId, f64)> = None;
         let mut q = TendonMm::new(q0.0, q0.1);
         let mut last_applied: Option<u64> = None;
         let mut misses = 0u64;
@@ -91,6 +96,24 @@ proptest! {
                     prop_assert!(e.dq_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.max_step_mm));
                     prop_assert!(decision.q_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.tendon_limit_mm));
                     prop_assert_eq!(decision.q_mm, q + TendonMm::from(e.dq_mm));
+                    // The applied step is the estimate's, scaled only by the bumpless switch.
+                    let given = match e.method { MethodId::Ibvs => i, MethodId::Dlbvs => d }.unwrap();
+                    prop_assert_eq!(given.frame_seq, e.frame_seq);
+                    let s = decision.step_scale;
+                    prop_assert!(s > 0.0 && s <= 1.0, "scale {s}");
+                    if bumpless_floor_mm.is_none() || policy != Policy::Hybrid || e.method == MethodId::Dlbvs {
+                        prop_assert_eq!(s, 1.0);
+                    }
+                    for k in 0..2 {
+                        prop_assert_eq!(e.dq_mm[k], given.dq_mm[k] * s);
+                    }
+                    let inf = e.dq_mm[0].abs().max(e.dq_mm[1].abs());
+                    if let (Some(floor), Policy::Hybrid, MethodId::Ibvs, Some((MethodId::Dlbvs, prev))) =
+                        (bumpless_floor_mm, policy, e.method, last_step)
+                    {
+                        prop_assert!(inf <= prev.max(floor) * (1.0 + 1e-12), "jump {prev} -> {inf}");
+                    }
+                    last_step = Some((e.method, inf));
                     prop_assert!(matches!(decision.reason, Reason::Preferred | Reason::Fallback));
                     prop_assert_eq!(decision.reason == Reason::Preferred, e.method == decision.preferred);
                     last_applied = Some(e.frame_seq);
