@@ -1149,9 +1149,9 @@ fn cmd_bench_latency(
         0
     };
     // With rt.toml's control.phase_us, cyclictest wakes on whole periods and ours that phase
-    // later: a VM stall then delays both at the same instant, and a wake-up of ours can be late
-    // only if cyclictest's just before it was.
-    let aligned = sched.phase_us.is_some() && 1_000_000 % period_us == 0;
+    // later: a VM stall then delays both at nearly the same instant, and only a stall that
+    // begins or ends within the phase counts as late for one of them alone.
+    let aligned = sched.phase_us.is_some() && (NS_PER_S / 1_000).is_multiple_of(period_us);
     if sched.phase_us.is_some() && !aligned {
         println!("note: a {period_us} us period does not divide a second; cyclictest runs at its own phase");
     }

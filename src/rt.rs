@@ -283,21 +283,6 @@ impl Histogram {
         self.max_ns = self.max_ns.max(v_ns);
     }
 
-    /// Adds `other`'s values (bins beyond this histogram's range count as overflow).
-    pub fn merge(&mut self, other: &Histogram) {
-        for (us, n) in other.bins.iter().enumerate() {
-            match self.bins.get_mut(us) {
-                Some(b) => *b += n,
-                None => self.overflow += n,
-            }
-        }
-        self.overflow += other.overflow;
-        self.count += other.count;
-        self.sum_ns += other.sum_ns;
-        self.min_ns = self.min_ns.min(other.min_ns);
-        self.max_ns = self.max_ns.max(other.max_ns);
-    }
-
     /// Raises the recorded maximum (for histograms built from binned data).
     pub fn record_max_ns(&mut self, v_ns: u64) {
         self.max_ns = self.max_ns.max(v_ns);
@@ -369,26 +354,6 @@ impl Histogram {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn merged_histograms_count_like_one() {
-        let (mut a, mut b, mut both) = (Histogram::new(10), Histogram::new(10), Histogram::new(10));
-        for v in [500, 2_500, 9_999, 15_000] {
-            a.record_ns(v);
-            both.record_ns(v);
-        }
-        for v in [100, 7_200, 40_000] {
-            b.record_ns(v);
-            both.record_ns(v);
-        }
-        a.merge(&b);
-        assert_eq!(a.count(), both.count());
-        assert_eq!(a.overflow(), 2);
-        assert_eq!((a.min_ns(), a.max_ns()), (100, 40_000));
-        assert_eq!(a.mean_ns(), both.mean_ns());
-        assert_eq!(a.nonzero_bins(), both.nonzero_bins());
-        assert_eq!(a.percentile_us(50.0), both.percentile_us(50.0));
-    }
 
     #[test]
     fn periodic_skips_missed_periods() {

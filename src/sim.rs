@@ -286,6 +286,7 @@ impl Lockstep {
             dlbvs.map(|c| &c.estimate),
         );
         let detail = match decision.preferred_rejection {
+            None if decision.step_scale < 1.0 => "bumpless",
             None => "",
             Some(Rejection::Invalid) => first.detail,
             Some(r) => r.name(),

@@ -93,6 +93,16 @@ fn table2_relations_hold_for_scenario2() {
         h.convergence_iteration.unwrap() as f64 <= 0.7 * d.convergence_iteration.unwrap() as f64,
         "{h:?} {d:?}"
     );
+    // The bumpless switch: where IBVS takes over, the step does not grow.
+    let rows = &hvs[0].rows;
+    let k = rows
+        .iter()
+        .position(|r| r.applied == Some(MethodId::Ibvs))
+        .unwrap();
+    let inf = |dq: [f64; 2]| dq[0].abs().max(dq[1].abs());
+    assert_eq!(rows[k - 1].applied, Some(MethodId::Dlbvs));
+    assert!(inf(rows[k].dq_mm) <= inf(rows[k - 1].dq_mm) * (1.0 + 1e-12));
+    assert_eq!(rows[k].detail, "bumpless");
     // HVS runs the network only until IBVS takes over: the source of its shorter iteration time
     // (the times themselves are measured by `hvs sim` and `cargo bench`, not asserted here).
     let network_iterations = hvs[0].applied_count(Some(MethodId::Dlbvs));
