@@ -12,11 +12,12 @@
 //!   (fallback); if neither has one, the setpoint is held and a miss is counted;
 //! - after `max_consecutive_misses` misses in a row the arbiter enters a safe stop (hold, flagged)
 //!   and leaves it as soon as a usable estimate arrives;
-//! - bumpless switch (optional): when IBVS takes over from DLBVS, its steps are scaled down to no
-//!   more than the last applied DLBVS step (|dq|_inf, at least `bumpless_floor_mm`), so the
-//!   tendon velocity does not jump up at the switch; the cap holds for that IBVS segment until
-//!   the step IBVS asks for exceeds the one it asked for at the switch (the error grew: a
-//!   disturbance, which is then corrected at full gain).
+//! - bumpless switch (optional): when IBVS takes over from DLBVS (Algorithm 1's choice, not a
+//!   fallback), its steps are scaled down to no more than the last applied DLBVS step (|dq|_inf,
+//!   at least `bumpless_floor_mm`), so the tendon velocity does not jump up at the switch; the cap
+//!   holds for that IBVS segment until the step IBVS asks for exceeds the one it asked for at the
+//!   switch (the error grew past it: a disturbance, corrected at the full step from then on). A
+//!   hold forgets the last step, so IBVS resumes after a miss uncapped.
 
 use crate::kinematics::TendonMm;
 
@@ -173,8 +174,8 @@ pub struct Arbiter {
     consecutive_misses: u32,
     total_misses: u64,
     stopped: bool,
-    /// Method and |dq|_inf of the last applied step.
-    last_step: Option<(MethodId, f64)>,
+    /// Method, |dq|_inf and reason of the last applied step (None after a miss).
+    last_step: Option<(MethodId, f64, Reason)>,
     /// Bumpless cap of the current IBVS segment: (cap, step IBVS asked for at the switch).
     ibvs_cap: Option<(f64, f64)>,
 }
@@ -265,7 +266,7 @@ impl Arbiter {
         }
         let asked = amax(&e.dq_mm);
         if self.ibvs_cap.is_none() {
-            if let Some((MethodId::Dlbvs, last)) = self.last_step {
+            if let Some((MethodId::Dlbvs, last, Reason::Preferred)) = self.last_step {
                 self.ibvs_cap = Some((last.max(floor_mm), asked));
             }
         }
@@ -321,7 +322,7 @@ impl Arbiter {
         match chosen {
             Some(e) => {
                 let (e, step_scale) = self.bumpless(e);
-                self.last_step = Some((e.method, amax(&e.dq_mm)));
+                self.last_step = Some((e.method, amax(&e.dq_mm), reason));
                 self.last_applied_frame = Some(e.frame_seq);
                 self.consecutive_misses = 0;
                 self.stopped = false;
@@ -335,6 +336,7 @@ impl Arbiter {
                 }
             }
             None => {
+                self.last_step = None;
                 self.consecutive_misses = self.consecutive_misses.saturating_add(1);
                 self.total_misses += 1;
                 if self.consecutive_misses >= self.cfg.max_consecutive_misses {
@@ -384,13 +386,13 @@ mod tests {
             ..CFG
         });
         let mut q = TendonMm::new(5.0, -4.0);
-        let mut seq = 0;
-        let mut step = |a: &mut Arbiter, q: &mut TendonMm, m: MethodId, dq: [f64; 2]| {
-            seq += 1;
-            let t = seq * 33_000_000;
+        let seq = std::cell::Cell::new(0u64);
+        let step = |a: &mut Arbiter, q: &mut TendonMm, m: MethodId, dq: [f64; 2]| {
+            seq.set(seq.get() + 1);
+            let t = seq.get() * 33_000_000;
             let e = est(
                 m,
-                seq,
+                seq.get(),
                 t,
                 dq,
                 if m == MethodId::Ibvs { 0.1 } else { 0.9 },
@@ -436,6 +438,24 @@ mod tests {
         step(&mut a, &mut q, MethodId::Dlbvs, [0.0, 0.0]);
         let (dq, _) = step(&mut a, &mut q, MethodId::Ibvs, [0.5, 0.0]);
         assert!((dq[0] - 0.01).abs() < 1e-12, "{dq:?}");
+        // A DLBVS fallback inside an IBVS segment does not arm the cap.
+        let t = 100 * 33_000_000;
+        let fallback = est(MethodId::Dlbvs, 100, t, [0.05, 0.0], 0.1, true);
+        let dec = a.decide(t + 1_000_000, &q, None, Some(&fallback));
+        assert_eq!(dec.reason, Reason::Fallback);
+        q = dec.q_mm;
+        seq.set(100);
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Ibvs, [0.4, 0.0]),
+            ([0.4, 0.0], 1.0)
+        );
+        // After a reset (or a miss) nothing is remembered: IBVS starts uncapped.
+        step(&mut a, &mut q, MethodId::Dlbvs, [0.0, 0.0]);
+        a.reset();
+        assert_eq!(
+            step(&mut a, &mut q, MethodId::Ibvs, [0.5, 0.0]),
+            ([0.5, 0.0], 1.0)
+        );
         // Off: nothing is scaled.
         let mut off = Arbiter::new(ArbiterConfig {
             sad_threshold: 0.5,

@@ -1065,19 +1065,28 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
 
 /// cyclictest running beside our loop: one thread on `cpu` at FIFO `prio` (if > 0), memory
 /// locked, a histogram printed when it is stopped with SIGINT. `second_aligned`: its wake-ups
-/// fall on whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`).
+/// fall on whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`). It ends by itself
+/// after `limit_s` and is killed if dropped unfinished, so it never outlives the bench.
 struct Cyclictest {
-    child: std::process::Child,
+    child: Option<std::process::Child>,
 }
 
 impl Cyclictest {
-    fn start(period_us: u64, cpu: usize, prio: i32, second_aligned: bool) -> Result<Self> {
+    fn start(
+        period_us: u64,
+        cpu: usize,
+        prio: i32,
+        second_aligned: bool,
+        limit_s: u64,
+    ) -> Result<Self> {
         let mut cmd = std::process::Command::new("cyclictest");
         cmd.args(["-m", "-q", "-t", "1", "-h", "100000"]).args([
             "-i",
             &period_us.to_string(),
             "-a",
             &cpu.to_string(),
+            "-D",
+            &limit_s.to_string(),
         ]);
         if prio > 0 {
             cmd.args(["-p", &prio.to_string()]);
@@ -1090,18 +1099,30 @@ impl Cyclictest {
             .stderr(std::process::Stdio::piped())
             .spawn()
             .context("starting cyclictest")?;
-        Ok(Self { child })
+        Ok(Self { child: Some(child) })
+    }
+
+    /// Fails if cyclictest has already exited (e.g. it could not get SCHED_FIFO or mlockall).
+    fn check_running(&mut self) -> Result<()> {
+        let child = self.child.as_mut().context("cyclictest already stopped")?;
+        if let Some(status) = child.try_wait().context("cyclictest status")? {
+            let mut err = String::new();
+            if let Some(mut e) = child.stderr.take() {
+                let _ = std::io::Read::read_to_string(&mut e, &mut err);
+            }
+            self.child = None;
+            bail!("cyclictest exited at start ({status}): {}", err.trim());
+        }
+        Ok(())
     }
 
     /// Stops it (SIGINT, as a user's Ctrl-C) and parses its histogram.
-    fn finish(self) -> Result<hvs::rt::Histogram> {
-        let pid = libc::pid_t::try_from(self.child.id()).context("cyclictest pid")?;
+    fn finish(mut self) -> Result<hvs::rt::Histogram> {
+        let child = self.child.take().context("cyclictest already stopped")?;
+        let pid = libc::pid_t::try_from(child.id()).context("cyclictest pid")?;
         // SAFETY: plain kill(2) on our own child, which has not been waited for yet.
         unsafe { libc::kill(pid, libc::SIGINT) };
-        let out = self
-            .child
-            .wait_with_output()
-            .context("waiting for cyclictest")?;
+        let out = child.wait_with_output().context("waiting for cyclictest")?;
         let stdout = String::from_utf8_lossy(&out.stdout);
         hvs::runtime::parse_cyclictest(&stdout).map_err(|e| {
             anyhow::anyhow!(
@@ -1113,12 +1134,25 @@ impl Cyclictest {
     }
 }
 
+impl Drop for Cyclictest {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
 const NS_PER_S: u64 = 1_000_000_000;
 /// cyclictest is spawned in the first 0.3 s of a second, so its thread is up (and, with
 /// `--secaligned`, starts) at the next whole second, after our loop's set-up (~0.5 s).
 const CYCLICTEST_SPAWN_BY_NS: u64 = 300_000_000;
 /// Our loop starts this long after cyclictest's start, so cyclictest covers all of its window.
 const CYCLICTEST_LEAD_NS: u64 = 20_000_000;
+/// When to check that cyclictest got through its start-up (priority, mlockall).
+const CYCLICTEST_CHECK_AFTER: std::time::Duration = std::time::Duration::from_millis(100);
+/// cyclictest's own time limit beyond the phase's duration.
+const CYCLICTEST_LIMIT_EXTRA_S: u64 = 30;
 
 fn cmd_bench_latency(
     config: &Path,
@@ -1151,7 +1185,9 @@ fn cmd_bench_latency(
     // With rt.toml's control.phase_us, cyclictest wakes on whole periods and ours that phase
     // later: a VM stall then delays both at nearly the same instant, and only a stall that
     // begins or ends within the phase counts as late for one of them alone.
-    let aligned = sched.phase_us.is_some() && (NS_PER_S / 1_000).is_multiple_of(period_us);
+    let aligned = sched.phase_us.is_some()
+        && (NS_PER_S / 1_000).is_multiple_of(period_us)
+        && hvs::runtime::period_ns(runtime.rt.control_rate_hz) == period_us * 1_000;
     if sched.phase_us.is_some() && !aligned {
         println!("note: a {period_us} us period does not divide a second; cyclictest runs at its own phase");
     }
@@ -1200,14 +1236,20 @@ fn cmd_bench_latency(
                 // Its own phase: it is up well within half a second.
                 hvs::rt::monotonic_ns() + NS_PER_S / 2
             };
-            let ct = Cyclictest::start(period_us, loop_cpu, ct_prio, aligned)?;
+            // A time limit well past our window, in case we die without stopping it.
+            let limit_s = duration_s.ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S;
+            let mut ct = Cyclictest::start(period_us, loop_cpu, ct_prio, aligned, limit_s)?;
+            std::thread::sleep(CYCLICTEST_CHECK_AFTER);
+            ct.check_running()?;
             let run = hvs::runtime::measure_control_latency(
                 &runtime,
                 duration_s,
                 Some(start_ns + CYCLICTEST_LEAD_NS),
             );
-            let ct = ct.finish()?;
-            Ok((run?, ct))
+            let ct = ct.finish();
+            // Our loop's error first: it is the cause if both failed.
+            let run = run?;
+            Ok((run, ct?))
         })();
         if let Some(mut l) = load {
             let _ = l.kill();
@@ -1220,6 +1262,13 @@ fn cmd_bench_latency(
             run.late_cycles_at,
             run.cycle_time_us,
         );
+        if ct.count() < ours.count() {
+            println!(
+                "note: cyclictest ran {} cycles, fewer than our {}: it did not cover all of our window",
+                ct.count(),
+                ours.count()
+            );
+        }
         let o = hvs::runtime::LatencySummary::of(&ours);
         let c = hvs::runtime::LatencySummary::of(&ct);
         let (o_late, c_late) = (

@@ -233,7 +233,8 @@ const TELEMETRY_POLL: Duration = Duration::from_millis(20);
 /// Longest a waiting consumer sleeps on its wake-up event before it checks for a stop request.
 const WAKEUP_TIMEOUT: Duration = Duration::from_millis(50);
 
-fn period_ns(rate_hz: f64) -> u64 {
+/// A rate as a whole-nanosecond period.
+pub fn period_ns(rate_hz: f64) -> u64 {
     (1e9 / rate_hz).round() as u64
 }
 

@@ -58,7 +58,7 @@ proptest! {
         bumpless_floor_mm in prop::option::of(0.001f64..0.5),
     ) {
         let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, ..CFG });
-        let mut last_step: Option<(MethodId, f64)> = None;
+        let mut last_step: Option<(MethodId, f64, Reason)> = None;
         let mut q = TendonMm::new(q0.0, q0.1);
         let mut last_applied: Option<u64> = None;
         let mut misses = 0u64;
@@ -108,18 +108,22 @@ proptest! {
                         prop_assert_eq!(e.dq_mm[k], given.dq_mm[k] * s);
                     }
                     let inf = e.dq_mm[0].abs().max(e.dq_mm[1].abs());
-                    if let (Some(floor), Policy::Hybrid, MethodId::Ibvs, Some((MethodId::Dlbvs, prev))) =
+                    if let (Some(floor), Policy::Hybrid, MethodId::Ibvs, Some((MethodId::Dlbvs, prev, Reason::Preferred))) =
                         (bumpless_floor_mm, policy, e.method, last_step)
                     {
                         prop_assert!(inf <= prev.max(floor) * (1.0 + 1e-12), "jump {prev} -> {inf}");
                     }
-                    last_step = Some((e.method, inf));
+                    if let (Some(floor), true) = (bumpless_floor_mm, s < 1.0) {
+                        prop_assert!(inf >= floor * (1.0 - 1e-12), "capped below the floor: {inf}");
+                    }
+                    last_step = Some((e.method, inf, decision.reason));
                     prop_assert!(matches!(decision.reason, Reason::Preferred | Reason::Fallback));
                     prop_assert_eq!(decision.reason == Reason::Preferred, e.method == decision.preferred);
                     last_applied = Some(e.frame_seq);
                     run = 0;
                 }
                 None => {
+                    last_step = None;
                     prop_assert!(!usable, "a usable estimate was passed over");
                     prop_assert_eq!(decision.q_mm, q, "a hold must keep the setpoint");
                     misses += 1;
