@@ -1258,9 +1258,9 @@ fn cmd_bench_latency(
         let (run, ct) = measured?;
         let (ours, rt_status, late_at, cycle_time) = (
             run.wake,
-            run.rt_status,
-            run.late_cycles_at,
-            run.cycle_time_us,
+            run.timing.rt_status,
+            run.timing.late_cycles_at,
+            run.timing.cycle_time_us,
         );
         if ct.count() < ours.count() {
             println!(

@@ -147,18 +147,14 @@ impl Validate for RuntimeConfig {
             }
         }
         let period_us = 1e6 / self.control_rate_hz;
-        if f64::from(self.control.spin_us) >= period_us {
-            return Err(c.error(
-                "control.spin_us",
-                self.control.spin_us,
-                format!("less than the control period ({period_us:.0} us)"),
-            ));
-        }
-        if let Some(phase_us) = self.control.phase_us {
-            if f64::from(phase_us) >= period_us {
+        for (field, value) in [
+            ("control.spin_us", Some(self.control.spin_us)),
+            ("control.phase_us", self.control.phase_us),
+        ] {
+            if let Some(v) = value.filter(|&v| f64::from(v) >= period_us) {
                 return Err(c.error(
-                    "control.phase_us",
-                    phase_us,
+                    field,
+                    v,
                     format!("less than the control period ({period_us:.0} us)"),
                 ));
             }
@@ -1001,19 +997,21 @@ impl ControlLoop {
         spin_ns: u64,
         mut keep_going: impl FnMut(u64, u64) -> bool,
     ) -> Result<(), RuntimeError> {
-        let now = rt::monotonic_ns();
+        let mut now = rt::monotonic_ns();
         let mut clock = match self.phase_ns {
             Some(phase_ns) => Periodic::aligned(now, self.period_ns, phase_ns),
             None => Periodic::new(now, self.period_ns),
         };
         let mut n = 0u64;
-        while keep_going(n, rt::monotonic_ns()) {
+        while keep_going(n, now) {
             let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
             if !self.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
                 break;
             }
             n += 1;
-            clock.advance(rt::monotonic_ns());
+            // One clock read per cycle serves the schedule and the stop test.
+            now = rt::monotonic_ns();
+            clock.advance(now);
         }
         Ok(())
     }
@@ -1394,11 +1392,8 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
 pub struct LatencyRun {
     /// Wake-up latency of every cycle (the figure cyclictest measures).
     pub wake: rt::Histogram,
-    /// The first late cycles: (cycle index, wake-up latency in us).
-    pub late_cycles_at: Vec<(u64, u64)>,
-    /// Compute time of the cycles (us).
-    pub cycle_time_us: LatencySummary,
-    pub rt_status: String,
+    /// The loop's own figures (late cycles, cycle time, RT status), as `hvs control` reports.
+    pub timing: LoopTiming,
 }
 
 /// Runs the real control loop (real services, no estimators) at `control_rate_hz` for
@@ -1421,10 +1416,8 @@ pub fn measure_control_latency(
         let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
         lp.run_periodic(spin_ns, |_, now| now < t_end)?;
         Ok(LatencyRun {
-            late_cycles_at: lp.late_at.to_vec(),
-            cycle_time_us: LatencySummary::of(&lp.compute),
+            timing: lp.timing(&status),
             wake: lp.wake,
-            rt_status: status.describe(),
         })
     })
     .join()
