@@ -279,12 +279,17 @@ pub fn wakeup(
     node: &Node<ipc::Service>,
     name: &str,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-    let event_name = format!("{name}/ready");
+    let event_name = wakeup_name(name);
     let service_name = to_service_name(&event_name)?;
     node.service_builder(&service_name)
         .event()
         .open_or_create()
         .map_err(|e| service_err(&event_name)(format!("{e:?}")))
+}
+
+/// The name of the event service that announces new samples on the service `name`.
+pub fn wakeup_name(name: &str) -> String {
+    format!("{name}/ready")
 }
 
 /// Key of the command entry on the command blackboard.
@@ -317,16 +322,26 @@ pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<Comma
         .map_err(|e| service_err(name)(format!("{e:?}")))
 }
 
-/// Blocks until `listener` is notified or `timeout` passes. A signal interrupting the wait
-/// (SIGINT/SIGTERM) is not an error: the caller's next `Node::wait` reports the stop request.
+/// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it; a
+/// [`Node`] created with its default signal handling installs it). An atomic swap and no system
+/// call, unlike `Node::wait(ZERO)` (a `nanosleep`): for the control cycle. It consumes the
+/// request, so the caller must act on `true`.
+pub fn take_stop_request() -> bool {
+    iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
+}
+
+/// Blocks until `listener` (of the event service `service`, named in errors) is notified or
+/// `timeout` passes. A signal interrupting the wait (SIGINT/SIGTERM) is not an error: the
+/// caller's next `Node::wait` reports the stop request.
 pub fn wait_for_event(
     listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    service: &str,
     timeout: core::time::Duration,
 ) -> Result<(), IpcError> {
     use iceoryx2::port::listener::ListenerWaitError;
     match listener.timed_wait(|_| {}, timeout) {
         Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-        Err(e) => Err(service_err("listener")(format!("wait: {e:?}"))),
+        Err(e) => Err(service_err(service)(format!("listener wait: {e:?}"))),
     }
 }
 

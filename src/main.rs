@@ -129,11 +129,8 @@ enum Command {
     /// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
     /// end of a replay.
     Capture {
-        #[arg(long, default_value = "rt-config/rt.toml")]
-        config: PathBuf,
-        /// Override the instance name of rt.toml (service prefix).
-        #[arg(long)]
-        instance: Option<String>,
+        #[command(flatten)]
+        rt: RuntimeArgs,
         /// Stop after this many frames.
         #[arg(long)]
         frames: Option<u64>,
@@ -149,27 +146,21 @@ enum Command {
     },
     /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
     Plant {
-        #[arg(long, default_value = "rt-config/rt.toml")]
-        config: PathBuf,
-        #[arg(long)]
-        instance: Option<String>,
+        #[command(flatten)]
+        rt: RuntimeArgs,
     },
     /// Runtime process: one estimator on every new frame (read in place), estimates out.
     Infer {
-        #[arg(long, default_value = "rt-config/rt.toml")]
-        config: PathBuf,
-        #[arg(long)]
-        instance: Option<String>,
+        #[command(flatten)]
+        rt: RuntimeArgs,
         /// ibvs or dlbvs.
         #[arg(long)]
         method: Method,
     },
     /// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
     Control {
-        #[arg(long, default_value = "rt-config/rt.toml")]
-        config: PathBuf,
-        #[arg(long)]
-        instance: Option<String>,
+        #[command(flatten)]
+        rt: RuntimeArgs,
         /// hvs, ibvs or dlbvs (the arbiter's policy).
         #[arg(long, default_value = "hvs")]
         method: Method,
@@ -183,10 +174,8 @@ enum Command {
     /// Launch and supervise plant, capture, the estimators and control as separate processes;
     /// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
     Run {
-        #[arg(long, default_value = "rt-config/rt.toml")]
-        config: PathBuf,
-        #[arg(long)]
-        instance: Option<String>,
+        #[command(flatten)]
+        rt: RuntimeArgs,
         #[arg(long, default_value = "hvs")]
         method: Method,
         #[arg(long, default_value_t = 15.0)]
@@ -270,6 +259,11 @@ enum BenchCommand {
         /// Write the figures (and the environment) as JSON here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Skip the A/A control: after each phase, a second cyclictest in our loop's place
+        /// (its priority and phase) beside the first, which shows how far two identical
+        /// samplers of the same machine differ in late cycles.
+        #[arg(long)]
+        no_aa: bool,
     },
     /// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each).
     Dlbvs {
@@ -371,20 +365,17 @@ fn run() -> Result<()> {
                     duration_s,
                     end_to_end_s,
                     out,
+                    no_aa,
                 },
-        } => cmd_bench_latency(&config, duration_s, end_to_end_s, out),
+        } => cmd_bench_latency(&config, duration_s, end_to_end_s, out, !no_aa),
         Command::Calibrate { config, jobs, out } => cmd_calibrate(&config, jobs, out),
-        Command::Plant { config, instance } => {
-            let runtime = load_runtime(&config, instance)?;
+        Command::Plant { rt } => {
+            let runtime = rt.load()?;
             hvs::runtime::plant(&runtime, None)?;
             Ok(())
         }
-        Command::Infer {
-            config,
-            instance,
-            method,
-        } => {
-            let runtime = load_runtime(&config, instance)?;
+        Command::Infer { rt, method } => {
+            let runtime = rt.load()?;
             let id = match method {
                 Method::Ibvs => hvs::hybrid::MethodId::Ibvs,
                 Method::Dlbvs => hvs::hybrid::MethodId::Dlbvs,
@@ -394,13 +385,12 @@ fn run() -> Result<()> {
             Ok(())
         }
         Command::Control {
-            config,
-            instance,
+            rt,
             method,
             cycles,
             timing_out,
         } => {
-            let runtime = load_runtime(&config, instance)?;
+            let runtime = rt.load()?;
             let timing = hvs::runtime::control(&runtime, method, cycles)?;
             tracing::info!(
                 "control: {} cycles, wake-up p50 {} us p99 {} us max {:.0} us, {} overruns",
@@ -416,8 +406,7 @@ fn run() -> Result<()> {
             Ok(())
         }
         Command::Run {
-            config,
-            instance,
+            rt,
             method,
             duration_s,
             out,
@@ -425,7 +414,7 @@ fn run() -> Result<()> {
             if !(duration_s.is_finite() && duration_s > 0.0) {
                 bail!("--duration-s {duration_s}: must be a positive number of seconds");
             }
-            let runtime = load_runtime(&config, instance)?;
+            let runtime = rt.load()?;
             let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/rt-{}", method.name())));
             let r = hvs::runtime::run(&runtime, method, duration_s, &out)?;
             println!(
@@ -445,14 +434,13 @@ fn run() -> Result<()> {
             Ok(())
         }
         Command::Capture {
-            config,
-            instance,
+            rt,
             frames,
             replay,
             v4l2,
             record,
         } => {
-            let runtime = load_runtime(&config, instance)?;
+            let runtime = rt.load()?;
             let source = match (replay, v4l2) {
                 (Some(file), _) => hvs::runtime::CaptureSource::Replay(file),
                 (None, Some(device)) => hvs::runtime::CaptureSource::V4l2(device),
@@ -708,15 +696,27 @@ fn cmd_basin(
     Ok(())
 }
 
-fn load_runtime(config: &Path, instance: Option<String>) -> Result<hvs::runtime::Runtime> {
-    let mut runtime = hvs::runtime::Runtime::load(config)?;
-    if let Some(name) = instance {
-        if !hvs::config::valid_name(&name) {
-            bail!("--instance {name:?}: use [A-Za-z0-9_-]");
+/// The runtime processes' common arguments: which rt.toml, and which instance of it.
+#[derive(clap::Args, Debug)]
+struct RuntimeArgs {
+    #[arg(long, default_value = "rt-config/rt.toml")]
+    config: PathBuf,
+    /// Override the instance name of rt.toml (the prefix of its iceoryx2 services).
+    #[arg(long)]
+    instance: Option<String>,
+}
+
+impl RuntimeArgs {
+    fn load(self) -> Result<hvs::runtime::Runtime> {
+        let mut runtime = hvs::runtime::Runtime::load(&self.config)?;
+        if let Some(name) = self.instance {
+            if !hvs::config::valid_name(&name) {
+                bail!("--instance {name:?}: use [A-Za-z0-9_-]");
+            }
+            runtime.rt.instance = name;
         }
-        runtime.rt.instance = name;
+        Ok(runtime)
     }
-    Ok(runtime)
 }
 
 fn cmd_report(roots: &[PathBuf], paper_path: &Path, out: &Path) -> Result<()> {
@@ -1064,8 +1064,9 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
 }
 
 /// cyclictest running beside our loop: one thread on `cpu` at FIFO `prio` (if > 0), memory
-/// locked, a histogram printed when it is stopped with SIGINT. `second_aligned`: its wake-ups
-/// fall on whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`). It ends by itself
+/// locked, a histogram printed when it is stopped with SIGINT. `aligned_offset_us`: its wake-ups
+/// fall this long after whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`),
+/// starting at the next whole second. It ends by itself
 /// after `limit_s` and is killed if dropped unfinished, so it never outlives the bench.
 struct Cyclictest {
     child: Option<std::process::Child>,
@@ -1076,7 +1077,7 @@ impl Cyclictest {
         period_us: u64,
         cpu: usize,
         prio: i32,
-        second_aligned: bool,
+        aligned_offset_us: Option<u64>,
         limit_s: u64,
     ) -> Result<Self> {
         let mut cmd = std::process::Command::new("cyclictest");
@@ -1091,8 +1092,14 @@ impl Cyclictest {
         if prio > 0 {
             cmd.args(["-p", &prio.to_string()]);
         }
-        if second_aligned {
-            cmd.arg("--secaligned");
+        match aligned_offset_us {
+            Some(0) => {
+                cmd.arg("--secaligned");
+            }
+            Some(us) => {
+                cmd.arg(format!("--secaligned={us}"));
+            }
+            None => {}
         }
         let child = cmd
             .stdout(std::process::Stdio::piped())
@@ -1154,11 +1161,87 @@ const CYCLICTEST_CHECK_AFTER: std::time::Duration = std::time::Duration::from_mi
 /// cyclictest's own time limit beyond the phase's duration.
 const CYCLICTEST_LIMIT_EXTRA_S: u64 = 30;
 
+/// One sampler's wake-up figures in a latency phase: summary, cycles woken later than one
+/// period, cycles.
+struct Sampled {
+    latency: hvs::runtime::LatencySummary,
+    late: u64,
+    cycles: u64,
+}
+
+impl Sampled {
+    fn of(h: &hvs::rt::Histogram, late_ns: u64) -> Self {
+        Self {
+            latency: hvs::runtime::LatencySummary::of(h),
+            late: h.count_at_or_above_ns(late_ns),
+            cycles: h.count(),
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({ "cycles": self.cycles, "latency_us": self.latency,
+                            "late_cycles": self.late })
+    }
+
+    fn print(&self, phase: &str, who: &str) {
+        let l = &self.latency;
+        println!(
+            "{phase:>6}  {who:>16}: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {} / {}",
+            l.p50, l.p99, l.p999, l.max, self.late, self.cycles
+        );
+    }
+}
+
+/// The whole second at which a cyclictest with `--secaligned` spawned right after this returns
+/// starts: the next one, after waiting for a new second if too much of this one is gone.
+fn secaligned_start_ns() -> u64 {
+    let now = hvs::rt::monotonic_ns();
+    let mut second = now / NS_PER_S + 1;
+    if now % NS_PER_S > CYCLICTEST_SPAWN_BY_NS {
+        hvs::rt::sleep_until_ns(second * NS_PER_S);
+        second += 1;
+    }
+    second * NS_PER_S
+}
+
+/// One side-by-side window of two cyclictests on one CPU: `first` as beside our loop, `second`
+/// in our loop's place (its priority, its phase after `first`'s wake-ups, inside `first`'s
+/// window). Both are identical samplers, so how far their late cycles differ is the noise of
+/// comparing two samplers of this machine, whatever the loop.
+struct AaSpec {
+    period_us: u64,
+    cpu: usize,
+    first_prio: i32,
+    second_prio: i32,
+    second_phase_us: u64,
+    duration_s: f64,
+}
+
+fn cyclictest_aa(spec: &AaSpec) -> Result<(hvs::rt::Histogram, hvs::rt::Histogram)> {
+    let start_ns = secaligned_start_ns();
+    let limit_s = spec.duration_s.ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S;
+    let mut first = Cyclictest::start(spec.period_us, spec.cpu, spec.first_prio, Some(0), limit_s)?;
+    let mut second = Cyclictest::start(
+        spec.period_us,
+        spec.cpu,
+        spec.second_prio,
+        Some(spec.second_phase_us),
+        limit_s,
+    )?;
+    std::thread::sleep(CYCLICTEST_CHECK_AFTER);
+    first.check_running()?;
+    second.check_running()?;
+    hvs::rt::sleep_until_ns(start_ns + CYCLICTEST_LEAD_NS + (spec.duration_s * 1e9) as u64);
+    let second = second.finish()?;
+    Ok((first.finish()?, second))
+}
+
 fn cmd_bench_latency(
     config: &Path,
     duration_s: f64,
     end_to_end_s: f64,
     out: Option<PathBuf>,
+    aa_control: bool,
 ) -> Result<()> {
     if !(duration_s.is_finite() && duration_s >= 1.0) {
         bail!("--duration-s {duration_s}: at least 1 second");
@@ -1223,22 +1306,15 @@ fn cmd_bench_latency(
         );
         let measured = (|| -> Result<_> {
             let start_ns = if aligned {
-                // --secaligned starts on the next whole second after cyclictest's thread is
-                // up; spawn early in a second so that this is the one after now.
-                let now = hvs::rt::monotonic_ns();
-                let mut second = now / NS_PER_S + 1;
-                if now % NS_PER_S > CYCLICTEST_SPAWN_BY_NS {
-                    hvs::rt::sleep_until_ns(second * NS_PER_S);
-                    second += 1;
-                }
-                second * NS_PER_S
+                secaligned_start_ns()
             } else {
                 // Its own phase: it is up well within half a second.
                 hvs::rt::monotonic_ns() + NS_PER_S / 2
             };
             // A time limit well past our window, in case we die without stopping it.
             let limit_s = duration_s.ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S;
-            let mut ct = Cyclictest::start(period_us, loop_cpu, ct_prio, aligned, limit_s)?;
+            let mut ct =
+                Cyclictest::start(period_us, loop_cpu, ct_prio, aligned.then_some(0), limit_s)?;
             std::thread::sleep(CYCLICTEST_CHECK_AFTER);
             ct.check_running()?;
             let run = hvs::runtime::measure_control_latency(
@@ -1248,14 +1324,28 @@ fn cmd_bench_latency(
             );
             let ct = ct.finish();
             // Our loop's error first: it is the cause if both failed.
-            let run = run?;
-            Ok((run, ct?))
+            let (run, ct) = (run?, ct?);
+            let aa = match (aa_control && aligned, sched.phase_us) {
+                (true, Some(phase_us)) => {
+                    println!("{phase}: A/A control, cyclictest in our loop's place (FIFO {}, {phase_us} us after the first) beside cyclictest (FIFO {ct_prio}) for {duration_s} s ...", sched.fifo_priority);
+                    Some(cyclictest_aa(&AaSpec {
+                        period_us,
+                        cpu: loop_cpu,
+                        first_prio: ct_prio,
+                        second_prio: sched.fifo_priority,
+                        second_phase_us: u64::from(phase_us),
+                        duration_s,
+                    })?)
+                }
+                _ => None,
+            };
+            Ok((run, ct, aa))
         })();
         if let Some(mut l) = load {
             let _ = l.kill();
             let _ = l.wait();
         }
-        let (run, ct) = measured?;
+        let (run, ct, aa) = measured?;
         let (ours, rt_status, late_at, cycle_time) = (
             run.wake,
             run.timing.rt_status,
@@ -1269,35 +1359,45 @@ fn cmd_bench_latency(
                 ours.count()
             );
         }
-        let o = hvs::runtime::LatencySummary::of(&ours);
-        let c = hvs::runtime::LatencySummary::of(&ct);
-        let (o_late, c_late) = (
-            ours.count_at_or_above_ns(late_ns),
-            ct.count_at_or_above_ns(late_ns),
-        );
+        let (o, c) = (Sampled::of(&ours, late_ns), Sampled::of(&ct, late_ns));
+        let aa =
+            aa.map(|(first, second)| (Sampled::of(&first, late_ns), Sampled::of(&second, late_ns)));
+        let (mut ours_json, mut ct_json) = (o.json(), c.json());
+        ours_json["late_cycles_at"] = serde_json::json!(late_at);
+        ours_json["cycle_time_us"] = serde_json::json!(cycle_time);
+        ours_json["rt_status"] = serde_json::json!(rt_status);
+        ours_json["histogram_us"] = serde_json::json!(ours.nonzero_bins());
+        ct_json["histogram_us"] = serde_json::json!(ct.nonzero_bins());
         results.push(serde_json::json!({
             "phase": phase,
-            "ours": { "cycles": ours.count(), "latency_us": o, "late_cycles": o_late,
-                      "late_cycles_at": late_at, "cycle_time_us": cycle_time,
-                      "rt_status": rt_status, "histogram_us": ours.nonzero_bins() },
-            "cyclictest": { "cycles": ct.count(), "latency_us": c, "late_cycles": c_late,
-                            "histogram_us": ct.nonzero_bins() },
-            "ratio_p99": o.p99 / c.p99,
+            "ours": ours_json,
+            "cyclictest": ct_json,
+            "ratio_p99": o.latency.p99 / c.latency.p99,
+            "aa_control": aa.as_ref().map(|(f, s)| serde_json::json!({
+                "cyclictest": f.json(),
+                "cyclictest_in_our_place": s.json(),
+                "ratio_p99": s.latency.p99 / f.latency.p99,
+            })),
         }));
-        for (who, l, late, n) in [
-            ("ours", &o, o_late, ours.count()),
-            ("cyclictest", &c, c_late, ct.count()),
-        ] {
+        o.print(phase, "ours");
+        c.print(phase, "cyclictest");
+        println!(
+            "{phase:>6}  ratio ours / cyclictest: p99 {:.2}x, p99.9 {:.2}x, late cycles {} vs {}  ({rt_status})",
+            o.latency.p99 / c.latency.p99,
+            o.latency.p999 / c.latency.p999,
+            o.late,
+            c.late,
+        );
+        if let Some((f, s)) = &aa {
+            s.print(phase, "A/A in our place");
+            f.print(phase, "A/A cyclictest");
             println!(
-                "{phase:>6}  {who:>10}: p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, late {late} / {n}",
-                l.p50, l.p99, l.p999, l.max
+                "{phase:>6}  A/A ratio (two cyclictests in the same places): p99 {:.2}x, late cycles {} vs {}",
+                s.latency.p99 / f.latency.p99,
+                s.late,
+                f.late,
             );
         }
-        println!(
-            "{phase:>6}  ratio ours / cyclictest: p99 {:.2}x, p99.9 {:.2}x  ({rt_status})",
-            o.p99 / c.p99,
-            o.p999 / c.p999,
-        );
     }
     let mut end_to_end = serde_json::Value::Null;
     if end_to_end_s > 0.0 {

@@ -123,6 +123,30 @@ pub fn setup(cfg: &SchedConfig) -> RtStatus {
     status
 }
 
+/// Takes `cpu` out of the calling thread's CPU set (for helper threads of a real-time process,
+/// kept off the real-time loop's CPU). Refuses to leave the thread no CPU.
+pub fn avoid_cpu(cpu: usize) -> Result<(), String> {
+    // SAFETY: cpu_set_t is plain data; CPU_CLR/CPU_COUNT index within it (checked first).
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        let size = core::mem::size_of::<libc::cpu_set_t>();
+        if cpu >= 8 * size {
+            return Err(format!("CPU {cpu} is beyond the CPU set"));
+        }
+        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+            return Err(os_error("sched_getaffinity"));
+        }
+        libc::CPU_CLR(cpu, &mut set);
+        if libc::CPU_COUNT(&set) == 0 {
+            return Err(format!("CPU {cpu} is the only CPU this thread may use"));
+        }
+        if libc::sched_setaffinity(0, size, &set) != 0 {
+            return Err(os_error(&format!("keep off CPU {cpu}")));
+        }
+    }
+    Ok(())
+}
+
 /// The PM QoS request stays in force while the file is open: keep it for the process's life.
 fn hold_zero_dma_latency() -> std::io::Result<()> {
     use std::io::Write;

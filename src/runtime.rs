@@ -611,6 +611,7 @@ pub fn infer(
     let sub = subscriber(&frames, "frames subscriber")?;
     let publ = publisher(&estimates, "estimate publisher")?;
     let frames_ready = ipc::wakeup(&node, &rt_cfg.service("frames"))?;
+    let frames_event = ipc::wakeup_name(&rt_cfg.service("frames"));
     let listener = frames_ready
         .listener_builder()
         .create()
@@ -623,7 +624,7 @@ pub fn infer(
             .map_err(|e| port_err("frames receive")(format!("{e:?}")))?
         else {
             // Sleep until capture announces a frame; the timeout keeps SIGINT/SIGTERM prompt.
-            ipc::wait_for_event(&listener, WAKEUP_TIMEOUT)?;
+            ipc::wait_for_event(&listener, &frames_event, WAKEUP_TIMEOUT)?;
             continue;
         };
         let frame: &Frame = sample.payload();
@@ -728,6 +729,7 @@ fn telemetry_thread(
     service: String,
     depth: usize,
     mut ring: heapless::spsc::Consumer<'static, ipc::TelemetryMsg, TELEMETRY_RING>,
+    control_cpu: Option<usize>,
 ) -> Result<TelemetryThread, RuntimeError> {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
@@ -735,6 +737,13 @@ fn telemetry_thread(
     let handle = std::thread::Builder::new()
         .name("telemetry".into())
         .spawn(move || {
+            // Not on the control loop's CPU: its wake-ups and system calls would land in the
+            // loop's cycles.
+            if let Some(cpu) = control_cpu {
+                if let Err(e) = rt::avoid_cpu(cpu) {
+                    tracing::warn!("telemetry thread: {e}; it may share the control CPU");
+                }
+            }
             let setup = || -> Result<_, IpcError> {
                 let node = iceoryx2::prelude::NodeBuilder::new()
                     .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::Disabled)
@@ -808,7 +817,9 @@ fn telemetry_thread(
 /// (tests/zero_alloc.rs): commands are written in place into the command blackboard, telemetry
 /// goes through a lock-free ring to a publisher thread.
 pub struct ControlLoop {
-    node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    /// SIGINT/SIGTERM arrived before the first cycle.
+    stop_requested: bool,
     sub_ibvs: Sub<ipc::EstimateMsg>,
     sub_dlbvs: Sub<ipc::EstimateMsg>,
     command: iceoryx2::port::writer::EntryHandleMut<
@@ -886,12 +897,15 @@ impl ControlLoop {
             rt_cfg.service("telemetry"),
             rt_cfg.rt.telemetry_depth,
             consumer,
+            rt_cfg.rt.control.cpu,
         )?;
         let sub_ibvs = subscriber(&est_ibvs, "IBVS estimate subscriber")?;
         let sub_dlbvs = subscriber(&est_dlbvs, "DLBVS estimate subscriber")?;
         // Warm-up: the first call of each port operation initialises lazily (allocates); do it
         // here, before the loop, so that no cycle allocates.
-        let _ = node.wait(Duration::ZERO);
+        // (The stop check initialises iceoryx2's signal handler; a request already pending is
+        // kept for the first cycle.)
+        let stop_requested = ipc::take_stop_request();
         let _ = sub_ibvs.receive();
         let _ = sub_dlbvs.receive();
         command.update_with_copy(ipc::CommandMsg {
@@ -908,7 +922,8 @@ impl ControlLoop {
             telemetry: producer,
             telemetry_dropped: 0,
             _telemetry_thread: thread,
-            node,
+            _node: node,
+            stop_requested,
             task: ControlTask::new(arbiter, timing, start),
             period_ns: period_ns(rt_cfg.rt.control_rate_hz),
             phase_ns: rt_cfg.rt.control.phase_us.map(|us| u64::from(us) * 1_000),
@@ -932,7 +947,8 @@ impl ControlLoop {
             // Full after LATE_CYCLES_KEPT: the count goes on, the list stops.
             let _ = self.late_at.push((self.cycles, latency_ns / 1_000));
         }
-        if self.node.wait(Duration::ZERO).is_err() {
+        if self.stop_requested || ipc::take_stop_request() {
+            self.stop_requested = true;
             return Ok(false);
         }
         for sub in [&self.sub_ibvs, &self.sub_dlbvs] {
@@ -1140,6 +1156,7 @@ pub fn run(
     let sub_t = subscriber(&telemetry, "telemetry subscriber")?;
     let sub_p = subscriber(&plant_states, "plant subscriber")?;
     let telemetry_ready = ipc::wakeup(&node, &rt_cfg.service("telemetry"))?;
+    let telemetry_event = ipc::wakeup_name(&rt_cfg.service("telemetry"));
     let listener = telemetry_ready
         .listener_builder()
         .create()
@@ -1189,32 +1206,23 @@ pub fn run(
     }
 
     let t0 = rt::monotonic_ns();
-    let mut rows: Vec<ipc::TelemetryMsg> = Vec::new();
-    let mut plant_at: Vec<[f64; 2]> = Vec::new();
-    let mut last_q = rt_cfg.rt.plant.start_q_mm;
-    let (mut lost, mut restarts) = (0u64, 0u64);
+    let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
+    let mut restarts = 0u64;
     let mut failure = None;
-    let drain = |rows: &mut Vec<ipc::TelemetryMsg>,
-                 plant_at: &mut Vec<[f64; 2]>,
-                 last_q: &mut [f64; 2],
-                 lost: &mut u64| {
+    let drain = |rec: &mut Recording| {
         while let Ok(Some(s)) = sub_p.receive() {
-            *last_q = s.q_rest_mm;
+            rec.plant_q_mm = s.q_rest_mm;
         }
         while let Ok(Some(s)) = sub_t.receive() {
-            let m = *s.payload();
-            let expected = rows.last().map_or(1, |r| r.seq + 1);
-            *lost += m.seq.saturating_sub(expected);
-            rows.push(m);
-            plant_at.push(*last_q);
+            rec.push(*s.payload());
         }
     };
     while node.wait(Duration::ZERO).is_ok() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s
     {
         // Woken by the control process's telemetry; the timeout bounds how late a crashed
         // child or SIGINT is noticed.
-        ipc::wait_for_event(&listener, WAKEUP_TIMEOUT)?;
-        drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
+        ipc::wait_for_event(&listener, &telemetry_event, WAKEUP_TIMEOUT)?;
+        drain(&mut rec);
         for c in children.iter_mut() {
             if let Ok(Some(status)) = c.proc.try_wait() {
                 if c.restart {
@@ -1236,39 +1244,53 @@ pub fn run(
             stop_child(c, Duration::from_secs(1));
         }
     }
-    drain(&mut rows, &mut plant_at, &mut last_q, &mut lost);
+    drain(&mut rec);
     let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
     if let Some(f) = failure {
         return Err(RuntimeError::Other(format!("run stopped: {f}")));
     }
-    let record = record_run(
-        rt_cfg,
-        method,
-        &rows,
-        &plant_at,
-        last_q,
-        lost,
-        restarts,
-        elapsed_s,
-        &timing_path,
-        out,
-    )?;
-    Ok(record)
+    record_run(rt_cfg, method, &rec, restarts, elapsed_s, &timing_path, out)
 }
 
-#[allow(clippy::too_many_arguments)]
+/// The recorder's copy of the control loop's telemetry, each sample beside the plant's
+/// newest state when it arrived.
+struct Recording {
+    rows: Vec<ipc::TelemetryMsg>,
+    plant_at: Vec<[f64; 2]>,
+    /// The plant's newest tendon displacements (mm).
+    plant_q_mm: [f64; 2],
+    /// Samples missing from the sequence.
+    lost: u64,
+}
+
+impl Recording {
+    fn new(start_q_mm: [f64; 2]) -> Self {
+        Self {
+            rows: Vec::new(),
+            plant_at: Vec::new(),
+            plant_q_mm: start_q_mm,
+            lost: 0,
+        }
+    }
+
+    fn push(&mut self, m: ipc::TelemetryMsg) {
+        let expected = self.rows.last().map_or(1, |r| r.seq + 1);
+        self.lost += m.seq.saturating_sub(expected);
+        self.rows.push(m);
+        self.plant_at.push(self.plant_q_mm);
+    }
+}
+
 fn record_run(
     rt_cfg: &Runtime,
     method: crate::config::Method,
-    rows: &[ipc::TelemetryMsg],
-    plant_at: &[[f64; 2]],
-    final_q: [f64; 2],
-    lost: u64,
+    rec: &Recording,
     restarts: u64,
     duration_s: f64,
     timing_path: &Path,
     out: &Path,
 ) -> Result<RunRecord, RuntimeError> {
+    let (rows, plant_at, final_q, lost) = (&rec.rows, &rec.plant_at, rec.plant_q_mm, rec.lost);
     let io = |p: &Path| {
         let p = p.to_path_buf();
         move |e: std::io::Error| RuntimeError::Other(format!("{}: {e}", p.display()))
