@@ -448,4 +448,45 @@ mod tests {
         assert!(status.best_effort.is_empty());
         assert!(status.describe().contains("SCHED_FIFO: no"));
     }
+
+    fn allowed_cpus() -> Vec<usize> {
+        // SAFETY: plain data out-parameter of the right size.
+        unsafe {
+            let mut set: libc::cpu_set_t = core::mem::zeroed();
+            assert_eq!(
+                libc::sched_getaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &mut set),
+                0
+            );
+            (0..8 * core::mem::size_of::<libc::cpu_set_t>())
+                .filter(|&c| libc::CPU_ISSET(c, &set))
+                .collect()
+        }
+    }
+
+    #[test]
+    fn avoid_cpu_takes_one_cpu_out_and_never_the_last() {
+        // In a thread of its own: affinity is per thread.
+        std::thread::spawn(|| {
+            let before = allowed_cpus();
+            let first = before[0];
+            if before.len() > 1 {
+                avoid_cpu(first).unwrap();
+                let after = allowed_cpus();
+                assert!(!after.contains(&first));
+                assert_eq!(after.len(), before.len() - 1);
+            }
+            // Down to one CPU: taking it out as well is refused and changes nothing.
+            let left = allowed_cpus();
+            for &c in &left[1..] {
+                avoid_cpu(c).unwrap();
+            }
+            let only = allowed_cpus();
+            assert_eq!(only.len(), 1);
+            assert!(avoid_cpu(only[0]).unwrap_err().contains("only CPU"));
+            assert_eq!(allowed_cpus(), only);
+            assert!(avoid_cpu(usize::MAX).unwrap_err().contains("beyond"));
+        })
+        .join()
+        .unwrap();
+    }
 }

@@ -157,15 +157,13 @@ fn scenario_runs_are_byte_identical() {
 fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
     let dir = common::tmpdir("report");
     let hvs = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_hvs"))
-            .args(args)
-            .current_dir(common::repo())
-            .output()
-            .unwrap()
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hvs"));
+        cmd.args(args).current_dir(common::repo());
+        cmd
     };
     let runs = dir.join("runs");
     let scenario = common::scenario("scenario2-table2.toml");
-    let out = hvs(&[
+    common::succeed(&mut hvs(&[
         "sim",
         "--scenario",
         scenario.to_str().unwrap(),
@@ -173,24 +171,14 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
         "hvs,dlbvs",
         "--out",
         runs.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ]));
     let report_dir = dir.join("report");
-    let out = hvs(&[
+    common::succeed(&mut hvs(&[
         "report",
         runs.to_str().unwrap(),
         "--out",
         report_dir.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    ]));
     let md = String::from_utf8(common::read(&report_dir.join("report.md"))).unwrap();
     assert!(
         md.contains("| scenario2-table2 | HVS | 0 | (10.00, -8.00) | Yes |"),
@@ -214,7 +202,9 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
         runs.to_str().unwrap(),
         "--out",
         report_dir.to_str().unwrap(),
-    ]);
+    ])
+    .output()
+    .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(
@@ -226,26 +216,21 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
 #[test]
 fn sweep_reports_completion_per_method() {
     let dir = common::tmpdir("sweep");
-    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args([
-            "sweep",
-            "--starts",
-            "2",
-            "--pairs",
-            "1",
-            "--methods",
-            "hvs,ibvs",
-        ])
-        .arg("--scenario")
-        .arg(common::scenario("sweep.toml"))
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::succeed(
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args([
+                "sweep",
+                "--starts",
+                "2",
+                "--pairs",
+                "1",
+                "--methods",
+                "hvs,ibvs",
+            ])
+            .arg("--scenario")
+            .arg(common::scenario("sweep.toml"))
+            .arg("--out")
+            .arg(&dir),
     );
     let json: serde_json::Value =
         serde_json::from_slice(&common::read(&dir.join("sweep.json"))).unwrap();

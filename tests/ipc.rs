@@ -25,6 +25,24 @@ fn spawn_capture(instance: &str, frames: Option<u64>) -> Child {
     cmd.spawn().unwrap()
 }
 
+type Pub<T> = iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, T, ()>;
+type Sub<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, T, ()>;
+
+/// The test's side of `hvs capture` of `instance`: it publishes the plant state (the pose to
+/// render) and subscribes to the frames.
+fn capture_peer(
+    node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
+    instance: &str,
+) -> (Pub<PlantStateMsg>, Sub<Frame>) {
+    let plant =
+        ipc::latest_only::<PlantStateMsg>(node, &ipc::service_name(instance, "plant")).unwrap();
+    let frames = ipc::latest_only::<Frame>(node, &ipc::service_name(instance, "frames")).unwrap();
+    (
+        plant.publisher_builder().create().unwrap(),
+        frames.subscriber_builder().create().unwrap(),
+    )
+}
+
 /// Tests that time things, or start many processes, run one at a time.
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
@@ -48,11 +66,7 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
     let _serial = serial();
     let instance = format!("test-capture-{}", std::process::id());
     let (node, _) = ipc::node().unwrap();
-    let plant =
-        ipc::latest_only::<PlantStateMsg>(&node, &ipc::service_name(&instance, "plant")).unwrap();
-    let plant_pub = plant.publisher_builder().create().unwrap();
-    let frames = ipc::latest_only::<Frame>(&node, &ipc::service_name(&instance, "frames")).unwrap();
-    let sub = frames.subscriber_builder().create().unwrap();
+    let (plant_pub, sub) = capture_peer(&node, &instance);
     let q1 = [1.2, -0.8];
     plant_pub
         .send_copy(PlantStateMsg {
@@ -143,11 +157,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("stream.hvsframes");
     let (node, _) = ipc::node().unwrap();
-    let plant =
-        ipc::latest_only::<PlantStateMsg>(&node, &ipc::service_name(&instance, "plant")).unwrap();
-    let plant_pub = plant.publisher_builder().create().unwrap();
-    let frames = ipc::latest_only::<Frame>(&node, &ipc::service_name(&instance, "frames")).unwrap();
-    let sub = frames.subscriber_builder().create().unwrap();
+    let (plant_pub, sub) = capture_peer(&node, &instance);
     let ready = ipc::wakeup(&node, &ipc::service_name(&instance, "frames")).unwrap();
     let listener = ready.listener_builder().create().unwrap();
 
@@ -252,15 +262,10 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
 fn frame_hop_latency_does_not_grow_with_payload_size() {
     let _serial = serial();
     let json = std::env::temp_dir().join(format!("hvs-hop-{}.json", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args(["bench", "ipc", "--count", "300", "--out"])
-        .arg(&json)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    common::succeed(
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(["bench", "ipc", "--count", "300", "--out"])
+            .arg(&json),
     );
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
