@@ -1064,10 +1064,10 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
 }
 
 /// cyclictest running beside our loop: one thread on `cpu` at FIFO `prio` (if > 0), memory
-/// locked, a histogram printed when it is stopped with SIGINT. `aligned_offset_us`: its wake-ups
-/// fall this long after whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`),
-/// starting at the next whole second. It ends by itself
-/// after `limit_s` and is killed if dropped unfinished, so it never outlives the bench.
+/// locked, a histogram printed when it is stopped with SIGINT. `aligned_offset_us`: its
+/// wake-ups fall this long after whole multiples of the period on CLOCK_MONOTONIC
+/// (`--secaligned`), from the next whole second on. It ends by itself after `limit_s` and is
+/// killed if dropped unfinished, so it never outlives the bench.
 struct Cyclictest {
     child: Option<std::process::Child>,
 }
@@ -1287,7 +1287,12 @@ fn cmd_bench_latency(
                         &other_cpu.to_string(),
                         "--timeout",
                     ])
-                    .arg(format!("{}s", (2.0 * duration_s).ceil() as u64 + 30))
+                    // Its own limit, in case the bench dies: both windows (ours, the A/A
+                    // control) and their start-ups; the bench stops it after the phase.
+                    .arg(format!(
+                        "{}s",
+                        (2.0 * duration_s).ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S
+                    ))
                     .stdout(std::process::Stdio::null())
                     .stderr(std::process::Stdio::null())
                     .spawn()
