@@ -1158,8 +1158,9 @@ const CYCLICTEST_SPAWN_BY_NS: u64 = 300_000_000;
 const CYCLICTEST_LEAD_NS: u64 = 20_000_000;
 /// When to check that cyclictest got through its start-up (priority, mlockall).
 const CYCLICTEST_CHECK_AFTER: std::time::Duration = std::time::Duration::from_millis(100);
-/// cyclictest's own time limit beyond the phase's duration.
-const CYCLICTEST_LIMIT_EXTRA_S: u64 = 30;
+/// How long the bench's helpers (cyclictest, stress-ng) may outlive their window by their own
+/// time limit, should the bench die without stopping them.
+const HELPER_LIMIT_EXTRA_S: u64 = 30;
 
 /// One sampler's wake-up figures in a latency phase: summary, cycles woken later than one
 /// period, cycles.
@@ -1219,7 +1220,7 @@ struct AaSpec {
 
 fn cyclictest_aa(spec: &AaSpec) -> Result<(hvs::rt::Histogram, hvs::rt::Histogram)> {
     let start_ns = secaligned_start_ns();
-    let limit_s = spec.duration_s.ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S;
+    let limit_s = spec.duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
     let mut first = Cyclictest::start(spec.period_us, spec.cpu, spec.first_prio, Some(0), limit_s)?;
     let mut second = Cyclictest::start(
         spec.period_us,
@@ -1291,7 +1292,7 @@ fn cmd_bench_latency(
                     // control) and their start-ups; the bench stops it after the phase.
                     .arg(format!(
                         "{}s",
-                        (2.0 * duration_s).ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S
+                        (2.0 * duration_s).ceil() as u64 + HELPER_LIMIT_EXTRA_S
                     ))
                     .stdout(std::process::Stdio::null())
                     .stderr(std::process::Stdio::null())
@@ -1317,7 +1318,7 @@ fn cmd_bench_latency(
                 hvs::rt::monotonic_ns() + NS_PER_S / 2
             };
             // A time limit well past our window, in case we die without stopping it.
-            let limit_s = duration_s.ceil() as u64 + CYCLICTEST_LIMIT_EXTRA_S;
+            let limit_s = duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
             let mut ct =
                 Cyclictest::start(period_us, loop_cpu, ct_prio, aligned.then_some(0), limit_s)?;
             std::thread::sleep(CYCLICTEST_CHECK_AFTER);
