@@ -322,10 +322,10 @@ pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<Comma
         .map_err(|e| service_err(name)(format!("{e:?}")))
 }
 
-/// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it; a
-/// [`Node`] created with its default signal handling installs it). An atomic swap and no system
-/// call, unlike `Node::wait(ZERO)` (a `nanosleep`): for the control cycle. It consumes the
-/// request, so the caller must act on `true`.
+/// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it; the
+/// first call, or a [`Node`] with its default signal handling, installs it). An uncontended
+/// process-local lock and an atomic swap, no system call, unlike `Node::wait(ZERO)` (a
+/// `nanosleep`): for the control cycle. It consumes the request: the caller must act on `true`.
 pub fn take_stop_request() -> bool {
     iceoryx2_bb_posix::signal::SignalHandler::termination_requested()
 }
@@ -451,6 +451,17 @@ mod tests {
                 method: 9
             })
         );
+    }
+
+    #[test]
+    fn a_stop_request_is_seen_once() {
+        // The first call installs iceoryx2's handler (and forgets any earlier request).
+        let _ = take_stop_request();
+        assert!(!take_stop_request());
+        // SAFETY: raise(3) on this thread; the handler just installed records the signal.
+        assert_eq!(unsafe { libc::raise(libc::SIGINT) }, 0);
+        assert!(take_stop_request());
+        assert!(!take_stop_request(), "the request is consumed");
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod calibrate;
 pub mod camera;
 pub mod config;
 pub mod control;
+pub mod cyclictest;
 pub mod dataset;
 pub mod dlbvs;
 pub mod estimators;

@@ -1063,36 +1063,52 @@ fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
     Ok(())
 }
 
-/// cyclictest running beside our loop: one thread on `cpu` at FIFO `prio` (if > 0), memory
-/// locked, a histogram printed when it is stopped with SIGINT. `aligned_offset_us`: its
-/// wake-ups fall this long after whole multiples of the period on CLOCK_MONOTONIC
-/// (`--secaligned`), from the next whole second on. It ends by itself after `limit_s` and is
-/// killed if dropped unfinished, so it never outlives the bench.
+/// Where and how a cyclictest runs: its one measuring thread on `cpu` at FIFO `prio` (if > 0),
+/// its main thread (which prints) on `main_cpu`; `aligned_offset_us`: its wake-ups fall this long
+/// after whole multiples of the period on CLOCK_MONOTONIC (`--secaligned`), from the next whole
+/// second on.
+#[derive(Debug, Clone, Copy)]
+struct CtPlace {
+    period_us: u64,
+    cpu: usize,
+    main_cpu: usize,
+    prio: i32,
+    aligned_offset_us: Option<u64>,
+}
+
+/// cyclictest running beside our loop: memory locked, every sample (`-v`) and a histogram
+/// written to a file of its own, read when it is stopped with SIGINT. It ends by itself after
+/// `limit_s` and is killed if dropped unfinished, so it never outlives the bench.
 struct Cyclictest {
     child: Option<std::process::Child>,
+    out: PathBuf,
 }
 
 impl Cyclictest {
-    fn start(
-        period_us: u64,
-        cpu: usize,
-        prio: i32,
-        aligned_offset_us: Option<u64>,
-        limit_s: u64,
-    ) -> Result<Self> {
+    fn start(place: &CtPlace, limit_s: u64) -> Result<Self> {
+        static STARTED: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let n = STARTED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let out = std::env::temp_dir().join(format!(
+            "hvs-bench-cyclictest-{}-{n}.out",
+            std::process::id()
+        ));
+        let file = std::fs::File::create(&out).with_context(|| format!("{}", out.display()))?;
         let mut cmd = std::process::Command::new("cyclictest");
-        cmd.args(["-m", "-q", "-t", "1", "-h", "100000"]).args([
-            "-i",
-            &period_us.to_string(),
-            "-a",
-            &cpu.to_string(),
-            "-D",
-            &limit_s.to_string(),
-        ]);
-        if prio > 0 {
-            cmd.args(["-p", &prio.to_string()]);
+        cmd.args(["-m", "-q", "-v", "-t", "1", "-h"])
+            .arg(hvs::runtime::HISTOGRAM_RANGE_US.to_string())
+            .args([
+                "-i",
+                &place.period_us.to_string(),
+                "-a",
+                &place.cpu.to_string(),
+                "-D",
+                &limit_s.to_string(),
+            ])
+            .arg(format!("--mainaffinity={}", place.main_cpu));
+        if place.prio > 0 {
+            cmd.args(["-p", &place.prio.to_string()]);
         }
-        match aligned_offset_us {
+        match place.aligned_offset_us {
             Some(0) => {
                 cmd.arg("--secaligned");
             }
@@ -1102,11 +1118,14 @@ impl Cyclictest {
             None => {}
         }
         let child = cmd
-            .stdout(std::process::Stdio::piped())
+            .stdout(file)
             .stderr(std::process::Stdio::piped())
             .spawn()
             .context("starting cyclictest")?;
-        Ok(Self { child: Some(child) })
+        Ok(Self {
+            child: Some(child),
+            out,
+        })
     }
 
     /// Fails if cyclictest has already exited (e.g. it could not get SCHED_FIFO or mlockall).
@@ -1123,19 +1142,21 @@ impl Cyclictest {
         Ok(())
     }
 
-    /// Stops it (SIGINT, as a user's Ctrl-C) and parses its histogram.
-    fn finish(mut self) -> Result<hvs::rt::Histogram> {
+    /// Stops it (SIGINT, as a user's Ctrl-C) and parses what it printed.
+    fn finish(mut self) -> Result<hvs::cyclictest::Output> {
         let child = self.child.take().context("cyclictest already stopped")?;
         let pid = libc::pid_t::try_from(child.id()).context("cyclictest pid")?;
         // SAFETY: plain kill(2) on our own child, which has not been waited for yet.
         unsafe { libc::kill(pid, libc::SIGINT) };
-        let out = child.wait_with_output().context("waiting for cyclictest")?;
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        hvs::runtime::parse_cyclictest(&stdout).map_err(|e| {
+        let done = child.wait_with_output().context("waiting for cyclictest")?;
+        let text = std::fs::read_to_string(&self.out)
+            .with_context(|| format!("cyclictest output {}", self.out.display()))?;
+        hvs::cyclictest::parse(&text, hvs::runtime::HISTOGRAM_RANGE_US).map_err(|e| {
             anyhow::anyhow!(
-                "cyclictest output: {e} ({}; stderr: {})",
-                out.status,
-                String::from_utf8_lossy(&out.stderr).trim()
+                "cyclictest output {}: {e} ({}; stderr: {})",
+                self.out.display(),
+                done.status,
+                String::from_utf8_lossy(&done.stderr).trim()
             )
         })
     }
@@ -1147,6 +1168,7 @@ impl Drop for Cyclictest {
             let _ = c.kill();
             let _ = c.wait();
         }
+        let _ = std::fs::remove_file(&self.out);
     }
 }
 
@@ -1205,36 +1227,102 @@ fn secaligned_start_ns() -> u64 {
     second * NS_PER_S
 }
 
+/// How two samplers' late wake-ups in one window pair up in time (see
+/// [`hvs::cyclictest::shared_late`]): `a`'s late ones that overlap a late one of `b`'s, `a`'s
+/// alone, and the same for `b`.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+struct Pairing {
+    a_shared: u64,
+    a_alone: u64,
+    b_shared: u64,
+    b_alone: u64,
+    /// Median time between the two wake-ups of a shared late one of `a`'s (us): a stall's end
+    /// releases both, so it is small (a period or more would mean the schedules are misread).
+    median_wake_gap_us: Option<f64>,
+}
+
+impl Pairing {
+    fn of(
+        a: &[hvs::cyclictest::Wake],
+        b: &[hvs::cyclictest::Wake],
+        late_ns: u64,
+        window_ns: (u64, u64),
+    ) -> Self {
+        let ab = hvs::cyclictest::shared_late(a, b, late_ns, window_ns);
+        let ba = hvs::cyclictest::shared_late(b, a, late_ns, window_ns);
+        let mut gaps = ab.wake_gaps_ns.clone();
+        gaps.sort_unstable();
+        Self {
+            a_shared: ab.shared(),
+            a_alone: ab.alone,
+            b_shared: ba.shared(),
+            b_alone: ba.alone,
+            median_wake_gap_us: (!gaps.is_empty()).then(|| gaps[gaps.len() / 2] as f64 * 1e-3),
+        }
+    }
+
+    fn print(&self, phase: &str, a: &str, b: &str) {
+        println!(
+            "{phase:>6}  late wake-ups in the same window, paired in time: {a} {} ({} overlap a late one of {b}'s, {} alone), {b} {} ({} / {}); median wake-up gap of a pair {}",
+            self.a_shared + self.a_alone,
+            self.a_shared,
+            self.a_alone,
+            self.b_shared + self.b_alone,
+            self.b_shared,
+            self.b_alone,
+            self.median_wake_gap_us
+                .map_or("-".to_string(), |g| format!("{g:.0} us")),
+        );
+    }
+}
+
 /// One side-by-side window of two cyclictests on one CPU: `first` as beside our loop, `second`
 /// in our loop's place (its priority, its phase after `first`'s wake-ups, inside `first`'s
 /// window). Both are identical samplers, so how far their late cycles differ is the noise of
 /// comparing two samplers of this machine, whatever the loop.
-struct AaSpec {
-    period_us: u64,
-    cpu: usize,
-    first_prio: i32,
-    second_prio: i32,
-    second_phase_us: u64,
-    duration_s: f64,
+struct AaRun {
+    first: hvs::cyclictest::Output,
+    second: hvs::cyclictest::Output,
+    /// Their late wake-ups paired in time (a: second, b: first).
+    pairing: Pairing,
 }
 
-fn cyclictest_aa(spec: &AaSpec) -> Result<(hvs::rt::Histogram, hvs::rt::Histogram)> {
+fn cyclictest_aa(
+    first: &CtPlace,
+    second: &CtPlace,
+    duration_s: f64,
+    late_ns: u64,
+) -> Result<AaRun> {
     let start_ns = secaligned_start_ns();
-    let limit_s = spec.duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
-    let mut first = Cyclictest::start(spec.period_us, spec.cpu, spec.first_prio, Some(0), limit_s)?;
-    let mut second = Cyclictest::start(
-        spec.period_us,
-        spec.cpu,
-        spec.second_prio,
-        Some(spec.second_phase_us),
-        limit_s,
-    )?;
+    let limit_s = duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
+    let mut a = Cyclictest::start(first, limit_s)?;
+    let mut b = Cyclictest::start(second, limit_s)?;
     std::thread::sleep(CYCLICTEST_CHECK_AFTER);
-    first.check_running()?;
-    second.check_running()?;
-    hvs::rt::sleep_until_ns(start_ns + CYCLICTEST_LEAD_NS + (spec.duration_s * 1e9) as u64);
-    let second = second.finish()?;
-    Ok((first.finish()?, second))
+    a.check_running()?;
+    b.check_running()?;
+    let end_ns = start_ns + CYCLICTEST_LEAD_NS + (duration_s * 1e9) as u64;
+    hvs::rt::sleep_until_ns(end_ns);
+    let second_out = b.finish()?;
+    let first_out = a.finish()?;
+    let timeline = |place: &CtPlace, out: &hvs::cyclictest::Output| {
+        let offset_ns = place.aligned_offset_us.unwrap_or(0) * 1_000;
+        hvs::cyclictest::timeline(
+            start_ns + offset_ns,
+            place.period_us * 1_000,
+            &out.samples_us,
+        )
+    };
+    let pairing = Pairing::of(
+        &timeline(second, &second_out),
+        &timeline(first, &first_out),
+        late_ns,
+        (start_ns, end_ns),
+    );
+    Ok(AaRun {
+        first: first_out,
+        second: second_out,
+        pairing,
+    })
 }
 
 fn cmd_bench_latency(
@@ -1259,6 +1347,15 @@ fn cmd_bench_latency(
     let cpus = default_jobs();
     let loop_cpu = sched.cpu.unwrap_or(cpus.saturating_sub(1));
     let other_cpu = if loop_cpu == 0 { 1 } else { 0 };
+    // cyclictest's measuring thread on our loop's CPU, its main thread (which prints) off it,
+    // as our own helper threads.
+    let place = CtPlace {
+        period_us,
+        cpu: loop_cpu,
+        main_cpu: other_cpu,
+        prio: 0,
+        aligned_offset_us: None,
+    };
     // cyclictest one priority above our loop, so our loop (and its spin) can never delay it;
     // it can delay ours. It starts first and stops last, so it sees every stall ours sees.
     let ct_prio = if sched.fifo_priority > 0 {
@@ -1319,8 +1416,14 @@ fn cmd_bench_latency(
             };
             // A time limit well past our window, in case we die without stopping it.
             let limit_s = duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
-            let mut ct =
-                Cyclictest::start(period_us, loop_cpu, ct_prio, aligned.then_some(0), limit_s)?;
+            let mut ct = Cyclictest::start(
+                &CtPlace {
+                    prio: ct_prio,
+                    aligned_offset_us: aligned.then_some(0),
+                    ..place
+                },
+                limit_s,
+            )?;
             std::thread::sleep(CYCLICTEST_CHECK_AFTER);
             ct.check_running()?;
             let run = hvs::runtime::measure_control_latency(
@@ -1334,55 +1437,93 @@ fn cmd_bench_latency(
             let aa = match (aa_control && aligned, sched.phase_us) {
                 (true, Some(phase_us)) => {
                     println!("{phase}: A/A control, cyclictest in our loop's place (FIFO {}, {phase_us} us after the first) beside cyclictest (FIFO {ct_prio}) for {duration_s} s ...", sched.fifo_priority);
-                    Some(cyclictest_aa(&AaSpec {
-                        period_us,
-                        cpu: loop_cpu,
-                        first_prio: ct_prio,
-                        second_prio: sched.fifo_priority,
-                        second_phase_us: u64::from(phase_us),
+                    Some(cyclictest_aa(
+                        &CtPlace {
+                            prio: ct_prio,
+                            aligned_offset_us: Some(0),
+                            ..place
+                        },
+                        &CtPlace {
+                            prio: sched.fifo_priority,
+                            aligned_offset_us: Some(u64::from(phase_us)),
+                            ..place
+                        },
                         duration_s,
-                    })?)
+                        late_ns,
+                    )?)
                 }
                 _ => None,
             };
-            Ok((run, ct, aa))
+            Ok((start_ns, run, ct, aa))
         })();
         if let Some(mut l) = load {
             let _ = l.kill();
             let _ = l.wait();
         }
-        let (run, ct, aa) = measured?;
-        let (ours, rt_status, late_at, cycle_time) = (
+        let (start_ns, run, ct, aa) = measured?;
+        let (ours, window_ns, rt_status, late_at, cycle_time) = (
             run.wake,
+            run.window_ns,
             run.timing.rt_status,
             run.timing.late_cycles_at,
             run.timing.cycle_time_us,
         );
-        if ct.count() < ours.count() {
+        if ct.histogram.count() < ours.count() {
             println!(
                 "note: cyclictest ran {} cycles, fewer than our {}: it did not cover all of our window",
-                ct.count(),
+                ct.histogram.count(),
                 ours.count()
             );
         }
-        let (o, c) = (Sampled::of(&ours, late_ns), Sampled::of(&ct, late_ns));
-        let aa =
-            aa.map(|(first, second)| (Sampled::of(&first, late_ns), Sampled::of(&second, late_ns)));
+        let (o, c) = (
+            Sampled::of(&ours, late_ns),
+            Sampled::of(&ct.histogram, late_ns),
+        );
+        // Our late cycles against cyclictest's wake-ups laid out in time (its schedule is known
+        // only when it is second-aligned).
+        let pairing = aligned.then(|| {
+            let ours_late: Vec<hvs::cyclictest::Wake> = late_at
+                .iter()
+                .map(|l| hvs::cyclictest::Wake {
+                    target_ns: l.target_ns,
+                    latency_ns: l.latency_ns,
+                })
+                .collect();
+            let ct_wakes = hvs::cyclictest::timeline(start_ns, period_us * 1_000, &ct.samples_us);
+            Pairing::of(&ours_late, &ct_wakes, late_ns, window_ns)
+        });
+        if late_at.len() == hvs::runtime::LATE_CYCLES_KEPT {
+            println!(
+                "note: only our first {} late cycles are kept for the pairing",
+                hvs::runtime::LATE_CYCLES_KEPT
+            );
+        }
         let (mut ours_json, mut ct_json) = (o.json(), c.json());
         ours_json["late_cycles_at"] = serde_json::json!(late_at);
         ours_json["cycle_time_us"] = serde_json::json!(cycle_time);
         ours_json["rt_status"] = serde_json::json!(rt_status);
         ours_json["histogram_us"] = serde_json::json!(ours.nonzero_bins());
-        ct_json["histogram_us"] = serde_json::json!(ct.nonzero_bins());
+        ct_json["histogram_us"] = serde_json::json!(ct.histogram.nonzero_bins());
+        let aa_sampled = aa.as_ref().map(|r| {
+            (
+                Sampled::of(&r.first.histogram, late_ns),
+                Sampled::of(&r.second.histogram, late_ns),
+                r.pairing,
+            )
+        });
         results.push(serde_json::json!({
             "phase": phase,
             "ours": ours_json,
             "cyclictest": ct_json,
             "ratio_p99": o.latency.p99 / c.latency.p99,
-            "aa_control": aa.as_ref().map(|(f, s)| serde_json::json!({
+            // a: ours, b: cyclictest.
+            "late_pairing": pairing,
+            "aa_control": aa_sampled.as_ref().map(|(f, s, p)| serde_json::json!({
                 "cyclictest": f.json(),
                 "cyclictest_in_our_place": s.json(),
                 "ratio_p99": s.latency.p99 / f.latency.p99,
+                // a: cyclictest in our place, b: cyclictest.
+                "late_pairing": p,
             })),
         }));
         o.print(phase, "ours");
@@ -1394,7 +1535,10 @@ fn cmd_bench_latency(
             o.late,
             c.late,
         );
-        if let Some((f, s)) = &aa {
+        if let Some(p) = &pairing {
+            p.print(phase, "ours", "cyclictest");
+        }
+        if let Some((f, s, p)) = &aa_sampled {
             s.print(phase, "A/A in our place");
             f.print(phase, "A/A cyclictest");
             println!(
@@ -1403,6 +1547,7 @@ fn cmd_bench_latency(
                 s.late,
                 f.late,
             );
+            p.print(phase, "A/A in our place", "A/A cyclictest");
         }
     }
     let mut end_to_end = serde_json::Value::Null;

@@ -219,7 +219,7 @@ impl Runtime {
 }
 
 /// Late cycles whose index and latency the control loop keeps (in preallocated space).
-const LATE_CYCLES_KEPT: usize = 256;
+pub const LATE_CYCLES_KEPT: usize = 1024;
 
 /// How often the telemetry thread drains the control loop's ring. Decisions come at camera
 /// rate, so the ring (TELEMETRY_RING deep) holds tens of seconds; rare wake-ups keep the other
@@ -656,6 +656,16 @@ pub fn infer(
     Ok(count)
 }
 
+/// A cycle woken later than one period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct LateCycle {
+    /// Its index among the cycles run.
+    pub cycle: u64,
+    /// When it was scheduled (CLOCK_MONOTONIC, ns) and how late it woke.
+    pub target_ns: u64,
+    pub latency_ns: u64,
+}
+
 /// Timing of a control-loop run (`control-timing.json`).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct LoopTiming {
@@ -663,8 +673,8 @@ pub struct LoopTiming {
     pub period_ns: u64,
     /// Cycles woken later than one period (missed periods were skipped).
     pub overruns: u64,
-    /// The first of them: (cycle index, wake-up latency in us).
-    pub late_cycles_at: Vec<(u64, u64)>,
+    /// The first of them ([`LATE_CYCLES_KEPT`]).
+    pub late_cycles_at: Vec<LateCycle>,
     pub wake_latency_us: LatencySummary,
     pub cycle_time_us: LatencySummary,
     pub rt_status: String,
@@ -701,7 +711,8 @@ impl LatencySummary {
 }
 
 /// Histogram range of the loop's latency figures (larger values are counted as overflow).
-const HISTOGRAM_RANGE_US: usize = 100_000;
+/// Latency histograms cover 0..100 ms in 1 us bins (cyclictest is run with the same `-h`).
+pub const HISTOGRAM_RANGE_US: usize = 100_000;
 
 type Sub<T> = iceoryx2::port::subscriber::Subscriber<iceoryx2::prelude::ipc::Service, T, ()>;
 
@@ -840,7 +851,7 @@ pub struct ControlLoop {
     wake: rt::Histogram,
     compute: rt::Histogram,
     overruns: u64,
-    late_at: heapless::Vec<(u64, u64), LATE_CYCLES_KEPT>,
+    late_at: heapless::Vec<LateCycle, LATE_CYCLES_KEPT>,
     bad: u64,
     cycles: u64,
     decisions: u64,
@@ -945,7 +956,11 @@ impl ControlLoop {
         if latency_ns > self.period_ns {
             self.overruns += 1;
             // Full after LATE_CYCLES_KEPT: the count goes on, the list stops.
-            let _ = self.late_at.push((self.cycles, latency_ns / 1_000));
+            let _ = self.late_at.push(LateCycle {
+                cycle: self.cycles,
+                target_ns: woke_ns.saturating_sub(latency_ns),
+                latency_ns,
+            });
         }
         if self.stop_requested || ipc::take_stop_request() {
             self.stop_requested = true;
@@ -1414,6 +1429,8 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
 pub struct LatencyRun {
     /// Wake-up latency of every cycle (the figure cyclictest measures).
     pub wake: rt::Histogram,
+    /// CLOCK_MONOTONIC from the loop's start to its end (ns).
+    pub window_ns: (u64, u64),
     /// The loop's own figures (late cycles, cycle time, RT status), as `hvs control` reports.
     pub timing: LoopTiming,
 }
@@ -1434,55 +1451,16 @@ pub fn measure_control_latency(
         if let Some(t) = start_at_ns {
             rt::sleep_until_ns(t);
         }
-        let t_end = rt::monotonic_ns() + (duration_s * 1e9) as u64;
+        let t_start = rt::monotonic_ns();
+        let t_end = t_start + (duration_s * 1e9) as u64;
         let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
         lp.run_periodic(spin_ns, |_, now| now < t_end)?;
         Ok(LatencyRun {
+            window_ns: (t_start, t_end),
             timing: lp.timing(&status),
             wake: lp.wake,
         })
     })
     .join()
     .map_err(|_| RuntimeError::Other("latency thread panicked".into()))?
-}
-
-/// Parses cyclictest's `-q -h N` output: histogram rows `usec count`, and the overflow and
-/// maximum lines. Returns a histogram in the same form as ours.
-pub fn parse_cyclictest(text: &str) -> Result<rt::Histogram, String> {
-    let mut h = rt::Histogram::new(HISTOGRAM_RANGE_US);
-    let mut max_us: Option<u64> = None;
-    let mut overflows = 0u64;
-    for line in text.lines() {
-        let line = line.trim();
-        if let Some(rest) = line.strip_prefix("# Max Latencies:") {
-            max_us = rest.split_whitespace().next().and_then(|v| v.parse().ok());
-        } else if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
-            overflows = rest
-                .split_whitespace()
-                .next()
-                .and_then(|v| v.parse().ok())
-                .unwrap_or(0);
-        } else if !line.starts_with('#') && !line.is_empty() {
-            let mut f = line.split_whitespace();
-            let (Some(us), Some(n)) = (f.next(), f.next()) else {
-                continue;
-            };
-            let (Ok(us), Ok(n)) = (us.parse::<u64>(), n.parse::<u64>()) else {
-                continue;
-            };
-            for _ in 0..n {
-                // Bin centre: cyclictest counts whole microseconds.
-                h.record_ns(us * 1_000 + 500);
-            }
-        }
-    }
-    let max_us = max_us.ok_or("no `# Max Latencies` line in cyclictest's output")?;
-    for _ in 0..overflows {
-        h.record_ns(max_us * 1_000);
-    }
-    if h.count() == 0 {
-        return Err("cyclictest printed no histogram".into());
-    }
-    h.record_max_ns(max_us * 1_000);
-    Ok(h)
 }
