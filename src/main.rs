@@ -247,7 +247,9 @@ enum BenchCommand {
     /// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
     /// with apt if missing) running at the same time on the same CPU, one FIFO priority above
     /// ours, idle and with the other core loaded (stress-ng): p50/p99/p99.9/max, late cycles and
-    /// the ratio; then the end-to-end latency capture -> command per method from a real `hvs run`.
+    /// the ratio, each late wake-up paired in time with the other's, and an A/A control (a second
+    /// cyclictest in our place); then the end-to-end latency capture -> command per method from
+    /// a real `hvs run`.
     Latency {
         #[arg(long, default_value = "rt-config/rt.toml")]
         config: PathBuf,
