@@ -55,6 +55,24 @@ struct CtPlace {
     aligned_offset_us: Option<u64>,
 }
 
+impl CtPlace {
+    /// Its wake-ups laid out in time, when it started on the whole second `start_ns`
+    /// (`--secaligned`); unknown otherwise.
+    fn timeline(
+        &self,
+        start_ns: u64,
+        out: &hvs::cyclictest::Output,
+    ) -> Option<Vec<hvs::cyclictest::Wake>> {
+        self.aligned_offset_us.map(|offset_us| {
+            hvs::cyclictest::timeline(
+                start_ns + offset_us * 1_000,
+                self.period_us * 1_000,
+                &out.samples_us,
+            )
+        })
+    }
+}
+
 /// cyclictest running beside our loop: memory locked, every sample (`-v`) and a histogram
 /// written to a file of its own, read when it is stopped with SIGINT. It ends by itself after
 /// `limit_s` and is killed if dropped unfinished, so it never outlives the bench.
@@ -283,14 +301,7 @@ fn cyclictest_aa(
     hvs::rt::sleep_until_ns(end_ns);
     let second_out = b.finish()?;
     let first_out = a.finish()?;
-    let timeline = |place: &CtPlace, out: &hvs::cyclictest::Output| {
-        let offset_ns = place.aligned_offset_us.unwrap_or(0) * 1_000;
-        hvs::cyclictest::timeline(
-            start_ns + offset_ns,
-            place.period_us * 1_000,
-            &out.samples_us,
-        )
-    };
+    let timeline = |place: &CtPlace, out| place.timeline(start_ns, out).unwrap_or_default();
     let pairing = Pairing::of(
         &timeline(second, &second_out),
         &timeline(first, &first_out),
@@ -386,6 +397,11 @@ pub fn cmd_bench_latency(
                 _ => String::new(),
             }
         );
+        let ct_place = CtPlace {
+            prio: ct_prio,
+            aligned_offset_us: aligned.then_some(0),
+            ..place
+        };
         let measured = (|| -> Result<_> {
             let start_ns = if aligned {
                 secaligned_start_ns()
@@ -395,14 +411,7 @@ pub fn cmd_bench_latency(
             };
             // A time limit well past our window, in case we die without stopping it.
             let limit_s = duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
-            let mut ct = Cyclictest::start(
-                &CtPlace {
-                    prio: ct_prio,
-                    aligned_offset_us: aligned.then_some(0),
-                    ..place
-                },
-                limit_s,
-            )?;
+            let mut ct = Cyclictest::start(&ct_place, limit_s)?;
             std::thread::sleep(CYCLICTEST_CHECK_AFTER);
             ct.check_running()?;
             let run = hvs::runtime::measure_control_latency(
@@ -460,15 +469,8 @@ pub fn cmd_bench_latency(
         );
         // Our late cycles against cyclictest's wake-ups laid out in time (its schedule is known
         // only when it is second-aligned).
-        let pairing = aligned.then(|| {
-            let ours_late: Vec<hvs::cyclictest::Wake> = late_at
-                .iter()
-                .map(|l| hvs::cyclictest::Wake {
-                    target_ns: l.target_ns,
-                    latency_ns: l.latency_ns,
-                })
-                .collect();
-            let ct_wakes = hvs::cyclictest::timeline(start_ns, period_us * 1_000, &ct.samples_us);
+        let pairing = ct_place.timeline(start_ns, &ct).map(|ct_wakes| {
+            let ours_late: Vec<hvs::cyclictest::Wake> = late_at.iter().map(Into::into).collect();
             Pairing::of(&ours_late, &ct_wakes, late_ns, window_ns)
         });
         if late_at.len() == hvs::runtime::LATE_CYCLES_KEPT {

@@ -75,6 +75,15 @@ pub struct Wake {
     pub latency_ns: u64,
 }
 
+impl From<&crate::runtime::LateCycle> for Wake {
+    fn from(l: &crate::runtime::LateCycle) -> Self {
+        Self {
+            target_ns: l.target_ns,
+            latency_ns: l.latency_ns,
+        }
+    }
+}
+
 impl Wake {
     fn woke_ns(&self) -> u64 {
         self.target_ns + self.latency_ns
