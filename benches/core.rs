@@ -8,13 +8,13 @@ use std::hint::black_box;
 use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use hvs::camera::PinholeCamera;
 use hvs::config::Config;
-use hvs::features::{FeatureDetector, FeatureParams};
-use hvs::ibvs::Ibvs;
-use hvs::kinematics::{Tdcr, TendonMm};
-use hvs::render::{Light, Renderer, Scene};
-use hvs::sad::sad;
+use hvs::core::camera::PinholeCamera;
+use hvs::core::features::{FeatureDetector, FeatureParams};
+use hvs::core::ibvs::Ibvs;
+use hvs::core::kinematics::{Tdcr, TendonMm};
+use hvs::core::render::{Light, Renderer, Scene};
+use hvs::core::sad::sad;
 
 fn setup() -> (Config, Tdcr, PinholeCamera, Renderer, Light) {
     let cfg = Config::load_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config"))
@@ -82,7 +82,7 @@ fn benches(c: &mut Criterion) {
 /// near the target, where Algorithm 1 hands HVS to IBVS; the capture is not timed.
 fn controller_iteration(c: &mut Criterion) {
     use hvs::config::{Method, Scenario};
-    use hvs::sim::{Lockstep, RunKind, RunSpec};
+    use hvs::sim::lockstep::{Lockstep, RunKind, RunSpec};
     let file =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/scenarios/scenario2-table2.toml");
     let scenario = Scenario::load(&file).expect("scenario loads");

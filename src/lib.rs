@@ -4,31 +4,11 @@
 //! deterministic; time is passed in. The shell (config files, the lockstep runner, reports, the
 //! CLI) calls it.
 
-pub mod basin;
-pub mod calibrate;
-pub mod camera;
 pub mod config;
-pub mod control;
-pub mod cyclictest;
-pub mod dataset;
-pub mod dlbvs;
-pub mod estimators;
-pub mod features;
-pub mod hybrid;
-pub mod ibvs;
-pub mod ipc;
-pub mod kinematics;
-pub mod metrics;
-pub mod num;
-pub mod plant;
-pub mod render;
-pub mod replay;
-pub mod report;
-pub mod rt;
+pub mod core;
+pub mod io;
 pub mod runtime;
-pub mod sad;
 pub mod sim;
-pub mod v4l2;
 
 #[cfg(test)]
 pub(crate) mod testutil {

@@ -6,14 +6,16 @@ use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use hvs::camera::PinholeCamera;
 use hvs::config::{Config, Method, Scenario};
-use hvs::kinematics::{Tdcr, TendonMm};
-use hvs::render::{self, Light, Renderer, Scene};
-use hvs::report::percentile;
-use hvs::{basin, report, sim};
+use hvs::core::camera::PinholeCamera;
+use hvs::core::kinematics::{Tdcr, TendonMm};
+use hvs::core::render::{self, Light, Renderer, Scene};
+use hvs::io::report;
+use hvs::io::report::percentile;
+use hvs::sim::{basin, lockstep as sim};
 
-mod bench_latency;
+mod cli;
+use cli::bench::latency as bench_latency;
 
 const DEFAULT_SCENARIO: &str = "rt-config/scenarios/simulation.toml";
 const BASIN_SCENARIO: &str = "rt-config/scenarios/ibvs-basin.toml";
@@ -381,8 +383,8 @@ fn run() -> Result<()> {
         Command::Infer { rt, method } => {
             let runtime = rt.load()?;
             let id = match method {
-                Method::Ibvs => hvs::hybrid::MethodId::Ibvs,
-                Method::Dlbvs => hvs::hybrid::MethodId::Dlbvs,
+                Method::Ibvs => hvs::core::hybrid::MethodId::Ibvs,
+                Method::Dlbvs => hvs::core::hybrid::MethodId::Dlbvs,
                 Method::Hvs => bail!("--method: infer runs one estimator (ibvs or dlbvs)"),
             };
             hvs::runtime::infer(&runtime, id, None)?;
@@ -856,7 +858,7 @@ fn cmd_sweep(
 }
 
 fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()> {
-    let cfg: hvs::calibrate::CalibrationConfig = hvs::config::load_validated(config)?;
+    let cfg: hvs::sim::calibrate::CalibrationConfig = hvs::config::load_validated(config)?;
     let scenario_path = config
         .parent()
         .unwrap_or(Path::new("."))
@@ -867,7 +869,7 @@ fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()>
         u64::from(cfg.directions) * radii * u64::from(scenario.spec.iterations),
         "calibrate (IBVS runs)",
     );
-    let report = hvs::calibrate::calibrate(&scenario, &cfg, jobs, &|| bar.inc(1))?;
+    let report = hvs::sim::calibrate::calibrate(&scenario, &cfg, jobs, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let found = report
         .starts
@@ -907,15 +909,15 @@ fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()>
 }
 
 fn cmd_dataset(config: &Path, config_dir: Option<PathBuf>, out: &Path) -> Result<()> {
-    let ds: hvs::dataset::DatasetConfig = hvs::config::load_validated(config)?;
+    let ds: hvs::sim::dataset::DatasetConfig = hvs::config::load_validated(config)?;
     let dir = config_dir.unwrap_or_else(|| config.parent().unwrap_or(Path::new(".")).to_path_buf());
     let cfg = Config::load_dir(&dir)?;
     let robot = Tdcr::from_config(&cfg.robot);
     let camera = PinholeCamera::from_config(&cfg.camera);
     let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
-    let plan = hvs::dataset::Plan::new(ds, camera.width_px, camera.height_px);
+    let plan = hvs::sim::dataset::Plan::new(ds, camera.width_px, camera.height_px);
     let bar = progress_bar(plan.count(), "dataset");
-    let rendered = hvs::dataset::generate(
+    let rendered = hvs::sim::dataset::generate(
         out,
         &plan,
         &mut renderer,
@@ -938,9 +940,9 @@ fn cmd_dataset(config: &Path, config_dir: Option<PathBuf>, out: &Path) -> Result
 }
 
 fn cmd_model_check(card: &Path, tolerance: f32) -> Result<()> {
-    let c = hvs::dlbvs::load_card(card)?;
-    let mut model = hvs::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
-    let p = hvs::dlbvs::check_parity(&mut model, card)?;
+    let c = hvs::core::dlbvs::load_card(card)?;
+    let mut model = hvs::core::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
+    let p = hvs::core::dlbvs::check_parity(&mut model, card)?;
     println!(
         "{}: {} reference pairs; max |tract - onnxruntime| = {:.3e}, max |tract - torch| = {:.3e}, \
 max |pre-processing difference| = {:.3e}",
@@ -959,7 +961,7 @@ max |pre-processing difference| = {:.3e}",
 const HOP_SIZES: [usize; 3] = [1024, 150 * 1024, 1024 * 1024];
 
 fn cmd_bench_ipc_peer(transport: &str, size: usize, count: usize, at: &str) -> Result<()> {
-    use hvs::ipc::hop;
+    use hvs::runtime::ports::hop;
     let timeout = std::time::Duration::from_secs(60);
     let lat = match transport {
         "iceoryx2" => match size {
@@ -983,7 +985,7 @@ fn cmd_bench_ipc_peer(transport: &str, size: usize, count: usize, at: &str) -> R
 }
 
 fn cmd_bench_ipc(count: usize, out: Option<PathBuf>) -> Result<()> {
-    use hvs::ipc::hop;
+    use hvs::runtime::ports::hop;
     let exe = std::env::current_exe()?;
     let gap = std::time::Duration::from_millis(1);
     let peer = |transport: &str, size: usize, at: &str| {
@@ -1037,8 +1039,8 @@ fn cmd_bench_ipc(count: usize, out: Option<PathBuf>) -> Result<()> {
 }
 
 fn cmd_bench_dlbvs(card: &Path, runs: usize, python: &str) -> Result<()> {
-    let c = hvs::dlbvs::load_card(card)?;
-    let mut model = hvs::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
+    let c = hvs::core::dlbvs::load_card(card)?;
+    let mut model = hvs::core::dlbvs::DlbvsModel::load(card, c.image_width_px, c.image_height_px)?;
     let n = (c.image_width_px * c.image_height_px * 3) as usize;
     let a: Vec<u8> = (0..n).map(|i| (i * 7 % 251) as u8).collect();
     let b: Vec<u8> = (0..n).map(|i| (i * 13 % 253) as u8).collect();

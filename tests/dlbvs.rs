@@ -7,9 +7,9 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use hvs::config::{Method, Scenario};
-use hvs::dlbvs::{self, DlbvsError, DlbvsModel};
-use hvs::hybrid::MethodId;
-use hvs::sim::{self, Lockstep};
+use hvs::core::dlbvs::{self, DlbvsError, DlbvsModel};
+use hvs::core::hybrid::MethodId;
+use hvs::sim::lockstep::{self as sim, Lockstep};
 
 fn card() -> PathBuf {
     common::repo().join("models/dlbvs.json")

@@ -4,8 +4,8 @@
 mod common;
 
 use common::World;
-use hvs::kinematics::TendonMm;
-use hvs::render::{apply_occluders, Occluder};
+use hvs::core::kinematics::TendonMm;
+use hvs::core::render::{apply_occluders, Occluder};
 use rand::{Rng, SeedableRng};
 
 const SUBPIXEL_RMS_LIMIT_PX: f64 = 0.3;

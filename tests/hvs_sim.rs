@@ -7,9 +7,9 @@ mod common;
 use std::process::Command;
 
 use hvs::config::{Method, Scenario};
-use hvs::hybrid::{MethodId, Reason};
-use hvs::report::telemetry_csv;
-use hvs::sim::{self, Lockstep, RunResult};
+use hvs::core::hybrid::{MethodId, Reason};
+use hvs::io::report::telemetry_csv;
+use hvs::sim::lockstep::{self as sim, Lockstep, RunResult};
 
 fn run_all(file: &str, method: Method) -> (Scenario, Vec<RunResult>) {
     let scenario = Scenario::load(&common::scenario(file)).unwrap();
@@ -257,14 +257,14 @@ fn committed_threshold_is_below_every_sampled_ibvs_failure() {
     // A coarse version of `hvs calibrate`: every start whose first frame shows the features and
     // whose SAD is below the committed threshold must converge with IBVS alone.
     let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
-    let cfg = hvs::calibrate::CalibrationConfig {
+    let cfg = hvs::sim::calibrate::CalibrationConfig {
         scenario: "unused".into(),
         directions: 6,
         step_mm: 1.0,
         max_radius_mm: 5.0,
         margin: 1.0,
     };
-    let report = hvs::calibrate::calibrate(&scenario, &cfg, 2, &|| {}).unwrap();
+    let report = hvs::sim::calibrate::calibrate(&scenario, &cfg, 2, &|| {}).unwrap();
     let threshold = scenario.config.controller.hybrid.sad_threshold;
     let handed_to_ibvs: Vec<_> = report
         .starts

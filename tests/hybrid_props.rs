@@ -4,8 +4,8 @@
 //! with the bumpless switch, an applied step is its estimate's scaled by a factor in (0, 1], and
 //! the first IBVS step after a DLBVS step is no larger than it (or than the floor).
 
-use hvs::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
-use hvs::kinematics::TendonMm;
+use hvs::core::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
+use hvs::core::kinematics::TendonMm;
 use proptest::prelude::*;
 
 const CFG: ArbiterConfig = ArbiterConfig {

@@ -6,10 +6,10 @@ mod common;
 use std::process::Command;
 
 use hvs::config::{Method, Scenario};
-use hvs::hybrid::MethodId;
-use hvs::kinematics::TendonMm;
-use hvs::report::telemetry_csv;
-use hvs::sim::{self, Lockstep, RunSpec};
+use hvs::core::hybrid::MethodId;
+use hvs::core::kinematics::TendonMm;
+use hvs::io::report::telemetry_csv;
+use hvs::sim::lockstep::{self as sim, Lockstep, RunSpec};
 
 #[test]
 fn converges_from_20_seeded_starts_inside_the_basin() {

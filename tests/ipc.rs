@@ -6,8 +6,8 @@ mod common;
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use hvs::ipc::{self, Frame, PlantStateMsg};
-use hvs::kinematics::TendonMm;
+use hvs::core::kinematics::TendonMm;
+use hvs::runtime::ports::{self, Frame, PlantStateMsg};
 
 /// `hvs capture` of `instance` with the shipped rt.toml; more arguments can follow.
 fn capture_cmd(instance: &str) -> Command {
@@ -35,8 +35,9 @@ fn capture_peer(
     instance: &str,
 ) -> (Pub<PlantStateMsg>, Sub<Frame>) {
     let plant =
-        ipc::latest_only::<PlantStateMsg>(node, &ipc::service_name(instance, "plant")).unwrap();
-    let frames = ipc::latest_only::<Frame>(node, &ipc::service_name(instance, "frames")).unwrap();
+        ports::latest_only::<PlantStateMsg>(node, &ports::service_name(instance, "plant")).unwrap();
+    let frames =
+        ports::latest_only::<Frame>(node, &ports::service_name(instance, "frames")).unwrap();
     (
         plant.publisher_builder().create().unwrap(),
         frames.subscriber_builder().create().unwrap(),
@@ -65,7 +66,7 @@ fn wait_exit(child: &mut Child, within: Duration) -> Option<std::process::ExitSt
 fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
     let _serial = serial();
     let instance = format!("test-capture-{}", std::process::id());
-    let (node, _) = ipc::node().unwrap();
+    let (node, _) = ports::node().unwrap();
     let (plant_pub, sub) = capture_peer(&node, &instance);
     let q1 = [1.2, -0.8];
     plant_pub
@@ -99,7 +100,7 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
         assert!(frame.seq > last_seq, "frames arrive in order, each once");
         last_seq = frame.seq;
         // Zero-copy: the payload we read lies in a shared mapping (iceoryx2's segment).
-        let mapping = ipc::shared_mapping_of(frame as *const Frame as usize)
+        let mapping = ports::shared_mapping_of(frame as *const Frame as usize)
             .expect("payload is in a shared mapping");
         assert!(
             mapping.contains("iox2") || mapping.starts_with("/dev/shm"),
@@ -129,8 +130,9 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
 #[test]
 fn capture_exits_cleanly_on_sigterm_within_one_second() {
     let instance = format!("test-sigterm-{}", std::process::id());
-    let (node, _) = ipc::node().unwrap();
-    let frames = ipc::latest_only::<Frame>(&node, &ipc::service_name(&instance, "frames")).unwrap();
+    let (node, _) = ports::node().unwrap();
+    let frames =
+        ports::latest_only::<Frame>(&node, &ports::service_name(&instance, "frames")).unwrap();
     let sub = frames.subscriber_builder().create().unwrap();
     let mut child = spawn_capture(&instance, None);
     let t0 = Instant::now();
@@ -151,14 +153,14 @@ fn capture_exits_cleanly_on_sigterm_within_one_second() {
 /// pixels and poses bit for bit, and a consumer blocked on the frames event is woken for each.
 #[test]
 fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
-    use hvs::replay::FrameReplay;
+    use hvs::io::replay::FrameReplay;
     let _serial = serial();
     let instance = format!("test-replay-{}", std::process::id());
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("stream.hvsframes");
-    let (node, _) = ipc::node().unwrap();
+    let (node, _) = ports::node().unwrap();
     let (plant_pub, sub) = capture_peer(&node, &instance);
-    let ready = ipc::wakeup(&node, &ipc::service_name(&instance, "frames")).unwrap();
+    let ready = ports::wakeup(&node, &ports::service_name(&instance, "frames")).unwrap();
     let listener = ready.listener_builder().create().unwrap();
 
     // Record 24 frames while the pose moves.

@@ -91,7 +91,9 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     assert!(csv.lines().any(|l| l.contains(",dlbvs,dlbvs,preferred,")));
     assert!(csv.lines().any(|l| l.contains(",ibvs,ibvs,preferred,")));
     assert_eq!(&common::read(&out.join("plot.png"))[1..4], b"PNG");
-    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+    assert!(hvs::runtime::ports::services_of(&instance)
+        .unwrap()
+        .is_empty());
 }
 
 /// Scenario 3 in real time: actuator noise on every plant cycle, a small knock at 4 s and a hard
@@ -134,7 +136,9 @@ fn run_recovers_from_impacts_under_actuator_noise() {
     assert_eq!(segments.last().map(String::as_str), Some("ibvs"));
     // The hard knock is in the plant's pose: one decision to the next moved it by ~6 mm.
     assert!(jump_mm > 4.0, "largest jump between decisions {jump_mm} mm");
-    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+    assert!(hvs::runtime::ports::services_of(&instance)
+        .unwrap()
+        .is_empty());
 }
 
 #[test]
@@ -213,7 +217,9 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
         std::thread::sleep(Duration::from_millis(5));
     }
     assert!(run.wait().unwrap().success());
-    assert!(hvs::ipc::services_of(&instance).unwrap().is_empty());
+    assert!(hvs::runtime::ports::services_of(&instance)
+        .unwrap()
+        .is_empty());
     // And it starts again cleanly.
     let again = common::tmpdir("rt-sigint-again");
     let status = hvs_run(&instance, 3.0, &again).wait().unwrap();

@@ -9,8 +9,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::path::Path;
 
-use hvs::hybrid::{Estimate, MethodId};
-use hvs::ipc::{self, EstimateMsg, TelemetryMsg};
+use hvs::core::hybrid::{Estimate, MethodId};
+use hvs::runtime::ports::{self, EstimateMsg, TelemetryMsg};
 use hvs::runtime::{ControlLoop, Runtime};
 
 struct Counting;
@@ -58,10 +58,11 @@ fn ten_thousand_control_cycles_allocate_nothing() {
     runtime.rt.instance = format!("test-alloc-{}", std::process::id());
     let mut lp = ControlLoop::new(&runtime, hvs::config::Method::Hvs).unwrap();
 
-    let (node, _) = ipc::node().unwrap();
-    let ibvs = ipc::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-ibvs")).unwrap();
-    let dlbvs = ipc::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-dlbvs")).unwrap();
-    let telemetry = ipc::queued::<TelemetryMsg>(
+    let (node, _) = ports::node().unwrap();
+    let ibvs = ports::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-ibvs")).unwrap();
+    let dlbvs =
+        ports::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-dlbvs")).unwrap();
+    let telemetry = ports::queued::<TelemetryMsg>(
         &node,
         &runtime.service("telemetry"),
         runtime.rt.telemetry_depth,
@@ -72,7 +73,7 @@ fn ten_thousand_control_cycles_allocate_nothing() {
     let sub_t = telemetry.subscriber_builder().create().unwrap();
 
     let period_ns = 1_000_000u64;
-    let mut now = hvs::rt::monotonic_ns();
+    let mut now = hvs::runtime::rt::monotonic_ns();
     // Connecting to a new publisher allocates inside iceoryx2 (once per connection: at start-up
     // and when an estimator is restarted), so the estimators connect before the counted cycles.
     for p in [&pub_i, &pub_d] {

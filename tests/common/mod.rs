@@ -3,11 +3,11 @@
 
 use std::path::{Path, PathBuf};
 
-use hvs::camera::PinholeCamera;
 use hvs::config::Config;
-use hvs::features::{FeatureDetector, FeatureParams};
-use hvs::kinematics::{Tdcr, TendonMm};
-use hvs::render::{Light, Renderer, Scene};
+use hvs::core::camera::PinholeCamera;
+use hvs::core::features::{FeatureDetector, FeatureParams};
+use hvs::core::kinematics::{Tdcr, TendonMm};
+use hvs::core::render::{Light, Renderer, Scene};
 use nalgebra::Point2;
 
 pub fn repo() -> PathBuf {

@@ -170,13 +170,13 @@ impl FrameReplay {
             ));
         }
         let frame_bytes = width_px as u64 * height_px as u64 * 3;
-        if frame_bytes == 0 || frame_bytes > crate::ipc::FRAME_CAPACITY_BYTES as u64 {
+        if frame_bytes == 0 || frame_bytes > crate::runtime::ports::FRAME_CAPACITY_BYTES as u64 {
             return Err(header_err(
                 "width x height",
                 format!("{width_px} x {height_px}"),
                 format!(
                     "non-empty, at most {} pixels",
-                    crate::ipc::FRAME_CAPACITY_BYTES / 3
+                    crate::runtime::ports::FRAME_CAPACITY_BYTES / 3
                 ),
             ));
         }

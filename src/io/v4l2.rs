@@ -722,7 +722,7 @@ mod device {
 
     use super::sys::*;
     use super::{check_dst, convert, nonzero, FourCc, Packing, SrcLayout, V4l2Error};
-    use crate::rt::monotonic_ns;
+    use crate::runtime::rt::monotonic_ns;
 
     /// One captured frame's metadata.
     #[derive(Debug, Clone, Copy, PartialEq, Eq)]

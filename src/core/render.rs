@@ -9,9 +9,9 @@
 
 use nalgebra::{Isometry3, Point3, Vector3};
 
-use crate::camera::PinholeCamera;
 use crate::config::{LightChangeConfig, LightConfig, OcclusionConfig, SceneConfig};
-use crate::num::floor_i64;
+use crate::core::camera::PinholeCamera;
+use crate::core::num::floor_i64;
 
 /// Albedo of the block's top face (the feature surface).
 const BLOCK_TOP_ALBEDO: [f64; 3] = [0.16, 0.27, 0.82];
@@ -763,7 +763,7 @@ pub fn save_png(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kinematics::{Tdcr, TendonMm};
+    use crate::core::kinematics::{Tdcr, TendonMm};
 
     fn setup() -> (Renderer, Tdcr, Light) {
         let cfg = crate::testutil::config();

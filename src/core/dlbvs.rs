@@ -20,7 +20,7 @@ use std::sync::Arc;
 use serde::Deserialize;
 use tract_onnx::prelude::*;
 
-use crate::kinematics::TendonMm;
+use crate::core::kinematics::TendonMm;
 
 /// Mapped label of the tendon error: `tanh(k (q - q*))`, q in metres (paper eq. (11)).
 pub fn label(q_mm: &TendonMm, target_q_mm: &TendonMm, k_per_m: f64) -> [f64; 2] {

@@ -12,8 +12,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Checker, ConfigError, Method, Scenario, Validate};
-use crate::kinematics::TendonMm;
-use crate::sim::{self, RunSpec, SimError};
+use crate::core::kinematics::TendonMm;
+use crate::sim::lockstep::{self as sim, RunSpec, SimError};
 
 /// `rt-config/calibrate.toml`.
 #[derive(Debug, Clone, Deserialize, PartialEq)]

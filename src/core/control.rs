@@ -5,8 +5,8 @@
 //! (fallback or hold) — and spreads each applied step over one frame period (rate-limited
 //! interpolation), so the servos see a smooth command (DESIGN.md "HVS switching and the deadline").
 
-use crate::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId};
-use crate::kinematics::TendonMm;
+use crate::core::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId};
+use crate::core::kinematics::TendonMm;
 
 /// Timing of the control task.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -152,7 +152,7 @@ impl ControlTask {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::hybrid::{Policy, Reason};
+    use crate::core::hybrid::{Policy, Reason};
 
     const CFG: ArbiterConfig = ArbiterConfig {
         policy: Policy::Hybrid,

@@ -6,8 +6,8 @@
 use serde::Serialize;
 
 use crate::config::{Method, Scenario};
-use crate::kinematics::TendonMm;
-use crate::sim::{self, Lockstep, RunSpec, SimError};
+use crate::core::kinematics::TendonMm;
+use crate::sim::lockstep::{self as sim, Lockstep, RunSpec, SimError};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BasinDirection {

@@ -11,7 +11,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::ImpactConfig;
-use crate::kinematics::TendonMm;
+use crate::core::kinematics::TendonMm;
 
 /// The pose of the simulated robot in one iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -3,12 +3,12 @@
 //! IBVS step (paper eq. (5)) or the DLBVS step (eq. (7)) as an [`Estimate`].
 
 use crate::config::Config;
-use crate::dlbvs::{self, DlbvsError, DlbvsModel};
-use crate::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
-use crate::hybrid::{Estimate, MethodId};
-use crate::ibvs::Ibvs;
-use crate::kinematics::{limit_step, Tdcr, TendonMm};
-use crate::sad::sad;
+use crate::core::dlbvs::{self, DlbvsError, DlbvsModel};
+use crate::core::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
+use crate::core::hybrid::{Estimate, MethodId};
+use crate::core::ibvs::Ibvs;
+use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::core::sad::sad;
 
 /// An estimator output with the cause of an invalid one and the IBVS feature error.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -42,7 +42,7 @@ pub struct Estimators {
 impl Estimators {
     /// Builds the estimators; the DLBVS model is loaded and optimised once when `with_dlbvs`.
     pub fn new(cfg: &Config, with_dlbvs: bool) -> Result<Self, DlbvsError> {
-        let camera = crate::camera::PinholeCamera::from_config(&cfg.camera);
+        let camera = crate::core::camera::PinholeCamera::from_config(&cfg.camera);
         let dlbvs = if with_dlbvs {
             Some(DlbvsModel::load(
                 &cfg.dir.join(&cfg.controller.dlbvs.model_card),

@@ -10,9 +10,9 @@ use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::Scenario;
-use crate::hybrid::{MethodId, Reason};
-use crate::metrics::RunMetrics;
-use crate::sim::{RunKind, RunResult, TelemetryRow};
+use crate::core::hybrid::{MethodId, Reason};
+use crate::core::metrics::RunMetrics;
+use crate::sim::lockstep::{RunKind, RunResult, TelemetryRow};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {

@@ -17,10 +17,10 @@ use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Checker, ConfigError, Validate};
-use crate::dlbvs::label;
-use crate::kinematics::TendonMm;
-use crate::render::{apply_occluders, Light, Occluder, Renderer};
-use crate::sim::uniform_disk;
+use crate::core::dlbvs::label;
+use crate::core::kinematics::TendonMm;
+use crate::core::render::{apply_occluders, Light, Occluder, Renderer};
+use crate::sim::lockstep::uniform_disk;
 
 /// `rt-config/dataset.toml`.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
@@ -377,7 +377,7 @@ pub fn generate(
     dir: &Path,
     plan: &Plan,
     renderer: &mut Renderer,
-    robot: &crate::kinematics::Tdcr,
+    robot: &crate::core::kinematics::Tdcr,
     target_light: &Light,
     mut progress: impl FnMut(u64, u64),
 ) -> Result<u64, DatasetError> {

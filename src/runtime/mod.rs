@@ -3,17 +3,20 @@
 //! instance, runs its loop on the monotonic clock, and stops cleanly on SIGINT/SIGTERM (iceoryx2's
 //! node registers the handlers and `Node::wait` reports the request).
 
+pub mod ports;
+pub mod rt;
+
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use serde::Deserialize;
 
-use crate::camera::PinholeCamera;
+use self::ports::{Frame, FrameHeader, IpcError, PlantStateMsg};
+use self::rt::{Periodic, SchedConfig};
 use crate::config::{self, Checker, Config, ConfigError, Validate};
-use crate::ipc::{self, Frame, FrameHeader, IpcError, PlantStateMsg};
-use crate::kinematics::{Tdcr, TendonMm};
-use crate::render::{Light, Renderer, Scene};
-use crate::rt::{self, Periodic, SchedConfig};
+use crate::core::camera::PinholeCamera;
+use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::render::{Light, Renderer, Scene};
 
 /// `rt-config/rt.toml`.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -64,7 +67,7 @@ pub struct TimedImpact {
 }
 
 impl PlantConfig {
-    /// The impacts keyed by plant cycle (1-based), the clock of [`crate::plant::LockstepPlant`].
+    /// The impacts keyed by plant cycle (1-based), the clock of [`crate::core::plant::LockstepPlant`].
     fn impacts_by_cycle(&self) -> Vec<crate::config::ImpactConfig> {
         self.impacts
             .iter()
@@ -205,7 +208,7 @@ impl Runtime {
                 limit,
             )?;
         }
-        ipc::check_frame_size(config.camera.width_px, config.camera.height_px)?;
+        ports::check_frame_size(config.camera.width_px, config.camera.height_px)?;
         Ok(Self {
             file: file.to_path_buf(),
             rt,
@@ -214,7 +217,7 @@ impl Runtime {
     }
 
     pub fn service(&self, topic: &str) -> String {
-        ipc::service_name(&self.rt.instance, topic)
+        ports::service_name(&self.rt.instance, topic)
     }
 }
 
@@ -258,9 +261,9 @@ enum Camera {
         renderer: Box<Renderer>,
         light: Light,
     },
-    Replay(crate::replay::FrameReplay),
+    Replay(crate::io::replay::FrameReplay),
     #[cfg(feature = "v4l2")]
-    V4l2(crate::v4l2::V4l2Camera),
+    V4l2(crate::io::v4l2::V4l2Camera),
 }
 
 impl Camera {
@@ -279,7 +282,7 @@ impl Camera {
                 })
             }
             CaptureSource::Replay(path) => {
-                let r = crate::replay::FrameReplay::open(path)
+                let r = crate::io::replay::FrameReplay::open(path)
                     .map_err(|e| RuntimeError::Other(e.to_string()))?;
                 if (r.width_px, r.height_px) != (camera.width_px, camera.height_px) {
                     return Err(RuntimeError::Other(format!(
@@ -295,7 +298,7 @@ impl Camera {
             }
             #[cfg(feature = "v4l2")]
             CaptureSource::V4l2(device) => Ok(Self::V4l2(
-                crate::v4l2::V4l2Camera::open(device, camera.width_px, camera.height_px, 4)
+                crate::io::v4l2::V4l2Camera::open(device, camera.width_px, camera.height_px, 4)
                     .map_err(|e| RuntimeError::Other(e.to_string()))?,
             )),
             #[cfg(not(feature = "v4l2"))]
@@ -372,21 +375,21 @@ pub fn capture(
     let camera = PinholeCamera::from_config(&cfg.camera);
     let mut cam = Camera::open(rt_cfg, source)?;
     let mut recorder = record
-        .map(|p| crate::replay::FrameRecorder::create(p, camera.width_px, camera.height_px))
+        .map(|p| crate::io::replay::FrameRecorder::create(p, camera.width_px, camera.height_px))
         .transpose()
         .map_err(|e| RuntimeError::Other(e.to_string()))?;
     let status = rt::setup(&rt_cfg.rt.capture);
     tracing::info!("capture: {}", status.describe());
 
-    let (node, cleaned) = ipc::node()?;
+    let (node, cleaned) = ports::node()?;
     if cleaned > 0 {
         tracing::warn!("capture: removed the resources of {cleaned} dead node(s)");
     }
-    let frames = ipc::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
-    let plant = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let frames = ports::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
+    let plant = ports::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
     let publisher = publisher(&frames, "frames publisher")?;
     let subscriber = subscriber(&plant, "plant subscriber")?;
-    let frames_ready = ipc::wakeup(&node, &rt_cfg.service("frames"))?;
+    let frames_ready = ports::wakeup(&node, &rt_cfg.service("frames"))?;
     let notifier = frames_ready
         .notifier_builder()
         .create()
@@ -416,13 +419,13 @@ pub fn capture(
             height_px: camera.height_px,
             q_mm: q_mm.into(),
         };
-        let sent = ipc::publish_frame(&publisher, header, |h, pixels| {
+        let sent = ports::publish_frame(&publisher, header, |h, pixels| {
             let rgb = &mut pixels[..frame_len];
             if !cam.fill(&robot, h, rgb)? {
                 return Ok(false);
             }
             if let Some(r) = recorder.as_mut() {
-                let f = crate::replay::RecordedFrame {
+                let f = crate::io::replay::RecordedFrame {
                     seq: h.seq,
                     t_capture_ns: h.t_capture_ns,
                     q_mm: h.q_mm,
@@ -487,30 +490,32 @@ fn subscriber<T: iceoryx2::prelude::ZeroCopySend + core::fmt::Debug + 'static>(
 }
 
 type CommandReader = (
-    ipc::CommandBoard,
+    ports::CommandBoard,
     iceoryx2::port::reader::Reader<iceoryx2::prelude::ipc::Service, u64>,
-    iceoryx2::port::reader::EntryHandle<iceoryx2::prelude::ipc::Service, u64, ipc::CommandMsg>,
+    iceoryx2::port::reader::EntryHandle<iceoryx2::prelude::ipc::Service, u64, ports::CommandMsg>,
 );
 
 fn open_command_reader(
     node: &iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     name: &str,
 ) -> Option<CommandReader> {
-    let board = ipc::open_command_board(node, name).ok()?;
+    let board = ports::open_command_board(node, name).ok()?;
     let reader = board.reader_builder().create().ok()?;
-    let entry = reader.entry::<ipc::CommandMsg>(&ipc::COMMAND_KEY).ok()?;
+    let entry = reader
+        .entry::<ports::CommandMsg>(&ports::COMMAND_KEY)
+        .ok()?;
     Some((board, reader, entry))
 }
 
 /// `hvs plant`: the simulated TDCR. Position-controlled servos follow the newest command with a
 /// first-order lag; actuator noise and impacts are added as in the lockstep simulator
-/// ([`crate::plant::LockstepPlant`], clocked by plant cycles); the pose is published at
+/// ([`crate::core::plant::LockstepPlant`], clocked by plant cycles); the pose is published at
 /// `plant.rate_hz`. Commands that are not finite or outside the tendon limits are refused (the
 /// servos keep their last setpoint).
 pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
     let robot = Tdcr::from_config(&rt_cfg.config.robot);
-    let (node, _) = ipc::node()?;
-    let states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let (node, _) = ports::node()?;
+    let states = ports::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
     let publ = publisher(&states, "plant publisher")?;
     // The command blackboard appears when the control process starts; until then (and if it
     // never does) the servos hold the start pose.
@@ -527,7 +532,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
         1.0
     };
     let pc = &rt_cfg.rt.plant;
-    let mut disturbances = crate::plant::LockstepPlant::new(
+    let mut disturbances = crate::core::plant::LockstepPlant::new(
         pc.actuator_noise_sigma_mm,
         &pc.impacts_by_cycle(),
         robot.tendon_limit_mm,
@@ -541,7 +546,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
             board = open_command_reader(&node, &rt_cfg.service("command"));
         }
         if let Some((_, _, entry)) = &board {
-            let c: ipc::CommandMsg = *entry.get();
+            let c: ports::CommandMsg = *entry.get();
             if c.cycle != last_cycle {
                 last_cycle = c.cycle;
                 let cmd = TendonMm::from(c.q_mm);
@@ -576,16 +581,16 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
 /// `estimate-<method>`. Returns the number of estimates.
 pub fn infer(
     rt_cfg: &Runtime,
-    method: crate::hybrid::MethodId,
+    method: crate::core::hybrid::MethodId,
     max_estimates: Option<u64>,
 ) -> Result<u64, RuntimeError> {
-    use crate::estimators::Estimators;
-    use crate::hybrid::Estimate;
+    use crate::core::estimators::Estimators;
+    use crate::core::hybrid::Estimate;
     let cfg = &rt_cfg.config;
     let robot = Tdcr::from_config(&cfg.robot);
     let camera = PinholeCamera::from_config(&cfg.camera);
     let mut renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
-    let mut est = Estimators::new(cfg, method == crate::hybrid::MethodId::Dlbvs)
+    let mut est = Estimators::new(cfg, method == crate::core::hybrid::MethodId::Dlbvs)
         .map_err(|e| RuntimeError::Other(e.to_string()))?;
     let target_q = TendonMm::from(rt_cfg.rt.target_q_mm);
     renderer.render(
@@ -594,7 +599,7 @@ pub fn infer(
         est.target_rgb_mut(),
     );
     if let Err(reason) = est.refresh_target() {
-        if method == crate::hybrid::MethodId::Ibvs {
+        if method == crate::core::hybrid::MethodId::Ibvs {
             return Err(RuntimeError::Other(format!(
                 "{}: the target view at q* = {:?} mm does not show the feature block ({reason})",
                 rt_cfg.file.display(),
@@ -604,14 +609,14 @@ pub fn infer(
     }
     let status = rt::setup(&rt_cfg.rt.infer);
     tracing::info!("infer {}: {}", method.name(), status.describe());
-    let (node, _) = ipc::node()?;
-    let frames = ipc::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
+    let (node, _) = ports::node()?;
+    let frames = ports::latest_only::<Frame>(&node, &rt_cfg.service("frames"))?;
     let topic = format!("estimate-{}", method.name());
-    let estimates = ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service(&topic))?;
+    let estimates = ports::latest_only::<ports::EstimateMsg>(&node, &rt_cfg.service(&topic))?;
     let sub = subscriber(&frames, "frames subscriber")?;
     let publ = publisher(&estimates, "estimate publisher")?;
-    let frames_ready = ipc::wakeup(&node, &rt_cfg.service("frames"))?;
-    let frames_event = ipc::wakeup_name(&rt_cfg.service("frames"));
+    let frames_ready = ports::wakeup(&node, &rt_cfg.service("frames"))?;
+    let frames_event = ports::wakeup_name(&rt_cfg.service("frames"));
     let listener = frames_ready
         .listener_builder()
         .create()
@@ -624,7 +629,7 @@ pub fn infer(
             .map_err(|e| port_err("frames receive")(format!("{e:?}")))?
         else {
             // Sleep until capture announces a frame; the timeout keeps SIGINT/SIGTERM prompt.
-            ipc::wait_for_event(&listener, &frames_event, WAKEUP_TIMEOUT)?;
+            ports::wait_for_event(&listener, &frames_event, WAKEUP_TIMEOUT)?;
             continue;
         };
         let frame: &Frame = sample.payload();
@@ -649,7 +654,7 @@ pub fn infer(
         };
         let mut e = est.estimate(method, &q, rgb, &obs, base).estimate;
         e.t_done_ns = rt::monotonic_ns();
-        publ.send_copy(ipc::EstimateMsg::from(&e))
+        publ.send_copy(ports::EstimateMsg::from(&e))
             .map_err(|err| port_err("estimate send")(format!("{err:?}")))?;
         count += 1;
     }
@@ -739,7 +744,7 @@ impl Drop for TelemetryThread {
 fn telemetry_thread(
     service: String,
     depth: usize,
-    mut ring: heapless::spsc::Consumer<'static, ipc::TelemetryMsg, TELEMETRY_RING>,
+    mut ring: heapless::spsc::Consumer<'static, ports::TelemetryMsg, TELEMETRY_RING>,
     control_cpu: Option<usize>,
 ) -> Result<TelemetryThread, RuntimeError> {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -763,7 +768,7 @@ fn telemetry_thread(
                         service: service.clone(),
                         message: format!("{e:?}"),
                     })?;
-                let factory = ipc::queued::<ipc::TelemetryMsg>(&node, &service, depth)?;
+                let factory = ports::queued::<ports::TelemetryMsg>(&node, &service, depth)?;
                 let publ = factory
                     .publisher_builder()
                     .create()
@@ -771,7 +776,7 @@ fn telemetry_thread(
                         service: service.clone(),
                         message: format!("{e:?}"),
                     })?;
-                let ready = ipc::wakeup(&node, &service)?;
+                let ready = ports::wakeup(&node, &service)?;
                 let notifier =
                     ready
                         .notifier_builder()
@@ -831,20 +836,20 @@ pub struct ControlLoop {
     _node: iceoryx2::prelude::Node<iceoryx2::prelude::ipc::Service>,
     /// SIGINT/SIGTERM arrived before the first cycle.
     stop_requested: bool,
-    sub_ibvs: Sub<ipc::EstimateMsg>,
-    sub_dlbvs: Sub<ipc::EstimateMsg>,
+    sub_ibvs: Sub<ports::EstimateMsg>,
+    sub_dlbvs: Sub<ports::EstimateMsg>,
     command: iceoryx2::port::writer::EntryHandleMut<
         iceoryx2::prelude::ipc::Service,
         u64,
-        ipc::CommandMsg,
+        ports::CommandMsg,
     >,
     _command_writer: iceoryx2::port::writer::Writer<iceoryx2::prelude::ipc::Service, u64>,
-    _command_board: ipc::CommandBoard,
-    telemetry: heapless::spsc::Producer<'static, ipc::TelemetryMsg, TELEMETRY_RING>,
+    _command_board: ports::CommandBoard,
+    telemetry: heapless::spsc::Producer<'static, ports::TelemetryMsg, TELEMETRY_RING>,
     /// Decisions the ring could not take (the publisher thread fell behind).
     pub telemetry_dropped: u64,
     _telemetry_thread: TelemetryThread,
-    task: crate::control::ControlTask,
+    task: crate::core::control::ControlTask,
     pub period_ns: u64,
     /// Wake-up phase within the period (rt.toml `control.phase_us`).
     phase_ns: Option<u64>,
@@ -861,19 +866,19 @@ impl ControlLoop {
     /// Opens the services and builds the control task, starting from the plant's newest state
     /// (waits up to 0.5 s for one, else rt.toml's start).
     pub fn new(rt_cfg: &Runtime, method: crate::config::Method) -> Result<Self, RuntimeError> {
-        use crate::control::{ControlTask, ControlTiming};
+        use crate::core::control::{ControlTask, ControlTiming};
         let cfg = &rt_cfg.config;
-        let arbiter = crate::sim::arbiter_config(cfg, method);
+        let arbiter = crate::sim::lockstep::arbiter_config(cfg, method);
         let timing = ControlTiming {
             frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
             deadline_ns: (rt_cfg.rt.estimate_deadline_ms * 1e6).round() as u64,
         };
-        let (node, _) = ipc::node()?;
+        let (node, _) = ports::node()?;
         let est_ibvs =
-            ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-ibvs"))?;
+            ports::latest_only::<ports::EstimateMsg>(&node, &rt_cfg.service("estimate-ibvs"))?;
         let est_dlbvs =
-            ipc::latest_only::<ipc::EstimateMsg>(&node, &rt_cfg.service("estimate-dlbvs"))?;
-        let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+            ports::latest_only::<ports::EstimateMsg>(&node, &rt_cfg.service("estimate-dlbvs"))?;
+        let plant_states = ports::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
         let sub_plant = subscriber(&plant_states, "plant subscriber")?;
         let mut start = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
         let t_wait = rt::monotonic_ns();
@@ -884,10 +889,10 @@ impl ControlLoop {
             }
             std::thread::sleep(Duration::from_millis(1));
         }
-        let board = ipc::create_command_board(
+        let board = ports::create_command_board(
             &node,
             &rt_cfg.service("command"),
-            ipc::CommandMsg {
+            ports::CommandMsg {
                 cycle: 0,
                 t_ns: rt::monotonic_ns(),
                 q_mm: start.into(),
@@ -898,10 +903,10 @@ impl ControlLoop {
             .create()
             .map_err(|e| port_err("command writer")(format!("{e:?}")))?;
         let command = writer
-            .entry::<ipc::CommandMsg>(&ipc::COMMAND_KEY)
+            .entry::<ports::CommandMsg>(&ports::COMMAND_KEY)
             .map_err(|e| port_err("command entry")(format!("{e:?}")))?;
         // One ring per control loop, alive for the process (the producer needs 'static).
-        let ring: &'static mut heapless::spsc::Queue<ipc::TelemetryMsg, TELEMETRY_RING> =
+        let ring: &'static mut heapless::spsc::Queue<ports::TelemetryMsg, TELEMETRY_RING> =
             Box::leak(Box::new(heapless::spsc::Queue::new()));
         let (producer, consumer) = ring.split();
         let thread = telemetry_thread(
@@ -916,10 +921,10 @@ impl ControlLoop {
         // here, before the loop, so that no cycle allocates.
         // (The stop check initialises iceoryx2's signal handler; a request already pending is
         // kept for the first cycle.)
-        let stop_requested = ipc::take_stop_request();
+        let stop_requested = ports::take_stop_request();
         let _ = sub_ibvs.receive();
         let _ = sub_dlbvs.receive();
-        command.update_with_copy(ipc::CommandMsg {
+        command.update_with_copy(ports::CommandMsg {
             cycle: 0,
             t_ns: rt::monotonic_ns(),
             q_mm: start.into(),
@@ -951,7 +956,7 @@ impl ControlLoop {
     /// One cycle woken at `woke_ns`, `latency_ns` after its scheduled time. Returns false when
     /// SIGINT/SIGTERM asked the process to stop.
     pub fn cycle(&mut self, woke_ns: u64, latency_ns: u64) -> Result<bool, RuntimeError> {
-        use crate::hybrid::{Estimate, Reason};
+        use crate::core::hybrid::{Estimate, Reason};
         self.wake.record_ns(latency_ns);
         if latency_ns > self.period_ns {
             self.overruns += 1;
@@ -962,7 +967,7 @@ impl ControlLoop {
                 latency_ns,
             });
         }
-        if self.stop_requested || ipc::take_stop_request() {
+        if self.stop_requested || ports::take_stop_request() {
             self.stop_requested = true;
             return Ok(false);
         }
@@ -978,7 +983,7 @@ impl ControlLoop {
             }
         }
         let out = self.task.cycle(woke_ns);
-        self.command.update_with_copy(ipc::CommandMsg {
+        self.command.update_with_copy(ports::CommandMsg {
             cycle: self.cycles + 1,
             t_ns: woke_ns,
             q_mm: out.command_mm.into(),
@@ -986,7 +991,7 @@ impl ControlLoop {
         if let Some(d) = out.decision {
             self.decisions += 1;
             let applied = d.applied;
-            let msg = ipc::TelemetryMsg {
+            let msg = ports::TelemetryMsg {
                 seq: self.decisions,
                 t_ns: woke_ns,
                 frame_seq: applied.map_or(0, |e| e.frame_seq),
@@ -1101,7 +1106,7 @@ pub struct RunRecord {
     /// Capture -> decision latency of applied estimates per method (ms): p50, p99.
     pub capture_to_command_ms: Vec<(String, f64, f64)>,
     #[serde(flatten)]
-    pub metrics: crate::metrics::RunMetrics,
+    pub metrics: crate::core::metrics::RunMetrics,
     pub control_timing: Option<serde_json::Value>,
 }
 
@@ -1158,20 +1163,20 @@ pub fn run(
     let exe = std::env::current_exe().map_err(|e| RuntimeError::Other(e.to_string()))?;
     std::fs::create_dir_all(out)
         .map_err(|e| RuntimeError::Other(format!("{}: {e}", out.display())))?;
-    let (node, cleaned) = ipc::node()?;
+    let (node, cleaned) = ports::node()?;
     if cleaned > 0 {
         tracing::warn!("run: removed the resources of {cleaned} dead node(s) of an earlier run");
     }
-    let telemetry = ipc::queued::<ipc::TelemetryMsg>(
+    let telemetry = ports::queued::<ports::TelemetryMsg>(
         &node,
         &rt_cfg.service("telemetry"),
         rt_cfg.rt.telemetry_depth,
     )?;
-    let plant_states = ipc::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+    let plant_states = ports::latest_only::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
     let sub_t = subscriber(&telemetry, "telemetry subscriber")?;
     let sub_p = subscriber(&plant_states, "plant subscriber")?;
-    let telemetry_ready = ipc::wakeup(&node, &rt_cfg.service("telemetry"))?;
-    let telemetry_event = ipc::wakeup_name(&rt_cfg.service("telemetry"));
+    let telemetry_ready = ports::wakeup(&node, &rt_cfg.service("telemetry"))?;
+    let telemetry_event = ports::wakeup_name(&rt_cfg.service("telemetry"));
     let listener = telemetry_ready
         .listener_builder()
         .create()
@@ -1236,7 +1241,7 @@ pub fn run(
     {
         // Woken by the control process's telemetry; the timeout bounds how late a crashed
         // child or SIGINT is noticed.
-        ipc::wait_for_event(&listener, &telemetry_event, WAKEUP_TIMEOUT)?;
+        ports::wait_for_event(&listener, &telemetry_event, WAKEUP_TIMEOUT)?;
         drain(&mut rec);
         for c in children.iter_mut() {
             if let Ok(Some(status)) = c.proc.try_wait() {
@@ -1270,7 +1275,7 @@ pub fn run(
 /// The recorder's copy of the control loop's telemetry, each sample beside the plant's
 /// newest state when it arrived.
 struct Recording {
-    rows: Vec<ipc::TelemetryMsg>,
+    rows: Vec<ports::TelemetryMsg>,
     plant_at: Vec<[f64; 2]>,
     /// The plant's newest tendon displacements (mm).
     plant_q_mm: [f64; 2],
@@ -1288,7 +1293,7 @@ impl Recording {
         }
     }
 
-    fn push(&mut self, m: ipc::TelemetryMsg) {
+    fn push(&mut self, m: ports::TelemetryMsg) {
         let expected = self.rows.last().map_or(1, |r| r.seq + 1);
         self.lost += m.seq.saturating_sub(expected);
         self.rows.push(m);
@@ -1360,19 +1365,19 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
             q_plant[0],
             q_plant[1],
         ));
-        samples.push(crate::metrics::IterationSample {
+        samples.push(crate::core::metrics::IterationSample {
             sad: r.sad,
             dq_mm: r.dq_mm,
             q_error_after_mm: (TendonMm::from(*q_plant) - target).amax(),
         });
-        plot_rows.push(crate::report::PlotRow {
+        plot_rows.push(crate::io::report::PlotRow {
             iteration: r.seq as u32,
             sad: r.sad,
             q_mm: *q_plant,
             dq_mm: r.dq_mm,
             applied: match r.applied {
-                1 => Some(crate::hybrid::MethodId::Ibvs),
-                2 => Some(crate::hybrid::MethodId::Dlbvs),
+                1 => Some(crate::core::hybrid::MethodId::Ibvs),
+                2 => Some(crate::core::hybrid::MethodId::Dlbvs),
                 _ => None,
             },
         });
@@ -1380,7 +1385,8 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
     let csv_path = out.join("telemetry.csv");
     std::fs::write(&csv_path, csv).map_err(io(&csv_path))?;
     let m = &rt_cfg.config.controller.metrics;
-    let metrics = crate::metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm);
+    let metrics =
+        crate::core::metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm);
     let final_err = (TendonMm::from(final_q) - target).amax();
     let mut per_method = Vec::new();
     for (id, label) in [(1u8, "ibvs"), (2u8, "dlbvs")] {
@@ -1389,8 +1395,8 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
             v.sort_by(f64::total_cmp);
             per_method.push((
                 label.to_string(),
-                crate::report::percentile(&v, 50.0),
-                crate::report::percentile(&v, 99.0),
+                crate::io::report::percentile(&v, 50.0),
+                crate::io::report::percentile(&v, 99.0),
             ));
         }
     }
@@ -1413,14 +1419,14 @@ preferred,applied,reason,total_misses,wake_latency_us,cycle_time_us,q1_plant_mm,
         metrics,
         control_timing,
     };
-    crate::report::write_json(&out.join("summary.json"), &record)
+    crate::io::report::write_json(&out.join("summary.json"), &record)
         .map_err(|e| RuntimeError::Other(e.to_string()))?;
-    let run = crate::report::PlotRun {
+    let run = crate::io::report::PlotRun {
         label: format!("{} (runtime)", method.name().to_uppercase()),
         target_q_mm: rt_cfg.rt.target_q_mm,
         rows: plot_rows,
     };
-    crate::report::plot_runs(&out.join("plot.png"), "hvs run", &[run])
+    crate::io::report::plot_runs(&out.join("plot.png"), "hvs run", &[run])
         .map_err(|e| RuntimeError::Other(e.to_string()))?;
     Ok(record)
 }

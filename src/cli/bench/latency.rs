@@ -1,13 +1,13 @@
 //! `hvs bench latency`: the control loop's wake-up latency against cyclictest, side by side on
 //! one CPU, idle and with the other CPU loaded, with the A/A control and the pairing of late
-//! wake-ups in time (`hvs::cyclictest`), then the end-to-end capture -> command latency of a real
+//! wake-ups in time (`crate::cli::bench::cyclictest`), then the end-to-end capture -> command latency of a real
 //! `hvs run`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use hvs::config::Method;
-use hvs::report;
+use hvs::io::report;
 
 use crate::default_jobs;
 
@@ -61,10 +61,10 @@ impl CtPlace {
     fn timeline(
         &self,
         start_ns: u64,
-        out: &hvs::cyclictest::Output,
-    ) -> Option<Vec<hvs::cyclictest::Wake>> {
+        out: &crate::cli::bench::cyclictest::Output,
+    ) -> Option<Vec<crate::cli::bench::cyclictest::Wake>> {
         self.aligned_offset_us.map(|offset_us| {
-            hvs::cyclictest::timeline(
+            crate::cli::bench::cyclictest::timeline(
                 start_ns + offset_us * 1_000,
                 self.period_us * 1_000,
                 &out.samples_us,
@@ -140,7 +140,7 @@ impl Cyclictest {
     }
 
     /// Stops it (SIGINT, as a user's Ctrl-C) and parses what it printed.
-    fn finish(mut self) -> Result<hvs::cyclictest::Output> {
+    fn finish(mut self) -> Result<crate::cli::bench::cyclictest::Output> {
         let child = self.child.take().context("cyclictest already stopped")?;
         let pid = libc::pid_t::try_from(child.id()).context("cyclictest pid")?;
         // SAFETY: plain kill(2) on our own child, which has not been waited for yet.
@@ -148,7 +148,7 @@ impl Cyclictest {
         let done = child.wait_with_output().context("waiting for cyclictest")?;
         let text = std::fs::read_to_string(&self.out)
             .with_context(|| format!("cyclictest output {}", self.out.display()))?;
-        hvs::cyclictest::parse(&text, hvs::runtime::HISTOGRAM_RANGE_US).map_err(|e| {
+        crate::cli::bench::cyclictest::parse(&text, hvs::runtime::HISTOGRAM_RANGE_US).map_err(|e| {
             anyhow::anyhow!(
                 "cyclictest output {}: {e} ({}; stderr: {})",
                 self.out.display(),
@@ -190,7 +190,7 @@ struct Sampled {
 }
 
 impl Sampled {
-    fn of(h: &hvs::rt::Histogram, late_ns: u64) -> Self {
+    fn of(h: &hvs::runtime::rt::Histogram, late_ns: u64) -> Self {
         Self {
             latency: hvs::runtime::LatencySummary::of(h),
             late: h.count_at_or_above_ns(late_ns),
@@ -215,17 +215,17 @@ impl Sampled {
 /// The whole second at which a cyclictest with `--secaligned` spawned right after this returns
 /// starts: the next one, after waiting for a new second if too much of this one is gone.
 fn secaligned_start_ns() -> u64 {
-    let now = hvs::rt::monotonic_ns();
+    let now = hvs::runtime::rt::monotonic_ns();
     let mut second = now / NS_PER_S + 1;
     if now % NS_PER_S > CYCLICTEST_SPAWN_BY_NS {
-        hvs::rt::sleep_until_ns(second * NS_PER_S);
+        hvs::runtime::rt::sleep_until_ns(second * NS_PER_S);
         second += 1;
     }
     second * NS_PER_S
 }
 
 /// How two samplers' late wake-ups in one window pair up in time (see
-/// [`hvs::cyclictest::shared_late`]): `a`'s late ones that overlap a late one of `b`'s, `a`'s
+/// [`crate::cli::bench::cyclictest::shared_late`]): `a`'s late ones that overlap a late one of `b`'s, `a`'s
 /// alone, and the same for `b`.
 #[derive(Debug, Clone, Copy, serde::Serialize)]
 struct Pairing {
@@ -240,13 +240,13 @@ struct Pairing {
 
 impl Pairing {
     fn of(
-        a: &[hvs::cyclictest::Wake],
-        b: &[hvs::cyclictest::Wake],
+        a: &[crate::cli::bench::cyclictest::Wake],
+        b: &[crate::cli::bench::cyclictest::Wake],
         late_ns: u64,
         window_ns: (u64, u64),
     ) -> Self {
-        let ab = hvs::cyclictest::shared_late(a, b, late_ns, window_ns);
-        let ba = hvs::cyclictest::shared_late(b, a, late_ns, window_ns);
+        let ab = crate::cli::bench::cyclictest::shared_late(a, b, late_ns, window_ns);
+        let ba = crate::cli::bench::cyclictest::shared_late(b, a, late_ns, window_ns);
         let mut gaps = ab.wake_gaps_ns.clone();
         gaps.sort_unstable();
         Self {
@@ -278,8 +278,8 @@ impl Pairing {
 /// window). Both are identical samplers, so how far their late cycles differ is the noise of
 /// comparing two samplers of this machine, whatever the loop.
 struct AaRun {
-    first: hvs::cyclictest::Output,
-    second: hvs::cyclictest::Output,
+    first: crate::cli::bench::cyclictest::Output,
+    second: crate::cli::bench::cyclictest::Output,
     /// Their late wake-ups paired in time (a: second, b: first).
     pairing: Pairing,
 }
@@ -298,7 +298,7 @@ fn cyclictest_aa(
     a.check_running()?;
     b.check_running()?;
     let end_ns = start_ns + CYCLICTEST_LEAD_NS + (duration_s * 1e9) as u64;
-    hvs::rt::sleep_until_ns(end_ns);
+    hvs::runtime::rt::sleep_until_ns(end_ns);
     let second_out = b.finish()?;
     let first_out = a.finish()?;
     let timeline = |place: &CtPlace, out| place.timeline(start_ns, out).unwrap_or_default();
@@ -407,7 +407,7 @@ pub fn cmd_bench_latency(
                 secaligned_start_ns()
             } else {
                 // Its own phase: it is up well within half a second.
-                hvs::rt::monotonic_ns() + NS_PER_S / 2
+                hvs::runtime::rt::monotonic_ns() + NS_PER_S / 2
             };
             // A time limit well past our window, in case we die without stopping it.
             let limit_s = duration_s.ceil() as u64 + HELPER_LIMIT_EXTRA_S;
@@ -470,7 +470,8 @@ pub fn cmd_bench_latency(
         // Our late cycles against cyclictest's wake-ups laid out in time (its schedule is known
         // only when it is second-aligned).
         let pairing = ct_place.timeline(start_ns, &ct).map(|ct_wakes| {
-            let ours_late: Vec<hvs::cyclictest::Wake> = late_at.iter().map(Into::into).collect();
+            let ours_late: Vec<crate::cli::bench::cyclictest::Wake> =
+                late_at.iter().map(Into::into).collect();
             Pairing::of(&ours_late, &ct_wakes, late_ns, window_ns)
         });
         if late_at.len() == hvs::runtime::LATE_CYCLES_KEPT {

@@ -8,10 +8,10 @@
 
 use nalgebra::{Matrix2x6, Matrix6, Rotation3, SMatrix, SVector, Vector2};
 
-use crate::camera::PinholeCamera;
 use crate::config::{IbvsConfig, InteractionAt};
-use crate::features::Corners;
-use crate::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::core::camera::PinholeCamera;
+use crate::core::features::Corners;
+use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
 
 /// Stacked feature vector s = (u1, v1, ..., u4, v4), pixels relative to the principal point.
 pub type FeatureVector = SVector<f64, 8>;
@@ -262,7 +262,7 @@ mod tests {
         let cfg = crate::testutil::config();
         let robot = Tdcr::from_config(&cfg.robot);
         let cam = PinholeCamera::from_config(&cfg.camera);
-        let scene = crate::render::Scene::from_config(&cfg.scene, robot.length_mm);
+        let scene = crate::core::render::Scene::from_config(&cfg.scene, robot.length_mm);
         let world = scene.block_corners_mm();
         let corners_at = |q: &TendonMm| {
             let pose = robot.camera_pose(q);

@@ -8,7 +8,7 @@
 
 use iceoryx2::prelude::*;
 
-use crate::hybrid::{Estimate, MethodId};
+use crate::core::hybrid::{Estimate, MethodId};
 
 /// Largest frame the frame service carries: 224 x 224 RGB (camera.toml is checked against it at
 /// start-up, see [`check_frame_size`]).
@@ -553,7 +553,7 @@ pub mod hop {
                     .cast::<u8>()
                     .write_bytes(seq as u8, N);
                 core::ptr::addr_of_mut!((*p).seq).write(seq);
-                core::ptr::addr_of_mut!((*p).t_send_ns).write(crate::rt::monotonic_ns());
+                core::ptr::addr_of_mut!((*p).t_send_ns).write(crate::runtime::rt::monotonic_ns());
                 sample
                     .assume_init()
                     .send()
@@ -588,7 +588,7 @@ pub mod hop {
                 .receive()
                 .map_err(|e| service_err(name)(format!("receive: {e:?}")))?
             {
-                let now = crate::rt::monotonic_ns();
+                let now = crate::runtime::rt::monotonic_ns();
                 lat.push(now.saturating_sub(s.payload().t_send_ns));
             }
         }
@@ -605,7 +605,7 @@ pub mod hop {
         let mut buf = vec![0u8; 16 + size];
         for seq in 1..=count as u64 {
             buf[8..16].copy_from_slice(&seq.to_ne_bytes());
-            buf[..8].copy_from_slice(&crate::rt::monotonic_ns().to_ne_bytes());
+            buf[..8].copy_from_slice(&crate::runtime::rt::monotonic_ns().to_ne_bytes());
             stream.write_all(&buf)?;
             std::thread::sleep(gap);
         }
@@ -622,7 +622,7 @@ pub mod hop {
         let mut lat = Vec::with_capacity(count);
         for _ in 0..count {
             stream.read_exact(&mut buf)?;
-            let now = crate::rt::monotonic_ns();
+            let now = crate::runtime::rt::monotonic_ns();
             let mut t = [0u8; 8];
             t.copy_from_slice(&buf[..8]);
             lat.push(now.saturating_sub(u64::from_ne_bytes(t)));

@@ -12,16 +12,16 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::camera::PinholeCamera;
 use crate::config::{LightChangeConfig, Method, OcclusionConfig, Scenario};
-use crate::dlbvs::DlbvsError;
-use crate::estimators::Estimators;
-use crate::features::NotDetected;
-use crate::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason, Rejection};
-use crate::kinematics::{Tdcr, TendonMm};
-use crate::metrics::{self, IterationSample, RunMetrics};
-use crate::plant::{LockstepPlant, PlantPose};
-use crate::render::{
+use crate::core::camera::PinholeCamera;
+use crate::core::dlbvs::DlbvsError;
+use crate::core::estimators::Estimators;
+use crate::core::features::NotDetected;
+use crate::core::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason, Rejection};
+use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::metrics::{self, IterationSample, RunMetrics};
+use crate::core::plant::{LockstepPlant, PlantPose};
+use crate::core::render::{
     add_sensor_noise, apply_occluders, light_at, Light, Occluder, Renderer, Scene,
 };
 

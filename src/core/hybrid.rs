@@ -19,7 +19,7 @@
 //!   switch (the error grew past it: a disturbance, corrected at the full step from then on). A
 //!   hold forgets the last step, so IBVS resumes after a miss uncapped.
 
-use crate::kinematics::TendonMm;
+use crate::core::kinematics::TendonMm;
 
 /// Which estimator produced an estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]

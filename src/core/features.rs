@@ -14,7 +14,7 @@
 use nalgebra::{Point2, Vector2};
 
 use crate::config::FeatureConfig;
-use crate::num::floor_i64;
+use crate::core::num::floor_i64;
 
 /// Pixels darker than this in every channel count as occluder black.
 const OCCLUDER_BLACK_LEVEL: u8 = 8;

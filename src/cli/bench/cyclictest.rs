@@ -3,7 +3,7 @@
 //! late cycle of the control loop can be told apart as the machine's (cyclictest was late across
 //! the same instant) or its own.
 
-use crate::rt::Histogram;
+use hvs::runtime::rt::Histogram;
 
 /// What one cyclictest thread printed with `-q -h N -v`.
 #[derive(Debug, Clone, PartialEq)]
@@ -75,8 +75,8 @@ pub struct Wake {
     pub latency_ns: u64,
 }
 
-impl From<&crate::runtime::LateCycle> for Wake {
-    fn from(l: &crate::runtime::LateCycle) -> Self {
+impl From<&hvs::runtime::LateCycle> for Wake {
+    fn from(l: &hvs::runtime::LateCycle) -> Self {
         Self {
             target_ns: l.target_ns,
             latency_ns: l.latency_ns,

@@ -1,0 +1,4 @@
+//! `hvs bench ...`: measurements that are not part of the library.
+
+pub mod cyclictest;
+pub mod latency;

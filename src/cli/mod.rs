@@ -1,0 +1,3 @@
+//! The subcommands of the `hvs` binary.
+
+pub mod bench;

@@ -1,0 +1,16 @@
+//! The pure core: deterministic functions of their inputs, time passed in. No configuration
+//! files, file system, clock or inter-process communication in here.
+
+pub mod camera;
+pub mod control;
+pub mod dlbvs;
+pub mod estimators;
+pub mod features;
+pub mod hybrid;
+pub mod ibvs;
+pub mod kinematics;
+pub mod metrics;
+pub mod num;
+pub mod plant;
+pub mod render;
+pub mod sad;

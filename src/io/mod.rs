@@ -1,0 +1,5 @@
+//! Files and devices: reports, recordings, the V4L2 camera.
+
+pub mod replay;
+pub mod report;
+pub mod v4l2;
