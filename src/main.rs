@@ -858,7 +858,7 @@ fn cmd_sweep(
 }
 
 fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()> {
-    let cfg: hvs::sim::calibrate::CalibrationConfig = hvs::config::load_validated(config)?;
+    let cfg: hvs::config::CalibrationConfig = hvs::config::load_validated(config)?;
     let scenario_path = config
         .parent()
         .unwrap_or(Path::new("."))
@@ -909,7 +909,7 @@ fn cmd_calibrate(config: &Path, jobs: usize, out: Option<PathBuf>) -> Result<()>
 }
 
 fn cmd_dataset(config: &Path, config_dir: Option<PathBuf>, out: &Path) -> Result<()> {
-    let ds: hvs::sim::dataset::DatasetConfig = hvs::config::load_validated(config)?;
+    let ds: hvs::config::DatasetConfig = hvs::config::load_validated(config)?;
     let dir = config_dir.unwrap_or_else(|| config.parent().unwrap_or(Path::new(".")).to_path_buf());
     let cfg = Config::load_dir(&dir)?;
     let robot = Tdcr::from_config(&cfg.robot);

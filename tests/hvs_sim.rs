@@ -257,7 +257,7 @@ fn committed_threshold_is_below_every_sampled_ibvs_failure() {
     // A coarse version of `hvs calibrate`: every start whose first frame shows the features and
     // whose SAD is below the committed threshold must converge with IBVS alone.
     let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
-    let cfg = hvs::sim::calibrate::CalibrationConfig {
+    let cfg = hvs::config::CalibrationConfig {
         scenario: "unused".into(),
         directions: 6,
         step_mm: 1.0,

@@ -3,33 +3,7 @@
 //! periodic wake-ups (`clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME)`), and a preallocated
 //! latency histogram. Without the privileges the process runs best-effort and says so once.
 
-use serde::Deserialize;
-
-/// How a process asks to be scheduled (one section of rt.toml).
-#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct SchedConfig {
-    /// SCHED_FIFO priority 1..=99; 0 = leave the default scheduler.
-    pub fifo_priority: i32,
-    /// CPU to pin to; None = any.
-    pub cpu: Option<usize>,
-    /// Lock current and future memory (mlockall) so the loop never page-faults.
-    pub lock_memory: bool,
-    /// Ask the kernel (PM QoS, `/dev/cpu_dma_latency` = 0) to keep the CPUs out of deep idle
-    /// states for the life of the process, as cyclictest does by default.
-    #[serde(default)]
-    pub zero_dma_latency: bool,
-    /// Sleep until this long before each wake-up time, then spin on the clock to it (0 = sleep
-    /// all the way). Trades CPU time (spin_us / period) for the timer's wake-up latency; on a
-    /// VM it also keeps the vCPU from halting right before the deadline.
-    #[serde(default)]
-    pub spin_us: u32,
-    /// Wake at whole multiples of the period plus this phase on CLOCK_MONOTONIC (None = one
-    /// period after start-up). A fixed phase keeps the loop in step with other periodic work on
-    /// the same clock, e.g. a bus cycle, or cyclictest `--secaligned` in `hvs bench latency`.
-    #[serde(default)]
-    pub phase_us: Option<u32>,
-}
+use crate::config::SchedConfig;
 
 /// What the setup achieved; `best_effort` lists what could not be had.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]

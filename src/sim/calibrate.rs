@@ -9,33 +9,11 @@
 //! largest start SAD of a converged run below that bound, so every sampled start with a smaller
 //! SAD converged.
 
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 
-use crate::config::{Checker, ConfigError, Method, Scenario, Validate};
+use crate::config::{CalibrationConfig, Method, Scenario};
 use crate::core::kinematics::TendonMm;
 use crate::sim::lockstep::{self as sim, RunSpec, SimError};
-
-/// `rt-config/calibrate.toml`.
-#[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
-pub struct CalibrationConfig {
-    /// IBVS scenario (target, iterations) relative to this file.
-    pub scenario: std::path::PathBuf,
-    pub directions: u32,
-    pub step_mm: f64,
-    pub max_radius_mm: f64,
-    /// Safety factor on the measured SAD (0 < margin <= 1).
-    pub margin: f64,
-}
-
-impl Validate for CalibrationConfig {
-    fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        c.range_u64("directions", self.directions.into(), 1, 3600)?;
-        c.range_open_min("step_mm", self.step_mm, 0.0, 15.0)?;
-        c.range("max_radius_mm", self.max_radius_mm, self.step_mm, 15.0)?;
-        c.range_open_min("margin", self.margin, 0.0, 1.0)
-    }
-}
 
 /// One calibration start.
 #[derive(Debug, Clone, Serialize)]

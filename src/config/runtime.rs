@@ -1,0 +1,188 @@
+//! `rt-config/rt.toml` (and `rt-scenario3.toml`): the real-time runtime's rates, deadline,
+//! simulated plant and the scheduling of each process.
+
+use std::path::PathBuf;
+
+use serde::Deserialize;
+
+use super::{valid_name, Checker, ConfigError, Validate};
+
+/// Capacity of the ring between the control loop and its telemetry publisher thread (one slot
+/// stays free in heapless's SPSC queue); `telemetry_depth` may not exceed it.
+pub const TELEMETRY_RING: usize = 1024;
+
+/// `rt-config/rt.toml`.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RuntimeConfig {
+    pub instance: String,
+    pub config_dir: PathBuf,
+    pub camera_fps: f64,
+    pub control_rate_hz: f64,
+    /// The target configuration q* (its view is rendered once by each estimator at start-up).
+    pub target_q_mm: [f64; 2],
+    /// Latest time after a frame's capture at which the controller still waits for Algorithm
+    /// 1's choice before it falls back or holds.
+    pub estimate_deadline_ms: f64,
+    /// Telemetry samples of slack between the control loop and the recorder.
+    pub telemetry_depth: usize,
+    pub plant: PlantConfig,
+    pub capture: SchedConfig,
+    pub infer: SchedConfig,
+    pub control: SchedConfig,
+}
+
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PlantConfig {
+    pub start_q_mm: [f64; 2],
+    pub rate_hz: f64,
+    /// First-order lag of the position-controlled servos.
+    pub servo_time_constant_ms: f64,
+    /// White actuator noise on q (standard deviation per tendon, drawn every plant cycle;
+    /// Scenario 3 uses 0.03 mm).
+    #[serde(default)]
+    pub actuator_noise_sigma_mm: f64,
+    /// Seed of the noise stream.
+    #[serde(default)]
+    pub noise_seed: u64,
+    /// Physical impacts: sudden displacements of the robot that persist (Scenario 3).
+    #[serde(default)]
+    pub impacts: Vec<TimedImpact>,
+}
+
+/// An impact `at_s` seconds after the plant process started.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct TimedImpact {
+    pub at_s: f64,
+    pub displacement_mm: [f64; 2],
+}
+
+impl PlantConfig {
+    /// The impacts keyed by plant cycle (1-based), the clock of [`crate::core::plant::LockstepPlant`].
+    pub fn impacts_by_cycle(&self) -> Vec<crate::config::ImpactConfig> {
+        self.impacts
+            .iter()
+            .map(|i| crate::config::ImpactConfig {
+                iteration: ((i.at_s * self.rate_hz).round() as u32).max(1),
+                displacement_mm: i.displacement_mm,
+            })
+            .collect()
+    }
+}
+
+fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), ConfigError> {
+    if !(0..=99).contains(&s.fifo_priority) {
+        return Err(c.error(
+            &format!("{section}.fifo_priority"),
+            s.fifo_priority,
+            "0 ..= 99",
+        ));
+    }
+    if let Some(cpu) = s.cpu {
+        c.range_u64(&format!("{section}.cpu"), cpu as u64, 0, 1023)?;
+    }
+    Ok(())
+}
+
+impl Validate for RuntimeConfig {
+    fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        if !valid_name(&self.instance) {
+            return Err(c.error(
+                "instance",
+                format!("{:?}", self.instance),
+                "non-empty [A-Za-z0-9_-]",
+            ));
+        }
+        c.range_open_min("camera_fps", self.camera_fps, 0.0, 1000.0)?;
+        c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 20_000.0)?;
+        c.range_open_min("plant.rate_hz", self.plant.rate_hz, 0.0, 20_000.0)?;
+        c.range(
+            "plant.servo_time_constant_ms",
+            self.plant.servo_time_constant_ms,
+            0.0,
+            10_000.0,
+        )?;
+        c.range_open_min(
+            "estimate_deadline_ms",
+            self.estimate_deadline_ms,
+            0.0,
+            10_000.0,
+        )?;
+        c.range_u64(
+            "telemetry_depth",
+            self.telemetry_depth as u64,
+            1,
+            TELEMETRY_RING as u64,
+        )?;
+        for k in 0..2 {
+            c.range(
+                &format!("plant.start_q_mm[{k}]"),
+                self.plant.start_q_mm[k],
+                -100.0,
+                100.0,
+            )?;
+        }
+        c.range(
+            "plant.actuator_noise_sigma_mm",
+            self.plant.actuator_noise_sigma_mm,
+            0.0,
+            1.0,
+        )?;
+        for (i, imp) in self.plant.impacts.iter().enumerate() {
+            // u32 plant cycles at rate_hz: a day is far inside.
+            c.range(&format!("plant.impacts[{i}].at_s"), imp.at_s, 0.0, 86_400.0)?;
+            for k in 0..2 {
+                c.range(
+                    &format!("plant.impacts[{i}].displacement_mm[{k}]"),
+                    imp.displacement_mm[k],
+                    -100.0,
+                    100.0,
+                )?;
+            }
+        }
+        let period_us = 1e6 / self.control_rate_hz;
+        for (field, value) in [
+            ("control.spin_us", Some(self.control.spin_us)),
+            ("control.phase_us", self.control.phase_us),
+        ] {
+            if let Some(v) = value.filter(|&v| f64::from(v) >= period_us) {
+                return Err(c.error(
+                    field,
+                    v,
+                    format!("less than the control period ({period_us:.0} us)"),
+                ));
+            }
+        }
+        check_sched(c, "capture", &self.capture)?;
+        check_sched(c, "infer", &self.infer)?;
+        check_sched(c, "control", &self.control)
+    }
+}
+
+/// How a process asks to be scheduled (one section of rt.toml).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SchedConfig {
+    /// SCHED_FIFO priority 1..=99; 0 = leave the default scheduler.
+    pub fifo_priority: i32,
+    /// CPU to pin to; None = any.
+    pub cpu: Option<usize>,
+    /// Lock current and future memory (mlockall) so the loop never page-faults.
+    pub lock_memory: bool,
+    /// Ask the kernel (PM QoS, `/dev/cpu_dma_latency` = 0) to keep the CPUs out of deep idle
+    /// states for the life of the process, as cyclictest does by default.
+    #[serde(default)]
+    pub zero_dma_latency: bool,
+    /// Sleep until this long before each wake-up time, then spin on the clock to it (0 = sleep
+    /// all the way). Trades CPU time (spin_us / period) for the timer's wake-up latency; on a
+    /// VM it also keeps the vCPU from halting right before the deadline.
+    #[serde(default)]
+    pub spin_us: u32,
+    /// Wake at whole multiples of the period plus this phase on CLOCK_MONOTONIC (None = one
+    /// period after start-up). A fixed phase keeps the loop in step with other periodic work on
+    /// the same clock, e.g. a bus cycle, or cyclictest `--secaligned` in `hvs bench latency`.
+    #[serde(default)]
+    pub phase_us: Option<u32>,
+}

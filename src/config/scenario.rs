@@ -1,0 +1,304 @@
+//! `rt-config/scenarios/*.toml: what a lockstep run does, from where, with which disturbances`.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+use super::{load_toml, valid_name, Checker, Config, ConfigError};
+
+/// Which controller a scenario runs.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Hash)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// IBVS alone (paper Sec. 2.1).
+    Ibvs,
+    /// DLBVS alone (paper Sec. 2.2).
+    Dlbvs,
+    /// The hybrid of Algorithm 1 (paper Sec. 2.3).
+    Hvs,
+}
+
+impl Method {
+    pub const ALL: [Method; 3] = [Method::Hvs, Method::Dlbvs, Method::Ibvs];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Ibvs => "ibvs",
+            Method::Dlbvs => "dlbvs",
+            Method::Hvs => "hvs",
+        }
+    }
+
+    pub fn uses_ibvs(self) -> bool {
+        self != Method::Dlbvs
+    }
+
+    pub fn uses_dlbvs(self) -> bool {
+        self != Method::Ibvs
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Method::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("unknown method `{s}` (expected hvs, dlbvs or ibvs)"))
+    }
+}
+
+/// An image-space black rectangle shown during an inclusive iteration range.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct OcclusionConfig {
+    pub from_iteration: u32,
+    pub to_iteration: u32,
+    /// x, y, width, height in pixels (top-left origin).
+    pub rect_px: [u32; 4],
+}
+
+/// Lights switched between the scene's light and another level: within the inclusive iteration
+/// range the light alternates every `period_iterations / 2` iterations, starting switched.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LightChangeConfig {
+    pub from_iteration: u32,
+    pub to_iteration: u32,
+    /// Full on/off cycle in iterations (>= 2).
+    pub period_iterations: u32,
+    /// Point-light intensity and ambient level while switched (0 = off; above the scene's =
+    /// overexposed).
+    pub intensity: f64,
+    pub ambient: f64,
+}
+
+/// A physical impact: from `iteration` on, the robot sits displaced by `displacement_mm` from
+/// where the actuators put it (the controller must servo the view back).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ImpactConfig {
+    pub iteration: u32,
+    pub displacement_mm: [f64; 2],
+}
+
+/// Random starts: `count` starts drawn uniformly in the disk `|q - q*| <= max_radius_mm`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RandomStartsConfig {
+    pub count: u32,
+    pub max_radius_mm: f64,
+}
+
+/// Random (start, target) pairs: targets uniform in `|q*| <= target_radius_mm`, starts uniform in
+/// `|q| <= start_radius_mm`.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RandomPairsConfig {
+    pub count: u32,
+    pub target_radius_mm: f64,
+    pub start_radius_mm: f64,
+}
+
+/// One scenario: what to run, from where, for how long, with which disturbances.
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioFile {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// Controllers to run; every start is run with each of them.
+    pub methods: Vec<Method>,
+    pub iterations: u32,
+    /// Simulated time between two iterations (the frame period of the lockstep loop).
+    pub period_s: f64,
+    pub seed: u64,
+    pub target_q_mm: [f64; 2],
+    /// Fixed starts; each one is a run.
+    #[serde(default)]
+    pub start_q_mm: Vec<[f64; 2]>,
+    /// Seeded random starts around the target, in addition to the fixed ones.
+    pub random_starts: Option<RandomStartsConfig>,
+    /// Seeded random start/target pairs, in addition to the above.
+    pub random_pairs: Option<RandomPairsConfig>,
+    #[serde(default)]
+    pub occlusions: Vec<OcclusionConfig>,
+    #[serde(default)]
+    pub light_changes: Vec<LightChangeConfig>,
+    /// Standard deviation of white noise on the actuated tendon displacements (paper Sec. 3.3.3).
+    #[serde(default)]
+    pub actuator_noise_sigma_mm: f64,
+    #[serde(default)]
+    pub impacts: Vec<ImpactConfig>,
+    /// Camera sensor noise (standard deviation, digital numbers 0..255) on every frame and on the
+    /// target image, as a real camera adds it.
+    #[serde(default)]
+    pub image_noise_sigma_dn: f64,
+    /// Directory of robot/camera/scene/controller.toml, relative to this file.
+    #[serde(default = "default_config_dir")]
+    pub config_dir: PathBuf,
+}
+
+fn default_config_dir() -> PathBuf {
+    PathBuf::from("..")
+}
+
+/// A validated scenario together with the configuration it runs on.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    pub file: PathBuf,
+    pub spec: ScenarioFile,
+    pub config: Config,
+}
+
+impl Scenario {
+    /// Loads and validates a scenario file and the configuration directory it names.
+    pub fn load(file: &Path) -> Result<Self, ConfigError> {
+        let spec: ScenarioFile = load_toml(file)?;
+        let dir = file
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(&spec.config_dir);
+        let config = Config::load_dir(&dir)?;
+        spec.validate_against(&Checker { file }, &config)?;
+        Ok(Self {
+            file: file.to_path_buf(),
+            spec,
+            config,
+        })
+    }
+}
+
+impl ScenarioFile {
+    fn validate_against(&self, c: &Checker<'_>, config: &Config) -> Result<(), ConfigError> {
+        if !valid_name(&self.name) {
+            return Err(c.error(
+                "name",
+                format!("{:?}", self.name),
+                "non-empty [A-Za-z0-9_-]",
+            ));
+        }
+        if self.methods.is_empty() {
+            return Err(c.error(
+                "methods",
+                "[]",
+                "one or more of \"hvs\", \"dlbvs\", \"ibvs\"",
+            ));
+        }
+        for (i, m) in self.methods.iter().enumerate() {
+            if self.methods[..i].contains(m) {
+                return Err(c.error(&format!("methods[{i}]"), m.name(), "each method once"));
+            }
+        }
+        c.range_u64("iterations", self.iterations.into(), 1, 100_000)?;
+        c.range_open_min("period_s", self.period_s, 0.0, 10.0)?;
+        let limit = config.robot.tendon_limit_mm;
+        for k in 0..2 {
+            c.range(
+                &format!("target_q_mm[{k}]"),
+                self.target_q_mm[k],
+                -limit,
+                limit,
+            )?;
+        }
+        for (i, s) in self.start_q_mm.iter().enumerate() {
+            for (k, v) in s.iter().enumerate() {
+                c.range(&format!("start_q_mm[{i}][{k}]"), *v, -limit, limit)?;
+            }
+        }
+        if let Some(r) = &self.random_starts {
+            c.range_u64("random_starts.count", r.count.into(), 1, 100_000)?;
+            c.range_open_min("random_starts.max_radius_mm", r.max_radius_mm, 0.0, limit)?;
+        }
+        if let Some(r) = &self.random_pairs {
+            c.range_u64("random_pairs.count", r.count.into(), 1, 100_000)?;
+            c.range(
+                "random_pairs.target_radius_mm",
+                r.target_radius_mm,
+                0.0,
+                limit,
+            )?;
+            c.range(
+                "random_pairs.start_radius_mm",
+                r.start_radius_mm,
+                0.0,
+                limit,
+            )?;
+        }
+        if self.start_q_mm.is_empty() && self.random_starts.is_none() && self.random_pairs.is_none()
+        {
+            return Err(c.error(
+                "start_q_mm",
+                "[]",
+                "at least one start (start_q_mm or random_starts)",
+            ));
+        }
+        for (i, o) in self.occlusions.iter().enumerate() {
+            if o.to_iteration < o.from_iteration {
+                return Err(c.error(
+                    &format!("occlusions[{i}].to_iteration"),
+                    o.to_iteration,
+                    format!(">= from_iteration ({})", o.from_iteration),
+                ));
+            }
+            let [x, y, w, h] = o.rect_px;
+            if w == 0 || h == 0 || x + w > config.camera.width_px || y + h > config.camera.height_px
+            {
+                return Err(c.error(
+                    &format!("occlusions[{i}].rect_px"),
+                    format!("{:?}", o.rect_px),
+                    format!(
+                        "a non-empty rectangle inside the {}x{} image",
+                        config.camera.width_px, config.camera.height_px
+                    ),
+                ));
+            }
+        }
+        for (i, l) in self.light_changes.iter().enumerate() {
+            if l.to_iteration < l.from_iteration {
+                return Err(c.error(
+                    &format!("light_changes[{i}].to_iteration"),
+                    l.to_iteration,
+                    format!(">= from_iteration ({})", l.from_iteration),
+                ));
+            }
+            c.range_u64(
+                &format!("light_changes[{i}].period_iterations"),
+                l.period_iterations.into(),
+                2,
+                100_000,
+            )?;
+            c.range(
+                &format!("light_changes[{i}].intensity"),
+                l.intensity,
+                0.0,
+                4.0,
+            )?;
+            c.range(&format!("light_changes[{i}].ambient"), l.ambient, 0.0, 2.0)?;
+        }
+        c.range(
+            "actuator_noise_sigma_mm",
+            self.actuator_noise_sigma_mm,
+            0.0,
+            1.0,
+        )?;
+        c.range("image_noise_sigma_dn", self.image_noise_sigma_dn, 0.0, 64.0)?;
+        for (i, imp) in self.impacts.iter().enumerate() {
+            c.range_u64(
+                &format!("impacts[{i}].iteration"),
+                imp.iteration.into(),
+                1,
+                self.iterations.into(),
+            )?;
+            for (k, v) in imp.displacement_mm.iter().enumerate() {
+                c.range(
+                    &format!("impacts[{i}].displacement_mm[{k}]"),
+                    *v,
+                    -limit,
+                    limit,
+                )?;
+            }
+        }
+        Ok(())
+    }
+}
