@@ -13,15 +13,15 @@ use hvs::core::camera::PinholeCamera;
 use hvs::core::features::{FeatureDetector, FeatureParams};
 use hvs::core::ibvs::Ibvs;
 use hvs::core::kinematics::{Tdcr, TendonMm};
-use hvs::core::render::{Light, Renderer, Scene};
+use hvs::core::render::{Light, Renderer};
 use hvs::core::sad::sad;
 
 fn setup() -> (Config, Tdcr, PinholeCamera, Renderer, Light) {
     let cfg = Config::load_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config"))
         .expect("rt-config loads");
-    let robot = Tdcr::from_config(&cfg.robot);
-    let camera = PinholeCamera::from_config(&cfg.camera);
-    let renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+    let robot = Tdcr::from(&cfg.robot);
+    let camera = PinholeCamera::from(&cfg.camera);
+    let renderer = cfg.renderer();
     let light = Light::from(&cfg.scene.light);
     (cfg, robot, camera, renderer, light)
 }
@@ -65,7 +65,7 @@ fn benches(c: &mut Criterion) {
 
     let current = detector.detect(&frame).expect("block visible");
     let desired = detector.detect(&target).expect("block visible");
-    let ibvs = Ibvs::new(&cfg.controller.ibvs, camera);
+    let ibvs = Ibvs::new((&cfg.controller.ibvs).into(), camera);
     c.bench_function("ibvs_law", |b| {
         b.iter(|| {
             ibvs.step(
@@ -82,7 +82,8 @@ fn benches(c: &mut Criterion) {
 /// near the target, where Algorithm 1 hands HVS to IBVS; the capture is not timed.
 fn controller_iteration(c: &mut Criterion) {
     use hvs::config::{Method, Scenario};
-    use hvs::sim::lockstep::{Lockstep, RunKind, RunSpec};
+    use hvs::sim::lockstep::Lockstep;
+    use hvs::sim::runs::{RunKind, RunSpec};
     let file =
         Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/scenarios/scenario2-table2.toml");
     let scenario = Scenario::load(&file).expect("scenario loads");
@@ -98,10 +99,10 @@ fn controller_iteration(c: &mut Criterion) {
             b.iter_custom(|iters| {
                 let mut total = std::time::Duration::ZERO;
                 for _ in 0..iters {
-                    sim.reset(&spec).expect("target view has features");
-                    sim.capture(1);
+                    let mut run = sim.start(&spec).expect("target view has features");
+                    run.capture();
                     let t0 = std::time::Instant::now();
-                    black_box(sim.control(1, 0));
+                    black_box(run.control());
                     total += t0.elapsed();
                 }
                 total

@@ -22,4 +22,27 @@ pub(crate) mod testutil {
     pub fn config() -> crate::config::Config {
         crate::config::Config::load_dir(&config_dir()).expect("rt-config/ loads")
     }
+
+    // Core-typed fixtures of the repository's configuration, for the core's unit tests.
+
+    pub fn robot() -> crate::core::kinematics::Tdcr {
+        crate::core::kinematics::Tdcr::from(&config().robot)
+    }
+
+    pub fn camera() -> crate::core::camera::PinholeCamera {
+        crate::core::camera::PinholeCamera::from(&config().camera)
+    }
+
+    pub fn scene() -> crate::core::render::Scene {
+        let cfg = config();
+        crate::core::render::Scene::new(&(&cfg.scene).into(), cfg.robot.length_mm)
+    }
+
+    pub fn renderer() -> crate::core::render::Renderer {
+        config().renderer()
+    }
+
+    pub fn light() -> crate::core::render::Light {
+        config().light()
+    }
 }

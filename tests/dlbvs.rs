@@ -7,9 +7,11 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use hvs::config::{Method, Scenario};
-use hvs::core::dlbvs::{self, DlbvsError, DlbvsModel};
+use hvs::core::dlbvs::DlbvsError;
 use hvs::core::hybrid::MethodId;
-use hvs::sim::lockstep::{self as sim, Lockstep};
+use hvs::io::model::{self, LoadedModel, ModelError};
+use hvs::sim::lockstep::Lockstep;
+use hvs::sim::runs as sim;
 
 fn card() -> PathBuf {
     common::repo().join("models/dlbvs.json")
@@ -27,14 +29,14 @@ fn copy_model(tag: &str, edit: impl Fn(&mut serde_json::Value)) -> PathBuf {
     path
 }
 
-fn load(path: &Path) -> Result<DlbvsModel, DlbvsError> {
-    DlbvsModel::load(path, 224, 224)
+fn load(path: &Path) -> Result<LoadedModel, ModelError> {
+    model::load(path, 224, 224)
 }
 
 #[test]
 fn committed_model_matches_the_exporter_references() {
     let mut model = load(&card()).expect("committed model loads");
-    let p = dlbvs::check_parity(&mut model, &card()).unwrap();
+    let p = model::check_parity(&mut model).unwrap();
     println!("{p:?}");
     assert!(p.pairs >= 3);
     assert!(p.max_diff_onnxruntime <= 1e-4, "{p:?}");
@@ -47,7 +49,7 @@ fn committed_model_matches_the_exporter_references() {
 
 #[test]
 fn inference_is_deterministic() {
-    let mut model = load(&card()).unwrap();
+    let mut model = load(&card()).unwrap().model;
     let a: Vec<u8> = (0..224 * 224 * 3).map(|i| (i * 7 % 251) as u8).collect();
     let b: Vec<u8> = (0..224 * 224 * 3).map(|i| (i * 13 % 253) as u8).collect();
     let first = model.infer(&a, &b).unwrap();
@@ -59,10 +61,10 @@ fn inference_is_deterministic() {
 /// gives exactly what a fresh model gives for each pair.
 #[test]
 fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
-    let mut model = load(&card()).unwrap();
+    let mut model = load(&card()).unwrap().model;
     let img = |k: usize| -> Vec<u8> { (0..224 * 224 * 3).map(|i| ((i * k) % 251) as u8).collect() };
     let (t1, t2, c1, c2) = (img(7), img(11), img(13), img(17));
-    let fresh = |t: &[u8], c: &[u8]| load(&card()).unwrap().infer(t, c).unwrap();
+    let fresh = |t: &[u8], c: &[u8]| load(&card()).unwrap().model.infer(t, c).unwrap();
     for (t, c) in [(&t1, &c1), (&t1, &c2), (&t2, &c2), (&t1, &c1), (&t2, &c1)] {
         assert_eq!(model.infer(t, c).unwrap(), fresh(t, c));
     }
@@ -72,7 +74,7 @@ fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
 fn missing_model_fails_at_start_up() {
     let path = copy_model("missing-onnx", |v| v["onnx"] = "nowhere.onnx".into());
     let err = load(&path).unwrap_err();
-    assert!(matches!(err, DlbvsError::Model { .. }));
+    assert!(matches!(err, ModelError::Onnx { .. }));
     assert!(err.to_string().contains("nowhere.onnx"), "{err}");
     let err = load(Path::new("/nonexistent/dlbvs.json")).unwrap_err();
     assert!(err.to_string().contains("/nonexistent/dlbvs.json"), "{err}");
@@ -86,7 +88,7 @@ fn corrupt_model_fails_at_start_up() {
     bytes.truncate(bytes.len() / 3);
     std::fs::write(&onnx, bytes).unwrap();
     let err = load(&path).unwrap_err();
-    assert!(matches!(err, DlbvsError::Model { .. }), "{err}");
+    assert!(matches!(err, ModelError::Onnx { .. }), "{err}");
     assert!(err.to_string().contains("dlbvs.onnx"), "{err}");
 }
 
@@ -95,14 +97,18 @@ fn wrong_shape_fails_at_start_up() {
     // A card for another image size: refused before tract runs.
     let path = copy_model("size", |v| v["image_width_px"] = 448.into());
     let err = load(&path).unwrap_err();
-    assert!(matches!(err, DlbvsError::ImageSize { .. }), "{err}");
+    assert!(matches!(err, ModelError::ImageSize { .. }), "{err}");
     // A card whose input size does not match the network: tract refuses the fixed shape.
     let path = copy_model("shape", |v| v["downsample"] = 1.into());
     let err = load(&path).unwrap_err();
     assert!(
         matches!(
             err,
-            DlbvsError::Model { .. } | DlbvsError::OutputShape { .. }
+            ModelError::Onnx { .. }
+                | ModelError::Run {
+                    source: DlbvsError::OutputShape { .. },
+                    ..
+                }
         ),
         "{err}"
     );

@@ -9,7 +9,8 @@ use std::process::Command;
 use hvs::config::{Method, Scenario};
 use hvs::core::hybrid::{MethodId, Reason};
 use hvs::io::report::telemetry_csv;
-use hvs::sim::lockstep::{self as sim, Lockstep, RunResult};
+use hvs::sim::lockstep::Lockstep;
+use hvs::sim::runs::{self as sim, RunResult};
 
 fn run_all(file: &str, method: Method) -> (Scenario, Vec<RunResult>) {
     let scenario = Scenario::load(&common::scenario(file)).unwrap();

@@ -9,7 +9,8 @@ use hvs::config::{Method, Scenario};
 use hvs::core::hybrid::MethodId;
 use hvs::core::kinematics::TendonMm;
 use hvs::io::report::telemetry_csv;
-use hvs::sim::lockstep::{self as sim, Lockstep, RunSpec};
+use hvs::sim::lockstep::Lockstep;
+use hvs::sim::runs::{self as sim, RunSpec};
 
 #[test]
 fn converges_from_20_seeded_starts_inside_the_basin() {

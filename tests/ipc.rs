@@ -272,9 +272,12 @@ fn frame_hop_latency_does_not_grow_with_payload_size() {
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let _ = std::fs::remove_file(&json);
-    let p50 = |i: usize| rows[i]["iceoryx2"]["p50_us"].as_f64().unwrap();
-    assert_eq!(rows[0]["iceoryx2"]["size_bytes"].as_u64(), Some(1024));
-    assert_eq!(rows[2]["iceoryx2"]["size_bytes"].as_u64(), Some(1_048_576));
+    let p50 = |i: usize| rows[i]["shared_memory"]["p50_us"].as_f64().unwrap();
+    assert_eq!(rows[0]["shared_memory"]["size_bytes"].as_u64(), Some(1024));
+    assert_eq!(
+        rows[2]["shared_memory"]["size_bytes"].as_u64(),
+        Some(1_048_576)
+    );
     let (hop_1k, hop_150k, hop_1m) = (p50(0), p50(1), p50(2));
 
     // Baseline: one copy of the 1 MB payload between preallocated buffers.

@@ -10,8 +10,9 @@ use std::cell::Cell;
 use std::path::Path;
 
 use hvs::core::hybrid::{Estimate, MethodId};
+use hvs::runtime::control::ControlLoop;
 use hvs::runtime::ports::{self, EstimateMsg, TelemetryMsg};
-use hvs::runtime::{ControlLoop, Runtime};
+use hvs::runtime::Runtime;
 
 struct Counting;
 

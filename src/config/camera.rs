@@ -3,6 +3,7 @@
 use serde::Deserialize;
 
 use super::{Checker, ConfigError, Validate};
+use crate::core::camera::PinholeCamera;
 
 /// Pinhole camera on the robot tip.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -18,5 +19,11 @@ impl Validate for CameraConfig {
         c.range_u64("width_px", self.width_px.into(), 32, 4096)?;
         c.range_u64("height_px", self.height_px.into(), 32, 4096)?;
         c.range("hfov_deg", self.hfov_deg, 10.0, 170.0)
+    }
+}
+
+impl From<&CameraConfig> for PinholeCamera {
+    fn from(cfg: &CameraConfig) -> Self {
+        Self::from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
     }
 }

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use serde::Deserialize;
 
 use super::{Checker, ConfigError, Validate};
+use crate::core::features::FeatureParams;
+use crate::core::ibvs::{self, AdaptiveGain, IbvsParams};
 
 /// Gains and thresholds of the estimators and of the convergence metrics.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -216,5 +218,37 @@ impl Validate for ControllerConfig {
             1,
             1_000_000,
         )
+    }
+}
+
+impl From<&FeatureConfig> for FeatureParams {
+    fn from(c: &FeatureConfig) -> Self {
+        Self {
+            min_blueness: c.min_blueness,
+            min_area_px: c.min_area_px,
+            max_fit_rms_px: c.max_fit_rms_px,
+            max_area_mismatch: c.max_area_mismatch,
+        }
+    }
+}
+
+impl From<&IbvsConfig> for IbvsParams {
+    fn from(c: &IbvsConfig) -> Self {
+        Self {
+            gain: c.gain,
+            adaptive_gain: c.adaptive_gain.map(|a| AdaptiveGain {
+                at_zero: a.at_zero,
+                at_infinity: a.at_infinity,
+                slope_at_zero_per_mm: a.slope_at_zero_per_mm,
+            }),
+            depth_mm: c.depth_mm,
+            svd_cutoff: c.svd_cutoff,
+            max_step_mm: c.max_step_mm,
+            interaction: match c.interaction {
+                InteractionAt::Current => ibvs::InteractionAt::Current,
+                InteractionAt::Desired => ibvs::InteractionAt::Desired,
+                InteractionAt::Mean => ibvs::InteractionAt::Mean,
+            },
+        }
     }
 }

@@ -6,6 +6,14 @@ use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
 
+use crate::core::camera::PinholeCamera;
+use crate::core::estimators::EstimatorParams;
+use crate::core::features::FeatureParams;
+use crate::core::hybrid::ArbiterConfig;
+use crate::core::ibvs::IbvsParams;
+use crate::core::kinematics::Tdcr;
+use crate::core::render::{Light, Renderer, Scene, SceneParams};
+
 mod calibrate;
 mod camera;
 mod controller;
@@ -25,7 +33,7 @@ pub use self::dataset::{AugmentConfig, ConditionedConfig, DatasetConfig, SpiralC
 pub use self::robot::{RobotConfig, ServoConfig};
 pub use self::runtime::{PlantConfig, RuntimeConfig, SchedConfig, TimedImpact, TELEMETRY_RING};
 pub use self::scenario::{
-    ImpactConfig, LightChangeConfig, Method, OcclusionConfig, RandomPairsConfig,
+    ImpactConfig, LatencyConfig, LightChangeConfig, Method, OcclusionConfig, RandomPairsConfig,
     RandomStartsConfig, Scenario, ScenarioFile,
 };
 pub use self::scene::{LightConfig, PropConfig, SceneConfig, MAX_PROPS};
@@ -182,6 +190,46 @@ pub struct Config {
 }
 
 impl Config {
+    /// The renderer of this robot's camera in this scene.
+    pub fn renderer(&self) -> Renderer {
+        let robot = Tdcr::from(&self.robot);
+        Renderer::new(
+            Scene::new(&SceneParams::from(&self.scene), robot.length_mm),
+            PinholeCamera::from(&self.camera),
+        )
+    }
+
+    /// What the estimators are built from (robot, camera, detector, IBVS and DLBVS gains).
+    pub fn estimator_params(&self) -> EstimatorParams {
+        EstimatorParams {
+            robot: Tdcr::from(&self.robot),
+            camera: PinholeCamera::from(&self.camera),
+            features: FeatureParams::from(&self.controller.features),
+            ibvs: IbvsParams::from(&self.controller.ibvs),
+            dlbvs_alpha: self.controller.dlbvs.alpha,
+            dlbvs_max_step_mm: self.controller.dlbvs.max_step_mm,
+        }
+    }
+
+    /// The arbiter limits of `method` (the same in the lockstep simulator and `hvs control`).
+    pub fn arbiter_config(&self, method: Method) -> ArbiterConfig {
+        let h = &self.controller.hybrid;
+        ArbiterConfig {
+            policy: method.policy(),
+            sad_threshold: h.sad_threshold,
+            max_age_ns: ms_to_ns(h.max_age_ms),
+            max_step_mm: h.max_step_mm,
+            tendon_limit_mm: self.robot.tendon_limit_mm,
+            max_consecutive_misses: h.max_consecutive_misses,
+            bumpless_floor_mm: h.bumpless_floor_mm,
+        }
+    }
+
+    /// The scene's own light (no light changes).
+    pub fn light(&self) -> Light {
+        Light::from(&self.scene.light)
+    }
+
     /// Loads `robot.toml`, `camera.toml`, `scene.toml` and `controller.toml` from `dir`.
     pub fn load_dir(dir: &Path) -> Result<Self, ConfigError> {
         Ok(Self {
@@ -200,4 +248,14 @@ pub fn valid_name(name: &str) -> bool {
         && name
             .chars()
             .all(|ch| ch.is_ascii_alphanumeric() || ch == '-' || ch == '_')
+}
+
+/// A duration in (validated, non-negative) milliseconds as whole nanoseconds.
+pub fn ms_to_ns(ms: f64) -> u64 {
+    (ms * 1e6).round() as u64
+}
+
+/// A rate as a whole-nanosecond period.
+pub fn period_ns(rate_hz: f64) -> u64 {
+    (1e9 / rate_hz).round() as u64
 }

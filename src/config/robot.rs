@@ -2,7 +2,10 @@
 
 use serde::Deserialize;
 
+use nalgebra::{Isometry3, Translation3, UnitQuaternion};
+
 use super::{Checker, ConfigError, Validate};
+use crate::core::kinematics::{ServoMap, Tdcr};
 
 /// The tendon-driven continuum robot (constant curvature) and its servo drive.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -77,5 +80,33 @@ impl Validate for RobotConfig {
             ));
         }
         Ok(())
+    }
+}
+
+impl From<&RobotConfig> for Tdcr {
+    fn from(cfg: &RobotConfig) -> Self {
+        let [r, p, y] = cfg.camera_rpy_deg.map(f64::to_radians);
+        let [tx, ty, tz] = cfg.camera_offset_mm;
+        Self {
+            length_mm: cfg.length_mm,
+            tendon_radius_mm: cfg.tendon_radius_mm,
+            tendon_limit_mm: cfg.tendon_limit_mm,
+            jacobian_step_mm: cfg.jacobian_step_mm,
+            tip_to_camera: Isometry3::from_parts(
+                Translation3::new(tx, ty, tz),
+                UnitQuaternion::from_euler_angles(r, p, y),
+            ),
+        }
+    }
+}
+
+impl From<&RobotConfig> for ServoMap {
+    fn from(cfg: &RobotConfig) -> Self {
+        Self {
+            spool_radius_mm: cfg.servo.spool_radius_mm,
+            ticks_per_rev: cfg.servo.ticks_per_rev,
+            zero_tick: cfg.servo.zero_tick,
+            tendon_limit_mm: cfg.tendon_limit_mm,
+        }
     }
 }

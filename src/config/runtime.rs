@@ -61,10 +61,10 @@ pub struct TimedImpact {
 
 impl PlantConfig {
     /// The impacts keyed by plant cycle (1-based), the clock of [`crate::core::plant::LockstepPlant`].
-    pub fn impacts_by_cycle(&self) -> Vec<crate::config::ImpactConfig> {
+    pub fn impacts_by_cycle(&self) -> Vec<crate::core::plant::Impact> {
         self.impacts
             .iter()
-            .map(|i| crate::config::ImpactConfig {
+            .map(|i| crate::core::plant::Impact {
                 iteration: ((i.at_s * self.rate_hz).round() as u32).max(1),
                 displacement_mm: i.displacement_mm,
             })

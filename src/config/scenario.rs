@@ -4,6 +4,10 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
+use crate::core::hybrid::{MethodId, Policy};
+use crate::core::plant::Impact;
+use crate::core::render::{LightSwitch, Occluder};
+
 use super::{load_toml, valid_name, Checker, Config, ConfigError};
 
 /// Which controller a scenario runs.
@@ -35,6 +39,15 @@ impl Method {
 
     pub fn uses_dlbvs(self) -> bool {
         self != Method::Ibvs
+    }
+
+    /// The arbiter policy of the method: one estimator alone, or Algorithm 1 with fallback.
+    pub fn policy(self) -> Policy {
+        match self {
+            Method::Ibvs => Policy::Only(MethodId::Ibvs),
+            Method::Dlbvs => Policy::Only(MethodId::Dlbvs),
+            Method::Hvs => Policy::Hybrid,
+        }
     }
 }
 
@@ -134,9 +147,38 @@ pub struct ScenarioFile {
     /// target image, as a real camera adds it.
     #[serde(default)]
     pub image_noise_sigma_dn: f64,
+    /// Rate of the simulated control task, which cycles between frames as in `hvs control`.
+    #[serde(default = "default_control_rate_hz")]
+    pub control_rate_hz: f64,
+    /// After a frame's capture: how long the control task waits for Algorithm 1's choice before
+    /// it falls back or holds (as rt.toml's `estimate_deadline_ms`).
+    #[serde(default = "default_estimate_deadline_ms")]
+    pub estimate_deadline_ms: f64,
+    /// Modelled compute time of each estimator: its estimate of a frame reaches the control
+    /// task this long after the capture (zero: at once, the paper's lockstep loop).
+    #[serde(default)]
+    pub latency_ms: LatencyConfig,
     /// Directory of robot/camera/scene/controller.toml, relative to this file.
     #[serde(default = "default_config_dir")]
     pub config_dir: PathBuf,
+}
+
+/// Modelled estimator compute time (ms).
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct LatencyConfig {
+    #[serde(default)]
+    pub ibvs: f64,
+    #[serde(default)]
+    pub dlbvs: f64,
+}
+
+fn default_control_rate_hz() -> f64 {
+    1000.0
+}
+
+fn default_estimate_deadline_ms() -> f64 {
+    30.0
 }
 
 fn default_config_dir() -> PathBuf {
@@ -192,6 +234,15 @@ impl ScenarioFile {
         }
         c.range_u64("iterations", self.iterations.into(), 1, 100_000)?;
         c.range_open_min("period_s", self.period_s, 0.0, 10.0)?;
+        c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 100_000.0)?;
+        c.range_open_min(
+            "estimate_deadline_ms",
+            self.estimate_deadline_ms,
+            0.0,
+            10_000.0,
+        )?;
+        c.range("latency_ms.ibvs", self.latency_ms.ibvs, 0.0, 10_000.0)?;
+        c.range("latency_ms.dlbvs", self.latency_ms.dlbvs, 0.0, 10_000.0)?;
         let limit = config.robot.tendon_limit_mm;
         for k in 0..2 {
             c.range(
@@ -300,5 +351,38 @@ impl ScenarioFile {
             }
         }
         Ok(())
+    }
+}
+
+impl From<&ImpactConfig> for Impact {
+    fn from(c: &ImpactConfig) -> Self {
+        Self {
+            iteration: c.iteration,
+            displacement_mm: c.displacement_mm,
+        }
+    }
+}
+
+impl From<&LightChangeConfig> for LightSwitch {
+    fn from(c: &LightChangeConfig) -> Self {
+        Self {
+            from_iteration: c.from_iteration,
+            to_iteration: c.to_iteration,
+            period_iterations: c.period_iterations,
+            intensity: c.intensity,
+            ambient: c.ambient,
+        }
+    }
+}
+
+impl From<&OcclusionConfig> for Occluder {
+    fn from(c: &OcclusionConfig) -> Self {
+        let [x_px, y_px, width_px, height_px] = c.rect_px;
+        Self {
+            x_px,
+            y_px,
+            width_px,
+            height_px,
+        }
     }
 }

@@ -2,7 +2,10 @@
 
 use serde::Deserialize;
 
+use nalgebra::Vector3;
+
 use super::{Checker, ConfigError, Validate};
+use crate::core::render::{Light, Prop, SceneParams};
 
 /// The rendered world: target plane with the blue block, props, textured room, light.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -114,5 +117,37 @@ impl Validate for SceneConfig {
             }
         }
         Ok(())
+    }
+}
+
+impl From<&SceneConfig> for SceneParams {
+    fn from(cfg: &SceneConfig) -> Self {
+        Self {
+            target_distance_mm: cfg.target_distance_mm,
+            block_size_mm: cfg.block_size_mm,
+            block_height_mm: cfg.block_height_mm,
+            room_half_width_mm: cfg.room_half_width_mm,
+            texture_seed: cfg.texture_seed,
+            edge_supersampling: cfg.edge_supersampling,
+            props: cfg
+                .props
+                .iter()
+                .map(|p| Prop {
+                    center_mm: p.center_mm,
+                    size_mm: p.size_mm,
+                    color: p.color,
+                })
+                .collect(),
+        }
+    }
+}
+
+impl From<&LightConfig> for Light {
+    fn from(cfg: &LightConfig) -> Self {
+        Self {
+            position_mm: Vector3::from(cfg.position_mm),
+            intensity: cfg.intensity,
+            ambient: cfg.ambient,
+        }
     }
 }

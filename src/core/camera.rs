@@ -6,8 +6,6 @@
 
 use nalgebra::{Point2, Point3, Vector3};
 
-use crate::config::CameraConfig;
-
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PinholeCamera {
     pub width_px: u32,
@@ -30,10 +28,6 @@ impl PinholeCamera {
             cx_px: half_width,
             cy_px: f64::from(height_px) / 2.0,
         }
-    }
-
-    pub fn from_config(cfg: &CameraConfig) -> Self {
-        Self::from_hfov(cfg.width_px, cfg.height_px, cfg.hfov_deg)
     }
 
     /// Number of pixels.

@@ -1,20 +1,38 @@
-//! The control task of the real-time loop (pure: the monotonic time and the newest estimates are
-//! passed in). It runs much faster than the camera: estimates arrive at frame rate, the loop at
-//! e.g. 1 kHz. Per frame it applies the freshest usable estimate through the [`Arbiter`] — at once
-//! when Algorithm 1's choice for the newest frame is there, otherwise at the frame's deadline
-//! (fallback or hold) — and spreads each applied step over one frame period (rate-limited
-//! interpolation), so the servos see a smooth command (DESIGN.md "HVS switching and the deadline").
+//! The control task (pure: the time and the newest estimates are passed in). It runs much
+//! faster than the camera: estimates arrive at frame rate, the task cycles at e.g. 1 kHz. Per
+//! frame it applies the freshest usable estimate through the [`Arbiter`] and spreads each applied
+//! step over one frame period (rate-limited interpolation), so the servos see a smooth command
+//! (DESIGN.md "HVS switching and the deadline"). The same task makes every decision in `hvs
+//! control` (monotonic clock) and in the lockstep simulator (simulated clock).
+//!
+//! Per frame (the task learns of a frame from its first estimate):
+//! - it decides at once when Algorithm 1's choice for the frame is there and usable, or when it
+//!   is there and the other method's estimate of the same frame is too (or there is no fallback);
+//! - otherwise it decides at the frame's deadline (`t_capture + deadline`): fallback or hold;
+//! - an estimate that arrives after its frame's deadline is late and never applied (counted);
+//! - when no new frame's estimate arrives by one frame period after the last deadline, the
+//!   deadline passes as a miss (hold; the arbiter's safe stop after too many in a row).
 
-use crate::core::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId};
+use crate::core::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId, Policy};
 use crate::core::kinematics::TendonMm;
 
 /// Timing of the control task.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControlTiming {
-    /// Camera frame period.
+    /// Camera frame period (also the time over which an applied step is spread).
     pub frame_period_ns: u64,
     /// Latest time after a frame's capture at which its estimates are still waited for.
     pub deadline_ns: u64,
+}
+
+/// One decision of the task, with what it was about.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decided {
+    pub decision: Decision,
+    /// The frame decided; None when a deadline passed without any estimate of a new frame.
+    pub frame_seq: Option<u64>,
+    /// The setpoint before the decision (`decision.q_mm` is the one after).
+    pub setpoint_before_mm: TendonMm,
 }
 
 /// What one control cycle produced.
@@ -22,8 +40,38 @@ pub struct ControlTiming {
 pub struct CycleOutput {
     /// The command for the actuators this cycle (always finite and within the limits).
     pub command_mm: TendonMm,
-    /// The arbiter's decision, in the cycles that took one.
-    pub decision: Option<Decision>,
+    /// The decision, in the cycles that took one.
+    pub decided: Option<Decided>,
+}
+
+/// A straight move from `from_mm` to `to_mm` over `duration_ns` starting at `t_start_ns`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Ramp {
+    from_mm: TendonMm,
+    to_mm: TendonMm,
+    t_start_ns: u64,
+    duration_ns: u64,
+}
+
+impl Ramp {
+    fn hold(q_mm: TendonMm) -> Self {
+        Self {
+            from_mm: q_mm,
+            to_mm: q_mm,
+            t_start_ns: 0,
+            duration_ns: 0,
+        }
+    }
+
+    /// Where the ramp is at `t_ns`: exactly `to_mm` from its end on.
+    fn at(&self, t_ns: u64) -> TendonMm {
+        let elapsed = t_ns.saturating_sub(self.t_start_ns);
+        if elapsed >= self.duration_ns {
+            return self.to_mm;
+        }
+        let f = elapsed as f64 / self.duration_ns as f64;
+        self.from_mm + (self.to_mm - self.from_mm) * f
+    }
 }
 
 /// The control task's state; everything is inline (no allocation per cycle).
@@ -32,15 +80,15 @@ pub struct ControlTask {
     arbiter: Arbiter,
     timing: ControlTiming,
     /// Where the applied steps lead (the arbiter's setpoint).
-    target_mm: TendonMm,
-    /// What is commanded now (moves towards `target_mm` at `rate_mm_per_ns`).
+    setpoint_mm: TendonMm,
+    /// What is commanded: the ramp from the last command towards the setpoint.
+    ramp: Ramp,
     command_mm: TendonMm,
-    rate_mm_per_ns: [f64; 2],
-    last_cycle_ns: Option<u64>,
     latest: [Option<Estimate>; 2],
-    /// The newest frame decided (applied or missed) and when the next decision is due.
+    /// The newest frame decided (applied or missed) and when the next miss is due.
     decided_seq: u64,
     next_deadline_ns: Option<u64>,
+    late_estimates: u64,
 }
 
 fn slot(m: MethodId) -> usize {
@@ -55,13 +103,13 @@ impl ControlTask {
         Self {
             arbiter: Arbiter::new(cfg),
             timing,
-            target_mm: start_mm,
+            setpoint_mm: start_mm,
+            ramp: Ramp::hold(start_mm),
             command_mm: start_mm,
-            rate_mm_per_ns: [0.0; 2],
-            last_cycle_ns: None,
             latest: [None, None],
             decided_seq: 0,
             next_deadline_ns: None,
+            late_estimates: 0,
         }
     }
 
@@ -69,12 +117,27 @@ impl ControlTask {
         &self.arbiter
     }
 
-    pub fn target_mm(&self) -> TendonMm {
-        self.target_mm
+    pub fn timing(&self) -> ControlTiming {
+        self.timing
     }
 
-    /// Offers a received estimate; older frames than the one held for its method are dropped.
-    pub fn offer(&mut self, e: Estimate) {
+    /// The setpoint the applied steps lead to.
+    pub fn setpoint_mm(&self) -> TendonMm {
+        self.setpoint_mm
+    }
+
+    /// Estimates that arrived after their frame's deadline (never applied).
+    pub fn late_estimates(&self) -> u64 {
+        self.late_estimates
+    }
+
+    /// Offers an estimate received at `now_ns`. Dropped: one from an older frame than the one
+    /// held for its method, and one that arrives after its frame's deadline (late).
+    pub fn offer(&mut self, e: Estimate, now_ns: u64) {
+        if now_ns > e.t_capture_ns.saturating_add(self.timing.deadline_ns) {
+            self.late_estimates += 1;
+            return;
+        }
         let held = &mut self.latest[slot(e.method)];
         if held.is_none_or(|h| e.frame_seq > h.frame_seq) {
             *held = Some(e);
@@ -89,62 +152,83 @@ impl ControlTask {
         }
     }
 
-    /// One cycle at monotonic time `now_ns`.
+    fn of_frame(&self, m: MethodId, seq: u64) -> Option<&Estimate> {
+        self.latest[slot(m)].as_ref().filter(|e| e.frame_seq == seq)
+    }
+
+    /// Whether the newest frame `n` can be decided before its deadline: Algorithm 1's choice
+    /// for it is there, and usable or with nothing better to wait for.
+    fn ready(&self, n: &Estimate, now_ns: u64) -> bool {
+        let preferred = self.arbiter.preferred(Some(n));
+        let Some(e) = self.of_frame(preferred, n.frame_seq) else {
+            return false;
+        };
+        self.arbiter.cfg.policy != Policy::Hybrid
+            || self.of_frame(preferred.other(), n.frame_seq).is_some()
+            || self
+                .arbiter
+                .check(Some(e), now_ns, &self.setpoint_mm)
+                .is_ok()
+    }
+
+    /// The command at `t_ns` for the decisions taken so far (the interpolated setpoint).
+    pub fn command_at(&self, t_ns: u64) -> TendonMm {
+        self.ramp.at(t_ns)
+    }
+
+    /// One cycle at time `now_ns`.
     pub fn cycle(&mut self, now_ns: u64) -> CycleOutput {
         let frame = self.timing.frame_period_ns + self.timing.deadline_ns;
         let next_deadline = *self.next_deadline_ns.get_or_insert(now_ns + frame);
-        let newest = self.newest();
-        let new_frame = newest.filter(|n| n.frame_seq > self.decided_seq);
-        let decide = match new_frame {
-            // A new frame: decide now if Algorithm 1's choice for it is already here, else at
-            // the frame's deadline.
+        let new_frame = self.newest().filter(|n| n.frame_seq > self.decided_seq);
+        let decide = match &new_frame {
             Some(n) => {
-                let preferred = self.arbiter.preferred(Some(&n));
-                let have = self.latest[slot(preferred)].is_some_and(|e| e.frame_seq == n.frame_seq);
-                have || now_ns >= n.t_capture_ns.saturating_add(self.timing.deadline_ns)
+                self.ready(n, now_ns)
+                    || now_ns >= n.t_capture_ns.saturating_add(self.timing.deadline_ns)
             }
-            // No new frame: the deadline of the expected one passed (a miss).
             None => now_ns >= next_deadline,
         };
-        let mut decision = None;
-        if decide {
-            let d = self.arbiter.decide(
-                now_ns,
-                &self.target_mm,
-                self.latest[0].as_ref(),
-                self.latest[1].as_ref(),
-            );
-            self.next_deadline_ns = Some(match new_frame {
-                Some(n) => {
-                    self.decided_seq = n.frame_seq;
-                    n.t_capture_ns + frame
-                }
-                None => next_deadline + self.timing.frame_period_ns,
-            });
-            if d.applied.is_some() {
-                let step = d.q_mm - self.command_mm;
-                let period = self.timing.frame_period_ns.max(1) as f64;
-                self.rate_mm_per_ns = [step.x.abs() / period, step.y.abs() / period];
-                self.target_mm = d.q_mm;
-            }
-            decision = Some(d);
-        }
-        // Rate-limited interpolation towards the target.
-        let dt = self.last_cycle_ns.map_or(0, |t| now_ns.saturating_sub(t)) as f64;
-        self.last_cycle_ns = Some(now_ns);
-        let mut next = self.command_mm;
-        for k in 0..2 {
-            let gap = self.target_mm[k] - next[k];
-            let max = self.rate_mm_per_ns[k] * dt;
-            next[k] += gap.clamp(-max, max);
-        }
+        let decided = decide.then(|| self.decide(now_ns, new_frame, next_deadline));
+        let next = self.ramp.at(now_ns);
         let limit = self.arbiter.cfg.tendon_limit_mm;
         if next.iter().all(|v| v.is_finite() && v.abs() <= limit) {
             self.command_mm = next;
         }
         CycleOutput {
             command_mm: self.command_mm,
-            decision,
+            decided,
+        }
+    }
+
+    fn decide(&mut self, now_ns: u64, new_frame: Option<Estimate>, next_deadline: u64) -> Decided {
+        let before = self.setpoint_mm;
+        let d = self.arbiter.decide(
+            now_ns,
+            &before,
+            self.latest[0].as_ref(),
+            self.latest[1].as_ref(),
+        );
+        self.next_deadline_ns = Some(match &new_frame {
+            Some(n) => {
+                self.decided_seq = n.frame_seq;
+                n.t_capture_ns + self.timing.frame_period_ns + self.timing.deadline_ns
+            }
+            None => next_deadline + self.timing.frame_period_ns,
+        });
+        if d.applied.is_some() {
+            // Spread the step over one frame period, from where the command is now.
+            self.ramp = Ramp {
+                from_mm: self.ramp.at(now_ns),
+                to_mm: d.q_mm,
+                t_start_ns: now_ns,
+                duration_ns: self.timing.frame_period_ns,
+            };
+            self.setpoint_mm = d.q_mm;
+        }
+        Decided {
+            decision: d,
+            frame_seq: new_frame.map(|n| n.frame_seq),
+            setpoint_before_mm: before,
         }
     }
 }
@@ -152,7 +236,7 @@ impl ControlTask {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::hybrid::{Policy, Reason};
+    use crate::core::hybrid::{Policy, Reason, Rejection};
 
     const CFG: ArbiterConfig = ArbiterConfig {
         policy: Policy::Hybrid,
@@ -182,17 +266,24 @@ mod tests {
         }
     }
 
+    fn decision(out: CycleOutput) -> Option<Decision> {
+        out.decided.map(|d| d.decision)
+    }
+
     #[test]
     fn applies_the_preferred_estimate_at_once_and_interpolates_over_a_frame() {
         let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
-        task.offer(est(MethodId::Ibvs, 1, [0.33, -0.66], 0.05, true));
         let t = 33 * MS + 6 * MS;
+        task.offer(est(MethodId::Ibvs, 1, [0.33, -0.66], 0.05, true), t);
         let out = task.cycle(t);
-        let d = out.decision.expect("decided at once");
+        let decided = out.decided.expect("decided at once");
+        let d = decided.decision;
         assert_eq!(
             (d.reason, d.applied.unwrap().method),
             (Reason::Preferred, MethodId::Ibvs)
         );
+        assert_eq!(decided.frame_seq, Some(1));
+        assert_eq!(decided.setpoint_before_mm, TendonMm::zeros());
         assert_eq!(
             out.command_mm,
             TendonMm::zeros(),
@@ -206,41 +297,87 @@ mod tests {
             out.command_mm
         );
         assert!((out.command_mm.y + 0.33).abs() < 1e-9);
+        // One frame period after the decision the command is the setpoint, exactly.
+        assert_eq!(task.command_at(t + 33 * MS), TendonMm::new(0.33, -0.66));
         let out = task.cycle(t + 40 * MS);
         assert_eq!(out.command_mm, TendonMm::new(0.33, -0.66));
-        assert!(out.decision.is_none() || out.decision.unwrap().applied.is_none());
+        assert!(decision(out).is_none_or(|d| d.applied.is_none()));
     }
 
     #[test]
     fn waits_for_the_preferred_method_until_the_deadline_then_falls_back() {
         let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
         // DLBVS is there first, but the frame is close and shows features: IBVS is preferred.
-        task.offer(est(MethodId::Dlbvs, 1, [0.2, 0.0], 0.05, true));
-        assert!(task.cycle(33 * MS + 10 * MS).decision.is_none());
-        let d = task.cycle(33 * MS + 30 * MS).decision.expect("deadline");
+        task.offer(est(MethodId::Dlbvs, 1, [0.2, 0.0], 0.05, true), 40 * MS);
+        assert!(task.cycle(33 * MS + 10 * MS).decided.is_none());
+        let d = decision(task.cycle(33 * MS + 30 * MS)).expect("deadline");
         assert_eq!((d.preferred, d.reason), (MethodId::Ibvs, Reason::Fallback));
+        assert_eq!(d.preferred_rejection, Some(Rejection::Missing));
+    }
+
+    #[test]
+    fn an_unusable_preferred_estimate_waits_for_the_other_method_of_the_same_frame() {
+        let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
+        let invalid = Estimate {
+            valid: false,
+            ..est(MethodId::Ibvs, 1, [0.0; 2], 0.05, true)
+        };
+        task.offer(invalid, 34 * MS);
+        assert!(
+            task.cycle(34 * MS).decided.is_none(),
+            "DLBVS may still come"
+        );
+        task.offer(est(MethodId::Dlbvs, 1, [0.2, 0.0], 0.05, true), 36 * MS);
+        let d = decision(task.cycle(36 * MS)).expect("both are there");
+        assert_eq!(
+            (d.reason, d.preferred_rejection),
+            (Reason::Fallback, Some(Rejection::Invalid))
+        );
+        // Without a fallback (one method alone) there is nothing to wait for.
+        let only = ArbiterConfig {
+            policy: Policy::Only(MethodId::Ibvs),
+            ..CFG
+        };
+        let mut task = ControlTask::new(only, TIMING, TendonMm::zeros());
+        task.offer(invalid, 34 * MS);
+        let d = decision(task.cycle(34 * MS)).expect("decided at once");
+        assert_eq!(d.reason, Reason::Hold);
+    }
+
+    #[test]
+    fn an_estimate_after_its_frames_deadline_is_late_and_never_applied() {
+        let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
+        let e = est(MethodId::Ibvs, 1, [0.1, 0.0], 0.05, true);
+        task.offer(e, e.t_capture_ns + TIMING.deadline_ns + 1);
+        assert_eq!(task.late_estimates(), 1);
+        assert_eq!(task.newest(), None);
+        // Exactly at the deadline it is still in time.
+        task.offer(e, e.t_capture_ns + TIMING.deadline_ns);
+        assert_eq!(task.newest(), Some(e));
     }
 
     #[test]
     fn counts_a_miss_per_frame_without_estimates_and_stops() {
         let mut task = ControlTask::new(CFG, TIMING, TendonMm::new(1.0, 1.0));
-        task.offer(est(MethodId::Ibvs, 1, [0.1, 0.0], 0.05, true));
+        task.offer(est(MethodId::Ibvs, 1, [0.1, 0.0], 0.05, true), 40 * MS);
         task.cycle(40 * MS);
         // The estimators fall silent: one miss per frame period, then the safe stop.
         let mut reasons = Vec::new();
         let mut t = 40 * MS;
         while t < 40 * MS + 200 * MS {
             t += MS;
-            if let Some(d) = task.cycle(t).decision {
-                reasons.push(d.reason);
+            if let Some(d) = task.cycle(t).decided {
+                assert_eq!(d.frame_seq, None);
+                reasons.push(d.decision.reason);
             }
         }
         assert_eq!(&reasons[..3], &[Reason::Hold, Reason::Hold, Reason::Stop]);
         assert!(task.arbiter().stopped());
         assert_eq!(
-            task.target_mm(),
+            task.setpoint_mm(),
             TendonMm::new(1.1, 1.0),
-            "holds the last target"
+            "holds the last setpoint"
         );
+        assert_eq!(task.command_at(t), TendonMm::new(1.1, 1.0));
     }
 }

@@ -2,11 +2,11 @@
 //! processes (one data path): SAD and features of the frame against the target view, then the
 //! IBVS step (paper eq. (5)) or the DLBVS step (eq. (7)) as an [`Estimate`].
 
-use crate::config::Config;
-use crate::core::dlbvs::{self, DlbvsError, DlbvsModel};
+use crate::core::camera::PinholeCamera;
+use crate::core::dlbvs::{self, DlbvsModel};
 use crate::core::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
 use crate::core::hybrid::{Estimate, MethodId};
-use crate::core::ibvs::Ibvs;
+use crate::core::ibvs::{Ibvs, IbvsParams};
 use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
 use crate::core::sad::sad;
 
@@ -27,7 +27,19 @@ pub struct Observation {
     pub detection: Result<Corners, NotDetected>,
 }
 
-/// Detector, IBVS, and (when asked for) the DLBVS network, with the target view.
+/// What the estimators are built from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimatorParams {
+    pub robot: Tdcr,
+    pub camera: PinholeCamera,
+    pub features: FeatureParams,
+    pub ibvs: IbvsParams,
+    /// alpha of eq. (7) and DLBVS's step limit (|dq|_inf).
+    pub dlbvs_alpha: f64,
+    pub dlbvs_max_step_mm: f64,
+}
+
+/// Detector, IBVS, and (when given) the DLBVS network, with the target view.
 pub struct Estimators {
     robot: Tdcr,
     detector: FeatureDetector,
@@ -40,48 +52,32 @@ pub struct Estimators {
 }
 
 impl Estimators {
-    /// Builds the estimators; the DLBVS model is loaded and optimised once when `with_dlbvs`.
-    pub fn new(cfg: &Config, with_dlbvs: bool) -> Result<Self, DlbvsError> {
-        let camera = crate::core::camera::PinholeCamera::from_config(&cfg.camera);
-        let dlbvs = if with_dlbvs {
-            Some(DlbvsModel::load(
-                &cfg.dir.join(&cfg.controller.dlbvs.model_card),
-                camera.width_px,
-                camera.height_px,
-            )?)
-        } else {
-            None
-        };
-        Ok(Self {
-            robot: Tdcr::from_config(&cfg.robot),
-            detector: FeatureDetector::new(
-                FeatureParams::from(&cfg.controller.features),
-                camera.width_px,
-                camera.height_px,
-            ),
-            ibvs: Ibvs::new(&cfg.controller.ibvs, camera),
+    /// The estimators of `params`; `dlbvs` is the loaded network, if DLBVS is to run.
+    pub fn new(params: EstimatorParams, dlbvs: Option<DlbvsModel>) -> Self {
+        let camera = params.camera;
+        Self {
+            robot: params.robot,
+            detector: FeatureDetector::new(params.features, camera.width_px, camera.height_px),
+            ibvs: Ibvs::new(params.ibvs, camera),
             dlbvs,
-            dlbvs_alpha: cfg.controller.dlbvs.alpha,
-            dlbvs_max_step_mm: cfg.controller.dlbvs.max_step_mm,
-            target_rgb: vec![0; (camera.width_px * camera.height_px * 3) as usize],
+            dlbvs_alpha: params.dlbvs_alpha,
+            dlbvs_max_step_mm: params.dlbvs_max_step_mm,
+            target_rgb: vec![0; camera.pixel_count() * 3],
             target_corners: None,
-        })
+        }
     }
 
-    /// The target image buffer, to be filled in place; call [`Estimators::refresh_target`] after.
-    pub fn target_rgb_mut(&mut self) -> &mut [u8] {
-        &mut self.target_rgb
+    /// Sets the target view: `fill` writes it in place (e.g. the renderer at q*), then its
+    /// features are detected (IBVS needs them); the reason when the block is not seen.
+    pub fn set_target(&mut self, fill: impl FnOnce(&mut [u8])) -> Result<(), NotDetected> {
+        fill(&mut self.target_rgb);
+        let detected = self.detector.detect(&self.target_rgb);
+        self.target_corners = detected.ok();
+        detected.map(|_| ())
     }
 
     pub fn target_rgb(&self) -> &[u8] {
         &self.target_rgb
-    }
-
-    /// Detects the target features (IBVS needs them); the reason when the block is not seen.
-    pub fn refresh_target(&mut self) -> Result<(), NotDetected> {
-        let detected = self.detector.detect(&self.target_rgb);
-        self.target_corners = detected.ok();
-        detected.map(|_| ())
     }
 
     /// SAD against the target and the four features of `frame`.

@@ -13,7 +13,6 @@
 
 use nalgebra::{Point2, Vector2};
 
-use crate::config::FeatureConfig;
 use crate::core::num::floor_i64;
 
 /// Pixels darker than this in every channel count as occluder black.
@@ -96,17 +95,6 @@ pub struct FeatureParams {
     pub min_area_px: u32,
     pub max_fit_rms_px: f64,
     pub max_area_mismatch: f64,
-}
-
-impl From<&FeatureConfig> for FeatureParams {
-    fn from(c: &FeatureConfig) -> Self {
-        Self {
-            min_blueness: c.min_blueness,
-            min_area_px: c.min_area_px,
-            max_fit_rms_px: c.max_fit_rms_px,
-            max_area_mismatch: c.max_area_mismatch,
-        }
-    }
 }
 
 /// Line `n . p = c` with unit normal.

@@ -8,7 +8,6 @@
 
 use nalgebra::{Matrix2x6, Matrix6, Rotation3, SMatrix, SVector, Vector2};
 
-use crate::config::{IbvsConfig, InteractionAt};
 use crate::core::camera::PinholeCamera;
 use crate::core::features::Corners;
 use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
@@ -123,29 +122,51 @@ pub struct IbvsStep {
     pub error_rms_px: f64,
 }
 
+/// Which feature set the interaction matrix is evaluated at.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InteractionAt {
+    /// Current features (the paper's choice).
+    Current,
+    /// Desired features.
+    Desired,
+    /// Mean of the two interaction matrices.
+    Mean,
+}
+
+/// ViSP's adaptive gain, see [`adaptive_gain`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdaptiveGain {
+    pub at_zero: f64,
+    pub at_infinity: f64,
+    /// -d lambda / dx at x = 0 (1/mm).
+    pub slope_at_zero_per_mm: f64,
+}
+
+/// The parameters of the IBVS law.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IbvsParams {
+    /// lambda of eq. (5), unless `adaptive_gain` is set.
+    pub gain: f64,
+    pub adaptive_gain: Option<AdaptiveGain>,
+    /// Constant feature depth z of eq. (1).
+    pub depth_mm: f64,
+    /// Singular values below `svd_cutoff * sigma_max` are dropped in the pseudo-inverse.
+    pub svd_cutoff: f64,
+    /// Largest tendon step per iteration (|dq|_inf); larger steps are scaled down.
+    pub max_step_mm: f64,
+    pub interaction: InteractionAt,
+}
+
 /// The IBVS estimator: the paper's law plus a step limit.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ibvs {
-    pub gain: f64,
-    pub adaptive_gain: Option<crate::config::AdaptiveGainConfig>,
-    pub depth_mm: f64,
-    pub svd_cutoff: f64,
-    pub max_step_mm: f64,
-    pub interaction: InteractionAt,
+    pub params: IbvsParams,
     pub camera: PinholeCamera,
 }
 
 impl Ibvs {
-    pub fn new(cfg: &IbvsConfig, camera: PinholeCamera) -> Self {
-        Self {
-            gain: cfg.gain,
-            adaptive_gain: cfg.adaptive_gain,
-            depth_mm: cfg.depth_mm,
-            svd_cutoff: cfg.svd_cutoff,
-            max_step_mm: cfg.max_step_mm,
-            interaction: cfg.interaction,
-            camera,
-        }
+    pub fn new(params: IbvsParams, camera: PinholeCamera) -> Self {
+        Self { params, camera }
     }
 
     /// The tendon step that drives `current` towards `desired` from configuration `q_mm`.
@@ -160,8 +181,9 @@ impl Ibvs {
         let s = feature_vector(&current, &self.camera);
         let s_star = feature_vector(desired, &self.camera);
         let f = self.camera.f_px;
-        let depths = [self.depth_mm; 4];
-        let j_img = match self.interaction {
+        let p = &self.params;
+        let depths = [p.depth_mm; 4];
+        let j_img = match p.interaction {
             InteractionAt::Current => image_jacobian(&s, f, &depths),
             InteractionAt::Desired => image_jacobian(&s_star, f, &depths),
             InteractionAt::Mean => {
@@ -173,18 +195,18 @@ impl Ibvs {
         let l_e = task_jacobian(&j_img, &h, &robot.camera_jacobian(q_mm));
         let error = s - s_star;
         // eq. (5) at unit gain: -L_e^+ (s - s*), the tendon error estimate (mm).
-        let unit = control_law(&l_e, &error, 1.0, self.svd_cutoff).ok_or(IbvsError::Degenerate)?;
-        let gain = match &self.adaptive_gain {
+        let unit = control_law(&l_e, &error, 1.0, p.svd_cutoff).ok_or(IbvsError::Degenerate)?;
+        let gain = match &p.adaptive_gain {
             Some(a) => adaptive_gain(
                 unit.amax(),
                 a.at_zero,
                 a.at_infinity,
                 a.slope_at_zero_per_mm,
             ),
-            None => self.gain,
+            None => p.gain,
         };
         let dq = unit * gain;
-        let dq = limit_step(dq, self.max_step_mm);
+        let dq = limit_step(dq, p.max_step_mm);
         Ok(IbvsStep {
             dq_mm: dq,
             error_rms_px: (error.norm_squared() / 4.0).sqrt(),
@@ -259,10 +281,9 @@ mod tests {
 
     #[test]
     fn task_jacobian_matches_numerical_derivative_in_the_basin() {
-        let cfg = crate::testutil::config();
-        let robot = Tdcr::from_config(&cfg.robot);
-        let cam = PinholeCamera::from_config(&cfg.camera);
-        let scene = crate::core::render::Scene::from_config(&cfg.scene, robot.length_mm);
+        let robot = crate::testutil::robot();
+        let cam = crate::testutil::camera();
+        let scene = crate::testutil::scene();
         let world = scene.block_corners_mm();
         let corners_at = |q: &TendonMm| {
             let pose = robot.camera_pose(q);

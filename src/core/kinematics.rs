@@ -7,8 +7,6 @@
 
 use nalgebra::{Isometry3, Matrix6x2, Rotation3, Translation3, UnitQuaternion, Vector2, Vector3};
 
-use crate::config::{RobotConfig, ServoConfig};
-
 /// Tendon displacements (q1, q2) in millimetres.
 pub type TendonMm = Vector2<f64>;
 
@@ -27,21 +25,6 @@ pub struct Tdcr {
 }
 
 impl Tdcr {
-    pub fn from_config(cfg: &RobotConfig) -> Self {
-        let [r, p, y] = cfg.camera_rpy_deg.map(f64::to_radians);
-        let [tx, ty, tz] = cfg.camera_offset_mm;
-        Self {
-            length_mm: cfg.length_mm,
-            tendon_radius_mm: cfg.tendon_radius_mm,
-            tendon_limit_mm: cfg.tendon_limit_mm,
-            jacobian_step_mm: cfg.jacobian_step_mm,
-            tip_to_camera: Isometry3::from_parts(
-                Translation3::new(tx, ty, tz),
-                UnitQuaternion::from_euler_angles(r, p, y),
-            ),
-        }
-    }
-
     /// Bending angle theta = |q| / d (rad).
     pub fn bending_angle(&self, q_mm: &TendonMm) -> f64 {
         q_mm.norm() / self.tendon_radius_mm
@@ -165,15 +148,6 @@ pub struct ServoMap {
 }
 
 impl ServoMap {
-    pub fn from_config(servo: &ServoConfig, tendon_limit_mm: f64) -> Self {
-        Self {
-            spool_radius_mm: servo.spool_radius_mm,
-            ticks_per_rev: servo.ticks_per_rev,
-            zero_tick: servo.zero_tick,
-            tendon_limit_mm,
-        }
-    }
-
     fn ticks_per_mm(&self) -> f64 {
         f64::from(self.ticks_per_rev) / (2.0 * std::f64::consts::PI * self.spool_radius_mm)
     }

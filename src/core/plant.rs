@@ -10,8 +10,15 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::ImpactConfig;
 use crate::core::kinematics::TendonMm;
+
+/// A physical impact: from `iteration` on, the robot sits displaced by `displacement_mm` from
+/// where the actuators put it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Impact {
+    pub iteration: u32,
+    pub displacement_mm: [f64; 2],
+}
 
 /// The pose of the simulated robot in one iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -26,18 +33,13 @@ pub struct PlantPose {
 #[derive(Debug, Clone)]
 pub struct LockstepPlant {
     noise_sigma_mm: f64,
-    impacts: Vec<ImpactConfig>,
+    impacts: Vec<Impact>,
     tendon_limit_mm: f64,
     rng: ChaCha8Rng,
 }
 
 impl LockstepPlant {
-    pub fn new(
-        noise_sigma_mm: f64,
-        impacts: &[ImpactConfig],
-        tendon_limit_mm: f64,
-        seed: u64,
-    ) -> Self {
+    pub fn new(noise_sigma_mm: f64, impacts: &[Impact], tendon_limit_mm: f64, seed: u64) -> Self {
         Self {
             noise_sigma_mm,
             impacts: impacts.to_vec(),
@@ -92,6 +94,39 @@ impl LockstepPlant {
     }
 }
 
+/// Position-controlled servos as a first-order lag: each step moves the tendons towards the
+/// setpoint by the exact discretisation of `tau dq/dt = setpoint - q` over one period.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ServoLag {
+    q_mm: TendonMm,
+    /// Fraction of the remaining gap closed per period, `1 - exp(-period / tau)` (1: no lag).
+    blend: f64,
+}
+
+impl ServoLag {
+    pub fn new(start_mm: TendonMm, time_constant_ns: f64, period_ns: u64) -> Self {
+        let blend = if time_constant_ns > 0.0 {
+            1.0 - (-(period_ns as f64) / time_constant_ns).exp()
+        } else {
+            1.0
+        };
+        Self {
+            q_mm: start_mm,
+            blend,
+        }
+    }
+
+    /// One period towards `setpoint_mm`; the new position.
+    pub fn step(&mut self, setpoint_mm: &TendonMm) -> TendonMm {
+        self.q_mm += (setpoint_mm - self.q_mm) * self.blend;
+        self.q_mm
+    }
+
+    pub fn q_mm(&self) -> TendonMm {
+        self.q_mm
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,11 +134,11 @@ mod tests {
     #[test]
     fn impacts_accumulate_from_their_iteration_and_poses_stay_in_limits() {
         let impacts = [
-            ImpactConfig {
+            Impact {
                 iteration: 10,
                 displacement_mm: [2.0, -1.0],
             },
-            ImpactConfig {
+            Impact {
                 iteration: 20,
                 displacement_mm: [1.0, 0.5],
             },
@@ -137,5 +172,21 @@ mod tests {
         let std = (sum2 / m - mean * mean).sqrt();
         assert!(mean.abs() < 0.001, "mean {mean}");
         assert!((std - 0.03).abs() < 0.001, "std {std}");
+    }
+
+    #[test]
+    fn the_servo_lag_closes_63_percent_of_a_step_in_one_time_constant() {
+        // tau = 20 ms at 1 kHz: after 20 periods 1 - e^-1 of the step.
+        let mut lag = ServoLag::new(TendonMm::zeros(), 20e6, 1_000_000);
+        let target = TendonMm::new(1.0, -2.0);
+        for _ in 0..20 {
+            lag.step(&target);
+        }
+        let expected = 1.0 - (-1.0f64).exp();
+        assert!((lag.q_mm().x - expected).abs() < 1e-12, "{:?}", lag.q_mm());
+        assert!((lag.q_mm().y + 2.0 * expected).abs() < 1e-12);
+        // Without a lag the servos are at the setpoint after one period.
+        let mut none = ServoLag::new(TendonMm::zeros(), 0.0, 1_000_000);
+        assert_eq!(none.step(&target), target);
     }
 }

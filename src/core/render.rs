@@ -9,7 +9,6 @@
 
 use nalgebra::{Isometry3, Point3, Vector3};
 
-use crate::config::{LightChangeConfig, LightConfig, OcclusionConfig, SceneConfig};
 use crate::core::camera::PinholeCamera;
 use crate::core::num::floor_i64;
 
@@ -54,20 +53,23 @@ pub struct Light {
     pub ambient: f64,
 }
 
-impl From<&LightConfig> for Light {
-    fn from(cfg: &LightConfig) -> Self {
-        Self {
-            position_mm: Vector3::from(cfg.position_mm),
-            intensity: cfg.intensity,
-            ambient: cfg.ambient,
-        }
-    }
+/// Lights switched to another level within an inclusive iteration range: the light alternates
+/// every `period_iterations / 2` iterations, starting switched (Scenario 3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LightSwitch {
+    pub from_iteration: u32,
+    pub to_iteration: u32,
+    /// Full on/off cycle in iterations (>= 2).
+    pub period_iterations: u32,
+    /// Point-light intensity and ambient level while switched.
+    pub intensity: f64,
+    pub ambient: f64,
 }
 
 /// The light at `iteration` (1-based) under a schedule of light switches (Scenario 3): inside a
 /// change's range the light is switched for the first half of each period and normal for the
 /// second; the first change whose range contains the iteration wins.
-pub fn light_at(base: &Light, changes: &[LightChangeConfig], iteration: u32) -> Light {
+pub fn light_at(base: &Light, changes: &[LightSwitch], iteration: u32) -> Light {
     for c in changes {
         if (c.from_iteration..=c.to_iteration).contains(&iteration) {
             let phase = (iteration - c.from_iteration) % c.period_iterations;
@@ -91,18 +93,6 @@ pub struct Occluder {
     pub y_px: u32,
     pub width_px: u32,
     pub height_px: u32,
-}
-
-impl From<&OcclusionConfig> for Occluder {
-    fn from(cfg: &OcclusionConfig) -> Self {
-        let [x_px, y_px, width_px, height_px] = cfg.rect_px;
-        Self {
-            x_px,
-            y_px,
-            width_px,
-            height_px,
-        }
-    }
 }
 
 /// Margin of the culling rectangles (px or mm), far above rounding error.
@@ -180,9 +170,36 @@ pub struct Scene {
     boxes_top_z_mm: f64,
 }
 
+/// The geometry of the scene (DESIGN.md "Camera and scene").
+#[derive(Debug, Clone, PartialEq)]
+pub struct SceneParams {
+    /// Distance of the target plane beyond the tip of the straight robot.
+    pub target_distance_mm: f64,
+    /// Edge and height of the blue square block (its top-face corners are the IBVS features).
+    pub block_size_mm: f64,
+    pub block_height_mm: f64,
+    /// Walls stand this far from the robot axis; the ceiling is at the robot base.
+    pub room_half_width_mm: f64,
+    /// Seed of the procedural textures.
+    pub texture_seed: u64,
+    /// Supersampling grid (n x n rays) on pixels that straddle an edge.
+    pub edge_supersampling: u32,
+    /// Grey boxes on the target plane.
+    pub props: Vec<Prop>,
+}
+
+/// An axis-aligned box standing on the target plane.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prop {
+    pub center_mm: [f64; 2],
+    pub size_mm: [f64; 3],
+    /// Albedo, each channel 0..1 (blue may not dominate: blue is reserved for the block).
+    pub color: [f64; 3],
+}
+
 impl Scene {
     /// Builds the scene for a robot of backbone length `robot_length_mm`.
-    pub fn from_config(cfg: &SceneConfig, robot_length_mm: f64) -> Self {
+    pub fn new(cfg: &SceneParams, robot_length_mm: f64) -> Self {
         let floor_z_mm = robot_length_mm + cfg.target_distance_mm;
         let half = cfg.block_size_mm / 2.0;
         let block_top_z_mm = floor_z_mm - cfg.block_height_mm;
@@ -745,32 +762,14 @@ pub fn add_sensor_noise(rgb: &mut [u8], sigma_dn: f64, rng: &mut impl rand::RngC
     }
 }
 
-/// Writes an RGB8 frame as PNG.
-pub fn save_png(
-    path: &std::path::Path,
-    camera: &PinholeCamera,
-    rgb: &[u8],
-) -> Result<(), image::ImageError> {
-    image::save_buffer(
-        path,
-        rgb,
-        camera.width_px,
-        camera.height_px,
-        image::ExtendedColorType::Rgb8,
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::core::kinematics::{Tdcr, TendonMm};
 
     fn setup() -> (Renderer, Tdcr, Light) {
-        let cfg = crate::testutil::config();
-        let robot = Tdcr::from_config(&cfg.robot);
-        let scene = Scene::from_config(&cfg.scene, robot.length_mm);
-        let renderer = Renderer::new(scene, PinholeCamera::from_config(&cfg.camera));
-        (renderer, robot, Light::from(&cfg.scene.light))
+        use crate::testutil;
+        (testutil::renderer(), testutil::robot(), testutil::light())
     }
 
     #[test]
@@ -880,7 +879,7 @@ mod tests {
             intensity: 0.8,
             ambient: 0.35,
         };
-        let off = LightChangeConfig {
+        let off = LightSwitch {
             from_iteration: 10,
             to_iteration: 17,
             period_iterations: 4,

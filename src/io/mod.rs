@@ -1,5 +1,7 @@
 //! Files and devices: reports, recordings, the V4L2 camera.
 
+pub mod model;
+pub mod png;
 pub mod replay;
 pub mod report;
 pub mod v4l2;

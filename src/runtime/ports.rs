@@ -6,9 +6,27 @@
 //! share a machine. Frames and estimates are latest-only: a subscriber keeps one sample and a
 //! consumer that falls behind sees the newest frame, never a queue of old ones.
 
+use iceoryx2::port::listener::ListenerWaitError;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
+
+pub use iceoryx2::prelude::ZeroCopySend;
 
 use crate::core::hybrid::{Estimate, MethodId};
+
+/// The service variant of every port: inter-process shared memory.
+pub type Service = ipc::Service;
+/// This process's iceoryx2 node.
+pub type IpcNode = Node<Service>;
+/// A publish-subscribe service of `T`, and its ports.
+pub type PubSub<T> = publish_subscribe::PortFactory<Service, T, ()>;
+pub type Publisher<T> = iceoryx2::port::publisher::Publisher<Service, T, ()>;
+pub type Subscriber<T> = iceoryx2::port::subscriber::Subscriber<Service, T, ()>;
+pub type Sample<T> = iceoryx2::sample::Sample<Service, T, ()>;
+/// An event service (wake-ups) and its ports.
+pub type EventService = event::PortFactory<Service>;
+pub type Notifier = iceoryx2::port::notifier::Notifier<Service>;
+pub type Listener = iceoryx2::port::listener::Listener<Service>;
 
 /// Largest frame the frame service carries: 224 x 224 RGB (camera.toml is checked against it at
 /// start-up, see [`check_frame_size`]).
@@ -158,11 +176,19 @@ pub struct TelemetryMsg {
     pub _reserved: [u8; 4],
 }
 
-/// Errors of the IPC layer; each names the service.
+/// An iceoryx2 error, kept as the cause.
+pub type PortCause = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Errors of the IPC layer; each names the service and the operation.
 #[derive(Debug, thiserror::Error)]
 pub enum IpcError {
-    #[error("iceoryx2 service `{service}`: {message}")]
-    Service { service: String, message: String },
+    #[error("iceoryx2 service `{service}`: cannot {op}")]
+    Port {
+        service: String,
+        op: &'static str,
+        #[source]
+        source: PortCause,
+    },
     #[error("camera.toml gives {width_px}x{height_px} RGB ({bytes} bytes), more than the frame service carries ({FRAME_CAPACITY_BYTES} bytes)")]
     FrameTooLarge {
         width_px: u32,
@@ -171,10 +197,15 @@ pub enum IpcError {
     },
 }
 
-fn service_err(service: &str) -> impl FnOnce(String) -> IpcError + '_ {
-    move |message| IpcError::Service {
+/// Maps an iceoryx2 error of operation `op` on `service` into [`IpcError::Port`].
+pub fn port_err<'a, E: std::error::Error + Send + Sync + 'static>(
+    service: &'a str,
+    op: &'static str,
+) -> impl FnOnce(E) -> IpcError + 'a {
+    move |e| IpcError::Port {
         service: service.to_string(),
-        message,
+        op,
+        source: Box::new(e),
     }
 }
 
@@ -198,7 +229,7 @@ pub fn service_name(instance: &str, topic: &str) -> String {
 
 /// Creates this process's node after removing the resources of nodes whose processes died
 /// (a `kill -9` leaves them behind). Returns the node and how many dead nodes were cleaned.
-pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
+pub fn node() -> Result<(IpcNode, usize), IpcError> {
     // iceoryx2 warns on every start that no config file exists; the defaults are what we use.
     // IOX2_LOG_LEVEL still overrides.
     set_log_level_from_env_or(LogLevel::Error);
@@ -211,16 +242,23 @@ pub fn node() -> Result<(Node<ipc::Service>, usize), IpcError> {
         }
         CallbackProgression::Continue
     });
-    list.map_err(|e| service_err("node list")(format!("{e:?}")))?;
+    list.map_err(port_err("(nodes)", "list the nodes"))?;
     let node = NodeBuilder::new()
-        .create::<ipc::Service>()
-        .map_err(|e| service_err("node")(format!("{e:?}")))?;
+        .create::<Service>()
+        .map_err(port_err("(node)", "create the node"))?;
     Ok((node, cleaned))
 }
 
+/// A node that leaves SIGINT/SIGTERM alone (for a helper thread of a process that has its own).
+pub fn quiet_node() -> Result<IpcNode, IpcError> {
+    NodeBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Service>()
+        .map_err(port_err("(node)", "create the node"))
+}
+
 fn to_service_name(name: &str) -> Result<ServiceName, IpcError> {
-    name.try_into()
-        .map_err(|e| service_err(name)(format!("invalid name: {e:?}")))
+    name.try_into().map_err(port_err(name, "use the name"))
 }
 
 /// Names of the iceoryx2 services of `instance` that exist on this machine (a clean shutdown
@@ -236,32 +274,26 @@ pub fn services_of(instance: &str) -> Result<Vec<String>, IpcError> {
         }
         CallbackProgression::Continue
     })
-    .map_err(|e| service_err("service list")(format!("{e:?}")))?;
+    .map_err(port_err("(services)", "list the services"))?;
     Ok(out)
 }
 
 /// Opens (or creates) a latest-only publish-subscribe service of `T`.
 pub fn latest_only<T: ZeroCopySend + core::fmt::Debug + 'static>(
-    node: &Node<ipc::Service>,
+    node: &IpcNode,
     name: &str,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-    IpcError,
-> {
+) -> Result<PubSub<T>, IpcError> {
     pubsub(node, name, 1, 1)
 }
 
 /// A publish-subscribe service of `T` keeping `history` samples for late subscribers and
 /// `buffer` per subscriber; a full buffer drops its oldest sample (never blocks the publisher).
-fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
-    node: &Node<ipc::Service>,
+pub fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &IpcNode,
     name: &str,
     history: usize,
     buffer: usize,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-    IpcError,
-> {
+) -> Result<PubSub<T>, IpcError> {
     let service_name = to_service_name(name)?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
@@ -269,22 +301,103 @@ fn pubsub<T: ZeroCopySend + core::fmt::Debug + 'static>(
         .subscriber_max_buffer_size(buffer)
         .enable_safe_overflow(true)
         .open_or_create()
-        .map_err(|e| service_err(name)(format!("{e:?}")))
+        .map_err(port_err(name, "open or create the service"))
+}
+
+/// A publisher on `service`.
+pub fn publisher<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    service: &PubSub<T>,
+    name: &str,
+) -> Result<Publisher<T>, IpcError> {
+    service
+        .publisher_builder()
+        .create()
+        .map_err(port_err(name, "create a publisher"))
+}
+
+/// A subscriber on `service`.
+pub fn subscriber<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    service: &PubSub<T>,
+    name: &str,
+) -> Result<Subscriber<T>, IpcError> {
+    service
+        .subscriber_builder()
+        .create()
+        .map_err(port_err(name, "create a subscriber"))
+}
+
+/// Sends a copy of `value` (small payloads).
+pub fn send<T: ZeroCopySend + core::fmt::Debug + Copy + 'static>(
+    publisher: &Publisher<T>,
+    value: T,
+    name: &str,
+) -> Result<(), IpcError> {
+    publisher
+        .send_copy(value)
+        .map(|_| ())
+        .map_err(port_err(name, "send"))
+}
+
+/// The next sample, if any.
+pub fn receive<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    subscriber: &Subscriber<T>,
+    name: &str,
+) -> Result<Option<Sample<T>>, IpcError> {
+    subscriber.receive().map_err(port_err(name, "receive"))
+}
+
+/// Publishes one sample written in place into the loaned shared memory.
+///
+/// # Safety
+/// `init` must initialise every field of the `T` it is given.
+pub unsafe fn publish_in_place<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    publisher: &Publisher<T>,
+    name: &str,
+    init: impl FnOnce(*mut T),
+) -> Result<(), IpcError> {
+    let mut sample = publisher.loan_uninit().map_err(port_err(name, "loan"))?;
+    init(sample.payload_mut().as_mut_ptr());
+    // SAFETY: the caller initialised every field.
+    unsafe { sample.assume_init() }
+        .send()
+        .map(|_| ())
+        .map_err(port_err(name, "send"))
 }
 
 /// The event service `<name>/ready`: the producer of `name` notifies after each publish, and
 /// consumers that have nothing else to do block on its listener instead of polling (DESIGN.md:
 /// events wake the estimators and the recorder; the control loop keeps its own clock).
-pub fn wakeup(
-    node: &Node<ipc::Service>,
-    name: &str,
-) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+pub fn wakeup(node: &IpcNode, name: &str) -> Result<EventService, IpcError> {
     let event_name = wakeup_name(name);
     let service_name = to_service_name(&event_name)?;
     node.service_builder(&service_name)
         .event()
         .open_or_create()
-        .map_err(|e| service_err(&event_name)(format!("{e:?}")))
+        .map_err(port_err(&event_name, "open or create the event service"))
+}
+
+/// A notifier on the wake-up service of `name`.
+pub fn notifier(events: &EventService, name: &str) -> Result<Notifier, IpcError> {
+    events
+        .notifier_builder()
+        .create()
+        .map_err(port_err(name, "create a notifier"))
+}
+
+/// A listener on the wake-up service of `name`.
+pub fn listener(events: &EventService, name: &str) -> Result<Listener, IpcError> {
+    events
+        .listener_builder()
+        .create()
+        .map_err(port_err(name, "create a listener"))
+}
+
+/// Wakes the listeners of `notifier`'s service.
+pub fn notify(notifier: &Notifier, name: &str) -> Result<(), IpcError> {
+    notifier
+        .notify()
+        .map(|_| ())
+        .map_err(port_err(name, "notify"))
 }
 
 /// The name of the event service that announces new samples on the service `name`.
@@ -297,29 +410,80 @@ pub const COMMAND_KEY: u64 = 0;
 
 /// The command blackboard: one [`CommandMsg`] entry in shared memory that the control loop
 /// overwrites in place every cycle (no sample loan, so no allocation) and the actuator side reads.
-pub type CommandBoard = iceoryx2::service::port_factory::blackboard::PortFactory<ipc::Service, u64>;
+pub type CommandBoard = blackboard::PortFactory<Service, u64>;
 
-/// Creates the command blackboard (the control process owns it) with `initial` as its value.
-pub fn create_command_board(
-    node: &Node<ipc::Service>,
-    name: &str,
-    initial: CommandMsg,
-) -> Result<CommandBoard, IpcError> {
-    let service_name = to_service_name(name)?;
-    node.service_builder(&service_name)
-        .blackboard_creator::<u64>()
-        .add::<CommandMsg>(COMMAND_KEY, initial)
-        .create()
-        .map_err(|e| service_err(name)(format!("{e:?}")))
+/// The control process's side of the command blackboard: it owns the board and overwrites the
+/// command in place (no allocation).
+pub struct CommandWriter {
+    entry: iceoryx2::port::writer::EntryHandleMut<Service, u64, CommandMsg>,
+    _writer: iceoryx2::port::writer::Writer<Service, u64>,
+    _board: CommandBoard,
 }
 
-/// Opens the command blackboard (fails until the control process has created it).
-pub fn open_command_board(node: &Node<ipc::Service>, name: &str) -> Result<CommandBoard, IpcError> {
-    let service_name = to_service_name(name)?;
-    node.service_builder(&service_name)
-        .blackboard_opener::<u64>()
-        .open()
-        .map_err(|e| service_err(name)(format!("{e:?}")))
+impl CommandWriter {
+    /// Creates the command blackboard `name` with `initial` as its value.
+    pub fn create(node: &IpcNode, name: &str, initial: CommandMsg) -> Result<Self, IpcError> {
+        let service_name = to_service_name(name)?;
+        let board = node
+            .service_builder(&service_name)
+            .blackboard_creator::<u64>()
+            .add::<CommandMsg>(COMMAND_KEY, initial)
+            .create()
+            .map_err(port_err(name, "create the blackboard"))?;
+        let writer = board
+            .writer_builder()
+            .create()
+            .map_err(port_err(name, "create the writer"))?;
+        let entry = writer
+            .entry::<CommandMsg>(&COMMAND_KEY)
+            .map_err(port_err(name, "open the command entry"))?;
+        Ok(Self {
+            entry,
+            _writer: writer,
+            _board: board,
+        })
+    }
+
+    /// Overwrites the command in place.
+    pub fn write(&mut self, command: CommandMsg) {
+        self.entry.update_with_copy(command);
+    }
+}
+
+/// The actuator side of the command blackboard.
+pub struct CommandReader {
+    entry: iceoryx2::port::reader::EntryHandle<Service, u64, CommandMsg>,
+    _reader: iceoryx2::port::reader::Reader<Service, u64>,
+    _board: CommandBoard,
+}
+
+impl CommandReader {
+    /// Opens the command blackboard `name` (fails until the control process has created it).
+    pub fn open(node: &IpcNode, name: &str) -> Result<Self, IpcError> {
+        let service_name = to_service_name(name)?;
+        let board = node
+            .service_builder(&service_name)
+            .blackboard_opener::<u64>()
+            .open()
+            .map_err(port_err(name, "open the blackboard"))?;
+        let reader = board
+            .reader_builder()
+            .create()
+            .map_err(port_err(name, "create the reader"))?;
+        let entry = reader
+            .entry::<CommandMsg>(&COMMAND_KEY)
+            .map_err(port_err(name, "open the command entry"))?;
+        Ok(Self {
+            entry,
+            _reader: reader,
+            _board: board,
+        })
+    }
+
+    /// The newest command.
+    pub fn read(&self) -> CommandMsg {
+        *self.entry.get()
+    }
 }
 
 /// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it; the
@@ -334,27 +498,28 @@ pub fn take_stop_request() -> bool {
 /// `timeout` passes. A signal interrupting the wait (SIGINT/SIGTERM) is not an error: the
 /// caller's next `Node::wait` reports the stop request.
 pub fn wait_for_event(
-    listener: &iceoryx2::port::listener::Listener<ipc::Service>,
+    listener: &Listener,
     service: &str,
     timeout: core::time::Duration,
 ) -> Result<(), IpcError> {
-    use iceoryx2::port::listener::ListenerWaitError;
     match listener.timed_wait(|_| {}, timeout) {
         Ok(_) | Err(ListenerWaitError::InterruptSignal) => Ok(()),
-        Err(e) => Err(service_err(service)(format!("listener wait: {e:?}"))),
+        Err(e) => Err(port_err(service, "wait for an event")(e)),
     }
+}
+
+/// Whether the node saw no SIGINT/SIGTERM (a non-blocking check for the non-real-time loops).
+pub fn keep_running(node: &IpcNode) -> bool {
+    node.wait(core::time::Duration::ZERO).is_ok()
 }
 
 /// Opens (or creates) a queued publish-subscribe service of `T` (telemetry: nothing may be
 /// dropped while the recorder keeps up; `depth` samples of slack).
 pub fn queued<T: ZeroCopySend + core::fmt::Debug + 'static>(
-    node: &Node<ipc::Service>,
+    node: &IpcNode,
     name: &str,
     depth: usize,
-) -> Result<
-    iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
-    IpcError,
-> {
+) -> Result<PubSub<T>, IpcError> {
     pubsub(node, name, 0, depth)
 }
 
@@ -373,13 +538,13 @@ pub struct FrameHeader {
 /// (zeroed); nothing of the frame passes through the stack. When `fill` returns `Ok(false)` or
 /// an error, nothing is published. Returns the header as sent, if sent.
 pub fn publish_frame<E: From<IpcError>>(
-    publisher: &iceoryx2::port::publisher::Publisher<ipc::Service, Frame, ()>,
+    publisher: &Publisher<Frame>,
     mut header: FrameHeader,
     fill: impl FnOnce(&mut FrameHeader, &mut [u8]) -> Result<bool, E>,
 ) -> Result<Option<FrameHeader>, E> {
     let mut sample = publisher
         .loan_uninit()
-        .map_err(|e| service_err("frames")(format!("loan: {e:?}")))?;
+        .map_err(port_err("frames", "loan a frame"))?;
     let frame = sample.payload_mut().as_mut_ptr();
     // SAFETY: `frame` points to a sample of the right size and alignment owned by us until
     // `send` or drop; the pixel array is zeroed before it is exposed as a slice (u8 has no
@@ -400,7 +565,7 @@ pub fn publish_frame<E: From<IpcError>>(
         sample
             .assume_init()
             .send()
-            .map_err(|e| service_err("frames")(format!("send: {e:?}")))?;
+            .map_err(port_err("frames", "send a frame"))?;
     }
     Ok(Some(header))
 }
@@ -469,164 +634,5 @@ mod tests {
         assert!(check_frame_size(224, 224).is_ok());
         let err = check_frame_size(640, 480).unwrap_err().to_string();
         assert!(err.contains("640x480"), "{err}");
-    }
-}
-
-/// `hvs bench ipc`: one-way latency of a frame hop between two processes, iceoryx2 (read in
-/// place) against a Unix stream socket (copied through the kernel), for several payload sizes.
-pub mod hop {
-    use super::*;
-    use std::io::{Read, Write};
-
-    /// A payload of `N` bytes with the send time in front.
-    #[derive(Debug, ZeroCopySend)]
-    #[repr(C)]
-    pub struct Blob<const N: usize> {
-        pub t_send_ns: u64,
-        pub seq: u64,
-        pub data: [u8; N],
-    }
-
-    /// Latency figures of one transport and size (microseconds).
-    #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-    pub struct HopStats {
-        pub transport: String,
-        pub size_bytes: usize,
-        pub samples: usize,
-        pub p50_us: f64,
-        pub p99_us: f64,
-        pub max_us: f64,
-    }
-
-    pub fn stats(transport: &str, size: usize, mut lat_ns: Vec<u64>) -> HopStats {
-        lat_ns.sort_unstable();
-        let pick = |p: f64| {
-            if lat_ns.is_empty() {
-                return f64::NAN;
-            }
-            let rank = ((p / 100.0) * lat_ns.len() as f64).ceil().max(1.0) as usize;
-            lat_ns[rank.min(lat_ns.len()) - 1] as f64 / 1e3
-        };
-        HopStats {
-            transport: transport.to_string(),
-            size_bytes: size,
-            samples: lat_ns.len(),
-            p50_us: pick(50.0),
-            p99_us: pick(99.0),
-            max_us: lat_ns.last().map_or(f64::NAN, |v| *v as f64 / 1e3),
-        }
-    }
-
-    type BlobFactory<const N: usize> =
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Blob<N>, ()>;
-
-    fn blob_service<const N: usize>(
-        node: &Node<ipc::Service>,
-        name: &str,
-    ) -> Result<BlobFactory<N>, IpcError> {
-        super::pubsub::<Blob<N>>(node, name, 0, 4)
-    }
-
-    /// Sender side over iceoryx2: `count` payloads, one per `gap`, written in place (only the
-    /// header; the data is the loaned memory as it is).
-    pub fn send_iceoryx2<const N: usize>(
-        name: &str,
-        count: usize,
-        gap: std::time::Duration,
-    ) -> Result<(), IpcError> {
-        let (node, _) = node()?;
-        let factory = blob_service::<N>(&node, name)?;
-        let publ = factory
-            .publisher_builder()
-            .create()
-            .map_err(|e| service_err(name)(format!("{e:?}")))?;
-        for seq in 1..=count as u64 {
-            let mut sample = publ
-                .loan_uninit()
-                .map_err(|e| service_err(name)(format!("loan: {e:?}")))?;
-            let p = sample.payload_mut().as_mut_ptr();
-            // SAFETY: every field is written before `assume_init`: the data (the producer's
-            // frame, filled before the send time is taken, as the socket sender's buffer is),
-            // then the header.
-            unsafe {
-                core::ptr::addr_of_mut!((*p).data)
-                    .cast::<u8>()
-                    .write_bytes(seq as u8, N);
-                core::ptr::addr_of_mut!((*p).seq).write(seq);
-                core::ptr::addr_of_mut!((*p).t_send_ns).write(crate::runtime::rt::monotonic_ns());
-                sample
-                    .assume_init()
-                    .send()
-                    .map_err(|e| service_err(name)(format!("send: {e:?}")))?;
-            }
-            std::thread::sleep(gap);
-        }
-        Ok(())
-    }
-
-    /// Payloads the iceoryx2 receiver discards first (connection warm-up).
-    pub const WARMUP: usize = 50;
-
-    /// Receiver side over iceoryx2: busy-polls until `WARMUP + count` payloads or `timeout`;
-    /// returns the latencies of the last `count`.
-    pub fn receive_iceoryx2<const N: usize>(
-        name: &str,
-        count: usize,
-        timeout: std::time::Duration,
-    ) -> Result<Vec<u64>, IpcError> {
-        let count = count + WARMUP;
-        let (node, _) = node()?;
-        let factory = blob_service::<N>(&node, name)?;
-        let sub = factory
-            .subscriber_builder()
-            .create()
-            .map_err(|e| service_err(name)(format!("{e:?}")))?;
-        let mut lat = Vec::with_capacity(count);
-        let t0 = std::time::Instant::now();
-        while lat.len() < count && t0.elapsed() < timeout {
-            if let Some(s) = sub
-                .receive()
-                .map_err(|e| service_err(name)(format!("receive: {e:?}")))?
-            {
-                let now = crate::runtime::rt::monotonic_ns();
-                lat.push(now.saturating_sub(s.payload().t_send_ns));
-            }
-        }
-        Ok(lat.split_off(WARMUP.min(lat.len())))
-    }
-
-    /// Sender side over a Unix stream socket: header + `size` bytes per message.
-    pub fn send_socket(
-        stream: &mut std::os::unix::net::UnixStream,
-        size: usize,
-        count: usize,
-        gap: std::time::Duration,
-    ) -> std::io::Result<()> {
-        let mut buf = vec![0u8; 16 + size];
-        for seq in 1..=count as u64 {
-            buf[8..16].copy_from_slice(&seq.to_ne_bytes());
-            buf[..8].copy_from_slice(&crate::runtime::rt::monotonic_ns().to_ne_bytes());
-            stream.write_all(&buf)?;
-            std::thread::sleep(gap);
-        }
-        Ok(())
-    }
-
-    /// Receiver side over a Unix stream socket.
-    pub fn receive_socket(
-        stream: &mut std::os::unix::net::UnixStream,
-        size: usize,
-        count: usize,
-    ) -> std::io::Result<Vec<u64>> {
-        let mut buf = vec![0u8; 16 + size];
-        let mut lat = Vec::with_capacity(count);
-        for _ in 0..count {
-            stream.read_exact(&mut buf)?;
-            let now = crate::runtime::rt::monotonic_ns();
-            let mut t = [0u8; 8];
-            t.copy_from_slice(&buf[..8]);
-            lat.push(now.saturating_sub(u64::from_ne_bytes(t)));
-        }
-        Ok(lat)
     }
 }

@@ -7,7 +7,8 @@ use serde::Serialize;
 
 use crate::config::{Method, Scenario};
 use crate::core::kinematics::TendonMm;
-use crate::sim::lockstep::{self as sim, Lockstep, RunSpec, SimError};
+use crate::sim::lockstep::{Lockstep, SimError};
+use crate::sim::runs::{self as sim, RunSpec};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BasinDirection {

@@ -13,7 +13,8 @@ use serde::Serialize;
 
 use crate::config::{CalibrationConfig, Method, Scenario};
 use crate::core::kinematics::TendonMm;
-use crate::sim::lockstep::{self as sim, RunSpec, SimError};
+use crate::sim::lockstep::SimError;
+use crate::sim::runs::{self as sim, RunSpec};
 
 /// One calibration start.
 #[derive(Debug, Clone, Serialize)]

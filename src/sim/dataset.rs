@@ -20,7 +20,7 @@ use crate::config::DatasetConfig;
 use crate::core::dlbvs::label;
 use crate::core::kinematics::TendonMm;
 use crate::core::render::{apply_occluders, Light, Occluder, Renderer};
-use crate::sim::lockstep::uniform_disk;
+use crate::sim::runs::uniform_disk;
 
 /// Which part of the dataset a sample belongs to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

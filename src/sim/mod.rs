@@ -5,3 +5,4 @@ pub mod basin;
 pub mod calibrate;
 pub mod dataset;
 pub mod lockstep;
+pub mod runs;

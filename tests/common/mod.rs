@@ -7,7 +7,7 @@ use hvs::config::Config;
 use hvs::core::camera::PinholeCamera;
 use hvs::core::features::{FeatureDetector, FeatureParams};
 use hvs::core::kinematics::{Tdcr, TendonMm};
-use hvs::core::render::{Light, Renderer, Scene};
+use hvs::core::render::{Light, Renderer};
 use nalgebra::Point2;
 
 pub fn repo() -> PathBuf {
@@ -38,9 +38,9 @@ impl World {
     }
 
     pub fn from_config(cfg: &Config) -> Self {
-        let robot = Tdcr::from_config(&cfg.robot);
-        let camera = PinholeCamera::from_config(&cfg.camera);
-        let renderer = Renderer::new(Scene::from_config(&cfg.scene, robot.length_mm), camera);
+        let robot = Tdcr::from(&cfg.robot);
+        let camera = PinholeCamera::from(&cfg.camera);
+        let renderer = cfg.renderer();
         let detector = FeatureDetector::new(
             FeatureParams::from(&cfg.controller.features),
             camera.width_px,

@@ -75,8 +75,8 @@ pub struct Wake {
     pub latency_ns: u64,
 }
 
-impl From<&hvs::runtime::LateCycle> for Wake {
-    fn from(l: &hvs::runtime::LateCycle) -> Self {
+impl From<&hvs::runtime::control::LateCycle> for Wake {
+    fn from(l: &hvs::runtime::control::LateCycle) -> Self {
         Self {
             target_ns: l.target_ns,
             latency_ns: l.latency_ns,

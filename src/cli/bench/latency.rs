@@ -1,15 +1,19 @@
 //! `hvs bench latency`: the control loop's wake-up latency against cyclictest, side by side on
 //! one CPU, idle and with the other CPU loaded, with the A/A control and the pairing of late
-//! wake-ups in time (`crate::cli::bench::cyclictest`), then the end-to-end capture -> command latency of a real
-//! `hvs run`.
+//! wake-ups in time ([`super::cyclictest`]), then the end-to-end capture -> command latency of a
+//! real `hvs run`.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use hvs::config::Method;
 use hvs::io::report;
+use hvs::runtime::control::{
+    ControlLoop, LatencySummary, LoopTiming, HISTOGRAM_RANGE_US, LATE_CYCLES_KEPT,
+};
+use hvs::runtime::{rt, Runtime};
 
-use crate::default_jobs;
+use crate::cli::default_jobs;
 
 /// Installs Debian packages providing `tools` when one is missing.
 fn ensure_tools(tools: &[(&str, &str)]) -> Result<()> {
@@ -92,7 +96,7 @@ impl Cyclictest {
         let file = std::fs::File::create(&out).with_context(|| format!("{}", out.display()))?;
         let mut cmd = std::process::Command::new("cyclictest");
         cmd.args(["-m", "-q", "-v", "-t", "1", "-h"])
-            .arg(hvs::runtime::HISTOGRAM_RANGE_US.to_string())
+            .arg(HISTOGRAM_RANGE_US.to_string())
             .args([
                 "-i",
                 &place.period_us.to_string(),
@@ -148,7 +152,7 @@ impl Cyclictest {
         let done = child.wait_with_output().context("waiting for cyclictest")?;
         let text = std::fs::read_to_string(&self.out)
             .with_context(|| format!("cyclictest output {}", self.out.display()))?;
-        crate::cli::bench::cyclictest::parse(&text, hvs::runtime::HISTOGRAM_RANGE_US).map_err(|e| {
+        crate::cli::bench::cyclictest::parse(&text, HISTOGRAM_RANGE_US).map_err(|e| {
             anyhow::anyhow!(
                 "cyclictest output {}: {e} ({}; stderr: {})",
                 self.out.display(),
@@ -184,7 +188,7 @@ const HELPER_LIMIT_EXTRA_S: u64 = 30;
 /// One sampler's wake-up figures in a latency phase: summary, cycles woken later than one
 /// period, cycles.
 struct Sampled {
-    latency: hvs::runtime::LatencySummary,
+    latency: LatencySummary,
     late: u64,
     cycles: u64,
 }
@@ -192,7 +196,7 @@ struct Sampled {
 impl Sampled {
     fn of(h: &hvs::runtime::rt::Histogram, late_ns: u64) -> Self {
         Self {
-            latency: hvs::runtime::LatencySummary::of(h),
+            latency: LatencySummary::of(h),
             late: h.count_at_or_above_ns(late_ns),
             cycles: h.count(),
         }
@@ -315,7 +319,44 @@ fn cyclictest_aa(
     })
 }
 
-pub fn cmd_bench_latency(
+/// Control-loop wake-up latency at control_rate_hz against cyclictest (rt-tests, installed
+/// with apt if missing) running at the same time on the same CPU, one FIFO priority above
+/// ours, idle and with the other core loaded (stress-ng): p50/p99/p99.9/max, late cycles and
+/// the ratio, each late wake-up paired in time with the other's, and an A/A control (a second
+/// cyclictest in our place); then the end-to-end latency capture -> command per method from
+/// a real `hvs run`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[arg(long, default_value = "rt-config/rt.toml")]
+    pub config: PathBuf,
+    /// Seconds per phase (idle, loaded); ours and cyclictest run side by side, so the VM's
+    /// stalls hit both alike.
+    #[arg(long, default_value_t = 60.0)]
+    pub duration_s: f64,
+    /// Seconds of `hvs run` (HVS, all processes) for the end-to-end latency; 0 skips it.
+    #[arg(long, default_value_t = 15.0)]
+    pub end_to_end_s: f64,
+    /// Write the figures (and the environment) as JSON here.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Skip the A/A control: after each phase, a second cyclictest in our loop's place
+    /// (its priority and phase) beside the first, which shows how far two identical
+    /// samplers of the same machine differ in late cycles.
+    #[arg(long)]
+    pub no_aa: bool,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    cmd_bench_latency(
+        &args.config,
+        args.duration_s,
+        args.end_to_end_s,
+        args.out,
+        !args.no_aa,
+    )
+}
+
+fn cmd_bench_latency(
     config: &Path,
     duration_s: f64,
     end_to_end_s: f64,
@@ -358,7 +399,7 @@ pub fn cmd_bench_latency(
     // begins or ends within the phase counts as late for one of them alone.
     let aligned = sched.phase_us.is_some()
         && (NS_PER_S / 1_000).is_multiple_of(period_us)
-        && hvs::runtime::period_ns(runtime.rt.control_rate_hz) == period_us * 1_000;
+        && hvs::config::period_ns(runtime.rt.control_rate_hz) == period_us * 1_000;
     if sched.phase_us.is_some() && !aligned {
         println!("note: a {period_us} us period does not divide a second; cyclictest runs at its own phase");
     }
@@ -414,11 +455,8 @@ pub fn cmd_bench_latency(
             let mut ct = Cyclictest::start(&ct_place, limit_s)?;
             std::thread::sleep(CYCLICTEST_CHECK_AFTER);
             ct.check_running()?;
-            let run = hvs::runtime::measure_control_latency(
-                &runtime,
-                duration_s,
-                Some(start_ns + CYCLICTEST_LEAD_NS),
-            );
+            let run =
+                measure_control_latency(&runtime, duration_s, Some(start_ns + CYCLICTEST_LEAD_NS));
             let ct = ct.finish();
             // Our loop's error first: it is the cause if both failed.
             let (run, ct) = (run?, ct?);
@@ -474,10 +512,10 @@ pub fn cmd_bench_latency(
                 late_at.iter().map(Into::into).collect();
             Pairing::of(&ours_late, &ct_wakes, late_ns, window_ns)
         });
-        if late_at.len() == hvs::runtime::LATE_CYCLES_KEPT {
+        if late_at.len() == LATE_CYCLES_KEPT {
             println!(
                 "note: only our first {} late cycles are kept for the pairing",
-                hvs::runtime::LATE_CYCLES_KEPT
+                LATE_CYCLES_KEPT
             );
         }
         let (mut ours_json, mut ct_json) = (o.json(), c.json());
@@ -536,7 +574,7 @@ pub fn cmd_bench_latency(
     if end_to_end_s > 0.0 {
         println!("end-to-end: hvs run (HVS) for {end_to_end_s} s ...");
         let dir = std::env::temp_dir().join(format!("hvs-bench-e2e-{}", std::process::id()));
-        let record = hvs::runtime::run(&runtime, Method::Hvs, end_to_end_s, &dir)?;
+        let record = hvs::runtime::supervisor::run(&runtime, Method::Hvs, end_to_end_s, &dir)?;
         for (method, p50, p99) in &record.capture_to_command_ms {
             println!("end-to-end capture -> command, {method}: p50 {p50:.1} ms, p99 {p99:.1} ms");
         }
@@ -574,4 +612,44 @@ pub fn cmd_bench_latency(
         report::write_json(&path, &report)?;
     }
     Ok(())
+}
+
+/// What [`measure_control_latency`] measured.
+struct LatencyRun {
+    /// Wake-up latency of every cycle (the figure cyclictest measures).
+    wake: rt::Histogram,
+    /// CLOCK_MONOTONIC from the loop's start to its end (ns).
+    window_ns: (u64, u64),
+    /// The loop's own figures (late cycles, cycle time, RT status), as `hvs control` reports.
+    timing: LoopTiming,
+}
+
+/// Runs the real control loop (real services, no estimators) at `control_rate_hz` for
+/// `duration_s` on a thread scheduled per rt.toml's `[control]` section, and returns its wake-up
+/// latency. With `start_at_ns` the loop starts at that CLOCK_MONOTONIC time (after its set-up),
+/// so its window can be lined up with another measurement's.
+fn measure_control_latency(
+    rt_cfg: &Runtime,
+    duration_s: f64,
+    start_at_ns: Option<u64>,
+) -> Result<LatencyRun> {
+    let rt_cfg = rt_cfg.clone();
+    std::thread::spawn(move || -> Result<LatencyRun> {
+        let mut lp = ControlLoop::new(&rt_cfg, Method::Hvs)?;
+        let status = rt::setup(&rt_cfg.rt.control);
+        if let Some(t) = start_at_ns {
+            rt::sleep_until_ns(t);
+        }
+        let t_start = rt::monotonic_ns();
+        let t_end = t_start + (duration_s * 1e9) as u64;
+        let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
+        lp.run_periodic(spin_ns, |_, now| now < t_end)?;
+        Ok(LatencyRun {
+            window_ns: (t_start, t_end),
+            timing: lp.timing(&status),
+            wake: lp.wake,
+        })
+    })
+    .join()
+    .map_err(|_| anyhow::anyhow!("the latency thread panicked"))?
 }

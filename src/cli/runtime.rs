@@ -1,0 +1,186 @@
+//! The runtime's processes (`hvs plant`, `capture`, `infer`, `control`) and their supervisor
+//! (`hvs run`).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+
+use hvs::config::Method;
+use hvs::core::hybrid::MethodId;
+use hvs::io::report;
+use hvs::runtime::capture::CaptureSource;
+
+/// The runtime processes' common arguments: which rt.toml, and which instance of it.
+#[derive(clap::Args, Debug)]
+pub struct RuntimeArgs {
+    #[arg(long, default_value = "rt-config/rt.toml")]
+    pub config: PathBuf,
+    /// Override the instance name of rt.toml (the prefix of its iceoryx2 services).
+    #[arg(long)]
+    pub instance: Option<String>,
+}
+
+impl RuntimeArgs {
+    pub fn load(self) -> Result<hvs::runtime::Runtime> {
+        let mut runtime = hvs::runtime::Runtime::load(&self.config)?;
+        if let Some(name) = self.instance {
+            if !hvs::config::valid_name(&name) {
+                bail!("--instance {name:?}: use [A-Za-z0-9_-]");
+            }
+            runtime.rt.instance = name;
+        }
+        Ok(runtime)
+    }
+}
+
+/// Runtime process: the camera. By default renders the view at the newest plant state
+/// (iceoryx2 service hvs/<instance>/plant) straight into shared memory and publishes it
+/// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
+/// end of a replay.
+#[derive(clap::Args, Debug)]
+pub struct CaptureArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// Publish a recording made with --record instead of rendering.
+    #[arg(long, conflicts_with = "v4l2")]
+    pub replay: Option<PathBuf>,
+    /// Capture from this V4L2 device (e.g. /dev/video0); needs a build with --features v4l2.
+    #[arg(long)]
+    pub v4l2: Option<PathBuf>,
+    /// Also append every published frame to this recording (replay it with --replay).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+}
+
+/// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
+#[derive(clap::Args, Debug)]
+pub struct PlantArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+}
+
+/// Runtime process: one estimator on every new frame (read in place), estimates out.
+#[derive(clap::Args, Debug)]
+pub struct InferArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// ibvs or dlbvs.
+    #[arg(long)]
+    pub method: Method,
+}
+
+/// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
+#[derive(clap::Args, Debug)]
+pub struct ControlArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// hvs, ibvs or dlbvs (the arbiter's policy).
+    #[arg(long, default_value = "hvs")]
+    pub method: Method,
+    /// Stop after this many cycles.
+    #[arg(long)]
+    pub cycles: Option<u64>,
+    /// Write the loop's timing (latency histogram figures, overruns) as JSON here.
+    #[arg(long)]
+    pub timing_out: Option<PathBuf>,
+}
+
+/// Launch and supervise plant, capture, the estimators and control as separate processes;
+/// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
+#[derive(clap::Args, Debug)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    #[arg(long, default_value = "hvs")]
+    pub method: Method,
+    #[arg(long, default_value_t = 15.0)]
+    pub duration_s: f64,
+    /// Output folder (default runs/rt-<method>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn plant(args: PlantArgs) -> Result<()> {
+    hvs::runtime::plant::plant(&args.rt.load()?, None)?;
+    Ok(())
+}
+
+pub fn infer(args: InferArgs) -> Result<()> {
+    let runtime = args.rt.load()?;
+    let id = match args.method {
+        Method::Ibvs => MethodId::Ibvs,
+        Method::Dlbvs => MethodId::Dlbvs,
+        Method::Hvs => bail!("--method: infer runs one estimator (ibvs or dlbvs)"),
+    };
+    hvs::runtime::infer::infer(&runtime, id, None)?;
+    Ok(())
+}
+
+pub fn control(args: ControlArgs) -> Result<()> {
+    let runtime = args.rt.load()?;
+    let timing = hvs::runtime::control::control(&runtime, args.method, args.cycles)?;
+    tracing::info!(
+        "control: {} cycles, wake-up p50 {} us p99 {} us max {:.0} us, {} overruns",
+        timing.cycles,
+        timing.wake_latency_us.p50,
+        timing.wake_latency_us.p99,
+        timing.wake_latency_us.max,
+        timing.overruns
+    );
+    if let Some(path) = args.timing_out {
+        report::write_json(&path, &timing)?;
+    }
+    Ok(())
+}
+
+pub fn run(args: RunArgs) -> Result<()> {
+    let RunArgs {
+        rt,
+        method,
+        duration_s,
+        out,
+    } = args;
+    if !(duration_s.is_finite() && duration_s > 0.0) {
+        bail!("--duration-s {duration_s}: must be a positive number of seconds");
+    }
+    let runtime = rt.load()?;
+    let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/rt-{}", method.name())));
+    let r = hvs::runtime::supervisor::run(&runtime, method, duration_s, &out)?;
+    println!(
+        "hvs run ({}): {} decisions in {:.1} s, telemetry lost {}, estimator restarts {}, final |q - q*|_inf {:.4} mm: {}",
+        r.method,
+        r.decisions,
+        r.duration_s,
+        r.telemetry_lost,
+        r.estimator_restarts,
+        r.final_q_error_mm,
+        if r.task_completed { "completed" } else { "NOT completed" }
+    );
+    for (m, p50, p99) in &r.capture_to_command_ms {
+        println!("capture -> command ({m}): p50 {p50:.2} ms, p99 {p99:.2} ms");
+    }
+    println!("outputs in {}", out.display());
+    Ok(())
+}
+
+pub fn capture(args: CaptureArgs) -> Result<()> {
+    let CaptureArgs {
+        rt,
+        frames,
+        replay,
+        v4l2,
+        record,
+    } = args;
+    let runtime = rt.load()?;
+    let source = match (replay, v4l2) {
+        (Some(file), _) => CaptureSource::Replay(file),
+        (None, Some(device)) => CaptureSource::V4l2(device),
+        (None, None) => CaptureSource::Render,
+    };
+    let n = hvs::runtime::capture::capture(&runtime, &source, record.as_deref(), frames)?;
+    tracing::info!("capture: published {n} frames");
+    Ok(())
+}

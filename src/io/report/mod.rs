@@ -1,0 +1,191 @@
+//! Run outputs: `telemetry.csv` (deterministic, one row per iteration), `timing.csv` (measured
+//! compute time per iteration), `summary.json` (DESIGN.md "Metrics and reports") and a PNG
+//! figure like the paper's (controller, SAD, q1, q2, dq1, dq2 vs iteration).
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::config::Scenario;
+use crate::core::hybrid::{MethodId, Reason};
+use crate::core::metrics::RunMetrics;
+use crate::sim::runs::{RunKind, RunResult};
+
+mod plot;
+pub mod runtime;
+mod table;
+mod telemetry;
+
+pub use self::plot::{plot_run, plot_runs, PlotRow, PlotRun};
+pub use self::table::{
+    find_runs, percentile, read_run, sweep_markdown, sweep_rows, table2_markdown, PaperRow,
+    PaperTable, SavedRun, SweepRow,
+};
+pub use self::telemetry::{parse_telemetry, telemetry_csv, TELEMETRY_HEADER};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("{path}: cannot read or write")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: cannot write JSON")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: cannot draw the plot")]
+    Plot {
+        path: PathBuf,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync + 'static>,
+    },
+    #[error(
+        "{path}: no font for the plot text (tried {tried}); install Debian's fonts-dejavu-core"
+    )]
+    NoFont { path: PathBuf, tried: String },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
+    move |source| ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// `summary.json` of one run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub method: String,
+    pub run: usize,
+    pub kind: RunKind,
+    pub seed: u64,
+    pub start_q_mm: [f64; 2],
+    pub target_q_mm: [f64; 2],
+    pub final_q_mm: [f64; 2],
+    /// Table 2 metrics (task_completed, iterations, convergence_iteration, final_sad, dq_std,
+    /// tpl, final_q_error_mm, tolerance_iteration), flattened into the summary.
+    #[serde(flatten)]
+    pub metrics: Metrics,
+    /// Measured wall-clock time per iteration: simulated camera (render) + controller.
+    pub mean_iteration_time_s: f64,
+    /// Measured wall-clock time of the controller alone (SAD, features, estimators, arbiter).
+    pub mean_control_time_s: f64,
+    pub completion_tolerance_mm: f64,
+    /// Iterations that applied IBVS, DLBVS, or nothing (hold or safe stop).
+    pub ibvs_iterations: usize,
+    pub dlbvs_iterations: usize,
+    pub hold_iterations: usize,
+    pub stop_iterations: usize,
+    pub fallback_iterations: usize,
+    /// Changes of the applied method.
+    pub switches: usize,
+}
+
+impl Summary {
+    pub fn new(scenario: &Scenario, result: &RunResult) -> Self {
+        Self {
+            scenario: scenario.spec.name.clone(),
+            method: result.method.name().to_string(),
+            run: result.spec.index,
+            kind: result.spec.kind,
+            seed: scenario.spec.seed,
+            start_q_mm: result.spec.start_q_mm.into(),
+            target_q_mm: result.spec.target_q_mm.into(),
+            final_q_mm: result.final_q_mm.into(),
+            metrics: Metrics::from(&result.metrics),
+            mean_iteration_time_s: result.mean_iteration_time_s(),
+            mean_control_time_s: result.mean_control_time_s(),
+            completion_tolerance_mm: scenario.config.controller.metrics.completion_tolerance_mm,
+            ibvs_iterations: result.applied_count(Some(MethodId::Ibvs)),
+            dlbvs_iterations: result.applied_count(Some(MethodId::Dlbvs)),
+            hold_iterations: result.applied_count(None),
+            stop_iterations: count_reason(result, Reason::Stop),
+            fallback_iterations: count_reason(result, Reason::Fallback),
+            switches: result.switches(),
+        }
+    }
+}
+
+fn count_reason(result: &RunResult, reason: Reason) -> usize {
+    result.rows.iter().filter(|r| r.reason == reason).count()
+}
+
+/// Writes telemetry, timing, summary and the figure of one run into `dir`.
+pub fn write_run(
+    dir: &Path,
+    scenario: &Scenario,
+    result: &RunResult,
+) -> Result<Summary, ReportError> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let telemetry = dir.join("telemetry.csv");
+    std::fs::write(&telemetry, telemetry_csv(&result.rows)).map_err(io_err(&telemetry))?;
+
+    let timing = dir.join("timing.csv");
+    let mut t = String::from("iteration,capture_time_s,control_time_s\n");
+    for ((row, capture), control) in result
+        .rows
+        .iter()
+        .zip(&result.capture_time_s)
+        .zip(&result.control_time_s)
+    {
+        t.push_str(&format!("{},{capture:.9},{control:.9}\n", row.iteration));
+    }
+    std::fs::write(&timing, t).map_err(io_err(&timing))?;
+
+    let summary = Summary::new(scenario, result);
+    write_json(&dir.join("summary.json"), &summary)?;
+    plot_run(&dir.join("plot.png"), &scenario.spec.name, result)?;
+    Ok(summary)
+}
+
+pub fn write_json(path: &Path, value: &impl Serialize) -> Result<(), ReportError> {
+    let mut f = std::fs::File::create(path).map_err(io_err(path))?;
+    serde_json::to_writer_pretty(&mut f, value).map_err(|source| ReportError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    writeln!(f).map_err(io_err(path))
+}
+
+pub(crate) fn parse_err(path: &Path, message: impl Into<String>) -> ReportError {
+    ReportError::Parse {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+/// Table 2 metrics of one run as written into `summary.json` (the core's [`RunMetrics`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub iterations: usize,
+    pub convergence_iteration: Option<usize>,
+    pub final_sad: f64,
+    pub dq_std: [f64; 2],
+    pub tpl: [f64; 2],
+    pub final_q_error_mm: f64,
+    pub tolerance_iteration: Option<usize>,
+    pub task_completed: bool,
+}
+
+impl From<&RunMetrics> for Metrics {
+    fn from(m: &RunMetrics) -> Self {
+        Self {
+            iterations: m.iterations,
+            convergence_iteration: m.convergence_iteration,
+            final_sad: m.final_sad,
+            dq_std: m.dq_std,
+            tpl: m.tpl,
+            final_q_error_mm: m.final_q_error_mm,
+            tolerance_iteration: m.tolerance_iteration,
+            task_completed: m.task_completed,
+        }
+    }
+}

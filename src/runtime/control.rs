@@ -1,0 +1,342 @@
+//! `hvs control`: the real-time loop. RT set-up (mlockall, SCHED_FIFO, affinity), then every
+//! period an absolute wake-up and one [`ControlLoop::cycle`] of the core's control task under the
+//! monotonic clock.
+
+use std::time::Duration;
+
+use super::ports::{self, CommandMsg, CommandWriter, EstimateMsg, PlantStateMsg, TelemetryMsg};
+use super::rt::{self, Periodic};
+use super::telemetry::{self, TelemetryThread};
+use super::{Runtime, RuntimeError};
+use crate::config::{ms_to_ns, period_ns, Method, TELEMETRY_RING};
+use crate::core::control::{ControlTask, ControlTiming, Decided};
+use crate::core::hybrid::{Estimate, Reason};
+use crate::core::kinematics::TendonMm;
+
+/// Late cycles whose index and latency the control loop keeps (in preallocated space).
+pub const LATE_CYCLES_KEPT: usize = 1024;
+
+/// Histogram range of the loop's latency figures (larger values are counted as overflow).
+/// Latency histograms cover 0..100 ms in 1 us bins (cyclictest is run with the same `-h`).
+pub const HISTOGRAM_RANGE_US: usize = 100_000;
+
+/// How long the control process waits for the plant's first state to start from (else rt.toml's
+/// start pose).
+const PLANT_STATE_WAIT: Duration = Duration::from_millis(500);
+
+/// A cycle woken later than one period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct LateCycle {
+    /// Its index among the cycles run.
+    pub cycle: u64,
+    /// When it was scheduled (CLOCK_MONOTONIC, ns) and how late it woke.
+    pub target_ns: u64,
+    pub latency_ns: u64,
+}
+
+/// Timing of a control-loop run (`control-timing.json`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LoopTiming {
+    pub cycles: u64,
+    pub period_ns: u64,
+    /// Cycles woken later than one period (missed periods were skipped).
+    pub overruns: u64,
+    /// The first of them ([`LATE_CYCLES_KEPT`]).
+    pub late_cycles_at: Vec<LateCycle>,
+    pub wake_latency_us: LatencySummary,
+    pub cycle_time_us: LatencySummary,
+    pub rt_status: String,
+    pub sched_fifo_priority: Option<i32>,
+    pub bad_estimates: u64,
+    /// Estimates that arrived after their frame's deadline (never applied).
+    pub late_estimates: u64,
+    /// Telemetry samples the ring to the publisher thread could not take.
+    pub telemetry_dropped: u64,
+}
+
+/// cyclictest-style figures of a histogram (microseconds).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LatencySummary {
+    pub min: f64,
+    pub mean: f64,
+    pub p50: f64,
+    pub p99: f64,
+    pub p999: f64,
+    pub max: f64,
+    pub overflow: u64,
+}
+
+impl LatencySummary {
+    pub fn of(h: &rt::Histogram) -> Self {
+        Self {
+            min: h.min_ns() as f64 / 1e3,
+            mean: h.mean_ns() / 1e3,
+            p50: h.percentile_us(50.0),
+            p99: h.percentile_us(99.0),
+            p999: h.percentile_us(99.9),
+            max: h.max_ns() as f64 / 1e3,
+            overflow: h.overflow(),
+        }
+    }
+}
+
+/// The wire code of a decision's reason.
+fn reason_code(r: Reason) -> u8 {
+    match r {
+        Reason::Preferred => 0,
+        Reason::Fallback => 1,
+        Reason::Hold => 2,
+        Reason::Stop => 3,
+    }
+}
+
+/// The control process's loop body with everything it touches allocated up front: ports,
+/// control task, histograms, the telemetry ring. [`ControlLoop::cycle`] allocates nothing
+/// (tests/zero_alloc.rs): commands are written in place into the command blackboard, telemetry
+/// goes through a lock-free ring to a publisher thread.
+pub struct ControlLoop {
+    _node: ports::IpcNode,
+    /// SIGINT/SIGTERM arrived before the first cycle.
+    stop_requested: bool,
+    sub_ibvs: ports::Subscriber<EstimateMsg>,
+    sub_dlbvs: ports::Subscriber<EstimateMsg>,
+    command: CommandWriter,
+    telemetry: heapless::spsc::Producer<'static, TelemetryMsg, TELEMETRY_RING>,
+    /// Decisions the ring could not take (the publisher thread fell behind).
+    pub telemetry_dropped: u64,
+    _telemetry_thread: TelemetryThread,
+    task: ControlTask,
+    pub period_ns: u64,
+    /// Wake-up phase within the period (rt.toml `control.phase_us`).
+    phase_ns: Option<u64>,
+    /// Wake-up latency of every cycle (the figure cyclictest measures) and compute time.
+    pub wake: rt::Histogram,
+    compute: rt::Histogram,
+    overruns: u64,
+    late_at: heapless::Vec<LateCycle, LATE_CYCLES_KEPT>,
+    bad: u64,
+    cycles: u64,
+    decisions: u64,
+}
+
+/// The plant's newest rest pose within `PLANT_STATE_WAIT`, else `fallback`.
+fn start_pose(
+    node: &ports::IpcNode,
+    rt_cfg: &Runtime,
+    fallback: TendonMm,
+) -> Result<TendonMm, RuntimeError> {
+    let name = rt_cfg.service("plant");
+    let sub = ports::subscriber(&ports::latest_only::<PlantStateMsg>(node, &name)?, &name)?;
+    let t_wait = rt::monotonic_ns();
+    while rt::monotonic_ns() - t_wait < PLANT_STATE_WAIT.as_nanos() as u64 {
+        if let Some(s) = ports::receive(&sub, &name)? {
+            return Ok(TendonMm::from(s.q_rest_mm));
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    Ok(fallback)
+}
+
+impl ControlLoop {
+    /// Opens the services and builds the control task, starting from the plant's newest state
+    /// (waits up to 0.5 s for one, else rt.toml's start).
+    pub fn new(rt_cfg: &Runtime, method: Method) -> Result<Self, RuntimeError> {
+        let timing = ControlTiming {
+            frame_period_ns: period_ns(rt_cfg.rt.camera_fps),
+            deadline_ns: ms_to_ns(rt_cfg.rt.estimate_deadline_ms),
+        };
+        let (node, _) = ports::node()?;
+        let (ibvs_name, dlbvs_name) = (
+            rt_cfg.service("estimate-ibvs"),
+            rt_cfg.service("estimate-dlbvs"),
+        );
+        let est_ibvs = ports::latest_only::<EstimateMsg>(&node, &ibvs_name)?;
+        let est_dlbvs = ports::latest_only::<EstimateMsg>(&node, &dlbvs_name)?;
+        let start = start_pose(&node, rt_cfg, TendonMm::from(rt_cfg.rt.plant.start_q_mm))?;
+        let initial = CommandMsg {
+            cycle: 0,
+            t_ns: rt::monotonic_ns(),
+            q_mm: start.into(),
+        };
+        let mut command = CommandWriter::create(&node, &rt_cfg.service("command"), initial)?;
+        // One ring per control loop, alive for the process (the producer needs 'static).
+        let ring: &'static mut heapless::spsc::Queue<TelemetryMsg, TELEMETRY_RING> =
+            Box::leak(Box::new(heapless::spsc::Queue::new()));
+        let (producer, consumer) = ring.split();
+        let thread = telemetry::spawn(
+            rt_cfg.service("telemetry"),
+            rt_cfg.rt.telemetry_depth,
+            consumer,
+            rt_cfg.rt.control.cpu,
+        )?;
+        let sub_ibvs = ports::subscriber(&est_ibvs, &ibvs_name)?;
+        let sub_dlbvs = ports::subscriber(&est_dlbvs, &dlbvs_name)?;
+        // Warm-up: the first call of each port operation initialises lazily (allocates); do it
+        // here, before the loop, so that no cycle allocates. (The stop check initialises
+        // iceoryx2's signal handler; a request already pending is kept for the first cycle.)
+        let stop_requested = ports::take_stop_request();
+        let _ = ports::receive(&sub_ibvs, &ibvs_name);
+        let _ = ports::receive(&sub_dlbvs, &dlbvs_name);
+        command.write(CommandMsg {
+            t_ns: rt::monotonic_ns(),
+            ..initial
+        });
+        Ok(Self {
+            sub_ibvs,
+            sub_dlbvs,
+            command,
+            telemetry: producer,
+            telemetry_dropped: 0,
+            _telemetry_thread: thread,
+            _node: node,
+            stop_requested,
+            task: ControlTask::new(rt_cfg.config.arbiter_config(method), timing, start),
+            period_ns: period_ns(rt_cfg.rt.control_rate_hz),
+            phase_ns: rt_cfg.rt.control.phase_us.map(|us| u64::from(us) * 1_000),
+            wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
+            compute: rt::Histogram::new(HISTOGRAM_RANGE_US),
+            overruns: 0,
+            late_at: heapless::Vec::new(),
+            bad: 0,
+            cycles: 0,
+            decisions: 0,
+        })
+    }
+
+    fn record_wake(&mut self, woke_ns: u64, latency_ns: u64) {
+        self.wake.record_ns(latency_ns);
+        if latency_ns > self.period_ns {
+            self.overruns += 1;
+            // Full after LATE_CYCLES_KEPT: the count goes on, the list stops.
+            let _ = self.late_at.push(LateCycle {
+                cycle: self.cycles,
+                target_ns: woke_ns.saturating_sub(latency_ns),
+                latency_ns,
+            });
+        }
+    }
+
+    /// Offers every estimate received since the last cycle to the task.
+    fn receive_estimates(&mut self, now_ns: u64) -> Result<(), RuntimeError> {
+        for sub in [&self.sub_ibvs, &self.sub_dlbvs] {
+            while let Some(s) = ports::receive(sub, "estimates")? {
+                match Estimate::try_from(s.payload()) {
+                    Ok(e) => self.task.offer(e, now_ns),
+                    Err(_) => self.bad += 1,
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The telemetry of one decision.
+    fn telemetry_of(&self, d: &Decided, woke_ns: u64, latency_ns: u64) -> TelemetryMsg {
+        let applied = d.decision.applied;
+        TelemetryMsg {
+            seq: self.decisions,
+            t_ns: woke_ns,
+            frame_seq: applied.map_or(0, |e| e.frame_seq),
+            t_capture_ns: applied.map_or(0, |e| e.t_capture_ns),
+            t_estimate_done_ns: applied.map_or(0, |e| e.t_done_ns),
+            q_target_mm: d.decision.q_mm.into(),
+            dq_mm: applied.map_or([0.0; 2], |e| e.dq_mm),
+            // When holding, the SAD of the newest frame seen (NaN before any).
+            sad: applied.or(self.task.newest()).map_or(f64::NAN, |e| e.sad),
+            total_misses: self.task.arbiter().total_misses(),
+            wake_latency_ns: latency_ns,
+            cycle_time_ns: rt::monotonic_ns().saturating_sub(woke_ns),
+            features_found: applied.map_or(0, |e| u8::from(e.features_found)),
+            preferred: d.decision.preferred as u8,
+            applied: applied.map_or(0, |e| e.method as u8),
+            reason: reason_code(d.decision.reason),
+            _reserved: [0; 4],
+        }
+    }
+
+    /// One cycle woken at `woke_ns`, `latency_ns` after its scheduled time. Returns false when
+    /// SIGINT/SIGTERM asked the process to stop.
+    pub fn cycle(&mut self, woke_ns: u64, latency_ns: u64) -> Result<bool, RuntimeError> {
+        self.record_wake(woke_ns, latency_ns);
+        if self.stop_requested || ports::take_stop_request() {
+            self.stop_requested = true;
+            return Ok(false);
+        }
+        self.receive_estimates(woke_ns)?;
+        let out = self.task.cycle(woke_ns);
+        self.command.write(CommandMsg {
+            cycle: self.cycles + 1,
+            t_ns: woke_ns,
+            q_mm: out.command_mm.into(),
+        });
+        if let Some(d) = out.decided {
+            self.decisions += 1;
+            let msg = self.telemetry_of(&d, woke_ns, latency_ns);
+            if self.telemetry.enqueue(msg).is_err() {
+                self.telemetry_dropped += 1;
+            }
+        }
+        self.compute
+            .record_ns(rt::monotonic_ns().saturating_sub(woke_ns));
+        self.cycles += 1;
+        Ok(true)
+    }
+
+    /// The periodic loop: an absolute wake-up every period (sleep, then spin the last
+    /// `spin_ns`), one [`Self::cycle`] each, while `keep_going(cycles_run, now_ns)` and no stop
+    /// request. Missed periods are skipped.
+    pub fn run_periodic(
+        &mut self,
+        spin_ns: u64,
+        mut keep_going: impl FnMut(u64, u64) -> bool,
+    ) -> Result<(), RuntimeError> {
+        let mut now = rt::monotonic_ns();
+        let mut clock = match self.phase_ns {
+            Some(phase_ns) => Periodic::aligned(now, self.period_ns, phase_ns),
+            None => Periodic::new(now, self.period_ns),
+        };
+        let mut n = 0u64;
+        while keep_going(n, now) {
+            let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
+            if !self.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
+                break;
+            }
+            n += 1;
+            // One clock read per cycle serves the schedule and the stop test.
+            now = rt::monotonic_ns();
+            clock.advance(now);
+        }
+        Ok(())
+    }
+
+    /// The loop's timing so far.
+    pub fn timing(&self, status: &rt::RtStatus) -> LoopTiming {
+        LoopTiming {
+            cycles: self.cycles,
+            period_ns: self.period_ns,
+            overruns: self.overruns,
+            late_cycles_at: self.late_at.to_vec(),
+            wake_latency_us: LatencySummary::of(&self.wake),
+            cycle_time_us: LatencySummary::of(&self.compute),
+            rt_status: status.describe(),
+            sched_fifo_priority: status.fifo_priority,
+            bad_estimates: self.bad,
+            late_estimates: self.task.late_estimates(),
+            telemetry_dropped: self.telemetry_dropped,
+        }
+    }
+}
+
+/// `hvs control`: runs the loop for `max_cycles` (or until SIGINT/SIGTERM) on the scheduling of
+/// rt.toml's `[control]`; returns its timing.
+pub fn control(
+    rt_cfg: &Runtime,
+    method: Method,
+    max_cycles: Option<u64>,
+) -> Result<LoopTiming, RuntimeError> {
+    let mut lp = ControlLoop::new(rt_cfg, method)?;
+    let status = rt::setup(&rt_cfg.rt.control);
+    super::log_rt_status("control", &status);
+    let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
+    lp.run_periodic(spin_ns, |n, _| max_cycles.is_none_or(|m| n < m))?;
+    Ok(lp.timing(&status))
+}

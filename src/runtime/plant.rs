@@ -1,0 +1,78 @@
+//! `hvs plant`: the simulated TDCR. Position-controlled servos follow the newest command with a
+//! first-order lag ([`ServoLag`]); actuator noise and impacts are added as in the lockstep
+//! simulator ([`LockstepPlant`], clocked by plant cycles); the pose is published at
+//! `plant.rate_hz`. Commands that are not finite or outside the tendon limits are refused (the
+//! servos keep their last setpoint).
+
+use super::ports::{self, CommandReader, PlantStateMsg};
+use super::rt::{self, Periodic};
+use super::{Runtime, RuntimeError};
+use crate::config::period_ns;
+use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::plant::{LockstepPlant, ServoLag};
+
+/// Plant cycles between two attempts to open the command blackboard before control created it.
+const COMMAND_BOARD_RETRY_CYCLES: u64 = 50;
+
+/// Runs the plant for `max_cycles` (or until SIGINT/SIGTERM); returns the cycles run.
+pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
+    let robot = Tdcr::from(&rt_cfg.config.robot);
+    let (node, _) = ports::node()?;
+    let state_name = rt_cfg.service("plant");
+    let command_name = rt_cfg.service("command");
+    let publ = ports::publisher(
+        &ports::latest_only::<PlantStateMsg>(&node, &state_name)?,
+        &state_name,
+    )?;
+    // The command blackboard appears when the control process starts; until then (and if it
+    // never does) the servos hold the start pose.
+    let mut board: Option<CommandReader> = None;
+    let mut last_cycle = 0u64;
+    let pc = &rt_cfg.rt.plant;
+    let start = TendonMm::from(pc.start_q_mm);
+    let mut setpoint = start;
+    let period = period_ns(pc.rate_hz);
+    let mut servos = ServoLag::new(start, pc.servo_time_constant_ms * 1e6, period);
+    let mut disturbances = LockstepPlant::new(
+        pc.actuator_noise_sigma_mm,
+        &pc.impacts_by_cycle(),
+        robot.tendon_limit_mm,
+        pc.noise_seed,
+    );
+    let mut clock = Periodic::new(rt::monotonic_ns(), period);
+    let mut cycles = 0u64;
+    let mut refused = 0u64;
+    while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
+        if board.is_none() && cycles.is_multiple_of(COMMAND_BOARD_RETRY_CYCLES) {
+            board = CommandReader::open(&node, &command_name).ok();
+        }
+        if let Some(reader) = &board {
+            let c = reader.read();
+            if c.cycle != last_cycle {
+                last_cycle = c.cycle;
+                let cmd = TendonMm::from(c.q_mm);
+                if robot.within_limits(&cmd) {
+                    setpoint = cmd;
+                } else {
+                    refused += 1;
+                }
+            }
+        }
+        let q = servos.step(&setpoint);
+        let cycle = u32::try_from(cycles + 1).unwrap_or(u32::MAX);
+        let pose = disturbances.pose(&q, cycle);
+        let state = PlantStateMsg {
+            t_ns: rt::monotonic_ns(),
+            q_mm: pose.q_mm.into(),
+            q_rest_mm: pose.q_rest_mm.into(),
+        };
+        ports::send(&publ, state, &state_name)?;
+        cycles += 1;
+        rt::sleep_until_ns(clock.next_ns());
+        clock.advance(rt::monotonic_ns());
+    }
+    if refused > 0 {
+        tracing::warn!("plant: refused {refused} invalid command(s)");
+    }
+    Ok(cycles)
+}

@@ -1,0 +1,178 @@
+//! The recorder of `hvs run`: subscribes to the control loop's telemetry and the plant state,
+//! keeps every decision beside the plant's pose when it arrived, checks the sequence numbers
+//! (nothing lost), and at the end writes the run's files (`io::report::runtime`).
+
+use std::path::Path;
+
+use super::ports::{self, PlantStateMsg, TelemetryMsg};
+use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
+use crate::config::Method;
+use crate::core::hybrid::{MethodId, Reason};
+use crate::io::report::runtime::{write_run, RunFiles, RunRecord, RunRow};
+
+/// The recorder's copy of the control loop's telemetry, each sample beside the plant's newest
+/// state when it arrived.
+#[derive(Debug, Clone)]
+pub struct Recording {
+    pub rows: Vec<RunRow>,
+    /// The plant's newest rest pose (mm).
+    pub plant_q_mm: [f64; 2],
+    /// Samples missing from the sequence.
+    pub lost: u64,
+}
+
+impl Recording {
+    pub fn new(start_q_mm: [f64; 2]) -> Self {
+        Self {
+            rows: Vec::new(),
+            plant_q_mm: start_q_mm,
+            lost: 0,
+        }
+    }
+
+    /// Appends one decision (counting the ones missing before it).
+    pub fn push(&mut self, m: TelemetryMsg) {
+        let expected = self.rows.last().map_or(1, |r| r.seq + 1);
+        self.lost += m.seq.saturating_sub(expected);
+        self.rows.push(run_row(&m, self.plant_q_mm));
+    }
+}
+
+/// A method code on the wire (1 IBVS, 2 DLBVS, else none).
+fn method_of(code: u8) -> Option<MethodId> {
+    match code {
+        1 => Some(MethodId::Ibvs),
+        2 => Some(MethodId::Dlbvs),
+        _ => None,
+    }
+}
+
+/// A decision's reason code on the wire (0..=3; None for anything else).
+fn reason_of(code: u8) -> Option<Reason> {
+    [
+        Reason::Preferred,
+        Reason::Fallback,
+        Reason::Hold,
+        Reason::Stop,
+    ]
+    .get(usize::from(code))
+    .copied()
+}
+
+/// Decodes one telemetry sample.
+fn run_row(m: &TelemetryMsg, plant_q_mm: [f64; 2]) -> RunRow {
+    RunRow {
+        seq: m.seq,
+        t_ns: m.t_ns,
+        frame_seq: m.frame_seq,
+        t_capture_ns: m.t_capture_ns,
+        q_target_mm: m.q_target_mm,
+        dq_mm: m.dq_mm,
+        sad: m.sad,
+        features_found: m.features_found != 0,
+        preferred: method_of(m.preferred),
+        applied: method_of(m.applied),
+        reason: reason_of(m.reason),
+        total_misses: m.total_misses,
+        wake_latency_ns: m.wake_latency_ns,
+        cycle_time_ns: m.cycle_time_ns,
+        plant_q_mm,
+    }
+}
+
+/// The recorder's ports: telemetry (queued) and plant state (latest-only), and the wake-up.
+pub struct Recorder {
+    _node: ports::IpcNode,
+    telemetry_name: String,
+    plant_name: String,
+    telemetry: ports::Subscriber<TelemetryMsg>,
+    plant: ports::Subscriber<PlantStateMsg>,
+    _events: ports::EventService,
+    listener: ports::Listener,
+    event_name: String,
+}
+
+impl Recorder {
+    /// Opens the services of `rt_cfg`'s instance (after cleaning up dead nodes' resources).
+    pub fn open(rt_cfg: &Runtime) -> Result<Self, RuntimeError> {
+        let (node, cleaned) = ports::node()?;
+        if cleaned > 0 {
+            tracing::warn!(
+                "run: removed the resources of {cleaned} dead node(s) of an earlier run"
+            );
+        }
+        let telemetry_name = rt_cfg.service("telemetry");
+        let plant_name = rt_cfg.service("plant");
+        let telemetry_service =
+            ports::queued::<TelemetryMsg>(&node, &telemetry_name, rt_cfg.rt.telemetry_depth)?;
+        let telemetry = ports::subscriber(&telemetry_service, &telemetry_name)?;
+        let plant = ports::subscriber(
+            &ports::latest_only::<PlantStateMsg>(&node, &plant_name)?,
+            &plant_name,
+        )?;
+        let events = ports::wakeup(&node, &telemetry_name)?;
+        let event_name = ports::wakeup_name(&telemetry_name);
+        let listener = ports::listener(&events, &event_name)?;
+        Ok(Self {
+            _node: node,
+            telemetry_name,
+            plant_name,
+            telemetry,
+            plant,
+            _events: events,
+            listener,
+            event_name,
+        })
+    }
+
+    /// Whether no SIGINT/SIGTERM reached the recorder.
+    pub fn keep_running(&self) -> bool {
+        ports::keep_running(&self._node)
+    }
+
+    /// Blocks until the control loop's telemetry thread announces samples, or a short timeout
+    /// (which bounds how late a crashed child or SIGINT is noticed).
+    pub fn wait(&self) -> Result<(), RuntimeError> {
+        Ok(ports::wait_for_event(
+            &self.listener,
+            &self.event_name,
+            WAKEUP_TIMEOUT,
+        )?)
+    }
+
+    /// Takes everything that arrived into `rec`.
+    pub fn drain(&self, rec: &mut Recording) -> Result<(), RuntimeError> {
+        while let Some(s) = ports::receive(&self.plant, &self.plant_name)? {
+            rec.plant_q_mm = s.q_rest_mm;
+        }
+        while let Some(s) = ports::receive(&self.telemetry, &self.telemetry_name)? {
+            rec.push(*s.payload());
+        }
+        Ok(())
+    }
+}
+
+/// Writes the run's files (telemetry.csv, summary.json, plot.png) into `out`.
+pub fn finish(
+    rt_cfg: &Runtime,
+    method: Method,
+    rec: &Recording,
+    restarts: u64,
+    duration_s: f64,
+    control_timing_path: &Path,
+    out: &Path,
+) -> Result<RunRecord, RuntimeError> {
+    let files = RunFiles {
+        method,
+        start_q_mm: rt_cfg.rt.plant.start_q_mm,
+        target_q_mm: rt_cfg.rt.target_q_mm,
+        metrics: &rt_cfg.config.controller.metrics,
+        rows: &rec.rows,
+        final_plant_q_mm: rec.plant_q_mm,
+        telemetry_lost: rec.lost,
+        estimator_restarts: restarts,
+        duration_s,
+        control_timing_path,
+    };
+    Ok(write_run(&files, out)?)
+}

@@ -1,0 +1,171 @@
+//! `hvs run`: starts plant, capture, the estimators a method needs and control as separate
+//! processes of this binary, records the telemetry until the duration passes or SIGINT/SIGTERM
+//! arrives, restarts a crashed estimator, then stops everything (control first, so the robot
+//! holds its last command) and writes the run's files.
+
+use std::path::Path;
+use std::process::Child as Process;
+use std::time::Duration;
+
+use super::recorder::{self, Recorder, Recording};
+use super::rt;
+use super::{Runtime, RuntimeError};
+use crate::config::Method;
+use crate::io::report::runtime::RunRecord;
+
+/// How long a child gets to stop on SIGTERM before it is killed.
+const STOP_GRACE: Duration = Duration::from_secs(1);
+
+/// One process of the runtime under supervision.
+struct Child {
+    name: &'static str,
+    args: Vec<String>,
+    /// Estimators are restarted when they die; the others end the run.
+    restart: bool,
+    proc: Process,
+}
+
+fn spawn(exe: &Path, args: &[String]) -> Result<Process, RuntimeError> {
+    std::process::Command::new(exe)
+        .args(args)
+        .spawn()
+        .map_err(|source| RuntimeError::Spawn {
+            command: format!("{} {}", exe.display(), args.join(" ")),
+            source,
+        })
+}
+
+fn stop_child(c: &mut Child, within: Duration) {
+    if c.proc.try_wait().ok().flatten().is_some() {
+        return;
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(c.proc.id() as i32, libc::SIGTERM) };
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < within {
+        if c.proc.try_wait().ok().flatten().is_some() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    tracing::warn!("{} did not stop within {within:?}; killing it", c.name);
+    let _ = c.proc.kill();
+    let _ = c.proc.wait();
+}
+
+/// The command lines of the processes `method` needs: (name, arguments, restart when it dies).
+fn process_specs(
+    rt_cfg: &Runtime,
+    method: Method,
+    timing_path: &Path,
+) -> Vec<(&'static str, Vec<String>, bool)> {
+    let base = |sub: &str, extra: &[&str]| {
+        let mut v = vec![
+            sub.to_string(),
+            "--config".to_string(),
+            rt_cfg.file.display().to_string(),
+            "--instance".to_string(),
+            rt_cfg.rt.instance.clone(),
+        ];
+        v.extend(extra.iter().map(|s| s.to_string()));
+        v
+    };
+    let mut specs = vec![
+        ("plant", base("plant", &[]), false),
+        ("capture", base("capture", &[]), false),
+    ];
+    if method.uses_ibvs() {
+        specs.push(("infer-ibvs", base("infer", &["--method", "ibvs"]), true));
+    }
+    if method.uses_dlbvs() {
+        specs.push(("infer-dlbvs", base("infer", &["--method", "dlbvs"]), true));
+    }
+    let timing = timing_path.display().to_string();
+    specs.push((
+        "control",
+        base(
+            "control",
+            &["--method", method.name(), "--timing-out", &timing],
+        ),
+        false,
+    ));
+    specs
+}
+
+/// Restarts dead estimators; the first other child that exited ends the run.
+fn check_children(
+    exe: &Path,
+    children: &mut [Child],
+    restarts: &mut u64,
+) -> Result<Option<RuntimeError>, RuntimeError> {
+    for c in children.iter_mut() {
+        if let Ok(Some(status)) = c.proc.try_wait() {
+            if !c.restart {
+                return Ok(Some(RuntimeError::ChildExited {
+                    child: c.name,
+                    status,
+                }));
+            }
+            tracing::warn!("run: {} exited ({status}); restarting it", c.name);
+            c.proc = spawn(exe, &c.args)?;
+            *restarts += 1;
+        }
+    }
+    Ok(None)
+}
+
+/// Runs `method` for `duration_s` and writes telemetry.csv, summary.json and plot.png into
+/// `out`.
+pub fn run(
+    rt_cfg: &Runtime,
+    method: Method,
+    duration_s: f64,
+    out: &Path,
+) -> Result<RunRecord, RuntimeError> {
+    let exe = std::env::current_exe().map_err(|source| RuntimeError::Io {
+        path: "/proc/self/exe".into(),
+        op: "find this program",
+        source,
+    })?;
+    std::fs::create_dir_all(out).map_err(|source| RuntimeError::Io {
+        path: out.to_path_buf(),
+        op: "create the output folder",
+        source,
+    })?;
+    let recorder = Recorder::open(rt_cfg)?;
+    let timing_path = out.join("control-timing.json");
+    let mut children = Vec::new();
+    for (name, args, restart) in process_specs(rt_cfg, method, &timing_path) {
+        let proc = spawn(&exe, &args)?;
+        children.push(Child {
+            name,
+            args,
+            restart,
+            proc,
+        });
+    }
+    let t0 = rt::monotonic_ns();
+    let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
+    let mut restarts = 0u64;
+    let mut failure = None;
+    while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
+        recorder.wait()?;
+        recorder.drain(&mut rec)?;
+        failure = check_children(&exe, &mut children, &mut restarts)?;
+        if failure.is_some() {
+            break;
+        }
+    }
+    // Control first: the plant keeps the last command it received.
+    for name in ["control", "infer-ibvs", "infer-dlbvs", "capture", "plant"] {
+        if let Some(c) = children.iter_mut().find(|c| c.name == name) {
+            stop_child(c, STOP_GRACE);
+        }
+    }
+    recorder.drain(&mut rec)?;
+    let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
+    if let Some(f) = failure {
+        return Err(f);
+    }
+    recorder::finish(rt_cfg, method, &rec, restarts, elapsed_s, &timing_path, out)
+}
