@@ -456,7 +456,7 @@ impl LockstepRun<'_> {
                 .iter()
                 .position(|f| u64::from(f.iteration) == seq)?;
             // Frames up to the decided one are done with (older ones can no longer be decided).
-            Some(self.frames.drain(..=k).last().expect("non-empty drain"))
+            self.frames.drain(..=k).next_back()
         });
         let f = frame.unwrap_or_else(|| FrameRecord {
             t_ns: now_ns,

@@ -89,6 +89,8 @@ pub struct RunResult {
     pub capture_time_s: Vec<f64>,
     /// Wall-clock time of the controller (SAD, features, estimators, arbiter) per iteration.
     pub control_time_s: Vec<f64>,
+    /// Estimates that reached the control task after their frame's deadline (never applied).
+    pub late_estimates: u64,
     /// Setpoint and rest pose (without noise) after the last iteration.
     pub final_setpoint_mm: TendonMm,
     pub final_q_mm: TendonMm,
@@ -179,7 +181,9 @@ pub fn run(
         .collect();
     let m = &scenario.config.controller.metrics;
     let final_setpoint_mm = run.setpoint_mm();
+    let late_estimates = run.task().late_estimates();
     Ok(RunResult {
+        late_estimates,
         method,
         spec: *spec,
         metrics: metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm),

@@ -87,6 +87,9 @@ pub struct Summary {
     pub fallback_iterations: usize,
     /// Changes of the applied method.
     pub switches: usize,
+    /// Estimates that reached the control task after their frame's deadline (never applied).
+    #[serde(default)]
+    pub late_estimates: u64,
 }
 
 impl Summary {
@@ -110,6 +113,7 @@ impl Summary {
             stop_iterations: count_reason(result, Reason::Stop),
             fallback_iterations: count_reason(result, Reason::Fallback),
             switches: result.switches(),
+            late_estimates: result.late_estimates,
         }
     }
 }
