@@ -4,9 +4,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# Debian packages the tests need: a TrueType font for the plots.
+# Debian packages the tests need: a TrueType font for the plots; libclang for the v4l crate's
+# bindgen (feature v4l2).
 need=()
 dpkg -s fonts-dejavu-core >/dev/null 2>&1 || need+=(fonts-dejavu-core)
+dpkg -s libclang1-14 >/dev/null 2>&1 || need+=(libclang1-14)
 if [ ${#need[@]} -gt 0 ]; then
   sudo_cmd=()
   [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
@@ -22,5 +24,6 @@ cargo clippy --all-targets -- -D warnings
 cargo clippy --all-targets --features v4l2 -- -D warnings   # the V4L2 camera source compiles
 cargo bench --no-run          # benchmarks must keep compiling
 cargo test
+cargo test --features v4l2 --lib io::v4l2   # the V4L2 source's tests (no camera needed)
 # The DLBVS pipeline smoke test (tiny dataset, training, export, tract parity) uses target/debug/hvs.
 (cd tools && python3 -m pytest -q)
