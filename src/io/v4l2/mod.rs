@@ -40,9 +40,9 @@
 //!   crate knows (e.g. the deprecated V4L2_COLORSPACE_BT878 = 4, or a value newer than the crate,
 //!   panics); driver, card, bus and format description strings that are not UTF-8 panic; the
 //!   buffer index of VIDIOC_DQBUF indexes the crate's arrays unchecked.
-//! - The capabilities are read from `device_caps` only (drivers without
-//!   V4L2_CAP_DEVICE_CAPS, i.e. older than Linux 3.4, look like no capture device), and a
-//!   failing VIDIOC_ENUM_FMT reads as "no formats".
+//! - The capabilities are read from `device_caps` only (an old driver that does not set
+//!   V4L2_CAP_DEVICE_CAPS looks like no capture device), and a failing VIDIOC_ENUM_FMT reads as
+//!   "no formats".
 //! - The crate does not retry on EINTR; `V4l2Camera` retries where that is safe (see
 //!   `capture_into`).
 
