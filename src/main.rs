@@ -35,7 +35,7 @@ enum Command {
     /// completion rate per method (sweep.md, sweep.json; no per-run files).
     Sweep(cli::sweep::Args),
     /// Runtime process: the camera. By default renders the view at the newest plant state
-    /// (iceoryx2 service hvs/<instance>/plant) straight into shared memory and publishes it
+    /// (service hvs/<instance>/plant) straight into shared memory and publishes it
     /// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
     /// end of a replay.
     Capture(cli::runtime::CaptureArgs),

@@ -15,7 +15,7 @@ use hvs::runtime::capture::CaptureSource;
 pub struct RuntimeArgs {
     #[arg(long, default_value = "rt-config/rt.toml")]
     pub config: PathBuf,
-    /// Override the instance name of rt.toml (the prefix of its iceoryx2 services).
+    /// Override the instance name of rt.toml (the prefix of its shared-memory services).
     #[arg(long)]
     pub instance: Option<String>,
 }
@@ -34,7 +34,7 @@ impl RuntimeArgs {
 }
 
 /// Runtime process: the camera. By default renders the view at the newest plant state
-/// (iceoryx2 service hvs/<instance>/plant) straight into shared memory and publishes it
+/// (service hvs/<instance>/plant) straight into shared memory and publishes it
 /// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
 /// end of a replay.
 #[derive(clap::Args, Debug)]

@@ -42,7 +42,7 @@ pub use self::scene::{LightConfig, PropConfig, SceneConfig, MAX_PROPS};
 /// also name the field and the value.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("{file}: cannot read file: {source}")]
+    #[error("{file}: cannot read file")]
     Io {
         file: PathBuf,
         #[source]
@@ -242,7 +242,7 @@ impl Config {
     }
 }
 
-/// A name that is safe as a folder and an iceoryx2 service segment: non-empty `[A-Za-z0-9_-]`.
+/// A name that is safe as a folder and a shared-memory service segment: non-empty `[A-Za-z0-9_-]`.
 pub fn valid_name(name: &str) -> bool {
     !name.is_empty()
         && name

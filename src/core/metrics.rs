@@ -1,8 +1,6 @@
 //! The paper's Table 2 metrics (Sec. 3.3.2), computed from a run's telemetry (DESIGN.md
 //! "Metrics and reports").
 
-use serde::{Deserialize, Serialize};
-
 /// What the metrics need of each iteration.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct IterationSample {
@@ -13,7 +11,7 @@ pub struct IterationSample {
 }
 
 /// Table 2 for one run, plus the final tendon error.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct RunMetrics {
     pub iterations: usize,
     /// First iteration (1-based) after which SAD stays below the threshold; None if never.

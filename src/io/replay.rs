@@ -20,9 +20,10 @@ const RECORD_HEADER_BYTES: usize = 32;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
-    #[error("{}: {source}", path.display())]
+    #[error("{}: cannot read or write the recording", path.display())]
     Io {
         path: PathBuf,
+        #[source]
         source: std::io::Error,
     },
     #[error("{}: {field} = {value}: {requirement}", path.display())]

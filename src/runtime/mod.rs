@@ -142,3 +142,15 @@ fn log_rt_status(process: &str, status: &rt::RtStatus) {
         tracing::warn!("{process}: {}", status.describe());
     }
 }
+
+/// An error and its causes on one line (`a: b: c`), for log messages.
+pub fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        out.push_str(": ");
+        out.push_str(&c.to_string());
+        cause = c.source();
+    }
+    out
+}

@@ -97,25 +97,44 @@ pub fn setup(cfg: &SchedConfig) -> RtStatus {
     status
 }
 
+/// Why a helper thread could not keep off a CPU.
+#[derive(Debug, thiserror::Error)]
+pub enum AffinityError {
+    #[error("CPU {cpu} is beyond the CPU set")]
+    BeyondSet { cpu: usize },
+    #[error("CPU {cpu} is the only CPU this thread may use")]
+    OnlyCpu { cpu: usize },
+    #[error("{call} failed")]
+    Syscall {
+        call: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
 /// Takes `cpu` out of the calling thread's CPU set (for helper threads of a real-time process,
 /// kept off the real-time loop's CPU). Refuses to leave the thread no CPU.
-pub fn avoid_cpu(cpu: usize) -> Result<(), String> {
+pub fn avoid_cpu(cpu: usize) -> Result<(), AffinityError> {
+    let syscall = |call| AffinityError::Syscall {
+        call,
+        source: std::io::Error::last_os_error(),
+    };
     // SAFETY: cpu_set_t is plain data; CPU_CLR/CPU_COUNT index within it (checked first).
     unsafe {
         let mut set: libc::cpu_set_t = core::mem::zeroed();
         let size = core::mem::size_of::<libc::cpu_set_t>();
         if cpu >= 8 * size {
-            return Err(format!("CPU {cpu} is beyond the CPU set"));
+            return Err(AffinityError::BeyondSet { cpu });
         }
         if libc::sched_getaffinity(0, size, &mut set) != 0 {
-            return Err(os_error("sched_getaffinity"));
+            return Err(syscall("sched_getaffinity"));
         }
         libc::CPU_CLR(cpu, &mut set);
         if libc::CPU_COUNT(&set) == 0 {
-            return Err(format!("CPU {cpu} is the only CPU this thread may use"));
+            return Err(AffinityError::OnlyCpu { cpu });
         }
         if libc::sched_setaffinity(0, size, &set) != 0 {
-            return Err(os_error(&format!("keep off CPU {cpu}")));
+            return Err(syscall("sched_setaffinity"));
         }
     }
     Ok(())
@@ -456,9 +475,15 @@ mod tests {
             }
             let only = allowed_cpus();
             assert_eq!(only.len(), 1);
-            assert!(avoid_cpu(only[0]).unwrap_err().contains("only CPU"));
+            assert!(avoid_cpu(only[0])
+                .unwrap_err()
+                .to_string()
+                .contains("only CPU"));
             assert_eq!(allowed_cpus(), only);
-            assert!(avoid_cpu(usize::MAX).unwrap_err().contains("beyond"));
+            assert!(avoid_cpu(usize::MAX)
+                .unwrap_err()
+                .to_string()
+                .contains("beyond"));
         })
         .join()
         .unwrap();

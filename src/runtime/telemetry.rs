@@ -65,12 +65,12 @@ fn drain(ring: &mut RingConsumer, p: &Ports, service: &str) {
     while let Some(m) = ring.dequeue() {
         match ports::send(&p.publisher, m, service) {
             Ok(()) => sent += 1,
-            Err(e) => tracing::error!("telemetry: {e}"),
+            Err(e) => tracing::error!("telemetry: {}", super::error_chain(&e)),
         }
     }
     if sent > 0 {
         if let Err(e) = ports::notify(&p.notifier, service) {
-            tracing::error!("telemetry: {e}");
+            tracing::error!("telemetry: {}", super::error_chain(&e));
         }
     }
 }
@@ -91,7 +91,10 @@ pub fn spawn(
         .spawn(move || {
             if let Some(cpu) = control_cpu {
                 if let Err(e) = rt::avoid_cpu(cpu) {
-                    tracing::warn!("telemetry thread: {e}; it may share the control CPU");
+                    tracing::warn!(
+                        "telemetry thread: {}; it may share the control CPU",
+                        super::error_chain(&e)
+                    );
                 }
             }
             let p = match open(&service, depth) {

@@ -203,7 +203,7 @@ fn sample_line(s: &SampleSpec) -> String {
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
-    #[error("{path}: {source}")]
+    #[error("{path}: cannot read or write")]
     Io {
         path: PathBuf,
         #[source]

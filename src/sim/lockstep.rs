@@ -351,13 +351,16 @@ impl LockstepRun<'_> {
         rows
     }
 
-    /// After the last frame: the control task runs until the last frame's deadline, so that every
-    /// frame is decided. Returns the telemetry of those decisions.
+    /// After the last frame: the control task runs until every frame is decided and every
+    /// estimate delivered (at most the last frame's deadline or its latest estimate). Returns the
+    /// telemetry of those decisions.
     pub fn finish(&mut self) -> Vec<SimDecision> {
         let t_last = self.frames.last().map_or(0, |f| f.t_ns);
-        let end = t_last + self.sim.timing.deadline_ns.max(self.latest_arrival(t_last)) + 1;
+        // One control period more: the cycle that notices the last deadline or arrival.
+        let wait = self.sim.timing.deadline_ns.max(self.latest_arrival(t_last));
+        let end = t_last + wait + self.sim.timing.control_period_ns;
         let mut rows = Vec::new();
-        while !self.frames.is_empty() && self.next_tick_ns < end {
+        while (!self.frames.is_empty() || !self.pending.is_empty()) && self.next_tick_ns < end {
             let until = self.next_tick_ns + 1;
             rows.extend(self.run_task_until(until));
         }
