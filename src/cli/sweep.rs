@@ -42,32 +42,7 @@ pub fn run(args: Args) -> Result<()> {
     } = args;
     let scenario_path = scenario_path.as_path();
     let mut scenario = Scenario::load(scenario_path)?;
-    for (what, n, slot) in [
-        (
-            "--starts",
-            starts,
-            scenario.spec.random_starts.as_mut().map(|r| &mut r.count),
-        ),
-        (
-            "--pairs",
-            pairs,
-            scenario.spec.random_pairs.as_mut().map(|r| &mut r.count),
-        ),
-    ] {
-        match (n, slot) {
-            (Some(n), Some(count)) => *count = n,
-            (Some(_), None) => bail!(
-                "{what}: {} has no {} section to resize",
-                scenario_path.display(),
-                if what == "--starts" {
-                    "random_starts"
-                } else {
-                    "random_pairs"
-                }
-            ),
-            _ => {}
-        }
-    }
+    hvs::sim::sweep::resize(&mut scenario, starts, pairs)?;
     let methods = selected_methods(&scenario, only)?;
     let specs = sim::run_specs(&scenario);
     if specs.is_empty() {
@@ -76,12 +51,11 @@ pub fn run(args: Args) -> Result<()> {
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
     let total = u64::from(scenario.spec.iterations) * (specs.len() * methods.len()) as u64;
     let bar = progress_bar(total, &scenario.spec.name);
-    let mut summaries = Vec::new();
-    for &method in &methods {
-        for result in sim::run_many(&scenario, method, &specs, jobs, &|| bar.inc(1))? {
-            summaries.push(report::Summary::new(&scenario, &result));
-        }
-    }
+    let summaries: Vec<report::Summary> =
+        hvs::sim::sweep::sweep(&scenario, &methods, jobs, &|| bar.inc(1))?
+            .iter()
+            .map(|result| report::Summary::new(&scenario, result))
+            .collect();
     bar.finish_and_clear();
     let rows = report::sweep_rows(&summaries);
     let tolerance = scenario.config.controller.metrics.completion_tolerance_mm;

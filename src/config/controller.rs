@@ -117,6 +117,15 @@ pub struct MetricsConfig {
 
 impl Validate for ControllerConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        self.check_ibvs(c)?;
+        self.check_features_and_metrics(c)?;
+        self.check_dlbvs_and_hybrid(c)
+    }
+}
+
+impl ControllerConfig {
+    /// `[ibvs]`: gain (or the adaptive gain), depth, cutoff, step limit.
+    fn check_ibvs(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.range_open_min("ibvs.gain", self.ibvs.gain, 0.0, 2.0)?;
         c.range("ibvs.depth_mm", self.ibvs.depth_mm, 1.0, 10_000.0)?;
         c.range_open_min("ibvs.svd_cutoff", self.ibvs.svd_cutoff, 0.0, 0.5)?;
@@ -150,6 +159,11 @@ impl Validate for ControllerConfig {
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// `[features]` and `[metrics]`.
+    fn check_features_and_metrics(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.range(
             "features.min_blueness",
             self.features.min_blueness,
@@ -186,6 +200,11 @@ impl Validate for ControllerConfig {
             0.0,
             10.0,
         )?;
+        Ok(())
+    }
+
+    /// `[dlbvs]` and `[hybrid]`: gains, step limits that agree, the bumpless floor.
+    fn check_dlbvs_and_hybrid(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.range_open_min("dlbvs.alpha", self.dlbvs.alpha, 0.0, 2.0)?;
         c.range_open_min("dlbvs.max_step_mm", self.dlbvs.max_step_mm, 0.0, 20.0)?;
         c.range_open_min("hybrid.sad_threshold", self.hybrid.sad_threshold, 0.0, 1.0)?;

@@ -213,6 +213,14 @@ impl Scenario {
 
 impl ScenarioFile {
     fn validate_against(&self, c: &Checker<'_>, config: &Config) -> Result<(), ConfigError> {
+        self.check_methods(c)?;
+        self.check_timing(c)?;
+        self.check_starts(c, config.robot.tendon_limit_mm)?;
+        self.check_disturbances(c, config)
+    }
+
+    /// Name and methods.
+    fn check_methods(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         if !valid_name(&self.name) {
             return Err(c.error(
                 "name",
@@ -232,6 +240,11 @@ impl ScenarioFile {
                 return Err(c.error(&format!("methods[{i}]"), m.name(), "each method once"));
             }
         }
+        Ok(())
+    }
+
+    /// Iterations and the simulated clock.
+    fn check_timing(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.range_u64("iterations", self.iterations.into(), 1, 100_000)?;
         c.range_open_min("period_s", self.period_s, 0.0, 10.0)?;
         c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 100_000.0)?;
@@ -243,7 +256,11 @@ impl ScenarioFile {
         )?;
         c.range("latency_ms.ibvs", self.latency_ms.ibvs, 0.0, 10_000.0)?;
         c.range("latency_ms.dlbvs", self.latency_ms.dlbvs, 0.0, 10_000.0)?;
-        let limit = config.robot.tendon_limit_mm;
+        Ok(())
+    }
+
+    /// Target and starts, within the tendon limits.
+    fn check_starts(&self, c: &Checker<'_>, limit: f64) -> Result<(), ConfigError> {
         for k in 0..2 {
             c.range(
                 &format!("target_q_mm[{k}]"),
@@ -284,6 +301,12 @@ impl ScenarioFile {
                 "at least one start (start_q_mm or random_starts)",
             ));
         }
+        Ok(())
+    }
+
+    /// Occlusions inside the image, light changes, noise and impacts.
+    fn check_disturbances(&self, c: &Checker<'_>, config: &Config) -> Result<(), ConfigError> {
+        let limit = config.robot.tendon_limit_mm;
         for (i, o) in self.occlusions.iter().enumerate() {
             if o.to_iteration < o.from_iteration {
                 return Err(c.error(
@@ -293,8 +316,10 @@ impl ScenarioFile {
                 ));
             }
             let [x, y, w, h] = o.rect_px;
-            if w == 0 || h == 0 || x + w > config.camera.width_px || y + h > config.camera.height_px
-            {
+            let inside = |start: u32, len: u32, side: u32| {
+                len > 0 && start.checked_add(len).is_some_and(|e| e <= side)
+            };
+            if !inside(x, w, config.camera.width_px) || !inside(y, h, config.camera.height_px) {
                 return Err(c.error(
                     &format!("occlusions[{i}].rect_px"),
                     format!("{:?}", o.rect_px),

@@ -209,8 +209,21 @@ pub enum DatasetError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{path}: not valid JSON")]
+    Json {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
     #[error("{path}: was generated with a different configuration; use a new folder")]
     Mismatch { path: PathBuf },
+}
+
+fn json_err(path: &Path) -> impl FnOnce(serde_json::Error) -> DatasetError + '_ {
+    move |source| DatasetError::Json {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> DatasetError + '_ {
@@ -237,19 +250,10 @@ pub struct Meta {
 
 pub const FORMAT: &str = "hvs-dataset-v1";
 
-/// Writes (or resumes) a dataset in `dir`; `progress(done, total)` after each sample.
-/// Target images use `target_light` and no occluder. Returns the number of samples rendered now.
-pub fn generate(
-    dir: &Path,
-    plan: &Plan,
-    renderer: &mut Renderer,
-    robot: &crate::core::kinematics::Tdcr,
-    target_light: &Light,
-    mut progress: impl FnMut(u64, u64),
-) -> Result<u64, DatasetError> {
-    std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let frame_len = renderer.frame_len() as u64;
-    let mut meta = Meta {
+/// The dataset's `meta.json`: written (incomplete) for a new folder, checked against the plan
+/// for a folder being resumed.
+fn start_meta(dir: &Path, plan: &Plan, target_light: &Light) -> Result<Meta, DatasetError> {
+    let meta = Meta {
         format: FORMAT.to_string(),
         width_px: plan.width_px,
         height_px: plan.height_px,
@@ -269,8 +273,7 @@ pub fn generate(
     let meta_path = dir.join("meta.json");
     if meta_path.exists() {
         let text = std::fs::read_to_string(&meta_path).map_err(io(&meta_path))?;
-        let old: Meta =
-            serde_json::from_str(&text).map_err(|e| io(&meta_path)(std::io::Error::other(e)))?;
+        let old: Meta = serde_json::from_str(&text).map_err(json_err(&meta_path))?;
         if (Meta {
             complete: false,
             ..old
@@ -280,22 +283,38 @@ pub fn generate(
         }
     }
     write_meta(&meta_path, &meta)?;
+    Ok(meta)
+}
 
-    // Targets are few: always rewritten in full.
-    let mut frame = vec![0u8; frame_len as usize];
+/// The target images and `targets.csv` (few: always rewritten in full).
+fn write_targets(
+    dir: &Path,
+    plan: &Plan,
+    renderer: &mut Renderer,
+    robot: &crate::core::kinematics::Tdcr,
+    target_light: &Light,
+    frame: &mut [u8],
+) -> Result<(), DatasetError> {
     let targets_bin = dir.join("targets.u8");
     let mut tb = BufWriter::new(std::fs::File::create(&targets_bin).map_err(io(&targets_bin))?);
     let mut tcsv = String::from("target_id,q1_mm,q2_mm\n");
     for (id, q) in plan.targets_mm.iter().enumerate() {
-        renderer.render(&robot.camera_pose(q), target_light, &mut frame);
-        tb.write_all(&frame).map_err(io(&targets_bin))?;
+        renderer.render(&robot.camera_pose(q), target_light, frame);
+        tb.write_all(frame).map_err(io(&targets_bin))?;
         tcsv.push_str(&format!("{id},{},{}\n", q.x, q.y));
     }
     tb.flush().map_err(io(&targets_bin))?;
     let targets_csv = dir.join("targets.csv");
-    std::fs::write(&targets_csv, tcsv).map_err(io(&targets_csv))?;
+    std::fs::write(&targets_csv, tcsv).map_err(io(&targets_csv))
+}
 
-    // Resume: keep the complete prefix present in both files.
+/// The sample files opened for appending after their complete prefix (present in both): the
+/// image file cut to it, `samples.csv` rewritten up to it. Returns the writers and where to go on.
+fn resume(
+    dir: &Path,
+    plan: &Plan,
+    frame_len: u64,
+) -> Result<(BufWriter<std::fs::File>, std::fs::File, u64), DatasetError> {
     let images = dir.join("images.u8");
     let samples = dir.join("samples.csv");
     let have_images = std::fs::metadata(&images)
@@ -324,12 +343,30 @@ pub fn generate(
         csv_text.push_str(&sample_line(&plan.sample(i)));
     }
     std::fs::write(&samples, &csv_text).map_err(io(&samples))?;
-    let mut csv = std::fs::OpenOptions::new()
+    let csv = std::fs::OpenOptions::new()
         .append(true)
         .open(&samples)
         .map_err(io(&samples))?;
-    let mut img = BufWriter::new(img);
+    Ok((BufWriter::new(img), csv, start))
+}
 
+/// Writes (or resumes) a dataset in `dir`; `progress(done, total)` after each sample. Target
+/// images use `target_light` and no occluder. Returns the number of samples rendered now.
+pub fn generate(
+    dir: &Path,
+    plan: &Plan,
+    renderer: &mut Renderer,
+    robot: &crate::core::kinematics::Tdcr,
+    target_light: &Light,
+    mut progress: impl FnMut(u64, u64),
+) -> Result<u64, DatasetError> {
+    std::fs::create_dir_all(dir).map_err(io(dir))?;
+    let frame_len = renderer.frame_len() as u64;
+    let mut meta = start_meta(dir, plan, target_light)?;
+    let mut frame = vec![0u8; frame_len as usize];
+    write_targets(dir, plan, renderer, robot, target_light, &mut frame)?;
+    let (mut img, mut csv, start) = resume(dir, plan, frame_len)?;
+    let (images, samples) = (dir.join("images.u8"), dir.join("samples.csv"));
     let total = plan.count();
     for i in start..total {
         let s = plan.sample(i);
@@ -345,12 +382,11 @@ pub fn generate(
         progress(i + 1, total);
     }
     meta.complete = true;
-    write_meta(&meta_path, &meta)?;
+    write_meta(&dir.join("meta.json"), &meta)?;
     Ok(total - start)
 }
 
 fn write_meta(path: &Path, meta: &Meta) -> Result<(), DatasetError> {
-    let text =
-        serde_json::to_string_pretty(meta).map_err(|e| io(path)(std::io::Error::other(e)))?;
+    let text = serde_json::to_string_pretty(meta).map_err(json_err(path))?;
     std::fs::write(path, text + "\n").map_err(io(path))
 }

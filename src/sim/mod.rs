@@ -6,3 +6,4 @@ pub mod calibrate;
 pub mod dataset;
 pub mod lockstep;
 pub mod runs;
+pub mod sweep;

@@ -6,6 +6,7 @@ pub mod cyclictest;
 pub mod dlbvs;
 pub mod ipc;
 pub mod latency;
+mod sampler;
 
 /// `hvs bench`.
 #[derive(clap::Args, Debug)]
