@@ -1,8 +1,18 @@
 //! hvs: hybrid visual servoing of tendon-driven continuum robots.
 //!
-//! The core (kinematics, camera, render, features, sad, ibvs, dlbvs, hybrid, plant, metrics) is pure and
-//! deterministic; time is passed in. The shell (config files, the lockstep runner, reports, the
-//! CLI) calls it.
+//! Layers: `core` uses none of the others, `config` only `core`; `io`, `sim` and `runtime` are
+//! the shell around them.
+//! - [`core`]: pure and deterministic, time passed in: kinematics, camera, render, features,
+//!   SAD, IBVS, DLBVS, estimators, Algorithm 1 and the freshness arbiter (`hybrid`), the control
+//!   task (`control`), the plant's disturbances, metrics.
+//! - [`config`]: `rt-config/` TOML files with field-level errors, converted into core parameters.
+//! - [`io`]: files and devices: reports, recordings, PNG, DLBVS model files, the V4L2 camera.
+//! - [`sim`]: the lockstep simulator (the core's control task under a simulated clock) and what
+//!   is built on it: basin, calibration, dataset, sweep.
+//! - [`runtime`]: the real-time processes over iceoryx2 shared memory and their supervisor.
+//!
+//! The `hvs` binary (`src/main.rs`, `src/cli/`) parses the command line and holds the
+//! benchmarks.
 
 pub mod config;
 pub mod core;

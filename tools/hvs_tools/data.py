@@ -1,5 +1,5 @@
-"""Reading ``hvs dataset`` folders (format ``hvs-dataset-v1``, see src/dataset.rs) and the
-network pre-processing, which must stay identical to ``src/dlbvs.rs::preprocess_into``:
+"""Reading ``hvs dataset`` folders (format ``hvs-dataset-v1``, see src/sim/dataset.rs) and the
+network pre-processing, which must stay identical to ``src/core/dlbvs.rs::preprocess_into``:
 an exact ``f x f`` box average of the RGB8 image (integer sum times 1 / (255 f^2) in float32),
 then ``(v - mean) / std`` in float32, CHW, target channels before current channels.
 """

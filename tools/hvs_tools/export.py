@@ -3,7 +3,7 @@
     python -m hvs_tools.export --train OUT --data DATA --models ../models [--name dlbvs]
 
 Writes ``NAME.onnx`` (opset 17, legacy exporter), ``NAME.json`` (the machine-readable card that
-``src/dlbvs.rs`` reads), ``NAME.md`` (the model card) and ``NAME-reference/`` (a few held-out
+``src/io/model.rs`` reads), ``NAME.md`` (the model card) and ``NAME-reference/`` (a few held-out
 image pairs as PNG, the torch and onnxruntime outputs on them, and one pre-processed input tensor
 as raw little-endian float32 to prove the Rust pre-processing identical).
 """
