@@ -148,6 +148,15 @@ impl Checker<'_> {
         }
     }
 
+    /// A name that is safe as a folder and a service segment ([`valid_name`]).
+    pub fn name(&self, field: &str, value: &str) -> Result<(), ConfigError> {
+        if valid_name(value) {
+            Ok(())
+        } else {
+            Err(self.error(field, format!("{value:?}"), "non-empty [A-Za-z0-9_-]"))
+        }
+    }
+
     /// Any other violated rule, with a sentence saying what is allowed.
     pub fn error(
         &self,

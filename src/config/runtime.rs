@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 
-use super::{valid_name, Checker, ConfigError, Validate};
+use super::{Checker, ConfigError, Validate};
 
 /// Capacity of the ring between the control loop and its telemetry publisher thread (one slot
 /// stays free in heapless's SPSC queue); `telemetry_depth` may not exceed it.
@@ -88,13 +88,7 @@ fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), Co
 
 impl Validate for RuntimeConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        if !valid_name(&self.instance) {
-            return Err(c.error(
-                "instance",
-                format!("{:?}", self.instance),
-                "non-empty [A-Za-z0-9_-]",
-            ));
-        }
+        c.name("instance", &self.instance)?;
         c.range_open_min("camera_fps", self.camera_fps, 0.0, 1000.0)?;
         c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 20_000.0)?;
         c.range_open_min("plant.rate_hz", self.plant.rate_hz, 0.0, 20_000.0)?;

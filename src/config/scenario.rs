@@ -8,7 +8,7 @@ use crate::core::hybrid::{MethodId, Policy};
 use crate::core::plant::Impact;
 use crate::core::render::{LightSwitch, Occluder};
 
-use super::{load_toml, valid_name, Checker, Config, ConfigError};
+use super::{load_toml, Checker, Config, ConfigError};
 
 /// Which controller a scenario runs.
 #[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq, Hash)]
@@ -221,13 +221,7 @@ impl ScenarioFile {
 
     /// Name and methods.
     fn check_methods(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        if !valid_name(&self.name) {
-            return Err(c.error(
-                "name",
-                format!("{:?}", self.name),
-                "non-empty [A-Za-z0-9_-]",
-            ));
-        }
+        c.name("name", &self.name)?;
         if self.methods.is_empty() {
             return Err(c.error(
                 "methods",
