@@ -1,0 +1,215 @@
+//! The payloads of the runtime's services: fixed-size `#[repr(C)]` messages written and read in
+//! place in shared memory (frames, estimates, plant state, commands, telemetry), and their
+//! conversions to and from the core's types.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use super::IpcError;
+use crate::core::hybrid::{Estimate, MethodId};
+
+/// Largest frame the frame service carries: 224 x 224 RGB (camera.toml is checked against it at
+/// start-up, see [`check_frame_size`]).
+pub const FRAME_CAPACITY_BYTES: usize = 224 * 224 * 3;
+
+/// One camera frame: sequence number, capture time and RGB8 pixels (row-major).
+#[derive(Debug, ZeroCopySend)]
+#[type_name("hvs::Frame")]
+#[repr(C)]
+pub struct Frame {
+    pub seq: u64,
+    /// Monotonic capture time (CLOCK_MONOTONIC, ns).
+    pub t_capture_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// Tendon configuration when the frame was taken (plant state or servo readback): the IBVS
+    /// Jacobian is evaluated there.
+    pub q_mm: [f64; 2],
+    pub pixels: [u8; FRAME_CAPACITY_BYTES],
+}
+
+impl Frame {
+    /// The valid part of the pixel buffer.
+    pub fn rgb(&self) -> &[u8] {
+        let len = (self.width_px as usize * self.height_px as usize * 3).min(FRAME_CAPACITY_BYTES);
+        &self.pixels[..len]
+    }
+}
+
+/// An estimate on the wire ([`Estimate`] with its method as a byte, checked on receipt).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::EstimateMsg")]
+#[repr(C)]
+pub struct EstimateMsg {
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    pub t_done_ns: u64,
+    pub dq_mm: [f64; 2],
+    pub sad: f64,
+    /// 1 = IBVS, 2 = DLBVS ([`MethodId`]).
+    pub method: u8,
+    pub features_found: u8,
+    pub valid: u8,
+    pub _reserved: [u8; 5],
+}
+
+impl From<&Estimate> for EstimateMsg {
+    fn from(e: &Estimate) -> Self {
+        Self {
+            frame_seq: e.frame_seq,
+            t_capture_ns: e.t_capture_ns,
+            t_done_ns: e.t_done_ns,
+            dq_mm: e.dq_mm,
+            sad: e.sad,
+            method: e.method as u8,
+            features_found: u8::from(e.features_found),
+            valid: u8::from(e.valid),
+            _reserved: [0; 5],
+        }
+    }
+}
+
+/// A wire estimate that does not decode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("estimate of frame {frame_seq}: method byte {method} is neither 1 (IBVS) nor 2 (DLBVS)")]
+pub struct BadEstimate {
+    pub frame_seq: u64,
+    pub method: u8,
+}
+
+impl TryFrom<&EstimateMsg> for Estimate {
+    type Error = BadEstimate;
+    fn try_from(m: &EstimateMsg) -> Result<Self, BadEstimate> {
+        let method = match m.method {
+            1 => MethodId::Ibvs,
+            2 => MethodId::Dlbvs,
+            other => {
+                return Err(BadEstimate {
+                    frame_seq: m.frame_seq,
+                    method: other,
+                })
+            }
+        };
+        Ok(Estimate {
+            method,
+            frame_seq: m.frame_seq,
+            t_capture_ns: m.t_capture_ns,
+            t_done_ns: m.t_done_ns,
+            dq_mm: m.dq_mm,
+            sad: m.sad,
+            features_found: m.features_found != 0,
+            valid: m.valid != 0,
+        })
+    }
+}
+
+/// The tendon configuration of the (simulated or real) robot.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::PlantStateMsg")]
+#[repr(C)]
+pub struct PlantStateMsg {
+    pub t_ns: u64,
+    /// Where the tendons are (what the camera sees), actuator noise included.
+    pub q_mm: [f64; 2],
+    /// Where the robot rests without the noise (servo output plus impact displacements): the
+    /// pose task completion is judged on, as in the lockstep simulator.
+    pub q_rest_mm: [f64; 2],
+}
+
+/// The command to the actuators, published every control cycle.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::CommandMsg")]
+#[repr(C)]
+pub struct CommandMsg {
+    pub cycle: u64,
+    pub t_ns: u64,
+    pub q_mm: [f64; 2],
+}
+
+/// One control decision (one per frame, or per missed frame), for the recorder. `seq` counts
+/// decisions so the recorder can prove nothing was lost.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::TelemetryMsg")]
+#[repr(C)]
+pub struct TelemetryMsg {
+    pub seq: u64,
+    pub t_ns: u64,
+    /// Frame of the newest estimate at the decision (0 if none yet).
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    pub t_estimate_done_ns: u64,
+    /// The setpoint the decision leads to, and the step applied (0 when holding).
+    pub q_target_mm: [f64; 2],
+    pub dq_mm: [f64; 2],
+    pub sad: f64,
+    pub total_misses: u64,
+    /// Control-loop wake-up latency and compute time of the deciding cycle.
+    pub wake_latency_ns: u64,
+    pub cycle_time_ns: u64,
+    pub features_found: u8,
+    /// 1 IBVS, 2 DLBVS.
+    pub preferred: u8,
+    /// 0 none, 1 IBVS, 2 DLBVS.
+    pub applied: u8,
+    /// 0 preferred, 1 fallback, 2 hold, 3 stop.
+    pub reason: u8,
+    pub _reserved: [u8; 4],
+}
+
+/// The header of a frame (everything but the pixels).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameHeader {
+    pub seq: u64,
+    pub t_capture_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub q_mm: [f64; 2],
+}
+
+/// Refuses a camera whose frames do not fit [`Frame`].
+pub fn check_frame_size(width_px: u32, height_px: u32) -> Result<(), IpcError> {
+    let bytes = width_px as usize * height_px as usize * 3;
+    if bytes > FRAME_CAPACITY_BYTES {
+        return Err(IpcError::FrameTooLarge {
+            width_px,
+            height_px,
+            bytes,
+        });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn estimates_round_trip_and_bad_method_bytes_are_refused() {
+        let e = Estimate {
+            method: MethodId::Dlbvs,
+            frame_seq: 7,
+            t_capture_ns: 100,
+            t_done_ns: 250,
+            dq_mm: [0.25, -0.5],
+            sad: 0.07,
+            features_found: true,
+            valid: false,
+        };
+        let msg = EstimateMsg::from(&e);
+        assert_eq!(Estimate::try_from(&msg), Ok(e));
+        let bad = EstimateMsg { method: 9, ..msg };
+        assert_eq!(
+            Estimate::try_from(&bad),
+            Err(BadEstimate {
+                frame_seq: 7,
+                method: 9
+            })
+        );
+    }
+
+    #[test]
+    fn frame_size_is_checked_against_the_capacity() {
+        assert!(check_frame_size(224, 224).is_ok());
+        let err = check_frame_size(640, 480).unwrap_err().to_string();
+        assert!(err.contains("640x480"), "{err}");
+    }
+}
