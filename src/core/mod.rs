@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod control;
 pub mod dlbvs;
+pub mod dynamixel;
 pub mod estimators;
 pub mod features;
 pub mod hybrid;
