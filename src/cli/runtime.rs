@@ -60,6 +60,11 @@ pub struct CaptureArgs {
 pub struct PlantArgs {
     #[command(flatten)]
     pub rt: RuntimeArgs,
+    /// Emulate rt.toml's [dynamixel] servos behind a serial line: a new pseudo-terminal (its path
+    /// is printed as `serial bus: /dev/pts/N`), or the device given; the servo positions drive
+    /// the simulated robot.
+    #[arg(long, num_args = 0..=1, value_name = "PATH")]
+    pub serial: Option<Option<PathBuf>>,
 }
 
 /// Runtime process: one estimator on every new frame (read in place), estimates out.
@@ -104,7 +109,11 @@ pub struct RunArgs {
 }
 
 pub fn plant(args: PlantArgs) -> Result<()> {
-    hvs::runtime::plant::plant(&args.rt.load()?, None)?;
+    let runtime = args.rt.load()?;
+    match args.serial {
+        None => hvs::runtime::plant::plant(&runtime, None)?,
+        Some(device) => hvs::runtime::servo_plant::plant_serial(&runtime, device.as_deref(), None)?,
+    };
     Ok(())
 }
 

@@ -31,7 +31,9 @@ pub use self::controller::{
 };
 pub use self::dataset::{AugmentConfig, ConditionedConfig, DatasetConfig, SpiralConfig};
 pub use self::robot::{RobotConfig, ServoConfig};
-pub use self::runtime::{PlantConfig, RuntimeConfig, SchedConfig, TimedImpact, TELEMETRY_RING};
+pub use self::runtime::{
+    DynamixelConfig, PlantConfig, RuntimeConfig, SchedConfig, TimedImpact, TELEMETRY_RING,
+};
 pub use self::scenario::{
     ImpactConfig, LatencyConfig, LightChangeConfig, Method, OcclusionConfig, RandomPairsConfig,
     RandomStartsConfig, Scenario, ScenarioFile,

@@ -27,6 +27,9 @@ pub struct RuntimeConfig {
     /// Telemetry samples of slack between the control loop and the recorder.
     pub telemetry_depth: usize,
     pub plant: PlantConfig,
+    /// The servo bus (`hvs plant --serial` emulates it; the driver talks to it).
+    #[serde(default)]
+    pub dynamixel: DynamixelConfig,
     pub capture: SchedConfig,
     pub infer: SchedConfig,
     pub control: SchedConfig,
@@ -49,6 +52,55 @@ pub struct PlantConfig {
     /// Physical impacts: sudden displacements of the robot that persist (Scenario 3).
     #[serde(default)]
     pub impacts: Vec<TimedImpact>,
+}
+
+/// The DYNAMIXEL bus: four XL430 servos, two antagonistic pairs (tendons at 0, 90, 180, 270
+/// degrees: ids\[0] and ids\[2] pull q1 against each other, ids\[1] and ids\[3] q2).
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DynamixelConfig {
+    #[serde(default = "default_ids")]
+    pub ids: [u8; 4],
+    /// Bus rate (57600 is the servos' factory setting; 1,000,000 is recommended).
+    #[serde(default = "default_baud")]
+    pub baud: u32,
+}
+
+fn default_ids() -> [u8; 4] {
+    [1, 2, 3, 4]
+}
+
+fn default_baud() -> u32 {
+    57_600
+}
+
+impl Default for DynamixelConfig {
+    fn default() -> Self {
+        Self {
+            ids: default_ids(),
+            baud: default_baud(),
+        }
+    }
+}
+
+fn check_dynamixel(c: &Checker<'_>, d: &DynamixelConfig) -> Result<(), ConfigError> {
+    for (i, &id) in d.ids.iter().enumerate() {
+        if id > crate::core::dynamixel::protocol::MAX_ID || d.ids[..i].contains(&id) {
+            return Err(c.error(
+                &format!("dynamixel.ids[{i}]"),
+                id,
+                "a distinct servo ID 0 ..= 252",
+            ));
+        }
+    }
+    if crate::core::dynamixel::xl430::baud_code(d.baud).is_none() {
+        return Err(c.error(
+            "dynamixel.baud",
+            d.baud,
+            "a rate of the XL430: 9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000",
+        ));
+    }
+    Ok(())
 }
 
 /// An impact `at_s` seconds after the plant process started.
@@ -149,6 +201,7 @@ impl Validate for RuntimeConfig {
                 ));
             }
         }
+        check_dynamixel(c, &self.dynamixel)?;
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)

@@ -4,4 +4,5 @@ pub mod model;
 pub mod png;
 pub mod replay;
 pub mod report;
+pub mod serial_line;
 pub mod v4l2;

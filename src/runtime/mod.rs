@@ -11,6 +11,7 @@ pub mod plant;
 pub mod ports;
 pub mod recorder;
 pub mod rt;
+pub mod servo_plant;
 pub mod supervisor;
 mod telemetry;
 
@@ -40,6 +41,14 @@ pub enum RuntimeError {
     Camera(#[from] V4l2Error),
     #[error(transparent)]
     Report(#[from] ReportError),
+    #[error(transparent)]
+    Line(#[from] crate::io::serial_line::LineError),
+    #[error("{file}: the start pose has no servo positions")]
+    ServoMap {
+        file: PathBuf,
+        #[source]
+        source: crate::core::kinematics::ServoMapError,
+    },
     #[error("{file}: the target view at q* = {target_q_mm:?} mm does not show the feature block")]
     TargetFeatures {
         file: PathBuf,
