@@ -68,3 +68,36 @@ fn the_official_sdk_talks_to_the_emulated_servos() {
         assert_eq!(v[check]["ok"], true, "{check}: {}", v[check]);
     }
 }
+
+#[test]
+fn the_driver_runs_a_bus_cycle_against_the_emulator() {
+    use hvs::core::dynamixel::xl430 as x;
+    use hvs::io::dynamixel::{Bus, ReplyTiming};
+    let (child, port) = emulator(&format!("test-servo-driver-{}", std::process::id()));
+    let timing = ReplyTiming {
+        baud: 57_600,
+        return_delay_us: 500,
+        margin_us: 20_000,
+    };
+    let mut bus = Bus::open(std::path::Path::new(&port), timing).unwrap();
+    let ids = [1u8, 2, 3, 4];
+    for id in ids {
+        assert_eq!(bus.ping(id).unwrap().0, x::MODEL_XL430_W250);
+        bus.write(id, x::TORQUE_ENABLE, 1).unwrap();
+    }
+    let err = bus.ping(99).unwrap_err();
+    assert!(err.to_string().contains("no reply from servo 99"), "{err}");
+    // EEPROM is locked while torque is on: the servo's error, named.
+    let err = bus.write(1, x::OPERATING_MODE, 1).unwrap_err();
+    assert!(err.to_string().contains("access error"), "{err}");
+    let goals = [(1u8, 2100u32), (2, 2000), (3, 1990), (4, 2110)];
+    bus.sync_write4(x::GOAL_POSITION, &goals).unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(800));
+    let replies = bus.sync_read(x::PRESENT_POSITION.address, 4, &ids).unwrap();
+    for (r, (_, goal)) in replies.iter().zip(goals) {
+        let r = r.as_ref().unwrap();
+        assert_eq!(u32::from_le_bytes(r.data[..4].try_into().unwrap()), goal);
+    }
+    assert_eq!(bus.read(3, x::HARDWARE_ERROR_STATUS).unwrap(), 0);
+    stop(child);
+}

@@ -1,5 +1,6 @@
 //! Files and devices: reports, recordings, the V4L2 camera.
 
+pub mod dynamixel;
 pub mod model;
 pub mod png;
 pub mod replay;

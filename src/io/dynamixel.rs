@@ -1,0 +1,305 @@
+//! The DYNAMIXEL bus driver (Protocol 2.0 over `serialport`): instructions to the XL430 servos and
+//! their status replies, with read timeouts derived from the baud rate and the expected reply
+//! length. The per-cycle calls (SYNC WRITE of the goals, SYNC READ of the present state) use
+//! buffers inside the driver and allocate nothing while the bus is healthy.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use crate::core::dynamixel::protocol::{self, DecodeError, StatusError, STATUS_OVERHEAD};
+use crate::core::dynamixel::xl430::Register;
+
+/// Largest packet the driver sends or expects (4 servos' SYNC READ replies are far below it).
+const BUF_LEN: usize = 512;
+
+/// A bus operation failed; every variant names the port, and the servo where there is one.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error("{port}: cannot open at {baud} baud")]
+    Open {
+        port: PathBuf,
+        baud: u32,
+        #[source]
+        source: serialport::Error,
+    },
+    #[error("{port}: cannot {op}")]
+    Io {
+        port: PathBuf,
+        op: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{port}: no reply from servo {id} within {timeout_us} us")]
+    Timeout {
+        port: PathBuf,
+        id: u8,
+        timeout_us: u64,
+    },
+    #[error("{port}: corrupt reply from servo {id}")]
+    Corrupt {
+        port: PathBuf,
+        id: u8,
+        #[source]
+        source: DecodeError,
+    },
+    #[error("{port}: servo {id} answered {error} (status error byte {byte:#04x})", byte = .error.0, error = .error.name())]
+    Status {
+        port: PathBuf,
+        id: u8,
+        error: StatusError,
+    },
+    #[error("{port}: reply from servo {got} where servo {want} was asked")]
+    WrongId { port: PathBuf, want: u8, got: u8 },
+    #[error("{port}: reply of {got} bytes where {want} were asked")]
+    WrongLength {
+        port: PathBuf,
+        want: usize,
+        got: usize,
+    },
+    #[error("{port}: a packet of {needed} bytes does not fit the driver's buffer")]
+    TooLong { port: PathBuf, needed: usize },
+}
+
+/// Timing of the replies: `timeout = wire time of the reply + return delay + margin`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplyTiming {
+    pub baud: u32,
+    /// The servos' Return Delay Time (2 us units times 2; 500 us at the factory, 0 once set).
+    pub return_delay_us: u64,
+    /// What the adapter and the OS add (the USB latency timer first of all).
+    pub margin_us: u64,
+}
+
+impl ReplyTiming {
+    /// How long to wait for `reply_bytes` of one servo's reply.
+    pub fn timeout(&self, reply_bytes: usize) -> Duration {
+        let wire_us = reply_bytes as u64 * 10 * 1_000_000 / u64::from(self.baud.max(1));
+        Duration::from_micros(wire_us + self.return_delay_us + self.margin_us)
+    }
+}
+
+/// What a servo's reply carried: its error byte and its data.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Reply {
+    pub error: StatusError,
+    pub len: usize,
+    pub data: [u8; 16],
+}
+
+/// The bus: one serial port and the driver's buffers.
+pub struct Bus {
+    port: serialport::TTYPort,
+    path: PathBuf,
+    pub timing: ReplyTiming,
+    tx: [u8; BUF_LEN],
+    rx: [u8; BUF_LEN],
+    rx_len: usize,
+    params: [u8; BUF_LEN],
+}
+
+impl Bus {
+    /// Opens `path` at the timing's baud rate (8N1, raw).
+    pub fn open(path: &Path, timing: ReplyTiming) -> Result<Self, BusError> {
+        let port = serialport::new(path.to_string_lossy(), timing.baud)
+            .timeout(Duration::from_millis(1))
+            .open_native()
+            .map_err(|source| BusError::Open {
+                port: path.to_path_buf(),
+                baud: timing.baud,
+                source,
+            })?;
+        Ok(Self {
+            port,
+            path: path.to_path_buf(),
+            timing,
+            tx: [0; BUF_LEN],
+            rx: [0; BUF_LEN],
+            rx_len: 0,
+            params: [0; BUF_LEN],
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn io(&self, op: &'static str) -> impl FnOnce(std::io::Error) -> BusError + '_ {
+        move |source| BusError::Io {
+            port: self.path.clone(),
+            op,
+            source,
+        }
+    }
+
+    /// Sends the `len` bytes built in the transmit buffer, after dropping anything unread.
+    fn send(&mut self, len: usize) -> Result<(), BusError> {
+        self.rx_len = 0;
+        let _ = serialport::SerialPort::clear(&self.port, serialport::ClearBuffer::Input);
+        let tx = &self.tx[..len];
+        self.port.write_all(tx).map_err(|source| BusError::Io {
+            port: self.path.clone(),
+            op: "write",
+            source,
+        })
+    }
+
+    fn build(
+        &mut self,
+        f: impl FnOnce(&mut [u8]) -> Result<usize, protocol::BufferTooSmall>,
+    ) -> Result<usize, BusError> {
+        f(&mut self.tx).map_err(|e| BusError::TooLong {
+            port: self.path.clone(),
+            needed: e.needed,
+        })
+    }
+
+    /// Receives the status packet of `id` with `data_len` bytes of data, within the timeout for
+    /// it; the bytes after it stay for the next call (the next servo of a SYNC READ).
+    fn receive(&mut self, id: u8, data_len: usize) -> Result<Reply, BusError> {
+        let timeout = self.timing.timeout(STATUS_OVERHEAD + data_len);
+        let deadline = Instant::now() + timeout;
+        loop {
+            match protocol::decode(&self.rx[..self.rx_len], &mut self.params) {
+                Ok(p) => return self.take(p, id, data_len),
+                Err(DecodeError::Incomplete { .. } | DecodeError::NoHeader { .. }) => {}
+                Err(source) => {
+                    self.rx_len = 0;
+                    return Err(BusError::Corrupt {
+                        port: self.path.clone(),
+                        id,
+                        source,
+                    });
+                }
+            }
+            let now = Instant::now();
+            if now >= deadline || self.rx_len == BUF_LEN {
+                self.rx_len = 0;
+                return Err(BusError::Timeout {
+                    port: self.path.clone(),
+                    id,
+                    timeout_us: timeout.as_micros() as u64,
+                });
+            }
+            let _ = serialport::SerialPort::set_timeout(&mut self.port, deadline - now);
+            match self.port.read(&mut self.rx[self.rx_len..]) {
+                Ok(n) => self.rx_len += n,
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(source) => return Err(self.io("read")(source)),
+            }
+        }
+    }
+
+    /// Checks a decoded packet against what was asked and keeps the bytes after it.
+    fn take(&mut self, p: protocol::Packet, id: u8, data_len: usize) -> Result<Reply, BusError> {
+        let end = p.end();
+        self.rx.copy_within(end..self.rx_len, 0);
+        self.rx_len -= end;
+        if p.id != id {
+            return Err(BusError::WrongId {
+                port: self.path.clone(),
+                want: id,
+                got: p.id,
+            });
+        }
+        let got = p.params_len.saturating_sub(1);
+        let error = StatusError(self.params[0]);
+        if error.code() != 0 {
+            return Err(BusError::Status {
+                port: self.path.clone(),
+                id,
+                error,
+            });
+        }
+        if got != data_len || got > 16 {
+            return Err(BusError::WrongLength {
+                port: self.path.clone(),
+                want: data_len,
+                got,
+            });
+        }
+        let mut data = [0u8; 16];
+        data[..got].copy_from_slice(&self.params[1..1 + got]);
+        Ok(Reply {
+            error,
+            len: got,
+            data,
+        })
+    }
+
+    /// PING: the servo's model number and firmware version.
+    pub fn ping(&mut self, id: u8) -> Result<(u16, u8), BusError> {
+        let n = self.build(|b| protocol::ping(b, id))?;
+        self.send(n)?;
+        let r = self.receive(id, 3)?;
+        Ok((u16::from_le_bytes([r.data[0], r.data[1]]), r.data[2]))
+    }
+
+    /// READ of one register (unsigned, little-endian).
+    pub fn read(&mut self, id: u8, reg: Register) -> Result<u32, BusError> {
+        let n = self.build(|b| protocol::read(b, id, reg.address, reg.size))?;
+        self.send(n)?;
+        let r = self.receive(id, usize::from(reg.size))?;
+        let mut v = [0u8; 4];
+        v[..r.len].copy_from_slice(&r.data[..r.len]);
+        Ok(u32::from_le_bytes(v))
+    }
+
+    /// WRITE of one register, with the servo's acknowledgement (Status Return Level 2).
+    pub fn write(&mut self, id: u8, reg: Register, value: u32) -> Result<(), BusError> {
+        let bytes = value.to_le_bytes();
+        let data = &bytes[..usize::from(reg.size)];
+        let n = self.build(|b| protocol::write(b, id, reg.address, data))?;
+        self.send(n)?;
+        self.receive(id, 0).map(|_| ())
+    }
+
+    /// REBOOT, acknowledged.
+    pub fn reboot(&mut self, id: u8) -> Result<(), BusError> {
+        let n = self.build(|b| protocol::reboot(b, id))?;
+        self.send(n)?;
+        self.receive(id, 0).map(|_| ())
+    }
+
+    /// SYNC WRITE of a 4-byte register to each servo (no reply).
+    pub fn sync_write4(&mut self, reg: Register, values: &[(u8, u32); 4]) -> Result<(), BusError> {
+        let entries = values.map(|(id, v)| (id, v.to_le_bytes()));
+        let n = self.build(|b| protocol::sync_write(b, reg.address, &entries))?;
+        self.send(n)
+    }
+
+    /// SYNC READ of `len` bytes from `address` of each servo in `ids`: each one's reply, or why
+    /// it has none (a lost or corrupt reply does not stop the others).
+    pub fn sync_read(
+        &mut self,
+        address: u16,
+        len: u16,
+        ids: &[u8; 4],
+    ) -> Result<[Result<Reply, BusError>; 4], BusError> {
+        let n = self.build(|b| protocol::sync_read(b, address, len, ids))?;
+        self.send(n)?;
+        Ok(ids.map(|id| self.receive(id, usize::from(len))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timeouts_follow_the_baud_rate_and_the_reply_length() {
+        let t = ReplyTiming {
+            baud: 57_600,
+            return_delay_us: 0,
+            margin_us: 1_000,
+        };
+        // 15 bytes at 57600 baud: 2.6 ms on the wire.
+        assert_eq!(t.timeout(15), Duration::from_micros(2_604 + 1_000));
+        let fast = ReplyTiming {
+            baud: 1_000_000,
+            ..t
+        };
+        assert_eq!(fast.timeout(15), Duration::from_micros(150 + 1_000));
+    }
+}
