@@ -41,6 +41,8 @@ enum Command {
     Capture(cli::runtime::CaptureArgs),
     /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
     Plant(cli::runtime::PlantArgs),
+    /// Runtime process: the servo bridge between the command blackboard and the DYNAMIXEL bus.
+    Actuate(cli::runtime::ActuateArgs),
     /// Runtime process: one estimator on every new frame (read in place), estimates out.
     Infer(cli::runtime::InferArgs),
     /// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
@@ -73,6 +75,7 @@ fn main() -> std::process::ExitCode {
         Command::Sweep(a) => cli::sweep::run(a),
         Command::Capture(a) => cli::runtime::capture(a),
         Command::Plant(a) => cli::runtime::plant(a),
+        Command::Actuate(a) => cli::runtime::actuate(a),
         Command::Infer(a) => cli::runtime::infer(a),
         Command::Control(a) => cli::runtime::control(a),
         Command::Run(a) => cli::runtime::run(a),

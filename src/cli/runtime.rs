@@ -108,6 +108,31 @@ pub struct RunArgs {
     pub out: Option<PathBuf>,
 }
 
+/// Runtime process: the servo bridge. Reads the command blackboard at the bus rate, one SYNC WRITE
+/// of Goal Position and one SYNC READ of Present Position per bus cycle, publishes the measured
+/// tendons and the servos' health (service hvs/<instance>/servo-state).
+#[derive(clap::Args, Debug)]
+pub struct ActuateArgs {
+    #[command(flatten)]
+    pub rt: RuntimeArgs,
+    /// The bus adapter's device or the emulator's pty (default: rt.toml [dynamixel] port).
+    #[arg(long)]
+    pub port: Option<PathBuf>,
+    /// Stop after this many bus cycles.
+    #[arg(long)]
+    pub cycles: Option<u64>,
+}
+
+pub fn actuate(args: ActuateArgs) -> Result<()> {
+    let runtime = args.rt.load()?;
+    let Some(port) = args.port.or_else(|| runtime.rt.dynamixel.port.clone()) else {
+        bail!("--port: no serial port given and rt.toml's [dynamixel] names none");
+    };
+    let n = hvs::runtime::actuate::actuate(&runtime, &port, args.cycles)?;
+    tracing::info!("actuate: {n} bus cycles");
+    Ok(())
+}
+
 pub fn plant(args: PlantArgs) -> Result<()> {
     let runtime = args.rt.load()?;
     match args.serial {

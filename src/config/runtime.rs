@@ -27,7 +27,10 @@ pub struct RuntimeConfig {
     /// Telemetry samples of slack between the control loop and the recorder.
     pub telemetry_depth: usize,
     pub plant: PlantConfig,
-    /// The servo bus (`hvs plant --serial` emulates it; the driver talks to it).
+    /// What the commands drive: the simulated plant, or the servo bus through `hvs actuate`.
+    #[serde(default)]
+    pub actuator: Actuator,
+    /// The servo bus (`hvs plant --serial` emulates it; `hvs actuate` drives it).
     #[serde(default)]
     pub dynamixel: DynamixelConfig,
     pub capture: SchedConfig,
@@ -54,31 +57,55 @@ pub struct PlantConfig {
     pub impacts: Vec<TimedImpact>,
 }
 
+/// What the control loop's commands drive.
+#[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Actuator {
+    /// The simulated plant (`hvs plant`), through shared memory.
+    #[default]
+    Sim,
+    /// XL430 servos on a DYNAMIXEL bus, through `hvs actuate`.
+    Dynamixel,
+}
+
 /// The DYNAMIXEL bus: four XL430 servos, two antagonistic pairs (tendons at 0, 90, 180, 270
 /// degrees: ids\[0] and ids\[2] pull q1 against each other, ids\[1] and ids\[3] q2).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct DynamixelConfig {
-    #[serde(default = "default_ids")]
     pub ids: [u8; 4],
     /// Bus rate (57600 is the servos' factory setting; 1,000,000 is recommended).
-    #[serde(default = "default_baud")]
     pub baud: u32,
-}
-
-fn default_ids() -> [u8; 4] {
-    [1, 2, 3, 4]
-}
-
-fn default_baud() -> u32 {
-    57_600
+    /// The adapter's device (e.g. `/dev/ttyUSB0`); absent: `hvs run` starts the emulator
+    /// (`hvs plant --serial`) and uses its pseudo-terminal.
+    pub port: Option<PathBuf>,
+    /// Bus cycles per second (one SYNC WRITE and one SYNC READ each); at 57600 baud a cycle of
+    /// four servos takes about 20 ms of wire time, at 1 Mbaud about 1.1 ms.
+    pub bus_rate_hz: f64,
+    /// Added to each reply's wire time for its timeout: the USB adapter's latency timer and
+    /// the scheduling of the reading process.
+    pub reply_margin_us: u64,
+    /// The servos' own Bus Watchdog (multiples of 20 ms): they stop when the bus is silent this
+    /// long, e.g. when `hvs actuate` dies.
+    pub bus_watchdog_ms: u32,
+    /// Bus cycles in a row with a lost or corrupt reply before the bridge holds and flags it.
+    pub max_consecutive_faults: u32,
+    /// Turn the servos' torque off when `hvs actuate` stops (default: they hold the last
+    /// command with torque on).
+    pub torque_off_on_exit: bool,
 }
 
 impl Default for DynamixelConfig {
     fn default() -> Self {
         Self {
-            ids: default_ids(),
-            baud: default_baud(),
+            ids: [1, 2, 3, 4],
+            baud: 57_600,
+            port: None,
+            bus_rate_hz: 40.0,
+            reply_margin_us: 5_000,
+            bus_watchdog_ms: 100,
+            max_consecutive_faults: 3,
+            torque_off_on_exit: false,
         }
     }
 }
@@ -92,6 +119,21 @@ fn check_dynamixel(c: &Checker<'_>, d: &DynamixelConfig) -> Result<(), ConfigErr
                 "a distinct servo ID 0 ..= 252",
             ));
         }
+    }
+    c.range_open_min("dynamixel.bus_rate_hz", d.bus_rate_hz, 0.0, 1_000.0)?;
+    c.range_u64("dynamixel.reply_margin_us", d.reply_margin_us, 0, 1_000_000)?;
+    c.range_u64(
+        "dynamixel.max_consecutive_faults",
+        d.max_consecutive_faults.into(),
+        1,
+        1_000,
+    )?;
+    if d.bus_watchdog_ms % 20 != 0 || d.bus_watchdog_ms > 20 * 127 {
+        return Err(c.error(
+            "dynamixel.bus_watchdog_ms",
+            d.bus_watchdog_ms,
+            "a multiple of 20 ms up to 2540 ms (0: off)",
+        ));
     }
     if crate::core::dynamixel::xl430::baud_code(d.baud).is_none() {
         return Err(c.error(

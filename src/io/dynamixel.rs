@@ -303,3 +303,99 @@ mod tests {
         assert_eq!(fast.timeout(15), Duration::from_micros(150 + 1_000));
     }
 }
+
+/// A servo's setting that start-up could not accept.
+#[derive(Debug, thiserror::Error)]
+pub enum SetupError {
+    #[error(transparent)]
+    Bus(#[from] BusError),
+    #[error("servo {id}: {register} is {found}, wanted {wanted}")]
+    Register {
+        id: u8,
+        register: &'static str,
+        found: u32,
+        wanted: String,
+    },
+}
+
+/// What start-up asks of each servo.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SetupParams {
+    /// Goal ticks of the tendon limits (both ends of every servo's travel) must lie within the
+    /// servo's Min/Max Position Limit.
+    pub travel_ticks: (u32, u32),
+    /// Bus Watchdog in its 20 ms units (0: off).
+    pub bus_watchdog: u8,
+}
+
+/// Start-up of one servo: it answers as an XL430-W250 in position mode, its position limits
+/// cover the tendon travel; then (torque off for the EEPROM) Return Delay Time 0, Status Return
+/// Level 2, its Bus Watchdog armed, torque on. Each refusal names the servo, the register, the
+/// value found and the value wanted.
+pub fn set_up(bus: &mut Bus, id: u8, p: &SetupParams) -> Result<(), SetupError> {
+    use crate::core::dynamixel::xl430 as x;
+    let check = |register: Register, found: u32, ok: bool, wanted: String| {
+        if ok {
+            Ok(())
+        } else {
+            Err(SetupError::Register {
+                id,
+                register: register.name,
+                found,
+                wanted,
+            })
+        }
+    };
+    let (model, _) = bus.ping(id)?;
+    check(
+        x::MODEL_NUMBER,
+        u32::from(model),
+        model == x::MODEL_XL430_W250,
+        format!("{} (XL430-W250)", x::MODEL_XL430_W250),
+    )?;
+    bus.write(id, x::TORQUE_ENABLE, 0)?;
+    let mode = bus.read(id, x::OPERATING_MODE)?;
+    let want_mode = u32::from(x::MODE_POSITION);
+    check(
+        x::OPERATING_MODE,
+        mode,
+        mode == want_mode,
+        format!("{want_mode} (position control)"),
+    )?;
+    let (lo, hi) = p.travel_ticks;
+    let min = bus.read(id, x::MIN_POSITION_LIMIT)?;
+    check(
+        x::MIN_POSITION_LIMIT,
+        min,
+        min <= lo,
+        format!("<= {lo} (the tendon limit)"),
+    )?;
+    let max = bus.read(id, x::MAX_POSITION_LIMIT)?;
+    check(
+        x::MAX_POSITION_LIMIT,
+        max,
+        max >= hi,
+        format!(">= {hi} (the tendon limit)"),
+    )?;
+    if bus.read(id, x::RETURN_DELAY_TIME)? != 0 {
+        bus.write(id, x::RETURN_DELAY_TIME, 0)?;
+    }
+    bus.write(id, x::STATUS_RETURN_LEVEL, 2)?;
+    bus.write(id, x::BUS_WATCHDOG, 0)?; // clears a watchdog that fired before
+    bus.write(id, x::BUS_WATCHDOG, u32::from(p.bus_watchdog))?;
+    bus.write(id, x::TORQUE_ENABLE, 1)?;
+    Ok(())
+}
+
+/// The USB adapter's latency timer (ms) of a `/dev/ttyUSBn` port, from sysfs (FTDI adapters
+/// such as the U2D2 default to 16 ms, which dominates a bus cycle); None for other ports.
+pub fn latency_timer_ms(port: &Path) -> Option<u32> {
+    let name = std::fs::canonicalize(port).ok()?.file_name()?.to_owned();
+    let file = Path::new("/sys/bus/usb-serial/devices")
+        .join(name)
+        .join("latency_timer");
+    std::fs::read_to_string(file).ok()?.trim().parse().ok()
+}
+
+/// The udev rule that sets an FTDI adapter's latency timer to 1 ms.
+pub const LATENCY_UDEV_RULE: &str = "ACTION==\"add\", SUBSYSTEM==\"usb-serial\", DRIVER==\"ftdi_sio\", ATTR{latency_timer}=\"1\"   (e.g. /etc/udev/rules.d/99-dynamixel.rules, then re-plug)";

@@ -4,7 +4,9 @@
 
 use std::time::Duration;
 
-use super::ports::{self, CommandMsg, CommandWriter, EstimateMsg, PlantStateMsg, TelemetryMsg};
+use super::ports::{
+    self, CommandMsg, CommandWriter, EstimateMsg, PlantStateMsg, ServoStateMsg, TelemetryMsg,
+};
 use super::rt::{self, Periodic};
 use super::telemetry::{self, TelemetryThread};
 use super::{Runtime, RuntimeError};
@@ -100,6 +102,9 @@ pub struct ControlLoop {
     stop_requested: bool,
     sub_ibvs: ports::Subscriber<EstimateMsg>,
     sub_dlbvs: ports::Subscriber<EstimateMsg>,
+    /// The servo bridge's measurements, when the actuator is a servo bus.
+    sub_servo: ports::Subscriber<ServoStateMsg>,
+    servo: Option<ServoStateMsg>,
     command: CommandWriter,
     telemetry: heapless::spsc::Producer<'static, TelemetryMsg, TELEMETRY_RING>,
     /// Decisions the ring could not take (the publisher thread fell behind).
@@ -171,12 +176,18 @@ impl ControlLoop {
         )?;
         let sub_ibvs = ports::subscriber(&est_ibvs, &ibvs_name)?;
         let sub_dlbvs = ports::subscriber(&est_dlbvs, &dlbvs_name)?;
+        let servo_name = rt_cfg.service("servo-state");
+        let sub_servo = ports::subscriber(
+            &ports::latest_only::<ServoStateMsg>(&node, &servo_name)?,
+            &servo_name,
+        )?;
         // Warm-up: the first call of each port operation initialises lazily (allocates); do it
         // here, before the loop, so that no cycle allocates. (The stop check initialises
         // iceoryx2's signal handler; a request already pending is kept for the first cycle.)
         let stop_requested = ports::take_stop_request();
         let _ = ports::receive(&sub_ibvs, &ibvs_name);
         let _ = ports::receive(&sub_dlbvs, &dlbvs_name);
+        let _ = ports::receive(&sub_servo, &servo_name);
         command.write(CommandMsg {
             t_ns: rt::monotonic_ns(),
             ..initial
@@ -184,6 +195,8 @@ impl ControlLoop {
         Ok(Self {
             sub_ibvs,
             sub_dlbvs,
+            sub_servo,
+            servo: None,
             command,
             telemetry: producer,
             telemetry_dropped: 0,
@@ -226,6 +239,9 @@ impl ControlLoop {
                 }
             }
         }
+        while let Some(s) = ports::receive(&self.sub_servo, "servo-state")? {
+            self.servo = Some(*s.payload());
+        }
         Ok(())
     }
 
@@ -245,11 +261,13 @@ impl ControlLoop {
             total_misses: self.task.arbiter().total_misses(),
             wake_latency_ns: latency_ns,
             cycle_time_ns: rt::monotonic_ns().saturating_sub(woke_ns),
+            q_measured_mm: self.servo.map_or([f64::NAN; 2], |s| s.q_mm),
             features_found: applied.map_or(0, |e| u8::from(e.features_found)),
             preferred: d.decision.preferred as u8,
             applied: applied.map_or(0, |e| e.method as u8),
             reason: reason_code(d.decision.reason),
-            _reserved: [0; 4],
+            servo_holding: self.servo.map_or(0, |s| s.holding),
+            _reserved: [0; 3],
         }
     }
 

@@ -4,6 +4,7 @@
 //! ([`ports`], the only user of iceoryx2), runs its loop on the monotonic clock ([`rt`]), and
 //! stops cleanly on SIGINT/SIGTERM.
 
+pub mod actuate;
 pub mod capture;
 pub mod control;
 pub mod infer;
@@ -43,6 +44,16 @@ pub enum RuntimeError {
     Report(#[from] ReportError),
     #[error(transparent)]
     Line(#[from] crate::io::serial_line::LineError),
+    #[error(transparent)]
+    Bus(#[from] crate::io::dynamixel::BusError),
+    #[error("{port}: servo start-up")]
+    ServoSetup {
+        port: PathBuf,
+        #[source]
+        source: crate::io::dynamixel::SetupError,
+    },
+    #[error("hvs plant --serial did not print its serial line (it printed {line:?})")]
+    NoSerialLine { line: String },
     #[error("{file}: the start pose has no servo positions")]
     ServoMap {
         file: PathBuf,

@@ -77,6 +77,8 @@ fn run_row(m: &TelemetryMsg, plant_q_mm: [f64; 2]) -> RunRow {
         wake_latency_ns: m.wake_latency_ns,
         cycle_time_ns: m.cycle_time_ns,
         plant_q_mm,
+        q_measured_mm: m.q_measured_mm,
+        servo_holding: m.servo_holding != 0,
     }
 }
 

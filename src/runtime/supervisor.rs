@@ -3,14 +3,15 @@
 //! arrives, restarts a crashed estimator, then stops everything (control first, so the robot
 //! holds its last command) and writes the run's files.
 
-use std::path::Path;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
 use std::process::Child as Process;
 use std::time::Duration;
 
 use super::recorder::{self, Recorder, Recording};
 use super::rt;
 use super::{Runtime, RuntimeError};
-use crate::config::Method;
+use crate::config::{Actuator, Method};
 use crate::io::report::runtime::RunRecord;
 
 /// How long a child gets to stop on SIGTERM before it is killed.
@@ -23,11 +24,22 @@ struct Child {
     /// Estimators are restarted when they die; the others end the run.
     restart: bool,
     proc: Process,
+    /// Its stdout, kept open when it was read (`hvs plant --serial` prints its line there).
+    _stdout: Option<std::io::BufReader<std::process::ChildStdout>>,
 }
 
 fn spawn(exe: &Path, args: &[String]) -> Result<Process, RuntimeError> {
+    spawn_with(exe, args, std::process::Stdio::inherit())
+}
+
+fn spawn_with(
+    exe: &Path,
+    args: &[String],
+    stdout: std::process::Stdio,
+) -> Result<Process, RuntimeError> {
     std::process::Command::new(exe)
         .args(args)
+        .stdout(stdout)
         .spawn()
         .map_err(|source| RuntimeError::Spawn {
             command: format!("{} {}", exe.display(), args.join(" ")),
@@ -53,27 +65,28 @@ fn stop_child(c: &mut Child, within: Duration) {
     let _ = c.proc.wait();
 }
 
-/// The command lines of the processes `method` needs: (name, arguments, restart when it dies).
+/// The arguments of subcommand `sub` of this instance, then `extra`.
+fn base_args(rt_cfg: &Runtime, sub: &str, extra: &[&str]) -> Vec<String> {
+    let mut v = vec![
+        sub.to_string(),
+        "--config".to_string(),
+        rt_cfg.file.display().to_string(),
+        "--instance".to_string(),
+        rt_cfg.rt.instance.clone(),
+    ];
+    v.extend(extra.iter().map(|s| s.to_string()));
+    v
+}
+
+/// The command lines of the processes `method` needs besides the actuator side: (name,
+/// arguments, restart when it dies).
 fn process_specs(
     rt_cfg: &Runtime,
     method: Method,
     timing_path: &Path,
 ) -> Vec<(&'static str, Vec<String>, bool)> {
-    let base = |sub: &str, extra: &[&str]| {
-        let mut v = vec![
-            sub.to_string(),
-            "--config".to_string(),
-            rt_cfg.file.display().to_string(),
-            "--instance".to_string(),
-            rt_cfg.rt.instance.clone(),
-        ];
-        v.extend(extra.iter().map(|s| s.to_string()));
-        v
-    };
-    let mut specs = vec![
-        ("plant", base("plant", &[]), false),
-        ("capture", base("capture", &[]), false),
-    ];
+    let base = |sub: &str, extra: &[&str]| base_args(rt_cfg, sub, extra);
+    let mut specs = vec![("capture", base("capture", &[]), false)];
     if method.uses_ibvs() {
         specs.push(("infer-ibvs", base("infer", &["--method", "ibvs"]), true));
     }
@@ -114,6 +127,68 @@ fn check_children(
     Ok(None)
 }
 
+/// The actuator side: the simulated plant, or the servo bus (the emulator behind a pty unless
+/// rt.toml names a port, and `hvs actuate` on it).
+fn start_actuator(
+    rt_cfg: &Runtime,
+    exe: &Path,
+    base: impl Fn(&str, &[&str]) -> Vec<String>,
+) -> Result<Vec<Child>, RuntimeError> {
+    let child = |name, args: Vec<String>, proc, stdout| Child {
+        name,
+        args,
+        restart: false,
+        proc,
+        _stdout: stdout,
+    };
+    if rt_cfg.rt.actuator == Actuator::Sim {
+        let args = base("plant", &[]);
+        let proc = spawn(exe, &args)?;
+        return Ok(vec![child("plant", args, proc, None)]);
+    }
+    let mut children = Vec::new();
+    let port: PathBuf = match &rt_cfg.rt.dynamixel.port {
+        Some(p) => p.clone(),
+        None => {
+            let args = base("plant", &["--serial"]);
+            let mut proc = spawn_with(exe, &args, std::process::Stdio::piped())?;
+            let mut out = std::io::BufReader::new(proc.stdout.take().expect("piped"));
+            let mut line = String::new();
+            let read = out.read_line(&mut line);
+            let path = line.trim().strip_prefix("serial bus: ").map(PathBuf::from);
+            children.push(child("plant", args, proc, Some(out)));
+            match (read, path) {
+                (Ok(_), Some(p)) => p,
+                _ => {
+                    stop_all(&mut children);
+                    return Err(RuntimeError::NoSerialLine { line });
+                }
+            }
+        }
+    };
+    let port_arg = port.display().to_string();
+    let args = base("actuate", &["--port", &port_arg]);
+    let proc = spawn(exe, &args)?;
+    children.push(child("actuate", args, proc, None));
+    Ok(children)
+}
+
+/// Stops the children, control first (the actuator side keeps the last command it received).
+fn stop_all(children: &mut [Child]) {
+    for name in [
+        "control",
+        "infer-ibvs",
+        "infer-dlbvs",
+        "capture",
+        "actuate",
+        "plant",
+    ] {
+        if let Some(c) = children.iter_mut().find(|c| c.name == name) {
+            stop_child(c, STOP_GRACE);
+        }
+    }
+}
+
 /// Runs `method` for `duration_s` and writes telemetry.csv, summary.json and plot.png into
 /// `out`.
 pub fn run(
@@ -134,15 +209,21 @@ pub fn run(
     })?;
     let recorder = Recorder::open(rt_cfg)?;
     let timing_path = out.join("control-timing.json");
-    let mut children = Vec::new();
+    let mut children = start_actuator(rt_cfg, &exe, |sub, extra| base_args(rt_cfg, sub, extra))?;
     for (name, args, restart) in process_specs(rt_cfg, method, &timing_path) {
-        let proc = spawn(&exe, &args)?;
-        children.push(Child {
-            name,
-            args,
-            restart,
-            proc,
-        });
+        match spawn(&exe, &args) {
+            Ok(proc) => children.push(Child {
+                name,
+                args,
+                restart,
+                proc,
+                _stdout: None,
+            }),
+            Err(e) => {
+                stop_all(&mut children);
+                return Err(e);
+            }
+        }
     }
     let t0 = rt::monotonic_ns();
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
@@ -156,12 +237,7 @@ pub fn run(
             break;
         }
     }
-    // Control first: the plant keeps the last command it received.
-    for name in ["control", "infer-ibvs", "infer-dlbvs", "capture", "plant"] {
-        if let Some(c) = children.iter_mut().find(|c| c.name == name) {
-            stop_child(c, STOP_GRACE);
-        }
-    }
+    stop_all(&mut children);
     recorder.drain(&mut rec)?;
     let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
     if let Some(f) = failure {

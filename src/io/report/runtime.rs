@@ -33,6 +33,10 @@ pub struct RunRow {
     pub cycle_time_ns: u64,
     /// The plant's newest rest pose when the decision arrived.
     pub plant_q_mm: [f64; 2],
+    /// The tendons as the servo bridge measured them (NaN without a servo bus), and whether it
+    /// held the last command.
+    pub q_measured_mm: [f64; 2],
+    pub servo_holding: bool,
 }
 
 /// What `hvs run` recorded (`summary.json`).
@@ -75,7 +79,7 @@ pub struct RunFiles<'a> {
 
 pub const RUN_TELEMETRY_HEADER: &str = "seq,t_s,frame_seq,capture_to_decision_ms,q1_mm,q2_mm,\
 dq1_mm,dq2_mm,sad,features_found,preferred,applied,reason,total_misses,wake_latency_us,\
-cycle_time_us,q1_plant_mm,q2_plant_mm";
+cycle_time_us,q1_plant_mm,q2_plant_mm,q1_measured_mm,q2_measured_mm,servo_holding";
 
 fn method_name(m: Option<MethodId>) -> &'static str {
     m.map_or("none", MethodId::name)
@@ -94,7 +98,7 @@ pub fn run_telemetry_csv(rows: &[RunRow]) -> String {
     let t_first = rows.first().map_or(0, |r| r.t_ns);
     for r in rows {
         csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
             r.seq,
             r.t_ns.saturating_sub(t_first) as f64 * 1e-9,
             r.frame_seq,
@@ -113,6 +117,9 @@ pub fn run_telemetry_csv(rows: &[RunRow]) -> String {
             r.cycle_time_ns as f64 * 1e-3,
             r.plant_q_mm[0],
             r.plant_q_mm[1],
+            r.q_measured_mm[0],
+            r.q_measured_mm[1],
+            u8::from(r.servo_holding),
         ));
     }
     csv

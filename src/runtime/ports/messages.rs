@@ -125,6 +125,33 @@ pub struct CommandMsg {
     pub q_mm: [f64; 2],
 }
 
+/// The servo bridge's view of the robot (`servo-state`), one per bus cycle of `hvs actuate`.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("hvs::ServoStateMsg")]
+#[repr(C)]
+pub struct ServoStateMsg {
+    pub cycle: u64,
+    pub t_ns: u64,
+    /// The tendon displacements the servos' Present Positions give.
+    pub q_mm: [f64; 2],
+    pub present_ticks: [i32; 4],
+    /// Hardware Error Status per servo (0: none).
+    pub hardware_error: [u8; 4],
+    /// 1 while the bridge holds the last command (a servo fault or too many bus faults).
+    pub holding: u8,
+    pub _reserved: [u8; 3],
+    /// Lost or corrupt replies so far, and in a row now.
+    pub bus_faults: u64,
+    pub consecutive_faults: u32,
+    /// Commands refused where the ticks are made (outside the tendon limits).
+    pub refused_commands: u32,
+    /// Duration of the SYNC WRITE, the SYNC READ and the whole cycle (us).
+    pub write_us: u32,
+    pub read_us: u32,
+    pub cycle_us: u32,
+    pub _reserved2: u32,
+}
+
 /// One control decision (one per frame, or per missed frame), for the recorder. `seq` counts
 /// decisions so the recorder can prove nothing was lost.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -145,6 +172,8 @@ pub struct TelemetryMsg {
     /// Control-loop wake-up latency and compute time of the deciding cycle.
     pub wake_latency_ns: u64,
     pub cycle_time_ns: u64,
+    /// The tendons as the servo bridge last measured them (NaN without a servo bus).
+    pub q_measured_mm: [f64; 2],
     pub features_found: u8,
     /// 1 IBVS, 2 DLBVS.
     pub preferred: u8,
@@ -152,7 +181,9 @@ pub struct TelemetryMsg {
     pub applied: u8,
     /// 0 preferred, 1 fallback, 2 hold, 3 stop.
     pub reason: u8,
-    pub _reserved: [u8; 4],
+    /// 1 while the servo bridge holds the last command (a servo or bus fault).
+    pub servo_holding: u8,
+    pub _reserved: [u8; 3],
 }
 
 /// The header of a frame (everything but the pixels).

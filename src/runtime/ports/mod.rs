@@ -16,7 +16,7 @@ mod messages;
 
 pub use self::messages::{
     check_frame_size, BadEstimate, CommandMsg, EstimateMsg, Frame, FrameHeader, PlantStateMsg,
-    TelemetryMsg, FRAME_CAPACITY_BYTES,
+    ServoStateMsg, TelemetryMsg, FRAME_CAPACITY_BYTES,
 };
 
 /// The service variant of every port: inter-process shared memory.
