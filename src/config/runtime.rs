@@ -128,7 +128,7 @@ fn check_dynamixel(c: &Checker<'_>, d: &DynamixelConfig) -> Result<(), ConfigErr
         1,
         1_000,
     )?;
-    if d.bus_watchdog_ms % 20 != 0 || d.bus_watchdog_ms > 20 * 127 {
+    if !d.bus_watchdog_ms.is_multiple_of(20) || d.bus_watchdog_ms > 20 * 127 {
         return Err(c.error(
             "dynamixel.bus_watchdog_ms",
             d.bus_watchdog_ms,
