@@ -68,6 +68,40 @@ fn is_root() -> bool {
 }
 
 #[test]
+fn run_through_the_servo_bus_completes_scenario2() {
+    // control -> blackboard -> hvs actuate -> pty -> emulated XL430 servos -> pose -> capture.
+    let _serial = serial();
+    let instance = format!("test-run-dxl-{}", std::process::id());
+    let out = common::tmpdir("rt-run-dxl");
+    let status = hvs_run_with("rt-dynamixel.toml", &instance, 10.0, &out)
+        .wait()
+        .unwrap();
+    assert!(status.success());
+    let s = summary(&out);
+    assert_eq!(s["task_completed"], true, "{s}");
+    assert_eq!(s["telemetry_lost"], 0);
+    let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let last: Vec<&str> = csv.lines().last().unwrap().split(',').collect();
+    // The servos' measured tendons are recorded beside the command, and agree at the end to
+    // within a tick (0.015 mm), with no hold.
+    for k in 1..=2 {
+        let commanded: f64 = last[col(&format!("q{k}_mm"))].parse().unwrap();
+        let measured: f64 = last[col(&format!("q{k}_measured_mm"))].parse().unwrap();
+        assert!(
+            (commanded - measured).abs() < 0.02,
+            "q{k}: {commanded} vs {measured}"
+        );
+    }
+    assert_eq!(last[col("servo_holding")], "0");
+    assert!(
+        pids_with(&["--instance", &instance]).is_empty(),
+        "no process of the run is left"
+    );
+}
+
+#[test]
 fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     let _serial = serial();
     let instance = format!("test-run-{}", std::process::id());

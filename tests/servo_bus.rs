@@ -8,11 +8,23 @@ mod common;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 
-/// `hvs plant --serial` on a new pty; its path from the first line it prints.
-fn emulator(instance: &str) -> (Child, String) {
+/// A child process killed when the test ends, however it ends.
+struct Guard(Option<Child>);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.0.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// `hvs plant --serial` of `config` on a new pty; its path from the first line it prints.
+fn emulator_of(config: &str, instance: &str) -> (Guard, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_hvs"))
         .args(["plant", "--serial", "--instance", instance, "--config"])
-        .arg(common::config_dir().join("rt.toml"))
+        .arg(common::config_dir().join(config))
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
@@ -25,10 +37,16 @@ fn emulator(instance: &str) -> (Child, String) {
         .strip_prefix("serial bus: ")
         .unwrap_or_else(|| panic!("unexpected first line {line:?}"))
         .to_string();
-    (child, path)
+    (Guard(Some(child)), path)
 }
 
-fn stop(mut child: Child) {
+/// The emulator of rt.toml's bus (57600 baud).
+fn emulator(instance: &str) -> (Guard, String) {
+    emulator_of("rt.toml", instance)
+}
+
+fn stop(mut guard: Guard) {
+    let mut child = guard.0.take().unwrap();
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let status = child.wait().unwrap();
@@ -100,4 +118,84 @@ fn the_driver_runs_a_bus_cycle_against_the_emulator() {
     }
     assert_eq!(bus.read(3, x::HARDWARE_ERROR_STATUS).unwrap(), 0);
     stop(child);
+}
+
+/// `hvs actuate` of rt-dynamixel.toml on the emulator's pty.
+fn actuate(instance: &str, port: &str) -> Guard {
+    Guard(Some(
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args([
+                "actuate",
+                "--instance",
+                instance,
+                "--port",
+                port,
+                "--config",
+            ])
+            .arg(common::config_dir().join("rt-dynamixel.toml"))
+            .spawn()
+            .unwrap(),
+    ))
+}
+
+#[test]
+fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
+    use hvs::core::dynamixel::xl430 as x;
+    use hvs::io::dynamixel::{Bus, ReplyTiming};
+    use hvs::runtime::ports::{self, ServoStateMsg};
+    let instance = format!("test-servo-bridge-{}", std::process::id());
+    let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
+    let mut bridge = actuate(&instance, &port);
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "servo-state");
+    let sub = ports::subscriber(
+        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let t0 = std::time::Instant::now();
+    let mut last = None;
+    while t0.elapsed() < std::time::Duration::from_secs(10) {
+        if let Some(s) = ports::receive(&sub, &name).unwrap() {
+            let s = *s.payload();
+            if s.cycle > 50 {
+                last = Some(s);
+                break;
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let s = last.expect("servo-state published");
+    // rt.toml's start, (10, -8) mm, to within a tick (0.015 mm).
+    assert!(
+        (s.q_mm[0] - 10.0).abs() < 0.02 && (s.q_mm[1] + 8.0).abs() < 0.02,
+        "{s:?}"
+    );
+    assert_eq!(
+        (s.holding, s.bus_faults, s.hardware_error),
+        (0, 0, [0; 4]),
+        "{s:?}"
+    );
+    // SIGINT: the bridge exits; the servos keep their torque on and hold the last goal, and
+    // their own Bus Watchdog notices the silent bus.
+    let mut child = bridge.0.take().unwrap();
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    assert!(child.wait().unwrap().success());
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let timing = ReplyTiming {
+        baud: 1_000_000,
+        return_delay_us: 0,
+        margin_us: 20_000,
+    };
+    let mut bus = Bus::open(std::path::Path::new(&port), timing).unwrap();
+    for id in [1u8, 2, 3, 4] {
+        assert_eq!(bus.read(id, x::TORQUE_ENABLE).unwrap(), 1, "servo {id}");
+        assert_eq!(
+            bus.read(id, x::BUS_WATCHDOG).unwrap(),
+            0xFF,
+            "servo {id}: watchdog fired"
+        );
+    }
+    stop(emu);
 }
