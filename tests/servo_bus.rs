@@ -199,3 +199,83 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
     }
     stop(emu);
 }
+
+/// `hvs actuate` of `config` on `port`, writing its bus timing to `timing_out`.
+fn actuate_of(config: &str, instance: &str, port: &str, timing_out: &std::path::Path) -> Guard {
+    Guard(Some(
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(["actuate", "--instance", instance, "--port", port])
+            .arg("--timing-out")
+            .arg(timing_out)
+            .arg("--config")
+            .arg(common::config_dir().join(config))
+            .spawn()
+            .unwrap(),
+    ))
+}
+
+#[test]
+fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
+    use hvs::runtime::ports::{self, ServoStateMsg};
+    // rt-dynamixel-faults.toml: servo 2 silent for 4 cycles, a corrupt and a late reply, an
+    // overload of servo 4 (rebooted after 200 ms), then the bus cut longer than the watchdog.
+    let config = "rt-dynamixel-faults.toml";
+    let instance = format!("test-servo-faults-{}", std::process::id());
+    let (emu, port) = emulator_of(config, &instance);
+    let timing = std::env::temp_dir().join(format!("{instance}-bus-timing.json"));
+    let mut bridge = actuate_of(config, &instance, &port, &timing);
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "servo-state");
+    let sub = ports::subscriber(
+        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let (mut held, mut overload, mut last) = (false, false, None::<ServoStateMsg>);
+    let t0 = std::time::Instant::now();
+    while t0.elapsed() < std::time::Duration::from_secs(30) {
+        while let Some(s) = ports::receive(&sub, &name).unwrap() {
+            let s = *s.payload();
+            held |= s.holding != 0;
+            overload |= s.hardware_error[3] & 0x20 != 0 && s.holding != 0;
+            // Never a wrong position: nothing is commanded, the servos stay at the start.
+            assert!(
+                (s.q_mm[0] - 10.0).abs() < 0.02 && (s.q_mm[1] + 8.0).abs() < 0.02,
+                "{s:?}"
+            );
+            last = Some(s);
+        }
+        if last.is_some_and(|s| s.cycle > 1_500) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let s = last.expect("servo-state published");
+    assert!(s.cycle > 1_500, "{s:?}");
+    assert!(held, "4 cycles without servo 2 hold the last command");
+    assert!(
+        overload,
+        "servo 4's overload is seen (alert bit, register 70) and held"
+    );
+    // 8 dropped + 1 corrupt + 1 late + a cut of 100 packets (~33 cycles x 4 servos).
+    assert!(s.bus_faults >= 100, "{s:?}");
+    assert!(s.retries >= 4, "{s:?}");
+    // Servo 4 rebooted and re-armed; the four watchdogs that fired in the cut re-armed.
+    assert!(s.recoveries >= 5, "{s:?}");
+    assert_eq!(
+        (s.holding, s.consecutive_faults, s.hardware_error),
+        (0, 0, [0; 4]),
+        "recovered: {s:?}"
+    );
+    let mut child = bridge.0.take().unwrap();
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    assert!(child.wait().unwrap().success());
+    let run: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&timing).unwrap()).unwrap();
+    let _ = std::fs::remove_file(&timing);
+    assert!(run["holding_cycles"].as_u64().unwrap() >= 4, "{run}");
+    assert_eq!(run["bus_faults"].as_u64(), Some(s.bus_faults), "{run}");
+    assert!(run["cycle_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
+    stop(emu);
+}

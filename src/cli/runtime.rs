@@ -65,6 +65,11 @@ pub struct PlantArgs {
     /// the simulated robot.
     #[arg(long, num_args = 0..=1, value_name = "PATH")]
     pub serial: Option<Option<PathBuf>>,
+    /// With --serial: inject a fault into the emulated servos' replies, KIND@ID:AFTER+COUNT
+    /// (KIND drop, crc, delay, hwerror or disconnect; ID a servo or *; COUNT replies after the
+    /// first AFTER), e.g. `drop@2:100+5`. Repeatable.
+    #[arg(long = "fault", requires = "serial")]
+    pub faults: Vec<hvs::core::dynamixel::faults::Fault>,
 }
 
 /// Runtime process: one estimator on every new frame (read in place), estimates out.
@@ -121,6 +126,10 @@ pub struct ActuateArgs {
     /// Stop after this many bus cycles.
     #[arg(long)]
     pub cycles: Option<u64>,
+    /// Write the bus timing (compute / write / read / cycle percentiles) and the fault counts
+    /// as JSON here.
+    #[arg(long)]
+    pub timing_out: Option<PathBuf>,
 }
 
 pub fn actuate(args: ActuateArgs) -> Result<()> {
@@ -128,8 +137,19 @@ pub fn actuate(args: ActuateArgs) -> Result<()> {
     let Some(port) = args.port.or_else(|| runtime.rt.dynamixel.port.clone()) else {
         bail!("--port: no serial port given and rt.toml's [dynamixel] names none");
     };
-    let n = hvs::runtime::actuate::actuate(&runtime, &port, args.cycles)?;
-    tracing::info!("actuate: {n} bus cycles");
+    let run = hvs::runtime::actuate::actuate(&runtime, &port, args.cycles)?;
+    tracing::info!(
+        "actuate: {} bus cycles, cycle p50 {:.0} us p99 {:.0} us, {} bus faults, {} retries, {} recoveries",
+        run.cycles,
+        run.cycle_us.p50,
+        run.cycle_us.p99,
+        run.bus_faults,
+        run.retries,
+        run.recoveries
+    );
+    if let Some(path) = args.timing_out {
+        report::write_json(&path, &run)?;
+    }
     Ok(())
 }
 
@@ -137,7 +157,9 @@ pub fn plant(args: PlantArgs) -> Result<()> {
     let runtime = args.rt.load()?;
     match args.serial {
         None => hvs::runtime::plant::plant(&runtime, None)?,
-        Some(device) => hvs::runtime::servo_plant::plant_serial(&runtime, device.as_deref(), None)?,
+        Some(device) => {
+            hvs::runtime::servo_plant::plant_serial(&runtime, device.as_deref(), args.faults, None)?
+        }
     };
     Ok(())
 }

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 
 use serde::Deserialize;
 
+use crate::core::dynamixel::faults::Fault;
+
 use super::{Checker, ConfigError, Validate};
 
 /// Capacity of the ring between the control loop and its telemetry publisher thread (one slot
@@ -93,6 +95,26 @@ pub struct DynamixelConfig {
     /// Turn the servos' torque off when `hvs actuate` stops (default: they hold the last
     /// command with torque on).
     pub torque_off_on_exit: bool,
+    /// Single READs per bus cycle that retry a lost or corrupt SYNC READ reply, each only if it
+    /// fits in what is left of the cycle.
+    pub max_retries: u32,
+    /// A servo in hardware error (its torque went off) is rebooted this long after the error was
+    /// seen and re-armed at its present position; absent: it stays off and the bridge holds until
+    /// it is restarted (an operator looks at the tendon first).
+    pub reboot_after_hardware_error_ms: Option<u64>,
+    /// Faults the emulator (`hvs plant --serial`) injects, `KIND@ID:AFTER+COUNT` as its
+    /// `--fault` option takes them (fault-injection runs of `hvs run`).
+    pub emulator_faults: Vec<String>,
+}
+
+impl DynamixelConfig {
+    /// The emulator's fault plan (checked when the file was loaded).
+    pub fn faults(&self) -> Vec<Fault> {
+        self.emulator_faults
+            .iter()
+            .filter_map(|f| f.parse().ok())
+            .collect()
+    }
 }
 
 impl Default for DynamixelConfig {
@@ -106,6 +128,9 @@ impl Default for DynamixelConfig {
             bus_watchdog_ms: 100,
             max_consecutive_faults: 3,
             torque_off_on_exit: false,
+            max_retries: 1,
+            reboot_after_hardware_error_ms: None,
+            emulator_faults: Vec::new(),
         }
     }
 }
@@ -134,6 +159,15 @@ fn check_dynamixel(c: &Checker<'_>, d: &DynamixelConfig) -> Result<(), ConfigErr
             d.bus_watchdog_ms,
             "a multiple of 20 ms up to 2540 ms (0: off)",
         ));
+    }
+    c.range_u64("dynamixel.max_retries", d.max_retries.into(), 0, 4)?;
+    if let Some(ms) = d.reboot_after_hardware_error_ms {
+        c.range_u64("dynamixel.reboot_after_hardware_error_ms", ms, 0, 3_600_000)?;
+    }
+    for (i, f) in d.emulator_faults.iter().enumerate() {
+        if let Err(e) = f.parse::<Fault>() {
+            return Err(c.error(&format!("dynamixel.emulator_faults[{i}]"), f, e.to_string()));
+        }
     }
     if crate::core::dynamixel::xl430::baud_code(d.baud).is_none() {
         return Err(c.error(

@@ -49,8 +49,10 @@ pub enum BusError {
         id: u8,
         error: StatusError,
     },
-    #[error("{port}: reply from servo {got} where servo {want} was asked")]
-    WrongId { port: PathBuf, want: u8, got: u8 },
+    #[error("{port}: no reply from servo {id} (servo {next} answered in its turn)")]
+    Missing { port: PathBuf, id: u8, next: u8 },
+    #[error("{port}: no time left in the bus cycle for servo {id}")]
+    NoTime { port: PathBuf, id: u8 },
     #[error("{port}: reply of {got} bytes where {want} were asked")]
     WrongLength {
         port: PathBuf,
@@ -59,6 +61,34 @@ pub enum BusError {
     },
     #[error("{port}: a packet of {needed} bytes does not fit the driver's buffer")]
     TooLong { port: PathBuf, needed: usize },
+}
+
+impl BusError {
+    /// A lost or corrupt reply (worth asking again), rather than a refusal or a broken port.
+    pub fn is_transient(&self) -> bool {
+        matches!(
+            self,
+            Self::Timeout { .. } | Self::Corrupt { .. } | Self::Missing { .. }
+        )
+    }
+}
+
+/// Attempts of each start-up exchange before a lost reply is an error (start-up is not timed:
+/// a reply lost to a busy machine is asked for again).
+pub const STARTUP_ATTEMPTS: u32 = 3;
+
+/// Runs `f` until it succeeds, fails for good, or `attempts` are used up by transient errors.
+pub fn with_retries<T>(
+    attempts: u32,
+    mut f: impl FnMut() -> Result<T, BusError>,
+) -> Result<T, BusError> {
+    let mut left = attempts.max(1);
+    loop {
+        match f() {
+            Err(e) if e.is_transient() && left > 1 => left -= 1,
+            r => return r,
+        }
+    }
 }
 
 /// Timing of the replies: `timeout = wire time of the reply + return delay + margin`.
@@ -96,6 +126,8 @@ pub struct Bus {
     rx: [u8; BUF_LEN],
     rx_len: usize,
     params: [u8; BUF_LEN],
+    /// No wait for a reply goes past this (the end of the bus cycle's budget).
+    deadline: Option<Instant>,
 }
 
 impl Bus {
@@ -117,11 +149,27 @@ impl Bus {
             rx: [0; BUF_LEN],
             rx_len: 0,
             params: [0; BUF_LEN],
+            deadline: None,
         })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Bounds every wait for a reply from now on (None: only the reply timeouts).
+    pub fn set_deadline(&mut self, deadline: Option<Instant>) {
+        self.deadline = deadline;
+    }
+
+    /// Whether a reply of `data_len` bytes to a request of `request_bytes` can still arrive
+    /// before the deadline (their wire time and the return delay; the wait for it is cut at
+    /// the deadline whatever the margin).
+    pub fn fits(&self, request_bytes: usize, data_len: usize) -> bool {
+        let bytes = (request_bytes + STATUS_OVERHEAD + data_len) as u64;
+        let wire_us = bytes * 10 * 1_000_000 / u64::from(self.timing.baud.max(1));
+        let need = Duration::from_micros(wire_us + self.timing.return_delay_us);
+        self.deadline.is_none_or(|d| Instant::now() + need <= d)
     }
 
     fn io(&self, op: &'static str) -> impl FnOnce(std::io::Error) -> BusError + '_ {
@@ -154,17 +202,32 @@ impl Bus {
         })
     }
 
-    /// Receives the status packet of `id` with `data_len` bytes of data, within the timeout for
-    /// it; the bytes after it stay for the next call (the next servo of a SYNC READ).
-    fn receive(&mut self, id: u8, data_len: usize) -> Result<Reply, BusError> {
+    /// Receives the status packet of `id` with `data_len` bytes of data, within its timeout and
+    /// the deadline; the bytes after it stay for the next call (the next servo of a SYNC READ).
+    /// The reply of a servo in `later` (those that answer after `id`) means that `id`'s was
+    /// lost, and stays for them; any other servo's reply is a late one, skipped.
+    fn receive(&mut self, id: u8, data_len: usize, later: &[u8]) -> Result<Reply, BusError> {
         let timeout = self.timing.timeout(STATUS_OVERHEAD + data_len);
-        let deadline = Instant::now() + timeout;
+        let deadline = self.deadline.map_or(Instant::now() + timeout, |d| {
+            d.min(Instant::now() + timeout)
+        });
         loop {
             match protocol::decode(&self.rx[..self.rx_len], &mut self.params) {
-                Ok(p) => return self.take(p, id, data_len),
+                Ok(p) if p.id == id => return self.take(p, id, data_len),
+                Ok(p) if later.contains(&p.id) => {
+                    return Err(BusError::Missing {
+                        port: self.path.clone(),
+                        id,
+                        next: p.id,
+                    })
+                }
+                Ok(p) => {
+                    self.discard(p.end());
+                    continue;
+                }
                 Err(DecodeError::Incomplete { .. } | DecodeError::NoHeader { .. }) => {}
                 Err(source) => {
-                    self.rx_len = 0;
+                    self.skip_header();
                     return Err(BusError::Corrupt {
                         port: self.path.clone(),
                         id,
@@ -174,7 +237,7 @@ impl Bus {
             }
             let now = Instant::now();
             if now >= deadline || self.rx_len == BUF_LEN {
-                self.rx_len = 0;
+                self.skip_header();
                 return Err(BusError::Timeout {
                     port: self.path.clone(),
                     id,
@@ -191,18 +254,22 @@ impl Bus {
         }
     }
 
-    /// Checks a decoded packet against what was asked and keeps the bytes after it.
-    fn take(&mut self, p: protocol::Packet, id: u8, data_len: usize) -> Result<Reply, BusError> {
-        let end = p.end();
+    /// Drops the first `end` received bytes.
+    fn discard(&mut self, end: usize) {
         self.rx.copy_within(end..self.rx_len, 0);
         self.rx_len -= end;
-        if p.id != id {
-            return Err(BusError::WrongId {
-                port: self.path.clone(),
-                want: id,
-                got: p.id,
-            });
-        }
+    }
+
+    /// Drops the received bytes up to and including the first header byte (a corrupt or
+    /// unfinished packet: the packets after it stay), or all of them if there is no header.
+    fn skip_header(&mut self) {
+        let end = protocol::find_header(&self.rx[..self.rx_len]).map_or(self.rx_len, |s| s + 1);
+        self.discard(end.min(self.rx_len));
+    }
+
+    /// Checks a decoded packet of `id` against what was asked and keeps the bytes after it.
+    fn take(&mut self, p: protocol::Packet, id: u8, data_len: usize) -> Result<Reply, BusError> {
+        self.discard(p.end());
         let got = p.params_len.saturating_sub(1);
         let error = StatusError(self.params[0]);
         if error.code() != 0 {
@@ -232,15 +299,20 @@ impl Bus {
     pub fn ping(&mut self, id: u8) -> Result<(u16, u8), BusError> {
         let n = self.build(|b| protocol::ping(b, id))?;
         self.send(n)?;
-        let r = self.receive(id, 3)?;
+        let r = self.receive(id, 3, &[])?;
         Ok((u16::from_le_bytes([r.data[0], r.data[1]]), r.data[2]))
+    }
+
+    /// READ of one register: the servo's reply (its error byte and the bytes).
+    pub fn read_reply(&mut self, id: u8, reg: Register) -> Result<Reply, BusError> {
+        let n = self.build(|b| protocol::read(b, id, reg.address, reg.size))?;
+        self.send(n)?;
+        self.receive(id, usize::from(reg.size), &[])
     }
 
     /// READ of one register (unsigned, little-endian).
     pub fn read(&mut self, id: u8, reg: Register) -> Result<u32, BusError> {
-        let n = self.build(|b| protocol::read(b, id, reg.address, reg.size))?;
-        self.send(n)?;
-        let r = self.receive(id, usize::from(reg.size))?;
+        let r = self.read_reply(id, reg)?;
         let mut v = [0u8; 4];
         v[..r.len].copy_from_slice(&r.data[..r.len]);
         Ok(u32::from_le_bytes(v))
@@ -252,14 +324,14 @@ impl Bus {
         let data = &bytes[..usize::from(reg.size)];
         let n = self.build(|b| protocol::write(b, id, reg.address, data))?;
         self.send(n)?;
-        self.receive(id, 0).map(|_| ())
+        self.receive(id, 0, &[]).map(|_| ())
     }
 
     /// REBOOT, acknowledged.
     pub fn reboot(&mut self, id: u8) -> Result<(), BusError> {
         let n = self.build(|b| protocol::reboot(b, id))?;
         self.send(n)?;
-        self.receive(id, 0).map(|_| ())
+        self.receive(id, 0, &[]).map(|_| ())
     }
 
     /// SYNC WRITE of a 4-byte register to each servo (no reply).
@@ -279,7 +351,11 @@ impl Bus {
     ) -> Result<[Result<Reply, BusError>; 4], BusError> {
         let n = self.build(|b| protocol::sync_read(b, address, len, ids))?;
         self.send(n)?;
-        Ok(ids.map(|id| self.receive(id, usize::from(len))))
+        let mut k = 0;
+        Ok(ids.map(|id| {
+            k += 1;
+            self.receive(id, usize::from(len), &ids[k..])
+        }))
     }
 }
 
@@ -346,15 +422,15 @@ pub fn set_up(bus: &mut Bus, id: u8, p: &SetupParams) -> Result<(), SetupError> 
             })
         }
     };
-    let (model, _) = bus.ping(id)?;
+    let (model, _) = with_retries(STARTUP_ATTEMPTS, || bus.ping(id))?;
     check(
         x::MODEL_NUMBER,
         u32::from(model),
         model == x::MODEL_XL430_W250,
         format!("{} (XL430-W250)", x::MODEL_XL430_W250),
     )?;
-    bus.write(id, x::TORQUE_ENABLE, 0)?;
-    let mode = bus.read(id, x::OPERATING_MODE)?;
+    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::TORQUE_ENABLE, 0))?;
+    let mode = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::OPERATING_MODE))?;
     let want_mode = u32::from(x::MODE_POSITION);
     check(
         x::OPERATING_MODE,
@@ -363,27 +439,31 @@ pub fn set_up(bus: &mut Bus, id: u8, p: &SetupParams) -> Result<(), SetupError> 
         format!("{want_mode} (position control)"),
     )?;
     let (lo, hi) = p.travel_ticks;
-    let min = bus.read(id, x::MIN_POSITION_LIMIT)?;
+    let min = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::MIN_POSITION_LIMIT))?;
     check(
         x::MIN_POSITION_LIMIT,
         min,
         min <= lo,
         format!("<= {lo} (the tendon limit)"),
     )?;
-    let max = bus.read(id, x::MAX_POSITION_LIMIT)?;
+    let max = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::MAX_POSITION_LIMIT))?;
     check(
         x::MAX_POSITION_LIMIT,
         max,
         max >= hi,
         format!(">= {hi} (the tendon limit)"),
     )?;
-    if bus.read(id, x::RETURN_DELAY_TIME)? != 0 {
-        bus.write(id, x::RETURN_DELAY_TIME, 0)?;
+    if with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::RETURN_DELAY_TIME))? != 0 {
+        with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::RETURN_DELAY_TIME, 0))?;
     }
-    bus.write(id, x::STATUS_RETURN_LEVEL, 2)?;
-    bus.write(id, x::BUS_WATCHDOG, 0)?; // clears a watchdog that fired before
-    bus.write(id, x::BUS_WATCHDOG, u32::from(p.bus_watchdog))?;
-    bus.write(id, x::TORQUE_ENABLE, 1)?;
+    with_retries(STARTUP_ATTEMPTS, || {
+        bus.write(id, x::STATUS_RETURN_LEVEL, 2)
+    })?;
+    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::BUS_WATCHDOG, 0))?; // clears a watchdog that fired before
+    with_retries(STARTUP_ATTEMPTS, || {
+        bus.write(id, x::BUS_WATCHDOG, u32::from(p.bus_watchdog))
+    })?;
+    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::TORQUE_ENABLE, 1))?;
     Ok(())
 }
 

@@ -5,6 +5,7 @@
 //! stops cleanly on SIGINT/SIGTERM.
 
 pub mod actuate;
+pub mod bridge;
 pub mod capture;
 pub mod control;
 pub mod infer;

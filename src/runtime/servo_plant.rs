@@ -15,6 +15,8 @@ use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
 use crate::config::period_ns;
 use crate::core::dynamixel::emulator::{Servo, ServoBus};
+use crate::core::dynamixel::faults::{Fault, FaultKind, FaultPlan};
+use crate::core::dynamixel::protocol::HardwareError;
 use crate::core::dynamixel::protocol::{find_header, HEADER};
 use crate::core::kinematics::{ServoMap, Tdcr, TendonMm};
 use crate::core::plant::LockstepPlant;
@@ -24,6 +26,8 @@ use crate::io::serial_line::SerialLine;
 const MAX_PACKET: usize = 1024;
 /// Longest wait for bytes when nothing else is due.
 const IDLE_WAIT: Duration = Duration::from_millis(5);
+/// How late a `delay` fault sends its reply: past any reply timeout of the bridge.
+const FAULT_DELAY_NS: u64 = 50_000_000;
 
 /// Wire time of `bytes` at `baud` (start, 8 data and stop bit per byte).
 pub fn wire_ns(bytes: usize, baud: u32) -> u64 {
@@ -99,8 +103,18 @@ fn tendons_of(bus: &ServoBus, ids: &[u8; 4], map: &ServoMap) -> TendonMm {
 pub fn plant_serial(
     rt_cfg: &Runtime,
     device: Option<&Path>,
+    faults: Vec<Fault>,
     max_cycles: Option<u64>,
 ) -> Result<u64, RuntimeError> {
+    let mut plan = FaultPlan::new(
+        rt_cfg
+            .rt
+            .dynamixel
+            .faults()
+            .into_iter()
+            .chain(faults)
+            .collect(),
+    );
     let cfg = &rt_cfg.config;
     let robot = Tdcr::from(&cfg.robot);
     let map = ServoMap::from(&cfg.robot);
@@ -159,15 +173,39 @@ pub fn plant_serial(
         framer.push(&chunk[..n]);
         let received = rt::monotonic_ns();
         while let Some(packet) = framer.next_packet() {
+            if plan.on_packet() {
+                continue; // disconnected: no servo hears it
+            }
             let replies = bus.handle(&packet, received - t0, &mut out);
             // The request's own wire time, then each reply after its servo's delay.
             let mut t = due.back().map_or(received, |(t, _)| (*t).max(received))
                 + wire_ns(packet.len(), d.baud);
             for r in &replies {
                 t += u64::from(r.delay_us) * 1_000 + wire_ns(r.len, d.baud);
-                due.push_back((t, out[r.start..r.start + r.len].to_vec()));
+                let mut bytes = out[r.start..r.start + r.len].to_vec();
+                match plan.on_reply(r.id) {
+                    None => {}
+                    // (on_reply never answers Disconnect: a cut bus was handled above)
+                    Some(FaultKind::Drop | FaultKind::Disconnect) => continue,
+                    Some(FaultKind::Crc) => *bytes.last_mut().expect("a packet") ^= 0xA5,
+                    Some(FaultKind::Delay) => {
+                        due.push_back((t + FAULT_DELAY_NS, bytes));
+                        continue;
+                    }
+                    Some(FaultKind::HardwareError) => {
+                        if let Some(s) = bus.servo_mut(r.id) {
+                            s.raise_hardware_error(HardwareError::OVERLOAD);
+                        }
+                    }
+                }
+                due.push_back((t, bytes));
             }
+            // A delayed reply may now be due after later ones: keep the queue in time order.
+            due.make_contiguous().sort_by_key(|(t, _)| *t);
         }
+    }
+    if !plan.injected.is_empty() {
+        tracing::info!("plant --serial: faults injected {:?}", plan.injected);
     }
     Ok(cycles)
 }

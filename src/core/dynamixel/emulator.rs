@@ -30,8 +30,8 @@ const PROFILE_VELOCITY_UNIT: f64 = 0.229 / 60.0 * 4096.0;
 /// Present Velocity unit (0.229 rev/min) in ticks per second, as for the profile.
 const PRESENT_VELOCITY_UNIT: f64 = PROFILE_VELOCITY_UNIT;
 /// Bus Watchdog unit (20 ms) and the value it takes when it fires.
-const WATCHDOG_UNIT_NS: u64 = 20_000_000;
-const WATCHDOG_FIRED: u8 = 0xFF;
+const WATCHDOG_UNIT_NS: u64 = x::BUS_WATCHDOG_UNIT_MS as u64 * 1_000_000;
+const WATCHDOG_FIRED: u8 = x::BUS_WATCHDOG_FIRED;
 /// Present Input Voltage (0.1 V) and Present Temperature (degrees C) reported.
 const INPUT_VOLTAGE_DV: u16 = 120;
 const TEMPERATURE_C: u8 = 32;

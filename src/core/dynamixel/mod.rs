@@ -2,5 +2,6 @@
 //! the control table. Pure: bytes in, bytes out.
 
 pub mod emulator;
+pub mod faults;
 pub mod protocol;
 pub mod xl430;

@@ -41,6 +41,10 @@ pub const STATUS_RETURN_LEVEL: Register = Register::new("Status Return Level", 6
 pub const HARDWARE_ERROR_STATUS: Register = Register::new("Hardware Error Status", 70, 1);
 /// Units of 20 ms; 0 disables it; the servo stops when the bus is silent that long.
 pub const BUS_WATCHDOG: Register = Register::new("Bus Watchdog", 98, 1);
+/// Bus Watchdog unit, and the value the register takes when the watchdog fired (-1: goals are
+/// refused until it is written 0).
+pub const BUS_WATCHDOG_UNIT_MS: u32 = 20;
+pub const BUS_WATCHDOG_FIRED: u8 = 0xFF;
 pub const PROFILE_ACCELERATION: Register = Register::new("Profile Acceleration", 108, 4);
 pub const PROFILE_VELOCITY: Register = Register::new("Profile Velocity", 112, 4);
 pub const GOAL_POSITION: Register = Register::new("Goal Position", 116, 4);

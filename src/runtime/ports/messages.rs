@@ -140,16 +140,22 @@ pub struct ServoStateMsg {
     /// 1 while the bridge holds the last command (a servo fault or too many bus faults).
     pub holding: u8,
     pub _reserved: [u8; 3],
-    /// Lost or corrupt replies so far, and in a row now.
+    /// Lost or corrupt replies so far (retried or not), and bus cycles in a row now that left
+    /// a servo unread.
     pub bus_faults: u64,
     pub consecutive_faults: u32,
     /// Commands refused where the ticks are made (outside the tendon limits).
     pub refused_commands: u32,
-    /// Duration of the SYNC WRITE, the SYNC READ and the whole cycle (us).
+    /// Single READs that retried a lost reply, and servos re-armed after a fired Bus Watchdog
+    /// or rebooted after a hardware error, so far.
+    pub retries: u32,
+    pub recoveries: u32,
+    /// This cycle's command -> ticks (compute), SYNC WRITE, SYNC READ with its retries, and the
+    /// whole cycle (us).
+    pub compute_us: u32,
     pub write_us: u32,
     pub read_us: u32,
     pub cycle_us: u32,
-    pub _reserved2: u32,
 }
 
 /// One control decision (one per frame, or per missed frame), for the recorder. `seq` counts
