@@ -95,6 +95,14 @@ fn run_through_the_servo_bus_completes_scenario2() {
         );
     }
     assert_eq!(last[col("servo_holding")], "0");
+    // The bridge's per-cycle timing over the whole run (10 s at 200 Hz).
+    let bus: serde_json::Value =
+        serde_json::from_slice(&common::read(&out.join("bus-timing.json"))).unwrap();
+    assert!(bus["cycles"].as_u64().unwrap() > 1_000, "{bus}");
+    for stage in ["compute_us", "write_us", "read_us", "cycle_us"] {
+        assert!(bus[stage]["p50"].as_f64().unwrap() >= 0.0, "{bus}");
+    }
+    assert!(bus["cycle_us"]["max"].as_f64().unwrap() > 0.0, "{bus}");
     assert!(
         pids_with(&["--instance", &instance]).is_empty(),
         "no process of the run is left"

@@ -4,6 +4,9 @@
 //! telemetry handed to the publisher thread per decision. Connecting to a new publisher
 //! allocates inside iceoryx2 once per connection (start-up, estimator restart); the estimators
 //! connect before the counted cycles.
+//!
+//! The servo bridge's bus cycle allocates nothing either: 1,000 cycles of the real `Bridge` over a
+//! real pty to the emulated servos (`hvs plant --serial`), goals moving every cycle.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -143,4 +146,92 @@ fn ten_thousand_control_cycles_allocate_nothing() {
     assert!(decisions >= 300, "the loop decided {decisions} times");
     assert_eq!(lp.telemetry_dropped, 0);
     assert_eq!(counted, 0, "allocations inside 10,000 control cycles");
+}
+
+/// `hvs plant --serial` of rt-dynamixel.toml, killed when dropped.
+struct Emulator(std::process::Child);
+
+impl Drop for Emulator {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn a_thousand_bus_cycles_of_the_servo_bridge_allocate_nothing() {
+    use std::io::BufRead;
+
+    use hvs::core::dynamixel::xl430 as x;
+    use hvs::core::kinematics::ServoMap;
+    use hvs::io::dynamixel::{self as dxl, Bus, ReplyTiming, SetupParams};
+    use hvs::runtime::bridge::Bridge;
+    use hvs::runtime::ports::CommandMsg;
+
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/rt-dynamixel.toml");
+    let runtime = Runtime::load(&file).unwrap();
+    let instance = format!("test-alloc-bus-{}", std::process::id());
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["plant", "--serial", "--instance", &instance, "--config"])
+        .arg(&file)
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let _emulator = Emulator(child);
+    let port = line
+        .trim()
+        .strip_prefix("serial bus: ")
+        .unwrap()
+        .to_string();
+    let d = &runtime.rt.dynamixel;
+    let timing = ReplyTiming {
+        baud: d.baud,
+        return_delay_us: 500,
+        margin_us: d.reply_margin_us,
+    };
+    let mut bus = Bus::open(Path::new(&port), timing).unwrap();
+    let params = SetupParams {
+        travel_ticks: (0, 0),
+        bus_watchdog: 0,
+    };
+    let mut start = [0u32; 4];
+    for (k, id) in d.ids.iter().enumerate() {
+        dxl::set_up(&mut bus, *id, &params).unwrap();
+        start[k] = bus.read(*id, x::PRESENT_POSITION).unwrap();
+    }
+    bus.timing.return_delay_us = 0;
+    let map = ServoMap::from(&runtime.config.robot);
+    let mut bridge = Bridge::new(d, map, start, 0);
+    let period = std::time::Duration::from_micros(5_000);
+    let mut counted = 0u64;
+    let mut last = None;
+    for cycle in 1..=1_050u64 {
+        // 0.5 mm sine on q1 around the start: new ticks every cycle.
+        let q1 = runtime.rt.plant.start_q_mm[0] + 0.5 * (cycle as f64 * 0.02).sin();
+        let command = CommandMsg {
+            cycle,
+            t_ns: cycle,
+            q_mm: [q1, runtime.rt.plant.start_q_mm[1]],
+        };
+        let deadline = std::time::Instant::now() + period;
+        let count = cycle > 50; // warm-up: the pty and the histograms settle
+        COUNT.with(|c| c.set(0));
+        COUNTING.with(|on| on.set(count));
+        let s = bridge.cycle(&mut bus, Some(command), cycle, deadline);
+        COUNTING.with(|on| on.set(false));
+        counted += COUNT.with(|c| c.get());
+        last = Some(s);
+        std::thread::sleep(deadline.saturating_duration_since(std::time::Instant::now()));
+    }
+    let s = last.unwrap();
+    assert_eq!((s.bus_faults, s.holding), (0, 0), "a healthy bus: {s:?}");
+    assert!(
+        (s.q_mm[0] - runtime.rt.plant.start_q_mm[0]).abs() < 0.6,
+        "the servos follow the goals: {s:?}"
+    );
+    assert_eq!(counted, 0, "allocations inside 1,000 bus cycles");
 }

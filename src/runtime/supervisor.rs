@@ -132,6 +132,7 @@ fn check_children(
 fn start_actuator(
     rt_cfg: &Runtime,
     exe: &Path,
+    bus_timing_path: &Path,
     base: impl Fn(&str, &[&str]) -> Vec<String>,
 ) -> Result<Vec<Child>, RuntimeError> {
     let child = |name, args: Vec<String>, proc, stdout| Child {
@@ -167,7 +168,8 @@ fn start_actuator(
         }
     };
     let port_arg = port.display().to_string();
-    let args = base("actuate", &["--port", &port_arg]);
+    let timing = bus_timing_path.display().to_string();
+    let args = base("actuate", &["--port", &port_arg, "--timing-out", &timing]);
     let proc = spawn(exe, &args)?;
     children.push(child("actuate", args, proc, None));
     Ok(children)
@@ -209,7 +211,11 @@ pub fn run(
     })?;
     let recorder = Recorder::open(rt_cfg)?;
     let timing_path = out.join("control-timing.json");
-    let mut children = start_actuator(rt_cfg, &exe, |sub, extra| base_args(rt_cfg, sub, extra))?;
+    // The servo bridge's timing and fault counts (when the actuator is a servo bus).
+    let bus_timing_path = out.join("bus-timing.json");
+    let mut children = start_actuator(rt_cfg, &exe, &bus_timing_path, |sub, extra| {
+        base_args(rt_cfg, sub, extra)
+    })?;
     for (name, args, restart) in process_specs(rt_cfg, method, &timing_path) {
         match spawn(&exe, &args) {
             Ok(proc) => children.push(Child {
