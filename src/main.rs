@@ -53,6 +53,9 @@ enum Command {
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate(cli::calibrate::Args),
+    /// The DYNAMIXEL bus by hand, for the wiring check: scan, ping, read, write, move, reboot
+    /// (ID, model, firmware, mode, position, temperature, torque, hardware errors).
+    Servo(cli::servo::Args),
     /// Measure the basin of IBVS alone (largest start distance that still converges).
     Basin(cli::basin::Args),
 }
@@ -81,6 +84,7 @@ fn main() -> std::process::ExitCode {
         Command::Run(a) => cli::runtime::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
         Command::Basin(a) => cli::basin::run(a),
+        Command::Servo(a) => cli::servo::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

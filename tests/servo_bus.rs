@@ -279,3 +279,48 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
     assert!(run["cycle_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
     stop(emu);
 }
+
+#[test]
+fn hvs_servo_scans_reads_writes_moves_and_reboots_the_emulated_servos() {
+    let instance = format!("test-servo-cli-{}", std::process::id());
+    let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
+    let servo = |args: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(["servo", "--port", &port, "--baud", "1000000"])
+            .args(["--margin-us", "5000"])
+            .args(args)
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.success(), text)
+    };
+    let (ok, text) = servo(&["scan", "--first", "0", "--last", "12"]);
+    assert!(ok, "{text}");
+    let rows: Vec<&str> = text.lines().filter(|l| l.contains("XL430-W250")).collect();
+    assert_eq!(rows.len(), 4, "IDs 1-4 and no other: {text}");
+    assert!(
+        rows[1].trim_start().starts_with("2 ") && rows[1].contains("position"),
+        "{text}"
+    );
+    assert!(text.contains("4 servo(s)"), "{text}");
+    let (ok, text) = servo(&["move", "2", "1600"]);
+    assert!(ok && text.contains("servo 2: at 1600"), "{text}");
+    let (ok, text) = servo(&["read", "2", "present_position"]);
+    assert!(ok && text.contains("Present Position = 1600"), "{text}");
+    // EEPROM is write-locked while torque is on: the servo's refusal, and why.
+    let (ok, text) = servo(&["write", "2", "max_position_limit", "3000"]);
+    assert!(!ok && text.contains("EEPROM"), "{text}");
+    let (ok, text) = servo(&["move", "2", "5000"]);
+    assert!(
+        !ok && text.contains("outside its position limits"),
+        "{text}"
+    );
+    let (ok, text) = servo(&["reboot", "2"]);
+    assert!(ok, "{text}");
+    let (ok, text) = servo(&["read", "2", "torque_enable"]);
+    assert!(ok && text.contains("Torque Enable = 0"), "{text}");
+    let (ok, text) = servo(&["ping", "7"]);
+    assert!(!ok && text.contains("no reply from servo 7"), "{text}");
+    stop(emu);
+}

@@ -16,6 +16,7 @@ pub mod model_check;
 pub mod render;
 pub mod report;
 pub mod runtime;
+pub mod servo;
 pub mod sim;
 pub mod sweep;
 

@@ -36,6 +36,7 @@ pub const OPERATING_MODE: Register = Register::new("Operating Mode", 11, 1);
 pub const MAX_POSITION_LIMIT: Register = Register::new("Max Position Limit", 48, 4);
 pub const MIN_POSITION_LIMIT: Register = Register::new("Min Position Limit", 52, 4);
 pub const TORQUE_ENABLE: Register = Register::new("Torque Enable", 64, 1);
+pub const LED: Register = Register::new("LED", 65, 1);
 /// 0: reply to PING only, 1: also to READ, 2: to everything.
 pub const STATUS_RETURN_LEVEL: Register = Register::new("Status Return Level", 68, 1);
 pub const HARDWARE_ERROR_STATUS: Register = Register::new("Hardware Error Status", 70, 1);
@@ -45,6 +46,7 @@ pub const BUS_WATCHDOG: Register = Register::new("Bus Watchdog", 98, 1);
 /// refused until it is written 0).
 pub const BUS_WATCHDOG_UNIT_MS: u32 = 20;
 pub const BUS_WATCHDOG_FIRED: u8 = 0xFF;
+pub const GOAL_VELOCITY: Register = Register::new("Goal Velocity", 104, 4);
 pub const PROFILE_ACCELERATION: Register = Register::new("Profile Acceleration", 108, 4);
 pub const PROFILE_VELOCITY: Register = Register::new("Profile Velocity", 112, 4);
 pub const GOAL_POSITION: Register = Register::new("Goal Position", 116, 4);
@@ -56,6 +58,45 @@ pub const PRESENT_VELOCITY: Register = Register::new("Present Velocity", 128, 4)
 pub const PRESENT_POSITION: Register = Register::new("Present Position", 132, 4);
 pub const PRESENT_INPUT_VOLTAGE: Register = Register::new("Present Input Voltage", 144, 2);
 pub const PRESENT_TEMPERATURE: Register = Register::new("Present Temperature", 146, 1);
+
+/// Every register above, for lookup by name (`hvs servo read ID present_position`).
+pub const REGISTERS: [Register; 23] = [
+    MODEL_NUMBER,
+    FIRMWARE_VERSION,
+    ID,
+    BAUD_RATE,
+    RETURN_DELAY_TIME,
+    OPERATING_MODE,
+    MAX_POSITION_LIMIT,
+    MIN_POSITION_LIMIT,
+    TORQUE_ENABLE,
+    LED,
+    STATUS_RETURN_LEVEL,
+    HARDWARE_ERROR_STATUS,
+    BUS_WATCHDOG,
+    GOAL_VELOCITY,
+    PROFILE_ACCELERATION,
+    PROFILE_VELOCITY,
+    GOAL_POSITION,
+    MOVING,
+    PRESENT_LOAD,
+    PRESENT_VELOCITY,
+    PRESENT_POSITION,
+    PRESENT_INPUT_VOLTAGE,
+    PRESENT_TEMPERATURE,
+];
+
+/// The register named `name` (case and `_` / `-` / space ignored: `present_position`).
+pub fn register(name: &str) -> Option<Register> {
+    let key = |s: &str| {
+        s.chars()
+            .filter(|c| c.is_ascii_alphanumeric())
+            .map(|c| c.to_ascii_lowercase())
+            .collect::<String>()
+    };
+    let want = key(name);
+    REGISTERS.into_iter().find(|r| key(r.name) == want)
+}
 
 /// Size of the control table the emulator models (through Present Temperature).
 pub const TABLE_LEN: usize = 147;
@@ -100,6 +141,9 @@ mod tests {
         assert_eq!(baud_code(57_600), Some(1));
         assert_eq!(baud_of(3), Some(1_000_000));
         assert_eq!(baud_of(9), None);
+        assert_eq!(register("present_position"), Some(PRESENT_POSITION));
+        assert_eq!(register("Bus-Watchdog"), Some(BUS_WATCHDOG));
+        assert_eq!(register("goal"), None);
         assert_eq!(
             PRESENT_TEMPERATURE.address as usize + PRESENT_TEMPERATURE.size as usize,
             TABLE_LEN
