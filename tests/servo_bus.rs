@@ -8,6 +8,14 @@ mod common;
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 
+/// The tests run one at a time: each runs an emulator pacing a 1 Mbaud line and a driver
+/// against it, and on two cores several at once starve each other into lost replies.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// A child process killed when the test ends, however it ends.
 struct Guard(Option<Child>);
 
@@ -58,6 +66,7 @@ fn stop(mut guard: Guard) {
 
 #[test]
 fn the_official_sdk_talks_to_the_emulated_servos() {
+    let _one = one_at_a_time();
     let (child, port) = emulator(&format!("test-servo-sdk-{}", std::process::id()));
     assert!(port.starts_with("/dev/pts/"), "{port}");
     let out = Command::new("python3")
@@ -89,6 +98,7 @@ fn the_official_sdk_talks_to_the_emulated_servos() {
 
 #[test]
 fn the_driver_runs_a_bus_cycle_against_the_emulator() {
+    let _one = one_at_a_time();
     use hvs::core::dynamixel::xl430 as x;
     use hvs::io::dynamixel::{Bus, ReplyTiming};
     let (child, port) = emulator(&format!("test-servo-driver-{}", std::process::id()));
@@ -140,6 +150,7 @@ fn actuate(instance: &str, port: &str) -> Guard {
 
 #[test]
 fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
+    let _one = one_at_a_time();
     use hvs::core::dynamixel::xl430 as x;
     use hvs::io::dynamixel::{Bus, ReplyTiming};
     use hvs::runtime::ports::{self, ServoStateMsg};
@@ -216,6 +227,7 @@ fn actuate_of(config: &str, instance: &str, port: &str, timing_out: &std::path::
 
 #[test]
 fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
+    let _one = one_at_a_time();
     use hvs::runtime::ports::{self, ServoStateMsg};
     // rt-dynamixel-faults.toml: servo 2 silent for 4 cycles, a corrupt and a late reply, an
     // overload of servo 4 (rebooted after 200 ms), then the bus cut longer than the watchdog.
@@ -282,6 +294,7 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
 
 #[test]
 fn hvs_servo_scans_reads_writes_moves_and_reboots_the_emulated_servos() {
+    let _one = one_at_a_time();
     let instance = format!("test-servo-cli-{}", std::process::id());
     let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
     let servo = |args: &[&str]| {
@@ -323,4 +336,28 @@ fn hvs_servo_scans_reads_writes_moves_and_reboots_the_emulated_servos() {
     let (ok, text) = servo(&["ping", "7"]);
     assert!(!ok && text.contains("no reply from servo 7"), "{text}");
     stop(emu);
+}
+
+#[test]
+fn the_servo_bench_measures_a_bus_cycle_no_faster_than_its_wire_time() {
+    let _one = one_at_a_time();
+    let out = common::tmpdir("bench-servo");
+    let status = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["bench", "servo", "--cycles", "40", "--out"])
+        .arg(&out)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let v: serde_json::Value =
+        serde_json::from_slice(&common::read(&out.join("bench-servo.json"))).unwrap();
+    let rates = v.as_array().unwrap();
+    assert_eq!(rates.len(), 2, "57600 and 1000000 baud: {v}");
+    for r in rates {
+        // 4 x (SYNC WRITE entry + status packet) + the two requests: 112 bytes.
+        assert_eq!(r["wire_bytes"], 112, "{r}");
+        let ratio = r["p50_over_bound"].as_f64().unwrap();
+        // The emulator paces the line like a real half-duplex bus: never faster than the wire.
+        assert!((1.0..20.0).contains(&ratio), "{r}");
+        assert!(r["failed_cycles"].as_u64().unwrap() < 40, "{r}");
+    }
 }

@@ -70,6 +70,9 @@ pub struct PlantArgs {
     /// first AFTER), e.g. `drop@2:100+5`. Repeatable.
     #[arg(long = "fault", requires = "serial")]
     pub faults: Vec<hvs::core::dynamixel::faults::Fault>,
+    /// With --serial: emulate the bus at this rate instead of rt.toml's [dynamixel] baud.
+    #[arg(long, requires = "serial")]
+    pub baud: Option<u32>,
 }
 
 /// Runtime process: one estimator on every new frame (read in place), estimates out.
@@ -154,7 +157,13 @@ pub fn actuate(args: ActuateArgs) -> Result<()> {
 }
 
 pub fn plant(args: PlantArgs) -> Result<()> {
-    let runtime = args.rt.load()?;
+    let mut runtime = args.rt.load()?;
+    if let Some(baud) = args.baud {
+        if hvs::core::dynamixel::xl430::baud_code(baud).is_none() {
+            bail!("--baud {baud}: not a rate of the XL430 (9600, 57600, 115200, 1000000, 2000000, 3000000, 4000000, 4500000)");
+        }
+        runtime.rt.dynamixel.baud = baud;
+    }
     match args.serial {
         None => hvs::runtime::plant::plant(&runtime, None)?,
         Some(device) => {

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use hvs::core::dynamixel::protocol::{HardwareError, MAX_ID};
 use hvs::core::dynamixel::xl430::{self as x, Register};
-use hvs::io::dynamixel::{with_retries, Bus, BusError, ReplyTiming, STARTUP_ATTEMPTS};
+use hvs::io::dynamixel::{Bus, BusError, ReplyTiming};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -75,7 +75,7 @@ pub fn run(args: Args) -> Result<()> {
         }
         Command::Read { id, register } => {
             let reg = named(&register)?;
-            let v = ask(&mut bus, |b| b.read(id, reg))?;
+            let v = bus.ask(|b| b.read(id, reg))?;
             println!("servo {id}: {} = {}", reg.name, shown(reg, v));
             Ok(())
         }
@@ -85,7 +85,7 @@ pub fn run(args: Args) -> Result<()> {
             value,
         } => {
             let reg = named(&register)?;
-            ask(&mut bus, |b| b.write(id, reg, value)).with_context(|| {
+            bus.ask(|b| b.write(id, reg, value)).with_context(|| {
                 if reg.eeprom() {
                     format!("{} is in EEPROM: write it with torque off", reg.name)
                 } else {
@@ -102,20 +102,12 @@ pub fn run(args: Args) -> Result<()> {
         } => move_to(&mut bus, id, ticks, Duration::from_millis(timeout_ms)),
         Command::Reboot { ids } => {
             for id in ids {
-                ask(&mut bus, |b| b.reboot(id))?;
+                bus.ask(|b| b.reboot(id))?;
                 println!("servo {id}: rebooted (torque off)");
             }
             Ok(())
         }
     }
-}
-
-/// One exchange, asked again on a lost reply.
-fn ask<T>(
-    bus: &mut Bus,
-    mut f: impl FnMut(&mut Bus) -> Result<T, BusError>,
-) -> Result<T, BusError> {
-    with_retries(STARTUP_ATTEMPTS, || f(bus))
 }
 
 fn named(name: &str) -> Result<Register> {
@@ -159,12 +151,12 @@ const HEADER: &str =
 
 /// One line per servo: ID, model, firmware, mode, position, temperature, torque, errors.
 fn status(bus: &mut Bus, id: u8) -> Result<String, BusError> {
-    let (model, fw) = ask(bus, |b| b.ping(id))?;
+    let (model, fw) = bus.ask(|b| b.ping(id))?;
     let model = match model {
         x::MODEL_XL430_W250 => "XL430-W250".to_string(),
         m => format!("model {m}"),
     };
-    let mode = match ask(bus, |b| b.read(id, x::OPERATING_MODE))? {
+    let mode = match bus.ask(|b| b.read(id, x::OPERATING_MODE))? {
         0 => "current".to_string(),
         1 => "velocity".into(),
         3 => "position".into(),
@@ -172,14 +164,14 @@ fn status(bus: &mut Bus, id: u8) -> Result<String, BusError> {
         16 => "PWM".into(),
         m => format!("mode {m}"),
     };
-    let position = ask(bus, |b| b.read(id, x::PRESENT_POSITION))? as i32;
-    let temp = ask(bus, |b| b.read(id, x::PRESENT_TEMPERATURE))?;
-    let torque = if ask(bus, |b| b.read(id, x::TORQUE_ENABLE))? == 1 {
+    let position = bus.ask(|b| b.read(id, x::PRESENT_POSITION))? as i32;
+    let temp = bus.ask(|b| b.read(id, x::PRESENT_TEMPERATURE))?;
+    let torque = if bus.ask(|b| b.read(id, x::TORQUE_ENABLE))? == 1 {
         "on"
     } else {
         "off"
     };
-    let error = ask(bus, |b| b.read(id, x::HARDWARE_ERROR_STATUS))? as u8;
+    let error = bus.ask(|b| b.read(id, x::HARDWARE_ERROR_STATUS))? as u8;
     Ok(format!(
         "{id:>4}  {model:<11}  {fw:>2}  {mode:<17}  {position:>8}  {temp:>2} C  {torque:<6}  {}",
         errors(error)
@@ -209,16 +201,16 @@ fn scan(bus: &mut Bus, first: u8, last: u8) -> Result<()> {
 }
 
 fn move_to(bus: &mut Bus, id: u8, ticks: u32, timeout: Duration) -> Result<()> {
-    let min = ask(bus, |b| b.read(id, x::MIN_POSITION_LIMIT))?;
-    let max = ask(bus, |b| b.read(id, x::MAX_POSITION_LIMIT))?;
+    let min = bus.ask(|b| b.read(id, x::MIN_POSITION_LIMIT))?;
+    let max = bus.ask(|b| b.read(id, x::MAX_POSITION_LIMIT))?;
     if !(min..=max).contains(&ticks) {
         bail!("servo {id}: goal {ticks} is outside its position limits {min}..={max}");
     }
-    ask(bus, |b| b.write(id, x::TORQUE_ENABLE, 1))?;
-    ask(bus, |b| b.write(id, x::GOAL_POSITION, ticks))?;
+    bus.ask(|b| b.write(id, x::TORQUE_ENABLE, 1))?;
+    bus.ask(|b| b.write(id, x::GOAL_POSITION, ticks))?;
     let t0 = Instant::now();
     loop {
-        let present = ask(bus, |b| b.read(id, x::PRESENT_POSITION))? as i32;
+        let present = bus.ask(|b| b.read(id, x::PRESENT_POSITION))? as i32;
         if present.abs_diff(ticks as i32) <= 1 {
             println!(
                 "servo {id}: at {present} (goal {ticks}) after {} ms",
@@ -230,7 +222,7 @@ fn move_to(bus: &mut Bus, id: u8, ticks: u32, timeout: Duration) -> Result<()> {
             bail!(
                 "servo {id}: at {present} after {} ms, goal {ticks} not reached (load on the tendon? hardware error: {})",
                 timeout.as_millis(),
-                errors(ask(bus, |b| b.read(id, x::HARDWARE_ERROR_STATUS))? as u8)
+                errors(bus.ask(|b| b.read(id, x::HARDWARE_ERROR_STATUS))? as u8)
             );
         }
         std::thread::sleep(Duration::from_millis(10));

@@ -64,11 +64,15 @@ pub enum BusError {
 }
 
 impl BusError {
-    /// A lost or corrupt reply (worth asking again), rather than a refusal or a broken port.
+    /// A lost, corrupt or stale reply (worth asking again), rather than a refusal or a broken
+    /// port.
     pub fn is_transient(&self) -> bool {
         matches!(
             self,
-            Self::Timeout { .. } | Self::Corrupt { .. } | Self::Missing { .. }
+            Self::Timeout { .. }
+                | Self::Corrupt { .. }
+                | Self::Missing { .. }
+                | Self::WrongLength { .. }
         )
     }
 }
@@ -76,20 +80,6 @@ impl BusError {
 /// Attempts of each start-up exchange before a lost reply is an error (start-up is not timed:
 /// a reply lost to a busy machine is asked for again).
 pub const STARTUP_ATTEMPTS: u32 = 3;
-
-/// Runs `f` until it succeeds, fails for good, or `attempts` are used up by transient errors.
-pub fn with_retries<T>(
-    attempts: u32,
-    mut f: impl FnMut() -> Result<T, BusError>,
-) -> Result<T, BusError> {
-    let mut left = attempts.max(1);
-    loop {
-        match f() {
-            Err(e) if e.is_transient() && left > 1 => left -= 1,
-            r => return r,
-        }
-    }
-}
 
 /// Timing of the replies: `timeout = wire time of the reply + return delay + margin`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -160,6 +150,42 @@ impl Bus {
     /// Bounds every wait for a reply from now on (None: only the reply timeouts).
     pub fn set_deadline(&mut self, deadline: Option<Instant>) {
         self.deadline = deadline;
+    }
+
+    /// Runs the exchange `f` until it succeeds, fails for good, or [`STARTUP_ATTEMPTS`] are used
+    /// up by lost replies. Before asking again the line is drained until it has been quiet for
+    /// one reply timeout, so that a late reply to the first request is not taken for the answer
+    /// to the next (Protocol 2.0 has no sequence numbers).
+    pub fn ask<T>(
+        &mut self,
+        mut f: impl FnMut(&mut Self) -> Result<T, BusError>,
+    ) -> Result<T, BusError> {
+        let mut left = STARTUP_ATTEMPTS;
+        loop {
+            match f(self) {
+                Err(e) if e.is_transient() && left > 1 => {
+                    left -= 1;
+                    self.drain(self.timing.timeout(BUF_LEN))?;
+                }
+                r => return r,
+            }
+        }
+    }
+
+    /// Reads and drops whatever arrives until the line has been quiet for `quiet`.
+    fn drain(&mut self, quiet: Duration) -> Result<(), BusError> {
+        let _ = serialport::SerialPort::set_timeout(&mut self.port, quiet);
+        loop {
+            match self.port.read(&mut self.rx) {
+                Ok(0) => break,
+                Ok(_) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) if e.kind() == std::io::ErrorKind::TimedOut => break,
+                Err(source) => return Err(self.io("read")(source)),
+            }
+        }
+        self.rx_len = 0;
+        Ok(())
     }
 
     /// Whether a reply of `data_len` bytes to a request of `request_bytes` can still arrive
@@ -422,15 +448,15 @@ pub fn set_up(bus: &mut Bus, id: u8, p: &SetupParams) -> Result<(), SetupError> 
             })
         }
     };
-    let (model, _) = with_retries(STARTUP_ATTEMPTS, || bus.ping(id))?;
+    let (model, _) = bus.ask(|b| b.ping(id))?;
     check(
         x::MODEL_NUMBER,
         u32::from(model),
         model == x::MODEL_XL430_W250,
         format!("{} (XL430-W250)", x::MODEL_XL430_W250),
     )?;
-    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::TORQUE_ENABLE, 0))?;
-    let mode = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::OPERATING_MODE))?;
+    bus.ask(|b| b.write(id, x::TORQUE_ENABLE, 0))?;
+    let mode = bus.ask(|b| b.read(id, x::OPERATING_MODE))?;
     let want_mode = u32::from(x::MODE_POSITION);
     check(
         x::OPERATING_MODE,
@@ -439,31 +465,27 @@ pub fn set_up(bus: &mut Bus, id: u8, p: &SetupParams) -> Result<(), SetupError> 
         format!("{want_mode} (position control)"),
     )?;
     let (lo, hi) = p.travel_ticks;
-    let min = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::MIN_POSITION_LIMIT))?;
+    let min = bus.ask(|b| b.read(id, x::MIN_POSITION_LIMIT))?;
     check(
         x::MIN_POSITION_LIMIT,
         min,
         min <= lo,
         format!("<= {lo} (the tendon limit)"),
     )?;
-    let max = with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::MAX_POSITION_LIMIT))?;
+    let max = bus.ask(|b| b.read(id, x::MAX_POSITION_LIMIT))?;
     check(
         x::MAX_POSITION_LIMIT,
         max,
         max >= hi,
         format!(">= {hi} (the tendon limit)"),
     )?;
-    if with_retries(STARTUP_ATTEMPTS, || bus.read(id, x::RETURN_DELAY_TIME))? != 0 {
-        with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::RETURN_DELAY_TIME, 0))?;
+    if bus.ask(|b| b.read(id, x::RETURN_DELAY_TIME))? != 0 {
+        bus.ask(|b| b.write(id, x::RETURN_DELAY_TIME, 0))?;
     }
-    with_retries(STARTUP_ATTEMPTS, || {
-        bus.write(id, x::STATUS_RETURN_LEVEL, 2)
-    })?;
-    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::BUS_WATCHDOG, 0))?; // clears a watchdog that fired before
-    with_retries(STARTUP_ATTEMPTS, || {
-        bus.write(id, x::BUS_WATCHDOG, u32::from(p.bus_watchdog))
-    })?;
-    with_retries(STARTUP_ATTEMPTS, || bus.write(id, x::TORQUE_ENABLE, 1))?;
+    bus.ask(|b| b.write(id, x::STATUS_RETURN_LEVEL, 2))?;
+    bus.ask(|b| b.write(id, x::BUS_WATCHDOG, 0))?; // clears a watchdog that fired before
+    bus.ask(|b| b.write(id, x::BUS_WATCHDOG, u32::from(p.bus_watchdog)))?;
+    bus.ask(|b| b.write(id, x::TORQUE_ENABLE, 1))?;
     Ok(())
 }
 

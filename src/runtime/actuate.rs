@@ -87,7 +87,7 @@ fn set_up_all(bus: &mut Bus, rt_cfg: &Runtime, map: &ServoMap) -> Result<(), Run
 fn present_ticks(bus: &mut Bus, ids: &[u8; 4]) -> Result<[u32; 4], RuntimeError> {
     let mut out = [0u32; 4];
     for (k, id) in ids.iter().enumerate() {
-        out[k] = dxl::with_retries(dxl::STARTUP_ATTEMPTS, || bus.read(*id, x::PRESENT_POSITION))?;
+        out[k] = bus.ask(|b| b.read(*id, x::PRESENT_POSITION))?;
     }
     Ok(out)
 }

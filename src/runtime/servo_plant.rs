@@ -143,6 +143,7 @@ pub fn plant_serial(
     let mut clock = Periodic::new(t0, period_ns(pc.rate_hz));
     let mut framer = Framer::default();
     let mut due: VecDeque<(u64, Vec<u8>)> = VecDeque::new();
+    let mut wire_free_ns = 0u64;
     let mut chunk = [0u8; 512];
     let mut out = [0u8; 2048];
     let mut cycles = 0u64;
@@ -177,9 +178,9 @@ pub fn plant_serial(
                 continue; // disconnected: no servo hears it
             }
             let replies = bus.handle(&packet, received - t0, &mut out);
-            // The request's own wire time, then each reply after its servo's delay.
-            let mut t = due.back().map_or(received, |(t, _)| (*t).max(received))
-                + wire_ns(packet.len(), d.baud);
+            // The wire is one half-duplex line: the request's own wire time once it is free
+            // (after earlier requests and replies), then each reply after its servo's delay.
+            let mut t = wire_free_ns.max(received) + wire_ns(packet.len(), d.baud);
             for r in &replies {
                 t += u64::from(r.delay_us) * 1_000 + wire_ns(r.len, d.baud);
                 let mut bytes = out[r.start..r.start + r.len].to_vec();
@@ -200,6 +201,7 @@ pub fn plant_serial(
                 }
                 due.push_back((t, bytes));
             }
+            wire_free_ns = t;
             // A delayed reply may now be due after later ones: keep the queue in time order.
             due.make_contiguous().sort_by_key(|(t, _)| *t);
         }

@@ -1,12 +1,14 @@
 //! `hvs bench ...`: measurements that are not part of the library: the control loop's latency
 //! against cyclictest (`latency`, with `cyclictest`'s output and the pairing of late wake-ups),
-//! the frame hop between processes (`ipc`) and DLBVS inference against onnxruntime (`dlbvs`).
+//! the frame hop between processes (`ipc`), DLBVS inference against onnxruntime (`dlbvs`) and
+//! the servo bus cycle against its wire time (`servo`).
 
 pub mod cyclictest;
 pub mod dlbvs;
 pub mod ipc;
 pub mod latency;
 mod sampler;
+pub mod servo;
 
 /// `hvs bench`.
 #[derive(clap::Args, Debug)]
@@ -29,6 +31,10 @@ pub enum Bench {
     Latency(latency::Args),
     /// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each).
     Dlbvs(dlbvs::Args),
+    /// The servo bus cycle (SYNC WRITE + SYNC READ of 4 XL430) through the emulator at 57600
+    /// and 1,000,000 baud: p50/p99 against the wire-time bound of the packets, and the bus rate
+    /// that leaves.
+    Servo(servo::Args),
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -37,5 +43,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Bench::IpcPeer(a) => ipc::peer(a),
         Bench::Latency(a) => latency::run(a),
         Bench::Dlbvs(a) => dlbvs::run(a),
+        Bench::Servo(a) => servo::run(a),
     }
 }
