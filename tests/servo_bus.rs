@@ -53,14 +53,27 @@ fn emulator(instance: &str) -> (Guard, String) {
     emulator_of("rt.toml", instance)
 }
 
-fn stop(mut guard: Guard) {
+/// Sends `signal` to the guarded child and checks that it exits cleanly.
+fn end_with(mut guard: Guard, signal: i32) {
     let mut child = guard.0.take().unwrap();
     // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    unsafe { libc::kill(child.id() as i32, signal) };
     let status = child.wait().unwrap();
     assert!(
         status.success(),
-        "the emulator exits cleanly on SIGTERM: {status}"
+        "exits cleanly on signal {signal}: {status}"
+    );
+}
+
+fn stop(guard: Guard) {
+    end_with(guard, libc::SIGTERM);
+}
+
+/// The servos at rt.toml's start, (10, -8) mm, to within a tick (0.015 mm).
+fn assert_at_start(s: &hvs::runtime::ports::ServoStateMsg) {
+    assert!(
+        (s.q_mm[0] - 10.0).abs() < 0.02 && (s.q_mm[1] + 8.0).abs() < 0.02,
+        "{s:?}"
     );
 }
 
@@ -156,7 +169,7 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
     use hvs::runtime::ports::{self, ServoStateMsg};
     let instance = format!("test-servo-bridge-{}", std::process::id());
     let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
-    let mut bridge = actuate(&instance, &port);
+    let bridge = actuate(&instance, &port);
     let (node, _) = ports::node().unwrap();
     let name = ports::service_name(&instance, "servo-state");
     let sub = ports::subscriber(
@@ -177,11 +190,7 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
     let s = last.expect("servo-state published");
-    // rt.toml's start, (10, -8) mm, to within a tick (0.015 mm).
-    assert!(
-        (s.q_mm[0] - 10.0).abs() < 0.02 && (s.q_mm[1] + 8.0).abs() < 0.02,
-        "{s:?}"
-    );
+    assert_at_start(&s);
     assert_eq!(
         (s.holding, s.bus_faults, s.hardware_error),
         (0, 0, [0; 4]),
@@ -189,10 +198,7 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
     );
     // SIGINT: the bridge exits; the servos keep their torque on and hold the last goal, and
     // their own Bus Watchdog notices the silent bus.
-    let mut child = bridge.0.take().unwrap();
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    assert!(child.wait().unwrap().success());
+    end_with(bridge, libc::SIGINT);
     std::thread::sleep(std::time::Duration::from_millis(300));
     let timing = ReplyTiming {
         baud: 1_000_000,
@@ -235,7 +241,7 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
     let instance = format!("test-servo-faults-{}", std::process::id());
     let (emu, port) = emulator_of(config, &instance);
     let timing = std::env::temp_dir().join(format!("{instance}-bus-timing.json"));
-    let mut bridge = actuate_of(config, &instance, &port, &timing);
+    let bridge = actuate_of(config, &instance, &port, &timing);
     let (node, _) = ports::node().unwrap();
     let name = ports::service_name(&instance, "servo-state");
     let sub = ports::subscriber(
@@ -251,10 +257,7 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
             held |= s.holding != 0;
             overload |= s.hardware_error[3] & 0x20 != 0 && s.holding != 0;
             // Never a wrong position: nothing is commanded, the servos stay at the start.
-            assert!(
-                (s.q_mm[0] - 10.0).abs() < 0.02 && (s.q_mm[1] + 8.0).abs() < 0.02,
-                "{s:?}"
-            );
+            assert_at_start(&s);
             last = Some(s);
         }
         if last.is_some_and(|s| s.cycle > 1_500) {
@@ -279,10 +282,7 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
         (0, 0, [0; 4]),
         "recovered: {s:?}"
     );
-    let mut child = bridge.0.take().unwrap();
-    // SAFETY: kill(2) on our own child.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    assert!(child.wait().unwrap().success());
+    end_with(bridge, libc::SIGINT);
     let run: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&timing).unwrap()).unwrap();
     let _ = std::fs::remove_file(&timing);
