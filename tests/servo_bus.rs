@@ -235,8 +235,9 @@ fn actuate_of(config: &str, instance: &str, port: &str, timing_out: &std::path::
 fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
     let _one = one_at_a_time();
     use hvs::runtime::ports::{self, ServoStateMsg};
-    // rt-dynamixel-faults.toml: servo 2 silent for 4 cycles, a corrupt and a late reply, an
-    // overload of servo 4 (rebooted after 200 ms), then the bus cut longer than the watchdog.
+    // rt-dynamixel-faults.toml: servo 2 silent, servo 3 corrupt, servo 1 late, 4 cycles each
+    // (SYNC READ and retry); an overload of servo 4 (rebooted after 200 ms); then the bus cut
+    // for longer than the servos' watchdog. Each one holds, then recovers.
     let config = "rt-dynamixel-faults.toml";
     let instance = format!("test-servo-faults-{}", std::process::id());
     let (emu, port) = emulator_of(config, &instance);
@@ -272,9 +273,9 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
         overload,
         "servo 4's overload is seen (alert bit, register 70) and held"
     );
-    // 8 dropped + 1 corrupt + 1 late + a cut of 100 packets (~33 cycles x 4 servos).
-    assert!(s.bus_faults >= 100, "{s:?}");
-    assert!(s.retries >= 4, "{s:?}");
+    // 3 x 8 lost replies + a cut of 100 packets (~33 cycles x 4 servos).
+    assert!(s.bus_faults >= 120, "{s:?}");
+    assert!(s.retries >= 12, "{s:?}");
     // Servo 4 rebooted and re-armed; the four watchdogs that fired in the cut re-armed.
     assert!(s.recoveries >= 5, "{s:?}");
     assert_eq!(
@@ -286,7 +287,9 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
     let run: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&timing).unwrap()).unwrap();
     let _ = std::fs::remove_file(&timing);
-    assert!(run["holding_cycles"].as_u64().unwrap() >= 4, "{run}");
+    // drop, crc, delay, hwerror, disconnect: five separate holds.
+    assert!(run["holds"].as_u64().unwrap() >= 5, "{run}");
+    assert!(run["holding_cycles"].as_u64().unwrap() >= 5 * 2, "{run}");
     assert_eq!(run["bus_faults"].as_u64(), Some(s.bus_faults), "{run}");
     assert!(run["cycle_us"]["p50"].as_f64().unwrap() > 0.0, "{run}");
     stop(emu);

@@ -34,6 +34,8 @@ pub struct BusRun {
     /// Cycles that ran past the next cycle's start.
     pub overruns: u64,
     pub holding_cycles: u64,
+    /// Holds begun (a hold lasts from a fault to the clean cycle that ends it).
+    pub holds: u64,
     pub bus_faults: u64,
     pub retries: u32,
     pub recoveries: u32,
@@ -140,8 +142,8 @@ pub fn actuate(
     let command_name = rt_cfg.service("command");
     let mut board: Option<CommandReader> = None;
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(d.bus_rate_hz));
-    let (mut cycles, mut overruns, mut holding_cycles) = (0u64, 0u64, 0u64);
-    let mut last = None;
+    let (mut cycles, mut overruns, mut holding_cycles, mut holds) = (0u64, 0u64, 0u64, 0u64);
+    let mut last: Option<ServoStateMsg> = None;
     while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
         if board.is_none() && cycles.is_multiple_of(COMMAND_BOARD_RETRY_CYCLES) {
             board = CommandReader::open(&node, &command_name).ok();
@@ -153,6 +155,7 @@ pub fn actuate(
         ports::send(&publ, state, &state_name)?;
         cycles += 1;
         holding_cycles += u64::from(state.holding);
+        holds += u64::from(state.holding != 0 && last.is_none_or(|l| l.holding == 0));
         overruns += u64::from(rt::monotonic_ns() > clock.next_ns());
         last = Some(state);
         rt::sleep_until_ns(clock.next_ns());
@@ -175,6 +178,7 @@ pub fn actuate(
         cycle_us: LatencySummary::of(&t.cycle),
         overruns,
         holding_cycles,
+        holds,
         bus_faults: s.bus_faults,
         retries: s.retries,
         recoveries: s.recoveries,

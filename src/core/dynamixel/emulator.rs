@@ -25,6 +25,11 @@ const FACTORY_FIRMWARE: u8 = 46;
 const FACTORY_MAX_POSITION: u32 = 4095;
 /// No-load speed at 12 V: 57 rev/min, in ticks per second.
 const MAX_VELOCITY_TICKS_PER_S: f64 = 57.0 / 60.0 * 4096.0;
+/// Present Load (0.1 % of the stall torque) of a moving horn: friction plus a viscous part
+/// that reaches `LOAD_VISCOUS_PERMILLE` at the no-load speed (an unloaded horn; the tendons'
+/// tension is not modelled).
+const LOAD_FRICTION_PERMILLE: f64 = 30.0;
+const LOAD_VISCOUS_PERMILLE: f64 = 120.0;
 /// Profile Velocity unit: 0.229 rev/min, in ticks per second.
 const PROFILE_VELOCITY_UNIT: f64 = 0.229 / 60.0 * 4096.0;
 /// Present Velocity unit (0.229 rev/min) in ticks per second, as for the profile.
@@ -125,6 +130,13 @@ impl Servo {
         self.set(x::PRESENT_VELOCITY, v as u32);
         let moving = u32::from(self.velocity != 0.0);
         self.set(x::MOVING, moving);
+        let load = if self.velocity == 0.0 {
+            0.0
+        } else {
+            self.velocity.signum() * LOAD_FRICTION_PERMILLE
+                + LOAD_VISCOUS_PERMILLE * self.velocity / MAX_VELOCITY_TICKS_PER_S
+        };
+        self.set(x::PRESENT_LOAD, u32::from(load.round() as i16 as u16));
     }
 
     /// Moves towards Goal Position for `dt_s` at the profile velocity (torque on, no fault).
@@ -488,7 +500,12 @@ mod tests {
         b.advance(10_000_000); // 10 ms at 57 rev/min is about 39 ticks
         let p1 = b.servo(1).unwrap().position_ticks();
         assert!((2085..=2090).contains(&p1), "{p1}");
+        // Moving at full speed: friction plus the viscous part, signed with the motion.
+        let load = |b: &ServoBus, id| b.servo(id).unwrap().get(x::PRESENT_LOAD) as u16 as i16;
+        assert_eq!((load(&b, 1), load(&b, 2)), (150, -150));
         b.advance(1_000_000_000);
+        b.advance(1_001_000_000); // arrived in the step before: at rest now
+        assert_eq!(load(&b, 1), 0, "at rest");
         let r = send(
             &mut b,
             &packet(|o| protocol::sync_read(o, 132, 4, &[1, 2, 3, 4])),
