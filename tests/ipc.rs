@@ -74,6 +74,7 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
             t_ns: 0,
             q_mm: q1,
             q_rest_mm: q1,
+            ..Default::default()
         })
         .unwrap();
 
@@ -90,6 +91,7 @@ fn capture_renders_the_plant_pose_into_shared_memory_read_in_place() {
                 t_ns: 0,
                 q_mm: q_now,
                 q_rest_mm: q_now,
+                ..Default::default()
             })
             .unwrap();
         let Some(sample) = sub.receive().unwrap() else {
@@ -180,6 +182,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
                 t_ns: 0,
                 q_mm: q,
                 q_rest_mm: q,
+                ..Default::default()
             })
             .unwrap();
         std::thread::sleep(Duration::from_millis(5));

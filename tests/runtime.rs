@@ -38,30 +38,6 @@ fn summary(out: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&common::read(&out.join("summary.json"))).unwrap()
 }
 
-/// Pids of live processes whose command line contains all of `words`.
-fn pids_with(words: &[&str]) -> Vec<i32> {
-    let mut out = Vec::new();
-    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<String> = cmd
-            .split(|b| *b == 0)
-            .map(|a| String::from_utf8_lossy(a).into_owned())
-            .collect();
-        let zombie = std::fs::read_to_string(entry.path().join("stat"))
-            .map(|s| s.contains(") Z "))
-            .unwrap_or(true);
-        if !zombie && words.iter().all(|w| args.iter().any(|a| a == w)) {
-            out.push(pid);
-        }
-    }
-    out
-}
-
 fn is_root() -> bool {
     // SAFETY: plain getter.
     unsafe { libc::geteuid() == 0 }
@@ -104,7 +80,7 @@ fn run_through_the_servo_bus_completes_scenario2() {
     }
     assert!(bus["cycle_us"]["max"].as_f64().unwrap() > 0.0, "{bus}");
     assert!(
-        pids_with(&["--instance", &instance]).is_empty(),
+        common::pids_with(&["--instance", &instance]).is_empty(),
         "no process of the run is left"
     );
 }
@@ -192,7 +168,7 @@ fn a_killed_estimator_is_restarted_and_servoing_completes() {
     let t0 = Instant::now();
     let words = ["infer", "--instance", instance.as_str(), "dlbvs"];
     let victim = loop {
-        if let Some(&pid) = pids_with(&words).first() {
+        if let Some(&pid) = common::pids_with(&words).first() {
             break pid;
         }
         assert!(
@@ -206,7 +182,7 @@ fn a_killed_estimator_is_restarted_and_servoing_completes() {
     assert_eq!(unsafe { libc::kill(victim, libc::SIGKILL) }, 0);
     let t1 = Instant::now();
     let restarted = loop {
-        if let Some(&pid) = pids_with(&words).iter().find(|&&p| p != victim) {
+        if let Some(&pid) = common::pids_with(&words).iter().find(|&&p| p != victim) {
             break pid;
         }
         assert!(
@@ -230,7 +206,7 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
     let mut run = hvs_run(&instance, 120.0, &out);
     let t0 = Instant::now();
     let control = ["control", "--instance", instance.as_str()];
-    while pids_with(&control).is_empty() {
+    while common::pids_with(&control).is_empty() {
         assert!(
             t0.elapsed() < Duration::from_secs(20),
             "control did not start"
@@ -238,7 +214,7 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
         std::thread::sleep(Duration::from_millis(20));
     }
     std::thread::sleep(Duration::from_secs(2));
-    let children = pids_with(&["--instance", instance.as_str()]);
+    let children = common::pids_with(&["--instance", instance.as_str()]);
     assert!(children.len() >= 5, "{children:?}");
     // SAFETY: kill(2) on our own child.
     assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGINT) }, 0);
@@ -247,7 +223,7 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
         let alive: Vec<i32> = children
             .iter()
             .copied()
-            .filter(|p| *p != run.id() as i32 && pids_with(&[]).contains(p))
+            .filter(|p| *p != run.id() as i32 && common::pids_with(&[]).contains(p))
             .collect();
         if alive.is_empty() {
             break;

@@ -364,3 +364,66 @@ fn the_servo_bench_measures_a_bus_cycle_no_faster_than_its_wire_time() {
         assert!(r["failed_cycles"].as_u64().unwrap() < 40, "{r}");
     }
 }
+
+#[test]
+fn the_bridge_holds_a_stale_command_and_follows_again_when_commands_are_fresh() {
+    use hvs::runtime::ports::{self, CommandMsg, CommandWriter, ServoStateMsg};
+    use std::time::{Duration, Instant};
+    let _one = one_at_a_time();
+    let instance = format!("test-servo-stale-{}", std::process::id());
+    let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
+    let _bridge = actuate(&instance, &port);
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "servo-state");
+    let sub = ports::subscriber(
+        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let board = ports::service_name(&instance, "command");
+    let command = |cycle, q1| CommandMsg {
+        cycle,
+        t_ns: hvs::runtime::rt::monotonic_ns(),
+        q_mm: [q1, -8.0],
+    };
+    let mut writer = CommandWriter::create(&node, &board, command(0, 10.0)).unwrap();
+    // Drives the board for `for_s` at q1 (fresh stamps every 2 ms, or none when `silent`) and
+    // returns every servo-state seen.
+    let mut cycle = 0;
+    let mut drive = |writer: &mut CommandWriter, q1: f64, for_s: f64, silent: bool| {
+        let (t0, mut seen) = (Instant::now(), Vec::new());
+        while t0.elapsed() < Duration::from_secs_f64(for_s) {
+            if !silent {
+                cycle += 1;
+                writer.write(command(cycle, q1));
+            }
+            while let Some(s) = ports::receive(&sub, &name).unwrap() {
+                seen.push(*s.payload());
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        seen
+    };
+    let seen = drive(&mut writer, 10.5, 1.5, false);
+    let s = *seen.last().expect("servo-state");
+    assert!((s.q_mm[0] - 10.5).abs() < 0.02, "follows: {s:?}");
+    assert!(seen.iter().all(|s| s.command_stale == 0 && s.holding == 0));
+    // control "dies": no fresh command for 0.4 s (rt.toml: command_max_age_ms = 50).
+    let seen = drive(&mut writer, 10.5, 0.4, true);
+    let s = *seen.last().unwrap();
+    assert_eq!(
+        (s.command_stale, s.holding),
+        (1, 1),
+        "held and flagged: {s:?}"
+    );
+    assert!(
+        (s.q_mm[0] - 10.5).abs() < 0.02,
+        "holds the last goal: {s:?}"
+    );
+    // Fresh commands again: the bridge opens the board again and follows.
+    let seen = drive(&mut writer, 11.0, 1.5, false);
+    let s = *seen.last().unwrap();
+    assert_eq!((s.command_stale, s.holding), (0, 0), "{s:?}");
+    assert!((s.q_mm[0] - 11.0).abs() < 0.02, "follows again: {s:?}");
+    stop(emu);
+}

@@ -205,7 +205,7 @@ fn a_thousand_bus_cycles_of_the_servo_bridge_allocate_nothing() {
     }
     bus.timing.return_delay_us = 0;
     let map = ServoMap::from(&runtime.config.robot);
-    let mut bridge = Bridge::new(d, map, start, 0);
+    let mut bridge = Bridge::new(d, map, start, 0, u64::MAX);
     let period = std::time::Duration::from_micros(5_000);
     let mut counted = 0u64;
     let mut last = None;

@@ -28,6 +28,10 @@ pub struct RuntimeConfig {
     pub estimate_deadline_ms: f64,
     /// Telemetry samples of slack between the control loop and the recorder.
     pub telemetry_depth: usize,
+    /// The plant and the servo bridge hold and flag when the newest command is older than this
+    /// (control died or hangs); a new `control` takes over from the last command.
+    #[serde(default = "default_command_max_age_ms")]
+    pub command_max_age_ms: f64,
     pub plant: PlantConfig,
     /// What the commands drive: the simulated plant, or the servo bus through `hvs actuate`.
     #[serde(default)]
@@ -214,6 +218,10 @@ fn check_sched(c: &Checker<'_>, section: &str, s: &SchedConfig) -> Result<(), Co
     Ok(())
 }
 
+fn default_command_max_age_ms() -> f64 {
+    50.0
+}
+
 impl Validate for RuntimeConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.name("instance", &self.instance)?;
@@ -265,6 +273,17 @@ impl Validate for RuntimeConfig {
             }
         }
         let period_us = 1e6 / self.control_rate_hz;
+        if !(self.command_max_age_ms * 1e3 > 2.0 * period_us && self.command_max_age_ms <= 10_000.0)
+        {
+            return Err(c.error(
+                "command_max_age_ms",
+                self.command_max_age_ms,
+                format!(
+                    "more than two control periods ({:.3} ms) and at most 10000 ms",
+                    2.0 * period_us / 1e3
+                ),
+            ));
+        }
         for (field, value) in [
             ("control.spin_us", Some(self.control.spin_us)),
             ("control.phase_us", self.control.phase_us),

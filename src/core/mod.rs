@@ -2,6 +2,7 @@
 //! files, file system, clock or inter-process communication in here.
 
 pub mod camera;
+pub mod command_watchdog;
 pub mod control;
 pub mod dlbvs;
 pub mod dynamixel;

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use super::bridge::Bridge;
 use super::control::LatencySummary;
-use super::ports::{self, CommandReader, ServoStateMsg};
+use super::ports::{self, CommandInput, ServoStateMsg};
 use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
 use crate::config::period_ns;
@@ -132,27 +132,32 @@ pub fn actuate(
         port.display(),
         d.baud
     );
-    let mut bridge = Bridge::new(d, map, start, watchdog_units(d.bus_watchdog_ms));
+    let mut bridge = Bridge::new(
+        d,
+        map,
+        start,
+        watchdog_units(d.bus_watchdog_ms),
+        crate::config::ms_to_ns(rt_cfg.rt.command_max_age_ms),
+    );
     let (node, _) = ports::node()?;
     let state_name = rt_cfg.service("servo-state");
     let publ = ports::publisher(
         &ports::latest_only::<ServoStateMsg>(&node, &state_name)?,
         &state_name,
     )?;
-    let command_name = rt_cfg.service("command");
-    let mut board: Option<CommandReader> = None;
+    let mut input = CommandInput::new(rt_cfg.service("command"), COMMAND_BOARD_RETRY_CYCLES);
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(d.bus_rate_hz));
     let (mut cycles, mut overruns, mut holding_cycles, mut holds) = (0u64, 0u64, 0u64, 0u64);
     let mut last: Option<ServoStateMsg> = None;
     while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
-        if board.is_none() && cycles.is_multiple_of(COMMAND_BOARD_RETRY_CYCLES) {
-            board = CommandReader::open(&node, &command_name).ok();
-        }
-        let command = board.as_ref().map(CommandReader::read);
+        let command = input.poll(&node, cycles);
         let now_ns = rt::monotonic_ns();
         let budget = Duration::from_nanos(clock.next_ns().saturating_sub(now_ns));
         let state = bridge.cycle(&mut bus, command, now_ns, Instant::now() + budget);
         ports::send(&publ, state, &state_name)?;
+        if state.command_stale != 0 {
+            input.release(); // see `ports::CommandInput`; the goals stay
+        }
         cycles += 1;
         holding_cycles += u64::from(state.holding);
         holds += u64::from(state.holding != 0 && last.is_none_or(|l| l.holding == 0));

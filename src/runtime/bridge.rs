@@ -11,6 +11,7 @@ use std::time::Instant;
 use super::ports::{CommandMsg, ServoStateMsg};
 use super::rt::Histogram;
 use crate::config::DynamixelConfig;
+use crate::core::command_watchdog::{CommandFreshness, CommandWatchdog};
 use crate::core::dynamixel::xl430 as x;
 use crate::core::kinematics::{ServoMap, TendonMm};
 use crate::io::dynamixel::{Bus, BusError, Reply};
@@ -65,17 +66,20 @@ pub struct Bridge {
     recovery: [Recovery; 4],
     /// The hold came from bus faults (the bus may have been cut: check the watchdogs).
     bus_hold: bool,
+    watchdog: CommandWatchdog,
     pub timing: BusTiming,
     state: ServoStateMsg,
 }
 
 impl Bridge {
-    /// `bus_watchdog` in the register's 20 ms units.
+    /// `bus_watchdog` in the register's 20 ms units; a command older than `command_max_age_ns`
+    /// is not followed (held and flagged).
     pub fn new(
         d: &DynamixelConfig,
         map: ServoMap,
         start_ticks: [u32; 4],
         bus_watchdog: u8,
+        command_max_age_ns: u64,
     ) -> Self {
         Self {
             ids: d.ids,
@@ -88,6 +92,7 @@ impl Bridge {
             last_command_cycle: 0,
             recovery: [Recovery::Healthy; 4],
             bus_hold: false,
+            watchdog: CommandWatchdog::new(command_max_age_ns),
             timing: BusTiming::new(),
             state: ServoStateMsg {
                 cycle: 0,
@@ -96,7 +101,8 @@ impl Bridge {
                 present_ticks: start_ticks.map(|t| t as i32),
                 hardware_error: [0; 4],
                 holding: 0,
-                _reserved: [0; 3],
+                command_stale: 0,
+                _reserved: [0; 2],
                 bus_faults: 0,
                 consecutive_faults: 0,
                 refused_commands: 0,
@@ -115,8 +121,14 @@ impl Bridge {
         self.state
     }
 
-    /// Takes a new command unless holding; one outside the tendon limits is refused.
-    fn accept(&mut self, command: Option<CommandMsg>) {
+    /// Takes a new command unless holding; one outside the tendon limits is refused, and one
+    /// older than the limit is not followed (the goals stay).
+    fn accept(&mut self, command: Option<CommandMsg>, now_ns: u64) {
+        let freshness = self.watchdog.check(now_ns, command.map(|c| c.t_ns));
+        self.state.command_stale = u8::from(freshness == CommandFreshness::Stale);
+        if freshness != CommandFreshness::Fresh {
+            return;
+        }
         let Some(c) = command.filter(|c| c.cycle != self.last_command_cycle) else {
             return;
         };
@@ -141,7 +153,7 @@ impl Bridge {
     ) -> ServoStateMsg {
         let t0 = Instant::now();
         bus.set_deadline(Some(deadline));
-        self.accept(command);
+        self.accept(command, now_ns);
         let t1 = Instant::now();
         let goals = [0, 1, 2, 3].map(|k| (self.ids[k], self.goals[k]));
         let write_fault = u32::from(bus.sync_write4(x::GOAL_POSITION, &goals).is_err());
@@ -240,7 +252,8 @@ impl Bridge {
         let servo_fault = alert || s.hardware_error.iter().any(|&e| e != 0) || recovering;
         let bus_fault = s.consecutive_faults >= self.max_consecutive_faults;
         self.bus_hold |= bus_fault;
-        s.holding = u8::from(servo_fault || bus_fault || (s.holding != 0 && unread));
+        let stale = s.command_stale != 0;
+        s.holding = u8::from(servo_fault || bus_fault || stale || (s.holding != 0 && unread));
     }
 
     /// Recovery work (outside the cycle's budget: it runs only after a fault).

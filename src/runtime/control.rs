@@ -124,6 +124,10 @@ pub struct ControlLoop {
     decisions: u64,
 }
 
+/// How long a new control waits, beyond the actuator side's command age, for a board held by a
+/// dead writer to be released.
+const BOARD_RELEASE_WAIT: Duration = Duration::from_secs(2);
+
 /// The plant's newest rest pose within `PLANT_STATE_WAIT`, else `fallback`.
 fn start_pose(
     node: &ports::IpcNode,
@@ -142,6 +146,28 @@ fn start_pose(
     Ok(fallback)
 }
 
+/// Creates the command board, or takes it over from a `control` that died (its last command
+/// returned). An entry still held by the dead writer (iceoryx2 #2008) is waited out until the
+/// actuator side, seeing the command go stale, releases the board and the service goes away.
+fn take_command_board(
+    rt_cfg: &Runtime,
+    initial: CommandMsg,
+) -> Result<(CommandWriter, Option<CommandMsg>), RuntimeError> {
+    let (node, _) = ports::node()?;
+    let name = rt_cfg.service("command");
+    let wait_ns = ms_to_ns(rt_cfg.rt.command_max_age_ms) + BOARD_RELEASE_WAIT.as_nanos() as u64;
+    let t0 = rt::monotonic_ns();
+    loop {
+        match CommandWriter::open_or_create(&node, &name, initial) {
+            Err(ports::IpcError::OrphanedBoard { .. }) if rt::monotonic_ns() - t0 < wait_ns => {
+                std::thread::sleep(Duration::from_millis(5));
+                ports::cleanup_dead_nodes()?;
+            }
+            r => return Ok(r?),
+        }
+    }
+}
+
 impl ControlLoop {
     /// Opens the services and builds the control task, starting from the plant's newest state
     /// (waits up to 0.5 s for one, else rt.toml's start).
@@ -157,13 +183,27 @@ impl ControlLoop {
         );
         let est_ibvs = ports::latest_only::<EstimateMsg>(&node, &ibvs_name)?;
         let est_dlbvs = ports::latest_only::<EstimateMsg>(&node, &dlbvs_name)?;
-        let start = start_pose(&node, rt_cfg, TendonMm::from(rt_cfg.rt.plant.start_q_mm))?;
+        let pose = start_pose(&node, rt_cfg, TendonMm::from(rt_cfg.rt.plant.start_q_mm))?;
         let initial = CommandMsg {
             cycle: 0,
             t_ns: rt::monotonic_ns(),
-            q_mm: start.into(),
+            q_mm: pose.into(),
         };
-        let mut command = CommandWriter::create(&node, &rt_cfg.service("command"), initial)?;
+        let (mut command, taken_over) = take_command_board(rt_cfg, initial)?;
+        // Taking over from a control that died: go on from its last command (where the actuator
+        // side holds), not from the pose the robot has not reached yet.
+        let robot = crate::core::kinematics::Tdcr::from(&rt_cfg.config.robot);
+        let start = match taken_over.map(|c| TendonMm::from(c.q_mm)) {
+            Some(q) if robot.within_limits(&q) => {
+                tracing::info!("control: took over the command board at q = {:?} mm", q);
+                q
+            }
+            _ => pose,
+        };
+        let initial = CommandMsg {
+            q_mm: start.into(),
+            ..initial
+        };
         // One ring per control loop, alive for the process (the producer needs 'static).
         let ring: &'static mut heapless::spsc::Queue<TelemetryMsg, TELEMETRY_RING> =
             Box::leak(Box::new(heapless::spsc::Queue::new()));

@@ -2,12 +2,14 @@
 //! first-order lag ([`ServoLag`]); actuator noise and impacts are added as in the lockstep
 //! simulator ([`LockstepPlant`], clocked by plant cycles); the pose is published at
 //! `plant.rate_hz`. Commands that are not finite or outside the tendon limits are refused (the
-//! servos keep their last setpoint).
+//! servos keep their last setpoint), and so is a command older than `command_max_age_ms` (the
+//! plant holds and flags it in its state until a fresh one comes, e.g. from a new `control`).
 
-use super::ports::{self, CommandReader, PlantStateMsg};
+use super::ports::{self, CommandInput, PlantStateMsg};
 use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
-use crate::config::period_ns;
+use crate::config::{ms_to_ns, period_ns};
+use crate::core::command_watchdog::{CommandFreshness, CommandWatchdog};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::plant::{LockstepPlant, ServoLag};
 
@@ -26,7 +28,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
     )?;
     // The command blackboard appears when the control process starts; until then (and if it
     // never does) the servos hold the start pose.
-    let mut board: Option<CommandReader> = None;
+    let mut input = CommandInput::new(command_name, COMMAND_BOARD_RETRY_CYCLES);
     let mut last_cycle = 0u64;
     let pc = &rt_cfg.rt.plant;
     let start = TendonMm::from(pc.start_q_mm);
@@ -42,12 +44,14 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
     let mut clock = Periodic::new(rt::monotonic_ns(), period);
     let mut cycles = 0u64;
     let mut refused = 0u64;
+    let mut watchdog = CommandWatchdog::new(ms_to_ns(rt_cfg.rt.command_max_age_ms));
     while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
-        if board.is_none() && cycles.is_multiple_of(COMMAND_BOARD_RETRY_CYCLES) {
-            board = CommandReader::open(&node, &command_name).ok();
+        let command = input.poll(&node, cycles);
+        let freshness = watchdog.check(rt::monotonic_ns(), command.map(|c| c.t_ns));
+        if freshness == CommandFreshness::Stale {
+            input.release(); // the setpoint stays until a fresh command comes
         }
-        if let Some(reader) = &board {
-            let c = reader.read();
+        if let Some(c) = command.filter(|_| freshness == CommandFreshness::Fresh) {
             if c.cycle != last_cycle {
                 last_cycle = c.cycle;
                 let cmd = TendonMm::from(c.q_mm);
@@ -65,6 +69,9 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
             t_ns: rt::monotonic_ns(),
             q_mm: pose.q_mm.into(),
             q_rest_mm: pose.q_rest_mm.into(),
+            command_stale: u32::from(freshness == CommandFreshness::Stale),
+            stale_events: watchdog.stale_events as u32,
+            refused_commands: refused,
         };
         ports::send(&publ, state, &state_name)?;
         cycles += 1;
@@ -73,6 +80,13 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
     }
     if refused > 0 {
         tracing::warn!("plant: refused {refused} invalid command(s)");
+    }
+    if watchdog.stale_events > 0 {
+        tracing::warn!(
+            "plant: the command went stale {} time(s) (older than {} ms): held",
+            watchdog.stale_events,
+            rt_cfg.rt.command_max_age_ms
+        );
     }
     Ok(cycles)
 }

@@ -161,6 +161,7 @@ pub fn plant_serial(
                 t_ns: now,
                 q_mm: pose.q_mm.into(),
                 q_rest_mm: pose.q_rest_mm.into(),
+                ..PlantStateMsg::default()
             };
             ports::send(&publ, state, &state_name)?;
             cycles += 1;

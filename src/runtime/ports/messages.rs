@@ -103,7 +103,7 @@ impl TryFrom<&EstimateMsg> for Estimate {
 }
 
 /// The tendon configuration of the (simulated or real) robot.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("hvs::PlantStateMsg")]
 #[repr(C)]
 pub struct PlantStateMsg {
@@ -113,6 +113,11 @@ pub struct PlantStateMsg {
     /// Where the robot rests without the noise (servo output plus impact displacements): the
     /// pose task completion is judged on, as in the lockstep simulator.
     pub q_rest_mm: [f64; 2],
+    /// 1 while the plant holds because the newest command is older than `command_max_age_ms`.
+    pub command_stale: u32,
+    /// Times the command went stale so far, and commands refused (non-finite or out of limits).
+    pub stale_events: u32,
+    pub refused_commands: u64,
 }
 
 /// The command to the actuators, published every control cycle.
@@ -137,9 +142,12 @@ pub struct ServoStateMsg {
     pub present_ticks: [i32; 4],
     /// Hardware Error Status per servo (0: none).
     pub hardware_error: [u8; 4],
-    /// 1 while the bridge holds the last command (a servo fault or too many bus faults).
+    /// 1 while the bridge holds the last command (a servo fault, too many bus faults, or a
+    /// stale command).
     pub holding: u8,
-    pub _reserved: [u8; 3],
+    /// 1 while the newest command is older than `command_max_age_ms` (control died or hangs).
+    pub command_stale: u8,
+    pub _reserved: [u8; 2],
     /// Lost or corrupt replies so far (retried or not), and bus cycles in a row now that left
     /// a servo unread.
     pub bus_faults: u64,

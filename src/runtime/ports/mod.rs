@@ -46,6 +46,11 @@ pub enum IpcError {
         #[source]
         source: PortCause,
     },
+    /// The command board's entry is still marked as written by a `control` that died (iceoryx2
+    /// #2008: a killed writer's entry handle is never released while the service lives); the
+    /// actuator side releases the board when the command goes stale, which removes the service.
+    #[error("iceoryx2 service `{service}`: its command entry is held by a dead writer; waiting for the actuator side to release the board")]
+    OrphanedBoard { service: String },
     #[error("camera.toml gives {width_px}x{height_px} RGB ({bytes} bytes), more than the frame service carries ({FRAME_CAPACITY_BYTES} bytes)")]
     FrameTooLarge {
         width_px: u32,
@@ -77,6 +82,15 @@ pub fn node() -> Result<(IpcNode, usize), IpcError> {
     // iceoryx2 warns on every start that no config file exists; the defaults are what we use.
     // IOX2_LOG_LEVEL still overrides.
     set_log_level_from_env_or(LogLevel::Error);
+    let cleaned = cleanup_dead_nodes()?;
+    let node = NodeBuilder::new()
+        .create::<Service>()
+        .map_err(port_err("(node)", "create the node"))?;
+    Ok((node, cleaned))
+}
+
+/// Removes the resources of nodes whose processes died; how many.
+pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
     let mut cleaned = 0;
     let list = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -87,10 +101,7 @@ pub fn node() -> Result<(IpcNode, usize), IpcError> {
         CallbackProgression::Continue
     });
     list.map_err(port_err("(nodes)", "list the nodes"))?;
-    let node = NodeBuilder::new()
-        .create::<Service>()
-        .map_err(port_err("(node)", "create the node"))?;
-    Ok((node, cleaned))
+    Ok(cleaned)
 }
 
 /// A node that leaves SIGINT/SIGTERM alone (for a helper thread of a process that has its own).
@@ -288,9 +299,92 @@ impl CommandWriter {
         })
     }
 
+    /// Takes over the command blackboard `name` if it exists (the actuator side keeps it open
+    /// after a `control` died: its dead writer was cleaned up with the dead node), returning the
+    /// last command written there; creates it with `initial` otherwise. Fails while another
+    /// live `control` writes it.
+    pub fn open_or_create(
+        node: &IpcNode,
+        name: &str,
+        initial: CommandMsg,
+    ) -> Result<(Self, Option<CommandMsg>), IpcError> {
+        let service_name = to_service_name(name)?;
+        let Ok(board) = node
+            .service_builder(&service_name)
+            .blackboard_opener::<u64>()
+            .open()
+        else {
+            return Ok((Self::create(node, name, initial)?, None));
+        };
+        let writer = board.writer_builder().create().map_err(port_err(
+            name,
+            "take over the writer (is another control running?)",
+        ))?;
+        let entry = writer
+            .entry::<CommandMsg>(&COMMAND_KEY)
+            .map_err(port_err(name, "open the command entry"))?;
+        let reader = board
+            .reader_builder()
+            .create()
+            .map_err(port_err(name, "create a reader"))?;
+        let last = *reader
+            .entry::<CommandMsg>(&COMMAND_KEY)
+            .map_err(port_err(name, "read the command entry"))?
+            .get();
+        Ok((
+            Self {
+                entry,
+                _writer: writer,
+                _board: board,
+            },
+            Some(last),
+        ))
+    }
+
     /// Overwrites the command in place.
     pub fn write(&mut self, command: CommandMsg) {
         self.entry.update_with_copy(command);
+    }
+}
+
+/// The actuator side's hold on the command board: opened once control created it (retried every
+/// `retry_cycles`), released when its command has gone stale so that a new control can create
+/// it afresh (iceoryx2 #2008, see [`IpcError::OrphanedBoard`]); the last command read is kept,
+/// so a released board's command stays stale until a fresh one comes.
+pub struct CommandInput {
+    name: String,
+    retry_cycles: u64,
+    board: Option<CommandReader>,
+    last: Option<CommandMsg>,
+}
+
+impl CommandInput {
+    pub fn new(name: String, retry_cycles: u64) -> Self {
+        Self {
+            name,
+            retry_cycles: retry_cycles.max(1),
+            board: None,
+            last: None,
+        }
+    }
+
+    /// The newest command at cycle `cycle` (None before control ever wrote one).
+    pub fn poll(&mut self, node: &IpcNode, cycle: u64) -> Option<CommandMsg> {
+        if self.board.is_none() && cycle.is_multiple_of(self.retry_cycles) {
+            self.board = CommandReader::open(node, &self.name).ok();
+        }
+        if let Some(b) = &self.board {
+            self.last = Some(b.read());
+        }
+        self.last
+    }
+
+    /// Lets go of the board (its writer died or hangs); the resources of dead nodes are removed
+    /// so that the service goes away once nobody else holds it.
+    pub fn release(&mut self) {
+        if self.board.take().is_some() {
+            let _ = cleanup_dead_nodes();
+        }
     }
 }
 

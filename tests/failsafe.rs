@@ -1,0 +1,110 @@
+//! Fail-safe behaviour between real processes: the actuator side holds and flags a stale command
+//! when `control` dies, and a new `control` takes over the command board and resumes servoing.
+
+mod common;
+
+use std::process::{Child, Command};
+use std::time::{Duration, Instant};
+
+use hvs::runtime::ports::{self, PlantStateMsg};
+
+/// A child process killed when the test ends, however it ends.
+struct Guard(Child);
+
+impl Drop for Guard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn hvs(instance: &str, args: &[&str]) -> Guard {
+    Guard(
+        Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(args)
+            .args(["--instance", instance, "--config"])
+            .arg(common::config_dir().join("rt.toml"))
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// Waits up to `within` for a plant state that satisfies `done`; returns it.
+fn plant_until(
+    sub: &ports::Subscriber<PlantStateMsg>,
+    within: Duration,
+    mut done: impl FnMut(&PlantStateMsg) -> bool,
+) -> Option<PlantStateMsg> {
+    let t0 = Instant::now();
+    while t0.elapsed() < within {
+        while let Some(s) = ports::receive(sub, "plant").unwrap() {
+            let s = *s.payload();
+            if done(&s) {
+                return Some(s);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    None
+}
+
+fn inf_norm(q: [f64; 2]) -> f64 {
+    q[0].abs().max(q[1].abs())
+}
+
+#[test]
+fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
+    let instance = format!("test-failsafe-{}", std::process::id());
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "plant");
+    let sub = ports::subscriber(
+        &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let _plant = hvs(&instance, &["plant"]);
+    let _capture = hvs(&instance, &["capture"]);
+    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
+    let mut control = hvs(&instance, &["control", "--method", "dlbvs"]);
+    // Scenario 2's start (10, -8) mm: kill control once it is on its way to q* = 0.
+    let moving = plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 9.0
+    })
+    .expect("control servoes");
+    assert_eq!(moving.command_stale, 0);
+    control.0.kill().unwrap();
+    let t_kill = Instant::now();
+    let _ = control.0.wait();
+    // rt.toml: command_max_age_ms = 50; the plant flags it at the first cycle past that.
+    let stale = plant_until(&sub, Duration::from_secs(2), |s| s.command_stale == 1)
+        .expect("the plant flags the stale command");
+    let flagged_after = t_kill.elapsed();
+    assert!(
+        flagged_after < Duration::from_millis(500),
+        "{flagged_after:?}"
+    );
+    assert_eq!(stale.stale_events, 1);
+    // Held: the setpoint no longer moves (the servo lag settles on it).
+    std::thread::sleep(Duration::from_millis(300));
+    let settled = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let later = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    assert_eq!(later.command_stale, 1);
+    let drift = inf_norm([
+        later.q_rest_mm[0] - settled.q_rest_mm[0],
+        later.q_rest_mm[1] - settled.q_rest_mm[1],
+    ]);
+    assert!(drift < 1e-3, "held: drift {drift} mm");
+    assert!(
+        inf_norm(later.q_rest_mm) > 0.5,
+        "still far from q*: {later:?}"
+    );
+    // A new control takes over the board (the plant still holds it open) and finishes the task.
+    let _control2 = hvs(&instance, &["control", "--method", "dlbvs"]);
+    plant_until(&sub, Duration::from_secs(10), |s| s.command_stale == 0)
+        .expect("fresh commands again");
+    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 0.05
+    });
+    assert!(done.is_some(), "the new control completes the task");
+}
