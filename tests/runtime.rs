@@ -243,3 +243,80 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
     let status = hvs_run(&instance, 3.0, &again).wait().unwrap();
     assert!(status.success());
 }
+
+/// Starts `hvs run` of `instance` and waits until its control process is up.
+fn run_until_control_is_up(instance: &str, out: &std::path::Path) -> Child {
+    let run = hvs_run(instance, 120.0, out);
+    let t0 = Instant::now();
+    while common::pids_with(&["control", "--instance", instance]).is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "control did not start"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    run
+}
+
+#[test]
+fn a_sigkilled_run_leaves_no_process_after_a_second() {
+    let _serial = serial();
+    let instance = format!("test-sigkill-{}", std::process::id());
+    let out = common::tmpdir("rt-sigkill");
+    let mut run = run_until_control_is_up(&instance, &out);
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(common::pids_with(&["--instance", instance.as_str()]).len() >= 5);
+    run.kill().unwrap();
+    let _ = run.wait();
+    let t0 = Instant::now();
+    // Each child gets SIGTERM from the kernel when the supervisor dies (PR_SET_PDEATHSIG).
+    loop {
+        let alive = common::pids_with(&["--instance", instance.as_str()]);
+        if alive.is_empty() {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(1),
+            "still running 1 s after SIGKILL: {alive:?}"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn a_second_run_of_the_same_instance_is_refused_and_the_first_goes_on() {
+    let _serial = serial();
+    let instance = format!("test-twice-{}", std::process::id());
+    let out = common::tmpdir("rt-twice");
+    let mut first = run_until_control_is_up(&instance, &out);
+    let second = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args([
+            "run",
+            "--instance",
+            &instance,
+            "--duration-s",
+            "5",
+            "--config",
+        ])
+        .arg(common::config_dir().join("rt.toml"))
+        .arg("--out")
+        .arg(common::tmpdir("rt-twice-2"))
+        .output()
+        .unwrap();
+    assert!(!second.status.success());
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains(&format!("instance `{instance}` is already running"))
+            && err.contains(&first.id().to_string()),
+        "{err}"
+    );
+    let controls = common::pids_with(&["control", "--instance", instance.as_str()]);
+    assert_eq!(
+        controls.len(),
+        1,
+        "the first run's control alone: {controls:?}"
+    );
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(first.id() as i32, libc::SIGINT) }, 0);
+    assert!(first.wait().unwrap().success());
+}

@@ -9,6 +9,7 @@ pub mod bridge;
 pub mod capture;
 pub mod control;
 pub mod infer;
+pub mod instance_lock;
 pub mod plant;
 pub mod ports;
 pub mod recorder;
@@ -86,6 +87,12 @@ pub enum RuntimeError {
         op: &'static str,
         #[source]
         source: std::io::Error,
+    },
+    #[error("instance `{instance}` is already running (process {holder_pid} holds {lock}); stop it or pass another --instance")]
+    InstanceBusy {
+        instance: String,
+        lock: std::path::PathBuf,
+        holder_pid: String,
     },
     #[error("cannot start `{command}`")]
     Spawn {

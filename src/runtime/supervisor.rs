@@ -32,19 +32,38 @@ fn spawn(exe: &Path, args: &[String]) -> Result<Process, RuntimeError> {
     spawn_with(exe, args, std::process::Stdio::inherit())
 }
 
+/// Starts a child in its own process group (Ctrl-C in the terminal reaches only the supervisor,
+/// which stops the children in order) that gets SIGTERM when the supervisor dies, however it
+/// dies (`PR_SET_PDEATHSIG`).
 fn spawn_with(
     exe: &Path,
     args: &[String],
     stdout: std::process::Stdio,
 ) -> Result<Process, RuntimeError> {
-    std::process::Command::new(exe)
-        .args(args)
-        .stdout(stdout)
-        .spawn()
-        .map_err(|source| RuntimeError::Spawn {
-            command: format!("{} {}", exe.display(), args.join(" ")),
-            source,
-        })
+    use std::os::unix::process::CommandExt;
+    // SAFETY: plain getter.
+    let supervisor = unsafe { libc::getpid() };
+    let mut command = std::process::Command::new(exe);
+    command.args(args).stdout(stdout);
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::setpgid(0, 0) != 0
+                || libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            // The supervisor died before the line above: nobody would stop this child.
+            if libc::getppid() != supervisor {
+                libc::_exit(1);
+            }
+            Ok(())
+        });
+    }
+    command.spawn().map_err(|source| RuntimeError::Spawn {
+        command: format!("{} {}", exe.display(), args.join(" ")),
+        source,
+    })
 }
 
 fn stop_child(c: &mut Child, within: Duration) {
@@ -175,6 +194,16 @@ fn start_actuator(
     Ok(children)
 }
 
+/// The supervised children: stopped in order when dropped, so that every way out of
+/// [`run`] (an error, a panic) stops the whole tree.
+struct Tree(Vec<Child>);
+
+impl Drop for Tree {
+    fn drop(&mut self) {
+        stop_all(&mut self.0);
+    }
+}
+
 /// Stops the children, control first (the actuator side keeps the last command it received).
 fn stop_all(children: &mut [Child]) {
     for name in [
@@ -209,27 +238,26 @@ pub fn run(
         op: "create the output folder",
         source,
     })?;
+    let _lock = super::instance_lock::acquire(&rt_cfg.rt.instance)?;
     let recorder = Recorder::open(rt_cfg)?;
     let timing_path = out.join("control-timing.json");
     // The servo bridge's timing and fault counts (when the actuator is a servo bus).
     let bus_timing_path = out.join("bus-timing.json");
-    let mut children = start_actuator(rt_cfg, &exe, &bus_timing_path, |sub, extra| {
-        base_args(rt_cfg, sub, extra)
-    })?;
+    let mut tree = Tree(start_actuator(
+        rt_cfg,
+        &exe,
+        &bus_timing_path,
+        |sub, extra| base_args(rt_cfg, sub, extra),
+    )?);
     for (name, args, restart) in process_specs(rt_cfg, method, &timing_path) {
-        match spawn(&exe, &args) {
-            Ok(proc) => children.push(Child {
-                name,
-                args,
-                restart,
-                proc,
-                _stdout: None,
-            }),
-            Err(e) => {
-                stop_all(&mut children);
-                return Err(e);
-            }
-        }
+        let proc = spawn(&exe, &args)?;
+        tree.0.push(Child {
+            name,
+            args,
+            restart,
+            proc,
+            _stdout: None,
+        });
     }
     let t0 = rt::monotonic_ns();
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
@@ -238,12 +266,12 @@ pub fn run(
     while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
         recorder.wait()?;
         recorder.drain(&mut rec)?;
-        failure = check_children(&exe, &mut children, &mut restarts)?;
+        failure = check_children(&exe, &mut tree.0, &mut restarts)?;
         if failure.is_some() {
             break;
         }
     }
-    stop_all(&mut children);
+    stop_all(&mut tree.0);
     recorder.drain(&mut rec)?;
     let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
     if let Some(f) = failure {
