@@ -111,8 +111,9 @@ fn telemetry_is_byte_identical_across_runs() {
     let ta = common::read(&dir.join("a/telemetry.csv"));
     assert_eq!(ta, common::read(&dir.join("b/telemetry.csv")));
     assert_eq!(ta, a.as_bytes());
-    let summary: serde_json::Value =
-        serde_json::from_slice(&common::read(&dir.join("a/summary.json"))).unwrap();
+    // One value per name (a parser that keeps the last of two would hide a second definition).
+    let summary =
+        common::json_without_duplicates(&common::read(&dir.join("a/summary.json"))).unwrap();
     for key in [
         "method",
         "task_completed",
@@ -130,4 +131,15 @@ fn telemetry_is_byte_identical_across_runs() {
     assert_eq!(summary["iterations"], 100);
     let png = common::read(&dir.join("a/plot.png"));
     assert_eq!(&png[1..4], b"PNG");
+}
+
+#[test]
+fn the_summary_parser_refuses_a_key_given_twice() {
+    let ok = common::json_without_duplicates(br#"{"a": 1, "b": {"c": [1, 2.5, null]}}"#).unwrap();
+    assert_eq!(ok["b"]["c"][1], 2.5);
+    let err = common::json_without_duplicates(
+        br#"{"x": {"final_q_error_mm": 0.0082, "final_q_error_mm": 0.01}}"#,
+    )
+    .unwrap_err();
+    assert!(err.contains("duplicate key `final_q_error_mm`"), "{err}");
 }

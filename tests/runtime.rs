@@ -34,8 +34,9 @@ fn hvs_run_with(config: &str, instance: &str, duration_s: f64, out: &std::path::
         .unwrap()
 }
 
+/// The run's summary.json, with one value per name (a key given twice fails the test).
 fn summary(out: &std::path::Path) -> serde_json::Value {
-    serde_json::from_slice(&common::read(&out.join("summary.json"))).unwrap()
+    common::json_without_duplicates(&common::read(&out.join("summary.json"))).unwrap()
 }
 
 fn is_root() -> bool {

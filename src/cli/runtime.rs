@@ -221,8 +221,8 @@ pub fn run(args: RunArgs) -> Result<()> {
         r.duration_s,
         r.telemetry_lost,
         r.estimator_restarts,
-        r.final_q_error_mm,
-        if r.task_completed { "completed" } else { "NOT completed" }
+        r.metrics.final_q_error_mm,
+        if r.metrics.task_completed { "completed" } else { "NOT completed" }
     );
     for (m, p50, p99) in &r.capture_to_command_ms {
         println!("capture -> command ({m}): p50 {p50:.2} ms, p99 {p99:.2} ms");

@@ -352,7 +352,7 @@ fn end_to_end(runtime: &Runtime, duration_s: f64) -> Result<Value> {
     Ok(json!({
         "duration_s": duration_s,
         "decisions": record.decisions,
-        "task_completed": record.task_completed,
+        "task_completed": record.metrics.task_completed,
         "capture_to_command_ms": record.capture_to_command_ms
             .iter()
             .map(|(m, p50, p99)| json!({ "method": m, "p50": p50, "p99": p99 }))

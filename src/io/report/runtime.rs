@@ -51,11 +51,13 @@ pub struct RunRecord {
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
     pub final_plant_q_mm: [f64; 2],
-    pub final_q_error_mm: f64,
-    pub task_completed: bool,
     pub completion_tolerance_mm: f64,
     /// Capture -> decision latency of applied estimates per method (ms): p50, p99.
     pub capture_to_command_ms: Vec<(String, f64, f64)>,
+    /// Table 2 metrics, defined as in `hvs sim`: `final_q_error_mm` is |q - q*|inf of the pose
+    /// the run ends in (here the plant's final rest pose), `task_completed` whether it is
+    /// within the completion tolerance. One value per name: nothing else in the record is
+    /// called the same.
     #[serde(flatten)]
     pub metrics: Metrics,
     pub control_timing: Option<serde_json::Value>,
@@ -163,6 +165,10 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
     let m = f.metrics;
     let run_metrics = metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm);
     let final_err = (TendonMm::from(f.final_plant_q_mm) - target).amax();
+    let mut metrics = Metrics::from(&run_metrics);
+    // The pose the run ends in, not the one at its last decision (the servos settle after it).
+    metrics.final_q_error_mm = final_err;
+    metrics.task_completed = final_err < m.completion_tolerance_mm;
     let control_timing = std::fs::read_to_string(f.control_timing_path)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
@@ -175,11 +181,9 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         start_q_mm: f.start_q_mm,
         target_q_mm: f.target_q_mm,
         final_plant_q_mm: f.final_plant_q_mm,
-        final_q_error_mm: final_err,
-        task_completed: final_err < m.completion_tolerance_mm,
         completion_tolerance_mm: m.completion_tolerance_mm,
         capture_to_command_ms: latency_per_method(f.rows),
-        metrics: Metrics::from(&run_metrics),
+        metrics,
         control_timing,
     };
     write_json(&out.join("summary.json"), &record)?;
