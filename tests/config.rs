@@ -222,4 +222,94 @@ fn runtime_config_names_a_bad_spin_or_impact() {
         "actuator_noise_sigma_mm = nan",
         &["rt.toml", "plant.actuator_noise_sigma_mm", "NaN"],
     );
+    // Cross-field and lower bounds: the deadline against the frame period, the control rate
+    // against the camera's, tiny rates, the command age against the control period, a start
+    // pose beyond the tendon limits, a bad emulator fault.
+    check(
+        "rt-deadline",
+        "estimate_deadline_ms = 30.0",
+        "estimate_deadline_ms = 40.0",
+        &[
+            "rt.toml",
+            "estimate_deadline_ms",
+            "40",
+            "frame period (33.3 ms",
+        ],
+    );
+    check(
+        "rt-slow-control",
+        "control_rate_hz = 1000.0",
+        "control_rate_hz = 20.0",
+        &[
+            "rt.toml",
+            "control_rate_hz",
+            "20",
+            "at least camera_fps (30)",
+        ],
+    );
+    check(
+        "rt-tiny-fps",
+        "camera_fps = 30.0",
+        "camera_fps = 0.001",
+        &["rt.toml", "camera_fps", "0.001", "1 ..= 1000"],
+    );
+    check(
+        "rt-command-age",
+        "telemetry_depth = 1024",
+        "telemetry_depth = 1024\ncommand_max_age_ms = 1.5",
+        &[
+            "rt.toml",
+            "command_max_age_ms",
+            "1.5",
+            "two control periods",
+        ],
+    );
+    check(
+        "rt-start",
+        "start_q_mm = [10.0, -8.0]",
+        "start_q_mm = [10.0, -80.0]",
+        &["rt.toml", "plant.start_q_mm[1]", "-80"],
+    );
+}
+
+#[test]
+fn a_bad_emulator_fault_is_named_with_its_field() {
+    let src = common::config_dir();
+    let dir = common::tmpdir("rt-bad-fault");
+    for name in ["robot.toml", "camera.toml", "scene.toml", "controller.toml"] {
+        std::fs::copy(src.join(name), dir.join(name)).unwrap();
+    }
+    let text = std::fs::read_to_string(src.join("rt-dynamixel-faults.toml")).unwrap();
+    let bad = text.replace("\"crc@3:300+8\"", "\"crc@three:300\"");
+    assert_ne!(bad, text);
+    std::fs::write(dir.join("rt.toml"), bad).unwrap();
+    let msg = hvs::runtime::Runtime::load(&dir.join("rt.toml"))
+        .expect_err("refused")
+        .to_string();
+    assert_names(
+        &msg,
+        &[
+            "rt.toml",
+            "dynamixel.emulator_faults[1]",
+            "crc@three:300",
+            "bad servo ID",
+        ],
+    );
+}
+
+#[test]
+fn a_scenario_deadline_beyond_its_frame_period_is_refused() {
+    let dir = config_with("sc-deadline", "scenarios/ibvs-basin.toml", |t| {
+        t.replace("period_s = ", "estimate_deadline_ms = 50.0\nperiod_s = ")
+    });
+    let msg = sim_fails(&dir);
+    assert_names(
+        &msg,
+        &[
+            "ibvs-basin.toml",
+            "estimate_deadline_ms",
+            "50",
+            "frame period",
+        ],
+    );
 }

@@ -149,7 +149,7 @@ fn check_dynamixel(c: &Checker<'_>, d: &DynamixelConfig) -> Result<(), ConfigErr
             ));
         }
     }
-    c.range_open_min("dynamixel.bus_rate_hz", d.bus_rate_hz, 0.0, 1_000.0)?;
+    c.range("dynamixel.bus_rate_hz", d.bus_rate_hz, 1.0, 1_000.0)?;
     c.range_u64("dynamixel.reply_margin_us", d.reply_margin_us, 0, 1_000_000)?;
     c.range_u64(
         "dynamixel.max_consecutive_faults",
@@ -225,21 +225,45 @@ fn default_command_max_age_ms() -> f64 {
 impl Validate for RuntimeConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.name("instance", &self.instance)?;
-        c.range_open_min("camera_fps", self.camera_fps, 0.0, 1000.0)?;
-        c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 20_000.0)?;
-        c.range_open_min("plant.rate_hz", self.plant.rate_hz, 0.0, 20_000.0)?;
+        // Lower bounds a lab would not go under: a camera below 1 fps cannot servo, and loops
+        // below 10 Hz are not real-time control.
+        c.range("camera_fps", self.camera_fps, 1.0, 1000.0)?;
+        c.range("control_rate_hz", self.control_rate_hz, 10.0, 20_000.0)?;
+        c.range("plant.rate_hz", self.plant.rate_hz, 10.0, 20_000.0)?;
+        if self.control_rate_hz < self.camera_fps {
+            return Err(c.error(
+                "control_rate_hz",
+                self.control_rate_hz,
+                format!(
+                    "at least camera_fps ({}): one decision per frame",
+                    self.camera_fps
+                ),
+            ));
+        }
         c.range(
             "plant.servo_time_constant_ms",
             self.plant.servo_time_constant_ms,
             0.0,
             10_000.0,
         )?;
+        // The estimates of a frame must be due before the next frame is.
+        let frame_ms = 1e3 / self.camera_fps;
         c.range_open_min(
             "estimate_deadline_ms",
             self.estimate_deadline_ms,
             0.0,
-            10_000.0,
-        )?;
+            frame_ms,
+        )
+        .map_err(|_| {
+            c.error(
+                "estimate_deadline_ms",
+                self.estimate_deadline_ms,
+                format!(
+                    "more than 0 and at most the frame period ({frame_ms:.1} ms at camera_fps {})",
+                    self.camera_fps
+                ),
+            )
+        })?;
         c.range_u64(
             "telemetry_depth",
             self.telemetry_depth as u64,

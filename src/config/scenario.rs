@@ -241,13 +241,26 @@ impl ScenarioFile {
     fn check_timing(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.range_u64("iterations", self.iterations.into(), 1, 100_000)?;
         c.range_open_min("period_s", self.period_s, 0.0, 10.0)?;
-        c.range_open_min("control_rate_hz", self.control_rate_hz, 0.0, 100_000.0)?;
-        c.range_open_min(
-            "estimate_deadline_ms",
-            self.estimate_deadline_ms,
-            0.0,
-            10_000.0,
-        )?;
+        c.range("control_rate_hz", self.control_rate_hz, 10.0, 100_000.0)?;
+        if self.control_rate_hz * self.period_s < 1.0 {
+            return Err(c.error(
+                "control_rate_hz",
+                self.control_rate_hz,
+                format!(
+                    "at least one cycle per frame (1 / period_s = {:.1} Hz)",
+                    1.0 / self.period_s
+                ),
+            ));
+        }
+        // The estimates of a frame must be due before the next frame is.
+        let frame_ms = self.period_s * 1e3;
+        if !(self.estimate_deadline_ms > 0.0 && self.estimate_deadline_ms <= frame_ms) {
+            return Err(c.error(
+                "estimate_deadline_ms",
+                self.estimate_deadline_ms,
+                format!("more than 0 and at most the frame period (period_s = {frame_ms:.1} ms)"),
+            ));
+        }
         c.range("latency_ms.ibvs", self.latency_ms.ibvs, 0.0, 10_000.0)?;
         c.range("latency_ms.dlbvs", self.latency_ms.dlbvs, 0.0, 10_000.0)?;
         Ok(())

@@ -211,9 +211,12 @@ impl ControlTask {
         self.next_deadline_ns = Some(match &new_frame {
             Some(n) => {
                 self.decided_seq = n.frame_seq;
-                n.t_capture_ns + self.timing.frame_period_ns + self.timing.deadline_ns
+                // A shared-memory stamp: saturate rather than overflow on a bogus one.
+                n.t_capture_ns
+                    .saturating_add(self.timing.frame_period_ns)
+                    .saturating_add(self.timing.deadline_ns)
             }
-            None => next_deadline + self.timing.frame_period_ns,
+            None => next_deadline.saturating_add(self.timing.frame_period_ns),
         });
         if d.applied.is_some() {
             // Spread the step over one frame period, from where the command is now.

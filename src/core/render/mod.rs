@@ -191,10 +191,11 @@ fn write_rgb(px: &mut [u8], c: [f64; 3]) {
 pub fn apply_occluders(camera: &PinholeCamera, rgb: &mut [u8], occluders: &[Occluder]) {
     let (w, h) = (camera.width_px, camera.height_px);
     for o in occluders {
-        let x1 = (o.x_px + o.width_px).min(w);
-        let y1 = (o.y_px + o.height_px).min(h);
+        let x1 = o.x_px.saturating_add(o.width_px).min(w);
+        let y1 = o.y_px.saturating_add(o.height_px).min(h);
+        let x0 = o.x_px.min(x1);
         for row in o.y_px.min(h)..y1 {
-            let start = (row * w + o.x_px.min(w)) as usize * 3;
+            let start = (row * w + x0) as usize * 3;
             let end = (row * w + x1) as usize * 3;
             rgb[start..end].fill(0);
         }
@@ -304,6 +305,24 @@ mod tests {
                 }
             }
         }
+        // Rectangles that reach past u32 or start outside the image are clipped, never a panic.
+        let before = rgb.clone();
+        let huge = Occluder {
+            x_px: u32::MAX - 1,
+            y_px: 3,
+            width_px: u32::MAX,
+            height_px: u32::MAX,
+        };
+        apply_occluders(&cam, &mut rgb, &[huge]);
+        assert_eq!(rgb, before, "starts right of the image: nothing");
+        let corner = Occluder {
+            x_px: 220,
+            y_px: 220,
+            width_px: u32::MAX,
+            height_px: u32::MAX,
+        };
+        apply_occluders(&cam, &mut rgb, &[corner]);
+        assert_eq!(&rgb[(223 * w + 223) * 3..], [0, 0, 0]);
     }
 
     #[test]
