@@ -1,5 +1,6 @@
 //! Fail-safe behaviour between real processes: the actuator side holds and flags a stale command
-//! when `control` dies, and a new `control` takes over the command board and resumes servoing.
+//! when `control` dies, and a new `control` takes over the command board and resumes servoing;
+//! a restarted capture's frames (a new epoch, sequence numbers from 1) are servoed on.
 
 mod common;
 
@@ -107,4 +108,45 @@ fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
         inf_norm(s.q_rest_mm) < 0.05
     });
     assert!(done.is_some(), "the new control completes the task");
+}
+
+/// The processes through a capture restart (the exact ordering rules are unit-tested in
+/// `core::control`: there a bogus sequence number or a restart would otherwise block every
+/// later frame; here the old code would only have lost as many frames as the first run sent).
+#[test]
+fn a_restarted_capture_starts_a_new_epoch_and_servoing_completes() {
+    let instance = format!("test-epoch-{}", std::process::id());
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "plant");
+    let sub = ports::subscriber(
+        &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let _plant = hvs(&instance, &["plant"]);
+    let mut capture = hvs(&instance, &["capture"]);
+    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
+    let _control = hvs(&instance, &["control", "--method", "dlbvs"]);
+    plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 9.0
+    })
+    .expect("control servoes");
+    // The camera dies and comes back: its sequence numbers start at 1 again, far below the
+    // ones the estimator and control have seen.
+    capture.0.kill().unwrap();
+    let _ = capture.0.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    let stopped = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    assert!(
+        inf_norm(stopped.q_rest_mm) > 0.5,
+        "not done yet: {stopped:?}"
+    );
+    let _capture2 = hvs(&instance, &["capture"]);
+    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 0.05
+    });
+    assert!(
+        done.is_some(),
+        "servoing completes with the new capture run"
+    );
 }

@@ -71,6 +71,7 @@ proptest! {
                     let seq = newest - lag;
                     Estimate {
                         method,
+                        epoch: 1,
                         frame_seq: seq,
                         t_capture_ns: seq * PERIOD_NS,
                         t_done_ns: seq * PERIOD_NS + 5_000_000,

@@ -83,6 +83,7 @@ fn ten_thousand_control_cycles_allocate_nothing() {
     for p in [&pub_i, &pub_d] {
         p.send_copy(EstimateMsg::from(&Estimate {
             method: MethodId::Dlbvs,
+            epoch: 1,
             frame_seq: 0,
             t_capture_ns: now,
             t_done_ns: now,
@@ -103,6 +104,7 @@ fn ten_thousand_control_cycles_allocate_nothing() {
             let seq = cycle / 33 + 1;
             let make = |method, sad| Estimate {
                 method,
+                epoch: 1,
                 frame_seq: seq,
                 t_capture_ns: now,
                 t_done_ns: now,

@@ -13,7 +13,9 @@
 //! - when no new frame's estimate arrives by one frame period after the last deadline, the
 //!   deadline passes as a miss (hold; the arbiter's safe stop after too many in a row).
 
-use crate::core::hybrid::{Arbiter, ArbiterConfig, Decision, Estimate, MethodId, Policy};
+use crate::core::hybrid::{
+    newer, Arbiter, ArbiterConfig, Decision, Estimate, FrameKey, MethodId, Policy,
+};
 use crate::core::kinematics::TendonMm;
 
 /// Timing of the control task.
@@ -86,9 +88,10 @@ pub struct ControlTask {
     command_mm: TendonMm,
     latest: [Option<Estimate>; 2],
     /// The newest frame decided (applied or missed) and when the next miss is due.
-    decided_seq: u64,
+    decided: FrameKey,
     next_deadline_ns: Option<u64>,
     late_estimates: u64,
+    future_estimates: u64,
 }
 
 fn slot(m: MethodId) -> usize {
@@ -107,9 +110,10 @@ impl ControlTask {
             ramp: Ramp::hold(start_mm),
             command_mm: start_mm,
             latest: [None, None],
-            decided_seq: 0,
+            decided: FrameKey::default(),
             next_deadline_ns: None,
             late_estimates: 0,
+            future_estimates: 0,
         }
     }
 
@@ -132,39 +136,47 @@ impl ControlTask {
     }
 
     /// Offers an estimate received at `now_ns`. Dropped: one from an older frame than the one
-    /// held for its method, and one that arrives after its frame's deadline (late).
+    /// held for its method, one that arrives after its frame's deadline (late), and one
+    /// captured in the future (a clock or a stamp that cannot be trusted: it would make every
+    /// real frame look older).
     pub fn offer(&mut self, e: Estimate, now_ns: u64) {
+        if e.t_capture_ns > now_ns {
+            self.future_estimates += 1;
+            return;
+        }
         if now_ns > e.t_capture_ns.saturating_add(self.timing.deadline_ns) {
             self.late_estimates += 1;
             return;
         }
         let held = &mut self.latest[slot(e.method)];
-        if held.is_none_or(|h| e.frame_seq > h.frame_seq) {
+        if held.is_none_or(|h| e.frame() > h.frame()) {
             *held = Some(e);
         }
     }
 
-    /// The estimate of the newest frame offered so far (either method).
-    pub fn newest(&self) -> Option<Estimate> {
-        match (self.latest[0], self.latest[1]) {
-            (Some(a), Some(b)) => Some(if b.frame_seq > a.frame_seq { b } else { a }),
-            (a, b) => a.or(b),
-        }
+    /// Estimates dropped for a capture time in the future.
+    pub fn future_estimates(&self) -> u64 {
+        self.future_estimates
     }
 
-    fn of_frame(&self, m: MethodId, seq: u64) -> Option<&Estimate> {
-        self.latest[slot(m)].as_ref().filter(|e| e.frame_seq == seq)
+    /// The estimate of the newest frame offered so far (either method).
+    pub fn newest(&self) -> Option<Estimate> {
+        newer(self.latest[0].as_ref(), self.latest[1].as_ref()).copied()
+    }
+
+    fn of_frame(&self, m: MethodId, frame: FrameKey) -> Option<&Estimate> {
+        self.latest[slot(m)].as_ref().filter(|e| e.frame() == frame)
     }
 
     /// Whether the newest frame `n` can be decided before its deadline: Algorithm 1's choice
     /// for it is there, and usable or with nothing better to wait for.
     fn ready(&self, n: &Estimate, now_ns: u64) -> bool {
         let preferred = self.arbiter.preferred(Some(n));
-        let Some(e) = self.of_frame(preferred, n.frame_seq) else {
+        let Some(e) = self.of_frame(preferred, n.frame()) else {
             return false;
         };
         self.arbiter.cfg.policy != Policy::Hybrid
-            || self.of_frame(preferred.other(), n.frame_seq).is_some()
+            || self.of_frame(preferred.other(), n.frame()).is_some()
             || self
                 .arbiter
                 .check(Some(e), now_ns, &self.setpoint_mm)
@@ -180,7 +192,7 @@ impl ControlTask {
     pub fn cycle(&mut self, now_ns: u64) -> CycleOutput {
         let frame = self.timing.frame_period_ns + self.timing.deadline_ns;
         let next_deadline = *self.next_deadline_ns.get_or_insert(now_ns + frame);
-        let new_frame = self.newest().filter(|n| n.frame_seq > self.decided_seq);
+        let new_frame = self.newest().filter(|n| n.frame() > self.decided);
         let decide = match &new_frame {
             Some(n) => {
                 self.ready(n, now_ns)
@@ -210,7 +222,7 @@ impl ControlTask {
         );
         self.next_deadline_ns = Some(match &new_frame {
             Some(n) => {
-                self.decided_seq = n.frame_seq;
+                self.decided = n.frame();
                 // A shared-memory stamp: saturate rather than overflow on a bogus one.
                 n.t_capture_ns
                     .saturating_add(self.timing.frame_period_ns)
@@ -259,6 +271,7 @@ mod tests {
     fn est(method: MethodId, seq: u64, dq: [f64; 2], sad: f64, found: bool) -> Estimate {
         Estimate {
             method,
+            epoch: 1,
             frame_seq: seq,
             t_capture_ns: seq * 33 * MS,
             t_done_ns: seq * 33 * MS + 5 * MS,
@@ -271,6 +284,57 @@ mod tests {
 
     fn decision(out: CycleOutput) -> Option<Decision> {
         out.decided.map(|d| d.decision)
+    }
+
+    /// Offers `e` 5 ms after its capture and cycles then: the decision, if any.
+    fn offer_and_decide(task: &mut ControlTask, e: Estimate) -> Option<Decision> {
+        let t = e.t_capture_ns + 5 * MS;
+        task.offer(e, t);
+        decision(task.cycle(t))
+    }
+
+    #[test]
+    fn a_bogus_sequence_number_or_a_capture_restart_never_blocks_the_newer_frames() {
+        let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
+        let step = [0.01, 0.0];
+        assert!(
+            offer_and_decide(&mut task, est(MethodId::Ibvs, 1, step, 0.05, true))
+                .is_some_and(|d| d.applied.is_some())
+        );
+        // Frame 2 arrives with a corrupt, huge sequence number; frame 3 (normal number) is
+        // still newer by its capture time and is applied.
+        let bogus = Estimate {
+            frame_seq: u64::MAX - 7,
+            ..est(MethodId::Ibvs, 2, step, 0.05, true)
+        };
+        assert!(offer_and_decide(&mut task, bogus).is_some_and(|d| d.applied.is_some()));
+        let third = offer_and_decide(&mut task, est(MethodId::Ibvs, 3, step, 0.05, true));
+        assert!(third.is_some_and(|d| d.applied.is_some()), "{third:?}");
+        // The capture restarts: a new epoch, numbers from 1 again, later capture times.
+        let restarted = Estimate {
+            epoch: 2,
+            frame_seq: 1,
+            ..est(MethodId::Ibvs, 4, step, 0.05, true)
+        };
+        let d = offer_and_decide(&mut task, restarted);
+        assert!(d.is_some_and(|d| d.applied.is_some()), "{d:?}");
+        // A frame of the old run that comes late is older than everything of the new one.
+        let old = Estimate {
+            epoch: 1,
+            ..est(MethodId::Ibvs, 5, step, 0.05, true)
+        };
+        assert!(offer_and_decide(&mut task, old).is_none_or(|d| d.applied.is_none()));
+    }
+
+    #[test]
+    fn an_estimate_captured_in_the_future_is_dropped_and_counted() {
+        let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros());
+        let future = est(MethodId::Ibvs, 1000, [0.01, 0.0], 0.05, true);
+        task.offer(future, 40 * MS);
+        assert_eq!(task.future_estimates(), 1);
+        assert_eq!(task.newest(), None, "it is not held");
+        let d = offer_and_decide(&mut task, est(MethodId::Ibvs, 1, [0.01, 0.0], 0.05, true));
+        assert!(d.is_some_and(|d| d.applied.is_some()));
     }
 
     #[test]

@@ -45,12 +45,25 @@ impl MethodId {
     }
 }
 
+/// Where a frame stands among the others: by capture run (`epoch`, the capture process's start
+/// time), then capture time; the sequence number only tells one frame's estimates from
+/// another's. So a capture restart (sequence back to 1) or a replay with recorded numbers starts
+/// fresh, and one bogus sequence number cannot make every later frame look old.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default)]
+pub struct FrameKey {
+    pub epoch: u64,
+    pub t_capture_ns: u64,
+    pub seq: u64,
+}
+
 /// One estimator output for one frame (plain data: the same in the lockstep loop and over IPC).
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C)]
 pub struct Estimate {
     pub method: MethodId,
-    /// Sequence number and capture time of the frame the estimate was computed from.
+    /// The capture run, sequence number and capture time of the frame the estimate was
+    /// computed from (see [`FrameKey`]).
+    pub epoch: u64,
     pub frame_seq: u64,
     pub t_capture_ns: u64,
     /// When the estimator finished.
@@ -62,6 +75,25 @@ pub struct Estimate {
     pub features_found: bool,
     /// False when the estimator could not produce a step (features lost, invalid network output).
     pub valid: bool,
+}
+
+impl Estimate {
+    /// The frame it belongs to.
+    pub fn frame(&self) -> FrameKey {
+        FrameKey {
+            epoch: self.epoch,
+            t_capture_ns: self.t_capture_ns,
+            seq: self.frame_seq,
+        }
+    }
+}
+
+/// The estimate of the newer frame (`a` on a tie).
+pub fn newer<'a>(a: Option<&'a Estimate>, b: Option<&'a Estimate>) -> Option<&'a Estimate> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(if b.frame() > a.frame() { b } else { a }),
+        (a, b) => a.or(b),
+    }
 }
 
 /// Algorithm 1: IBVS when `SAD < threshold` and the features are detected, else DLBVS.
@@ -170,7 +202,7 @@ pub struct Decision {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Arbiter {
     pub cfg: ArbiterConfig,
-    last_applied_frame: Option<u64>,
+    last_applied_frame: Option<FrameKey>,
     consecutive_misses: u32,
     total_misses: u64,
     stopped: bool,
@@ -215,7 +247,7 @@ impl Arbiter {
         let e = *e.ok_or(Rejection::Missing)?;
         if self
             .last_applied_frame
-            .is_some_and(|seq| e.frame_seq <= seq)
+            .is_some_and(|last| e.frame() <= last)
         {
             return Err(Rejection::AlreadyApplied);
         }
@@ -300,10 +332,7 @@ impl Arbiter {
         ibvs: Option<&Estimate>,
         dlbvs: Option<&Estimate>,
     ) -> Decision {
-        let newest = match (ibvs, dlbvs) {
-            (Some(a), Some(b)) => Some(if b.frame_seq > a.frame_seq { b } else { a }),
-            (a, b) => a.or(b),
-        };
+        let newest = newer(ibvs, dlbvs);
         let preferred = self.preferred(newest);
         let pick = |m: MethodId| match m {
             MethodId::Ibvs => ibvs,
@@ -323,7 +352,7 @@ impl Arbiter {
             Some(e) => {
                 let (e, step_scale) = self.bumpless(e);
                 self.last_step = Some((e.method, amax(&e.dq_mm), reason));
-                self.last_applied_frame = Some(e.frame_seq);
+                self.last_applied_frame = Some(e.frame());
                 self.consecutive_misses = 0;
                 self.stopped = false;
                 Decision {
@@ -471,6 +500,7 @@ mod tests {
     fn est(method: MethodId, seq: u64, t_ns: u64, dq: [f64; 2], sad: f64, found: bool) -> Estimate {
         Estimate {
             method,
+            epoch: 1,
             frame_seq: seq,
             t_capture_ns: t_ns,
             t_done_ns: t_ns + 1_000_000,

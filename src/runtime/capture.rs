@@ -180,9 +180,12 @@ pub fn capture(
     let frame_len = camera.pixel_count() * 3;
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(rt_cfg.rt.camera_fps));
     let mut published = 0u64;
+    // This capture run: frames of a restarted (or replaying) capture are newer than any before.
+    let epoch = rt::monotonic_ns();
     while ports::keep_running(&node) && max_frames.is_none_or(|n| published < n) {
         q_mm = newest_pose(&subscriber, &robot, q_mm)?;
         let header = FrameHeader {
+            epoch,
             seq: published + 1,
             t_capture_ns: 0,
             width_px: camera.width_px,

@@ -6,7 +6,7 @@ use super::ports::{self, EstimateMsg, Frame};
 use super::rt;
 use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
 use crate::core::estimators::Estimators;
-use crate::core::hybrid::{Estimate, MethodId};
+use crate::core::hybrid::{Estimate, FrameKey, MethodId};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::io::model::load_estimators;
 
@@ -54,7 +54,7 @@ pub fn infer(
     let frames_ready = ports::wakeup(&node, &frames_name)?;
     let frames_event = ports::wakeup_name(&frames_name);
     let listener = ports::listener(&frames_ready, &frames_event)?;
-    let mut last_seq = 0u64;
+    let mut last = FrameKey::default();
     let mut count = 0u64;
     while ports::keep_running(&node) && max_estimates.is_none_or(|n| count < n) {
         let Some(sample) = ports::receive(&sub, &frames_name)? else {
@@ -65,15 +65,16 @@ pub fn infer(
         let frame: &Frame = sample.payload();
         let q = TendonMm::from(frame.q_mm);
         let rgb = frame.rgb();
-        if frame.seq <= last_seq || rgb.len() != est.target_rgb().len() || !robot.within_limits(&q)
-        {
-            // Repeated, reordered, wrongly sized or implausible frames never reach the estimator.
+        if frame.key() <= last || rgb.len() != est.target_rgb().len() || !robot.within_limits(&q) {
+            // Repeated, reordered, wrongly sized or implausible frames never reach the estimator
+            // (ordered by capture run and time: a new run starts fresh, see `FrameKey`).
             continue;
         }
-        last_seq = frame.seq;
+        last = frame.key();
         let obs = est.observe(rgb);
         let base = Estimate {
             method,
+            epoch: frame.epoch,
             frame_seq: frame.seq,
             t_capture_ns: frame.t_capture_ns,
             t_done_ns: 0,

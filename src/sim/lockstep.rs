@@ -28,6 +28,9 @@ use crate::core::render::{
 use crate::io::model::{load_estimators, ModelError};
 use crate::sim::runs::{run_seed, RunSpec};
 
+/// The lockstep camera's one capture run.
+const SIM_EPOCH: u64 = 1;
+
 /// One telemetry row: everything deterministic about one decision of the control task.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TelemetryRow {
@@ -390,6 +393,7 @@ impl LockstepRun<'_> {
         record.features_found = obs.detection.is_ok();
         let base = Estimate {
             method: MethodId::Dlbvs,
+            epoch: SIM_EPOCH,
             frame_seq: self.frame_seq,
             t_capture_ns: record.t_ns,
             t_done_ns: record.t_ns,

@@ -5,7 +5,7 @@
 use iceoryx2::prelude::ZeroCopySend;
 
 use super::IpcError;
-use crate::core::hybrid::{Estimate, MethodId};
+use crate::core::hybrid::{Estimate, FrameKey, MethodId};
 
 /// Largest frame the frame service carries: 224 x 224 RGB (camera.toml is checked against it at
 /// start-up, see [`check_frame_size`]).
@@ -16,6 +16,8 @@ pub const FRAME_CAPACITY_BYTES: usize = 224 * 224 * 3;
 #[type_name("hvs::Frame")]
 #[repr(C)]
 pub struct Frame {
+    /// The capture run (the capture process's start, CLOCK_MONOTONIC ns): see [`FrameKey`].
+    pub epoch: u64,
     pub seq: u64,
     /// Monotonic capture time (CLOCK_MONOTONIC, ns).
     pub t_capture_ns: u64,
@@ -28,6 +30,15 @@ pub struct Frame {
 }
 
 impl Frame {
+    /// Where the frame stands among the others.
+    pub fn key(&self) -> FrameKey {
+        FrameKey {
+            epoch: self.epoch,
+            t_capture_ns: self.t_capture_ns,
+            seq: self.seq,
+        }
+    }
+
     /// The valid part of the pixel buffer.
     pub fn rgb(&self) -> &[u8] {
         let len = (self.width_px as usize * self.height_px as usize * 3).min(FRAME_CAPACITY_BYTES);
@@ -40,6 +51,7 @@ impl Frame {
 #[type_name("hvs::EstimateMsg")]
 #[repr(C)]
 pub struct EstimateMsg {
+    pub epoch: u64,
     pub frame_seq: u64,
     pub t_capture_ns: u64,
     pub t_done_ns: u64,
@@ -55,6 +67,7 @@ pub struct EstimateMsg {
 impl From<&Estimate> for EstimateMsg {
     fn from(e: &Estimate) -> Self {
         Self {
+            epoch: e.epoch,
             frame_seq: e.frame_seq,
             t_capture_ns: e.t_capture_ns,
             t_done_ns: e.t_done_ns,
@@ -91,6 +104,7 @@ impl TryFrom<&EstimateMsg> for Estimate {
         };
         Ok(Estimate {
             method,
+            epoch: m.epoch,
             frame_seq: m.frame_seq,
             t_capture_ns: m.t_capture_ns,
             t_done_ns: m.t_done_ns,
@@ -203,6 +217,7 @@ pub struct TelemetryMsg {
 /// The header of a frame (everything but the pixels).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameHeader {
+    pub epoch: u64,
     pub seq: u64,
     pub t_capture_ns: u64,
     pub width_px: u32,
@@ -231,6 +246,7 @@ mod tests {
     fn estimates_round_trip_and_bad_method_bytes_are_refused() {
         let e = Estimate {
             method: MethodId::Dlbvs,
+            epoch: 3,
             frame_seq: 7,
             t_capture_ns: 100,
             t_done_ns: 250,

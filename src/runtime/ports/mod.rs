@@ -485,6 +485,7 @@ pub fn publish_frame<E: From<IpcError>>(
         if !fill(&mut header, buf)? {
             return Ok(None);
         }
+        core::ptr::addr_of_mut!((*frame).epoch).write(header.epoch);
         core::ptr::addr_of_mut!((*frame).seq).write(header.seq);
         core::ptr::addr_of_mut!((*frame).t_capture_ns).write(header.t_capture_ns);
         core::ptr::addr_of_mut!((*frame).width_px).write(header.width_px);
