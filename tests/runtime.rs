@@ -321,3 +321,66 @@ fn a_second_run_of_the_same_instance_is_refused_and_the_first_goes_on() {
     assert_eq!(unsafe { libc::kill(first.id() as i32, libc::SIGINT) }, 0);
     assert!(first.wait().unwrap().success());
 }
+
+#[test]
+fn an_estimator_in_a_crash_loop_is_restarted_with_backoff_then_the_run_ends() {
+    let _serial = serial();
+    let instance = format!("test-crashloop-{}", std::process::id());
+    let out = common::tmpdir("rt-crashloop");
+    let mut run = Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args([
+            "run",
+            "--instance",
+            &instance,
+            "--duration-s",
+            "60",
+            "--config",
+        ])
+        .arg(common::config_dir().join("rt.toml"))
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let infer = [
+        "infer",
+        "--instance",
+        instance.as_str(),
+        "--method",
+        "dlbvs",
+    ];
+    // rt.toml's [supervisor] defaults: restarts after 100, 200, 400, 800, 1600 ms, then gives up.
+    let (t0, mut kills, mut seen) = (Instant::now(), 0, Vec::new());
+    while run.try_wait().unwrap().is_none() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(40),
+            "the run did not end"
+        );
+        for pid in common::pids_with(&infer) {
+            if !seen.contains(&pid) {
+                seen.push(pid);
+                // SAFETY: kill(2) of a process of this test's run.
+                unsafe { libc::kill(pid, libc::SIGKILL) };
+                kills += 1;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let status = run.wait().unwrap();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut run.stderr.take().unwrap(), &mut err).unwrap();
+    assert!(!status.success());
+    assert_eq!(kills, 6, "the first start and five restarts: {err}");
+    assert!(
+        err.contains("infer-dlbvs crashed 6 times in a row"),
+        "{err}"
+    );
+    assert!(
+        err.contains("restarting it in 1600 ms"),
+        "doubling delays: {err}"
+    );
+    assert!(
+        common::pids_with(&["--instance", instance.as_str()]).is_empty(),
+        "the tree is stopped"
+    );
+}

@@ -32,7 +32,8 @@ pub use self::controller::{
 pub use self::dataset::{AugmentConfig, ConditionedConfig, DatasetConfig, SpiralConfig};
 pub use self::robot::{RobotConfig, ServoConfig};
 pub use self::runtime::{
-    Actuator, DynamixelConfig, PlantConfig, RuntimeConfig, SchedConfig, TimedImpact, TELEMETRY_RING,
+    Actuator, DynamixelConfig, PlantConfig, RuntimeConfig, SchedConfig, SupervisorConfig,
+    TimedImpact, TELEMETRY_RING,
 };
 pub use self::scenario::{
     ImpactConfig, LatencyConfig, LightChangeConfig, Method, OcclusionConfig, RandomPairsConfig,

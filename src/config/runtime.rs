@@ -39,6 +39,9 @@ pub struct RuntimeConfig {
     /// The servo bus (`hvs plant --serial` emulates it; `hvs actuate` drives it).
     #[serde(default)]
     pub dynamixel: DynamixelConfig,
+    /// `hvs run`'s restarts of crashed estimators.
+    #[serde(default)]
+    pub supervisor: SupervisorConfig,
     pub capture: SchedConfig,
     pub infer: SchedConfig,
     pub control: SchedConfig,
@@ -61,6 +64,56 @@ pub struct PlantConfig {
     /// Physical impacts: sudden displacements of the robot that persist (Scenario 3).
     #[serde(default)]
     pub impacts: Vec<TimedImpact>,
+}
+
+/// How `hvs run` restarts a crashed estimator: after `restart_delay_ms`, doubling with each
+/// crash in quick succession up to `restart_delay_max_ms`; after `max_quick_restarts` crashes in
+/// a row the run ends (a crash loop); a run of `healthy_after_s` resets the count.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct SupervisorConfig {
+    pub restart_delay_ms: f64,
+    pub restart_delay_max_ms: f64,
+    pub max_quick_restarts: u32,
+    pub healthy_after_s: f64,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        Self {
+            restart_delay_ms: 100.0,
+            restart_delay_max_ms: 2_000.0,
+            max_quick_restarts: 5,
+            healthy_after_s: 10.0,
+        }
+    }
+}
+
+fn check_supervisor(c: &Checker<'_>, s: &SupervisorConfig) -> Result<(), ConfigError> {
+    c.range(
+        "supervisor.restart_delay_ms",
+        s.restart_delay_ms,
+        0.0,
+        60_000.0,
+    )?;
+    c.range(
+        "supervisor.restart_delay_max_ms",
+        s.restart_delay_max_ms,
+        s.restart_delay_ms,
+        600_000.0,
+    )?;
+    c.range_u64(
+        "supervisor.max_quick_restarts",
+        s.max_quick_restarts.into(),
+        0,
+        1_000,
+    )?;
+    c.range(
+        "supervisor.healthy_after_s",
+        s.healthy_after_s,
+        0.0,
+        86_400.0,
+    )
 }
 
 /// What the control loop's commands drive.
@@ -321,6 +374,7 @@ impl Validate for RuntimeConfig {
             }
         }
         check_dynamixel(c, &self.dynamixel)?;
+        check_supervisor(c, &self.supervisor)?;
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)

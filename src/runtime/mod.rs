@@ -13,6 +13,7 @@ pub mod instance_lock;
 pub mod plant;
 pub mod ports;
 pub mod recorder;
+pub mod restart;
 pub mod rt;
 pub mod servo_plant;
 pub mod supervisor;
@@ -111,6 +112,12 @@ pub enum RuntimeError {
     #[error("run stopped: {child} exited ({status})")]
     ChildExited {
         child: &'static str,
+        status: std::process::ExitStatus,
+    },
+    #[error("{child} crashed {crashes_in_a_row} times in a row (last: {status}); not restarted again (rt.toml [supervisor])")]
+    CrashLoop {
+        child: &'static str,
+        crashes_in_a_row: u32,
         status: std::process::ExitStatus,
     },
 }

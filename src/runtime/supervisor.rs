@@ -9,6 +9,7 @@ use std::process::Child as Process;
 use std::time::Duration;
 
 use super::recorder::{self, Recorder, Recording};
+use super::restart::{Backoff, RestartPolicy, Verdict};
 use super::rt;
 use super::{Runtime, RuntimeError};
 use crate::config::{Actuator, Method};
@@ -21,9 +22,13 @@ const STOP_GRACE: Duration = Duration::from_secs(1);
 struct Child {
     name: &'static str,
     args: Vec<String>,
-    /// Estimators are restarted when they die; the others end the run.
+    /// Estimators are restarted when they die (with backoff, see [`Backoff`]); the others end
+    /// the run.
     restart: bool,
     proc: Process,
+    backoff: Option<Backoff>,
+    /// Dead and to be started again at this time.
+    restart_at_ns: Option<u64>,
     /// Its stdout, kept open when it was read (`hvs plant --serial` prints its line there).
     _stdout: Option<std::io::BufReader<std::process::ChildStdout>>,
 }
@@ -124,26 +129,65 @@ fn process_specs(
     specs
 }
 
-/// Restarts dead estimators; the first other child that exited ends the run.
+/// Restarts dead estimators when their backoff says so; the first other child that exited, or
+/// an estimator in a crash loop, ends the run.
 fn check_children(
     exe: &Path,
     children: &mut [Child],
     restarts: &mut u64,
 ) -> Result<Option<RuntimeError>, RuntimeError> {
+    let now = rt::monotonic_ns();
     for c in children.iter_mut() {
-        if let Ok(Some(status)) = c.proc.try_wait() {
-            if !c.restart {
-                return Ok(Some(RuntimeError::ChildExited {
-                    child: c.name,
-                    status,
-                }));
+        if let Some(t) = c.restart_at_ns {
+            if now >= t {
+                c.proc = spawn(exe, &c.args)?;
+                c.restart_at_ns = None;
+                if let Some(b) = c.backoff.as_mut() {
+                    b.started(now);
+                }
+                *restarts += 1;
             }
-            tracing::warn!("run: {} exited ({status}); restarting it", c.name);
-            c.proc = spawn(exe, &c.args)?;
-            *restarts += 1;
+            continue;
+        }
+        let Ok(Some(status)) = c.proc.try_wait() else {
+            continue;
+        };
+        let Some(backoff) = c.backoff.as_mut().filter(|_| c.restart) else {
+            return Ok(Some(RuntimeError::ChildExited {
+                child: c.name,
+                status,
+            }));
+        };
+        match backoff.died(now) {
+            Verdict::RestartAt(t) => {
+                tracing::warn!(
+                    "run: {} exited ({status}); restarting it in {} ms",
+                    c.name,
+                    (t - now) / 1_000_000
+                );
+                c.restart_at_ns = Some(t);
+            }
+            Verdict::GiveUp { crashes_in_a_row } => {
+                return Ok(Some(RuntimeError::CrashLoop {
+                    child: c.name,
+                    crashes_in_a_row,
+                    status,
+                }))
+            }
         }
     }
     Ok(None)
+}
+
+/// rt.toml's `[supervisor]` in nanoseconds.
+fn restart_policy(rt_cfg: &Runtime) -> RestartPolicy {
+    let s = &rt_cfg.rt.supervisor;
+    RestartPolicy {
+        delay_ns: crate::config::ms_to_ns(s.restart_delay_ms),
+        max_delay_ns: crate::config::ms_to_ns(s.restart_delay_max_ms),
+        max_quick_restarts: s.max_quick_restarts,
+        healthy_after_ns: (s.healthy_after_s * 1e9) as u64,
+    }
 }
 
 /// The actuator side: the simulated plant, or the servo bus (the emulator behind a pty unless
@@ -159,6 +203,8 @@ fn start_actuator(
         args,
         restart: false,
         proc,
+        backoff: None,
+        restart_at_ns: None,
         _stdout: stdout,
     };
     if rt_cfg.rt.actuator == Actuator::Sim {
@@ -256,6 +302,8 @@ pub fn run(
             args,
             restart,
             proc,
+            backoff: restart.then(|| Backoff::new(restart_policy(rt_cfg), rt::monotonic_ns())),
+            restart_at_ns: None,
             _stdout: None,
         });
     }
