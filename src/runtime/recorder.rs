@@ -155,12 +155,20 @@ impl Recorder {
 }
 
 /// Writes the run's files (telemetry.csv, summary.json, plot.png) into `out`.
+/// How a run ended (what `summary.json` says besides the telemetry).
+#[derive(Debug, Clone, Default)]
+pub struct RunEnd {
+    pub estimator_restarts: u64,
+    pub duration_s: f64,
+    /// Why it ended early (a child exited, a crash loop), if it did.
+    pub failure: Option<String>,
+}
+
 pub fn finish(
     rt_cfg: &Runtime,
     method: Method,
     rec: &Recording,
-    restarts: u64,
-    duration_s: f64,
+    end: RunEnd,
     control_timing_path: &Path,
     out: &Path,
 ) -> Result<RunRecord, RuntimeError> {
@@ -172,8 +180,9 @@ pub fn finish(
         rows: &rec.rows,
         final_plant_q_mm: rec.plant_q_mm,
         telemetry_lost: rec.lost,
-        estimator_restarts: restarts,
-        duration_s,
+        estimator_restarts: end.estimator_restarts,
+        duration_s: end.duration_s,
+        failure: end.failure,
         control_timing_path,
     };
     Ok(write_run(&files, out)?)

@@ -321,9 +321,15 @@ pub fn run(
     }
     stop_all(&mut tree.0);
     recorder.drain(&mut rec)?;
-    let elapsed_s = (rt::monotonic_ns() - t0) as f64 * 1e-9;
-    if let Some(f) = failure {
-        return Err(f);
+    let end = recorder::RunEnd {
+        estimator_restarts: restarts,
+        duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,
+        failure: failure.as_ref().map(ToString::to_string),
+    };
+    // A failed run still writes what it recorded, with the reason; then it fails.
+    let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
+    match failure {
+        Some(f) => Err(f),
+        None => Ok(record),
     }
-    recorder::finish(rt_cfg, method, &rec, restarts, elapsed_s, &timing_path, out)
 }

@@ -130,7 +130,7 @@ pub fn write_run(
 ) -> Result<Summary, ReportError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let telemetry = dir.join("telemetry.csv");
-    std::fs::write(&telemetry, telemetry_csv(&result.rows)).map_err(io_err(&telemetry))?;
+    write_atomic(&telemetry, telemetry_csv(&result.rows).as_bytes())?;
 
     let timing = dir.join("timing.csv");
     let mut t = String::from("iteration,capture_time_s,control_time_s\n");
@@ -142,7 +142,7 @@ pub fn write_run(
     {
         t.push_str(&format!("{},{capture:.9},{control:.9}\n", row.iteration));
     }
-    std::fs::write(&timing, t).map_err(io_err(&timing))?;
+    write_atomic(&timing, t.as_bytes())?;
 
     let summary = Summary::new(scenario, result);
     write_json(&dir.join("summary.json"), &summary)?;
@@ -150,13 +150,34 @@ pub fn write_run(
     Ok(summary)
 }
 
+/// The temporary name `path` is written under before it is renamed into place (same folder,
+/// same extension: the plot's encoder picks the format from it).
+pub fn temporary_name(path: &Path) -> std::path::PathBuf {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    path.with_file_name(format!(".{name}.partial.{}", std::process::id()))
+        .with_extension(path.extension().unwrap_or_default())
+}
+
+/// Writes `path` whole or not at all: a reader (or a run killed in the middle) never sees a
+/// half-written file; the bytes go to a temporary name, are synced, then renamed over `path`.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
+    let tmp = temporary_name(path);
+    let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+    f.write_all(bytes).map_err(io_err(&tmp))?;
+    f.sync_all().map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
 pub fn write_json(path: &Path, value: &impl Serialize) -> Result<(), ReportError> {
-    let mut f = std::fs::File::create(path).map_err(io_err(path))?;
-    serde_json::to_writer_pretty(&mut f, value).map_err(|source| ReportError::Json {
+    let mut text = serde_json::to_vec_pretty(value).map_err(|source| ReportError::Json {
         path: path.to_path_buf(),
         source,
     })?;
-    writeln!(f).map_err(io_err(path))
+    text.push(b'\n');
+    write_atomic(path, &text)
 }
 
 pub(crate) fn parse_err(path: &Path, message: impl Into<String>) -> ReportError {

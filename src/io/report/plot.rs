@@ -204,7 +204,9 @@ pub fn plot_runs(path: &Path, title: &str, runs: &[PlotRun]) -> Result<(), Repor
             })
             .collect()
     };
-    let root = BitMapBackend::new(path, (1400, 1000)).into_drawing_area();
+    // Drawn under a temporary name and renamed into place when complete.
+    let tmp = super::temporary_name(path);
+    let root = BitMapBackend::new(&tmp, (1400, 1000)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(boxed(e)))?;
     let root = root
         .titled(title, ("sans-serif", 22))
@@ -253,5 +255,10 @@ pub fn plot_runs(path: &Path, title: &str, runs: &[PlotRun]) -> Result<(), Repor
         Ok(())
     };
     draw().map_err(plot_err)?;
-    root.present().map_err(|e| plot_err(boxed(e)))
+    root.present().map_err(|e| plot_err(boxed(e)))?;
+    drop(root);
+    std::fs::rename(&tmp, path).map_err(|source| ReportError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
 }

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde::Serialize;
 
-use super::{io_err, percentile, plot_runs, write_json, Metrics, PlotRow, PlotRun, ReportError};
+use super::{percentile, plot_runs, write_json, Metrics, PlotRow, PlotRun, ReportError};
 use crate::config::{Method, MetricsConfig};
 use crate::core::hybrid::{MethodId, Reason};
 use crate::core::kinematics::TendonMm;
@@ -48,6 +48,8 @@ pub struct RunRecord {
     /// Telemetry samples missing from the sequence (0: nothing lost).
     pub telemetry_lost: u64,
     pub estimator_restarts: u64,
+    /// Why the run ended early (null: it ran its duration or was stopped by a signal).
+    pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
     pub final_plant_q_mm: [f64; 2],
@@ -64,7 +66,7 @@ pub struct RunRecord {
 }
 
 /// Everything a run's files are made of.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct RunFiles<'a> {
     pub method: Method,
     pub start_q_mm: [f64; 2],
@@ -75,6 +77,7 @@ pub struct RunFiles<'a> {
     pub telemetry_lost: u64,
     pub estimator_restarts: u64,
     pub duration_s: f64,
+    pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
     pub control_timing_path: &'a Path,
 }
@@ -152,7 +155,7 @@ fn latency_per_method(rows: &[RunRow]) -> Vec<(String, f64, f64)> {
 pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError> {
     let target = TendonMm::from(f.target_q_mm);
     let csv_path = out.join("telemetry.csv");
-    std::fs::write(&csv_path, run_telemetry_csv(f.rows)).map_err(io_err(&csv_path))?;
+    super::write_atomic(&csv_path, run_telemetry_csv(f.rows).as_bytes())?;
     let samples: Vec<IterationSample> = f
         .rows
         .iter()
@@ -178,6 +181,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         decisions: f.rows.len() as u64,
         telemetry_lost: f.telemetry_lost,
         estimator_restarts: f.estimator_restarts,
+        failure: f.failure.clone(),
         start_q_mm: f.start_q_mm,
         target_q_mm: f.target_q_mm,
         final_plant_q_mm: f.final_plant_q_mm,
