@@ -16,6 +16,7 @@ const CFG: ArbiterConfig = ArbiterConfig {
     tendon_limit_mm: 15.0,
     max_consecutive_misses: 4,
     bumpless_floor_mm: None,
+    stop_latch_ns: 0,
 };
 const PERIOD_NS: u64 = 33_000_000;
 

@@ -37,6 +37,10 @@ pub struct HybridConfig {
     /// larger than the last DLBVS step, nor smaller than this floor. Absent = off.
     #[serde(default)]
     pub bumpless_floor_mm: Option<f64>,
+    /// A safe stop lasts at least this long before a usable estimate ends it (0, the default:
+    /// the first usable estimate ends it, as in the paper's runs).
+    #[serde(default)]
+    pub safe_stop_latch_ms: f64,
 }
 
 /// Which feature set the interaction matrix is evaluated at.
@@ -231,6 +235,12 @@ impl ControllerConfig {
                 self.hybrid.max_step_mm,
             )?;
         }
+        c.range(
+            "hybrid.safe_stop_latch_ms",
+            self.hybrid.safe_stop_latch_ms,
+            0.0,
+            600_000.0,
+        )?;
         c.range_u64(
             "hybrid.max_consecutive_misses",
             self.hybrid.max_consecutive_misses.into(),

@@ -234,6 +234,7 @@ impl Config {
             tendon_limit_mm: self.robot.tendon_limit_mm,
             max_consecutive_misses: h.max_consecutive_misses,
             bumpless_floor_mm: h.bumpless_floor_mm,
+            stop_latch_ns: ms_to_ns(h.safe_stop_latch_ms),
         }
     }
 

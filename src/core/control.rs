@@ -261,6 +261,7 @@ mod tests {
         tendon_limit_mm: 15.0,
         max_consecutive_misses: 3,
         bumpless_floor_mm: None,
+        stop_latch_ns: 0,
     };
     const TIMING: ControlTiming = ControlTiming {
         frame_period_ns: 33_000_000,

@@ -130,6 +130,8 @@ pub struct ArbiterConfig {
     pub max_consecutive_misses: u32,
     /// Bumpless switch DLBVS -> IBVS (see the module docs); None = off.
     pub bumpless_floor_mm: Option<f64>,
+    /// A safe stop lasts at least this long (0: it clears on the first usable estimate).
+    pub stop_latch_ns: u64,
 }
 
 /// Why an estimate was applied, or why nothing was.
@@ -206,6 +208,8 @@ pub struct Arbiter {
     consecutive_misses: u32,
     total_misses: u64,
     stopped: bool,
+    /// When the current safe stop began.
+    stopped_at_ns: u64,
     /// Method, |dq|_inf and reason of the last applied step (None after a miss).
     last_step: Option<(MethodId, f64, Reason)>,
     /// Bumpless cap of the current IBVS segment: (cap, step IBVS asked for at the switch).
@@ -220,6 +224,7 @@ impl Arbiter {
             consecutive_misses: 0,
             total_misses: 0,
             stopped: false,
+            stopped_at_ns: 0,
             last_step: None,
             ibvs_cap: None,
         }
@@ -334,6 +339,17 @@ impl Arbiter {
     ) -> Decision {
         let newest = newer(ibvs, dlbvs);
         let preferred = self.preferred(newest);
+        if self.stopped && now_ns.saturating_sub(self.stopped_at_ns) < self.cfg.stop_latch_ns {
+            // Latched: nothing is applied until the stop has lasted its minimum time.
+            return Decision {
+                applied: None,
+                preferred,
+                reason: Reason::Stop,
+                preferred_rejection: None,
+                q_mm: *q_mm,
+                step_scale: 1.0,
+            };
+        }
         let pick = |m: MethodId| match m {
             MethodId::Ibvs => ibvs,
             MethodId::Dlbvs => dlbvs,
@@ -368,8 +384,9 @@ impl Arbiter {
                 self.last_step = None;
                 self.consecutive_misses = self.consecutive_misses.saturating_add(1);
                 self.total_misses += 1;
-                if self.consecutive_misses >= self.cfg.max_consecutive_misses {
+                if self.consecutive_misses >= self.cfg.max_consecutive_misses && !self.stopped {
                     self.stopped = true;
+                    self.stopped_at_ns = now_ns;
                 }
                 Decision {
                     applied: None,
@@ -405,6 +422,7 @@ mod tests {
         tendon_limit_mm: 15.0,
         max_consecutive_misses: 3,
         bumpless_floor_mm: None,
+        stop_latch_ns: 0,
     };
 
     #[test]
@@ -548,6 +566,27 @@ mod tests {
         assert_eq!(r.reason, Reason::Fallback);
         assert!(r.applied.is_some() && !a.stopped());
         assert_eq!(a.consecutive_misses(), 0);
+    }
+
+    #[test]
+    fn a_latched_safe_stop_ignores_usable_estimates_until_its_time_is_up() {
+        let mut a = Arbiter::new(ArbiterConfig {
+            stop_latch_ns: 500,
+            ..CFG
+        });
+        let q = TendonMm::zeros();
+        for k in 0..3 {
+            let _ = a.decide(100 + k, &q, None, None);
+        }
+        assert!(a.stopped(), "stopped at t = 102");
+        let mut d = est(MethodId::Dlbvs, 1, 0, [0.2, 0.0], 0.5, false);
+        let r = a.decide(300, &q, None, Some(&d));
+        assert_eq!((r.reason, r.applied), (Reason::Stop, None), "latched");
+        assert_eq!(a.total_misses(), 3, "a latched decision is not a miss");
+        d.frame_seq = 2;
+        let r = a.decide(602, &q, None, Some(&d));
+        assert_eq!(r.reason, Reason::Preferred, "the latch is over: resumes");
+        assert!(!a.stopped());
     }
 
     #[test]
