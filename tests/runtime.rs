@@ -58,6 +58,9 @@ fn run_through_the_servo_bus_completes_scenario2() {
     assert_eq!(s["task_completed"], true, "{s}");
     assert_eq!(s["telemetry_lost"], 0);
     assert_eq!(s["failure"], serde_json::Value::Null);
+    // One row per decision the control process counted, none missing.
+    assert_eq!(s["telemetry_reconciled"], true, "{s}");
+    assert_eq!(s["decisions_by_control"], s["decisions"]);
     let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).unwrap();

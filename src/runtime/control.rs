@@ -40,6 +40,8 @@ pub struct LateCycle {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct LoopTiming {
     pub cycles: u64,
+    /// Decisions taken (one telemetry row each): what the recorder reconciles its rows with.
+    pub decisions: u64,
     pub period_ns: u64,
     /// Cycles woken later than one period (missed periods were skipped).
     pub overruns: u64,
@@ -370,6 +372,7 @@ impl ControlLoop {
     pub fn timing(&self, status: &rt::RtStatus) -> LoopTiming {
         LoopTiming {
             cycles: self.cycles,
+            decisions: self.decisions,
             period_ns: self.period_ns,
             overruns: self.overruns,
             late_cycles_at: self.late_at.to_vec(),

@@ -47,6 +47,10 @@ pub struct RunRecord {
     pub decisions: u64,
     /// Telemetry samples missing from the sequence (0: nothing lost).
     pub telemetry_lost: u64,
+    /// The decisions the control process counted (`control-timing.json`), and whether the
+    /// recorded rows are exactly those: as many, none missing from the sequence.
+    pub decisions_by_control: Option<u64>,
+    pub telemetry_reconciled: bool,
     pub estimator_restarts: u64,
     /// Why the run ended early (null: it ran its duration or was stopped by a signal).
     pub failure: Option<String>,
@@ -175,7 +179,13 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
     let control_timing = std::fs::read_to_string(f.control_timing_path)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
+    let decisions_by_control = control_timing
+        .as_ref()
+        .and_then(|t: &serde_json::Value| t["decisions"].as_u64());
     let record = RunRecord {
+        decisions_by_control,
+        telemetry_reconciled: decisions_by_control == Some(f.rows.len() as u64)
+            && f.telemetry_lost == 0,
         method: f.method.name().to_string(),
         duration_s: f.duration_s,
         decisions: f.rows.len() as u64,
