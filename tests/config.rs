@@ -255,8 +255,8 @@ fn runtime_config_names_a_bad_spin_or_impact() {
     );
     check(
         "rt-command-age",
-        "telemetry_depth = 1024",
-        "telemetry_depth = 1024\ncommand_max_age_ms = 1.5",
+        "command_max_age_ms = 50.0",
+        "command_max_age_ms = 1.5",
         &[
             "rt.toml",
             "command_max_age_ms",

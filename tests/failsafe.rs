@@ -150,3 +150,44 @@ fn a_restarted_capture_starts_a_new_epoch_and_servoing_completes() {
         "servoing completes with the new capture run"
     );
 }
+
+#[test]
+fn a_stalled_plant_trips_the_guard_before_the_setpoint_runs_away_and_servoing_resumes() {
+    use hvs::runtime::ports::CommandReader;
+    let instance = format!("test-stall-{}", std::process::id());
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(&instance, "plant");
+    let sub = ports::subscriber(
+        &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    let plant = hvs(&instance, &["plant"]);
+    let _capture = hvs(&instance, &["capture"]);
+    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
+    let _control = hvs(&instance, &["control", "--method", "dlbvs"]);
+    let stalled = plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 9.0
+    })
+    .expect("control servoes");
+    let board_name = ports::service_name(&instance, "command");
+    let board = CommandReader::open(&node, &board_name).unwrap();
+    // The plant freezes: the camera keeps rendering its last pose with fresh stamps, so every
+    // frame asks for the same step again; without the guard the setpoint would run to the limit.
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(plant.0.id() as i32, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(2));
+    let q = board.read().q_mm;
+    // rt.toml: max_tracking_error_mm = 2, max_actuator_state_age_ms = 100.
+    let ran = inf_norm([q[0] - stalled.q_servo_mm[0], q[1] - stalled.q_servo_mm[1]]);
+    assert!(
+        ran < 2.0 + 1.0,
+        "the command ran {ran} mm past the frozen robot"
+    );
+    // SAFETY: as above.
+    unsafe { libc::kill(plant.0.id() as i32, libc::SIGCONT) };
+    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+        inf_norm(s.q_rest_mm) < 0.05
+    });
+    assert!(done.is_some(), "servoing resumes and completes");
+}

@@ -32,6 +32,13 @@ pub struct RuntimeConfig {
     /// (control died or hangs); a new `control` takes over from the last command.
     #[serde(default = "default_command_max_age_ms")]
     pub command_max_age_ms: f64,
+    /// Control's actuator guard: a safe stop while |command - measured tendons|inf exceeds
+    /// this (a plant or servos that do not follow), or while the newest measurement is older
+    /// than `max_actuator_state_age_ms`. Absent: not checked.
+    #[serde(default)]
+    pub max_tracking_error_mm: Option<f64>,
+    #[serde(default)]
+    pub max_actuator_state_age_ms: Option<f64>,
     pub plant: PlantConfig,
     /// What the commands drive: the simulated plant, or the servo bus through `hvs actuate`.
     #[serde(default)]
@@ -348,6 +355,12 @@ impl Validate for RuntimeConfig {
                     100.0,
                 )?;
             }
+        }
+        if let Some(e) = self.max_tracking_error_mm {
+            c.range_open_min("max_tracking_error_mm", e, 0.0, 100.0)?;
+        }
+        if let Some(a) = self.max_actuator_state_age_ms {
+            c.range_open_min("max_actuator_state_age_ms", a, 0.0, 60_000.0)?;
         }
         let period_us = 1e6 / self.control_rate_hz;
         if !(self.command_max_age_ms * 1e3 > 2.0 * period_us && self.command_max_age_ms <= 10_000.0)

@@ -27,6 +27,25 @@ pub struct ControlTiming {
     pub deadline_ns: u64,
 }
 
+/// Limits on what the actuator side measures (None: not checked). Either one tripped makes the
+/// task stop applying steps (safe stop) until it clears: a setpoint that runs away from a robot
+/// that does not follow it (a stalled plant, a servo without torque) or from a measurement
+/// that no longer comes is never chased.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ActuatorGuard {
+    /// |command - measured|inf above this trips it.
+    pub max_tracking_error_mm: Option<f64>,
+    /// A newest measurement older than this (or none yet) trips it.
+    pub max_state_age_ns: Option<u64>,
+}
+
+/// The actuator side's newest measurement of the tendons (servo encoders, not the pose).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measured {
+    pub q_mm: TendonMm,
+    pub t_ns: u64,
+}
+
 /// One decision of the task, with what it was about.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Decided {
@@ -92,6 +111,10 @@ pub struct ControlTask {
     next_deadline_ns: Option<u64>,
     late_estimates: u64,
     future_estimates: u64,
+    guard: ActuatorGuard,
+    measured: Option<Measured>,
+    /// Decisions the guard turned into a safe stop.
+    guard_stops: u64,
 }
 
 fn slot(m: MethodId) -> usize {
@@ -114,7 +137,44 @@ impl ControlTask {
             next_deadline_ns: None,
             late_estimates: 0,
             future_estimates: 0,
+            guard: ActuatorGuard::default(),
+            measured: None,
+            guard_stops: 0,
         }
+    }
+
+    /// The task with the actuator guard `guard` (off by default).
+    pub fn with_guard(mut self, guard: ActuatorGuard) -> Self {
+        self.guard = guard;
+        self
+    }
+
+    /// The actuator side's newest measurement (an older one than held is ignored).
+    pub fn observe(&mut self, m: Measured) {
+        if self.measured.is_none_or(|h| m.t_ns >= h.t_ns) {
+            self.measured = Some(m);
+        }
+    }
+
+    /// Decisions the actuator guard turned into a safe stop.
+    pub fn guard_stops(&self) -> u64 {
+        self.guard_stops
+    }
+
+    /// Whether the actuator guard trips at `now_ns`.
+    pub fn guard_tripped(&self, now_ns: u64) -> bool {
+        let stale = self.guard.max_state_age_ns.is_some_and(|age| {
+            self.measured.is_none_or(|m| {
+                now_ns.saturating_sub(m.t_ns) > age || m.t_ns > now_ns.saturating_add(age)
+            })
+        });
+        let runaway = self.guard.max_tracking_error_mm.is_some_and(|bound| {
+            self.measured.is_some_and(|m| {
+                let e = (self.command_mm - m.q_mm).amax();
+                e > bound || e.is_nan()
+            })
+        });
+        stale || runaway
     }
 
     pub fn arbiter(&self) -> &Arbiter {
@@ -214,12 +274,18 @@ impl ControlTask {
 
     fn decide(&mut self, now_ns: u64, new_frame: Option<Estimate>, next_deadline: u64) -> Decided {
         let before = self.setpoint_mm;
-        let d = self.arbiter.decide(
-            now_ns,
-            &before,
-            self.latest[0].as_ref(),
-            self.latest[1].as_ref(),
-        );
+        let d = if self.guard_tripped(now_ns) {
+            self.guard_stops += 1;
+            self.arbiter.stop_now(now_ns);
+            self.arbiter.decide(now_ns, &before, None, None)
+        } else {
+            self.arbiter.decide(
+                now_ns,
+                &before,
+                self.latest[0].as_ref(),
+                self.latest[1].as_ref(),
+            )
+        };
         self.next_deadline_ns = Some(match &new_frame {
             Some(n) => {
                 self.decided = n.frame();
@@ -292,6 +358,60 @@ mod tests {
         let t = e.t_capture_ns + 5 * MS;
         task.offer(e, t);
         decision(task.cycle(t))
+    }
+
+    #[test]
+    fn the_actuator_guard_stops_a_runaway_or_unmeasured_setpoint_and_clears() {
+        let guard = ActuatorGuard {
+            max_tracking_error_mm: Some(0.5),
+            max_state_age_ns: Some(100 * MS),
+        };
+        let mut task = ControlTask::new(CFG, TIMING, TendonMm::zeros()).with_guard(guard);
+        let step = [0.3, 0.0];
+        // No measurement yet: stopped, nothing applied.
+        let d = offer_and_decide(&mut task, est(MethodId::Ibvs, 1, step, 0.05, true)).unwrap();
+        assert_eq!((d.reason, d.applied), (Reason::Stop, None));
+        // The robot follows: steps are applied.
+        let at = |seq: u64| seq * 33 * MS + 5 * MS;
+        task.observe(Measured {
+            q_mm: TendonMm::zeros(),
+            t_ns: at(2),
+        });
+        let d = offer_and_decide(&mut task, est(MethodId::Ibvs, 2, step, 0.05, true)).unwrap();
+        assert!(d.applied.is_some());
+        // The robot stops following (stalled): once the command is 0.5 mm past it, stopped.
+        let mut applied = 1;
+        for seq in 3..10 {
+            let _ = task.cycle(at(seq) - 1);
+            task.observe(Measured {
+                q_mm: TendonMm::zeros(),
+                t_ns: at(seq),
+            });
+            let d = offer_and_decide(&mut task, est(MethodId::Ibvs, seq, step, 0.05, true));
+            applied += usize::from(d.is_some_and(|d| d.applied.is_some()));
+        }
+        assert_eq!(applied, 2, "0.3 + 0.3 mm: the second step is the last");
+        assert!(task.arbiter().stopped() && task.guard_stops() >= 5);
+        assert!(
+            task.setpoint_mm().x <= 0.6 + 1e-12,
+            "{:?}",
+            task.setpoint_mm()
+        );
+        // The measurement stops coming: stale.
+        let late = at(20);
+        task.observe(Measured {
+            q_mm: TendonMm::new(0.6, 0.0),
+            t_ns: late - 200 * MS,
+        });
+        assert!(task.guard_tripped(late));
+        // Fresh and caught up: it clears and servoing resumes.
+        task.observe(Measured {
+            q_mm: TendonMm::new(0.6, 0.0),
+            t_ns: late,
+        });
+        assert!(!task.guard_tripped(late));
+        let d = offer_and_decide(&mut task, est(MethodId::Ibvs, 20, step, 0.05, true)).unwrap();
+        assert!(d.applied.is_some(), "{d:?}");
     }
 
     #[test]

@@ -238,6 +238,15 @@ impl Arbiter {
         self.consecutive_misses
     }
 
+    /// Enters the safe stop now (the actuator guard tripped); a usable estimate ends it as
+    /// after misses (after the latch).
+    pub fn stop_now(&mut self, now_ns: u64) {
+        if !self.stopped {
+            self.stopped = true;
+            self.stopped_at_ns = now_ns;
+        }
+    }
+
     pub fn stopped(&self) -> bool {
         self.stopped
     }

@@ -10,8 +10,8 @@ use super::ports::{
 use super::rt::{self, Periodic};
 use super::telemetry::{self, TelemetryThread};
 use super::{Runtime, RuntimeError};
-use crate::config::{ms_to_ns, period_ns, Method, TELEMETRY_RING};
-use crate::core::control::{ControlTask, ControlTiming, Decided};
+use crate::config::{ms_to_ns, period_ns, Actuator, Method, TELEMETRY_RING};
+use crate::core::control::{ActuatorGuard, ControlTask, ControlTiming, Decided, Measured};
 use crate::core::hybrid::{Estimate, Reason};
 use crate::core::kinematics::TendonMm;
 
@@ -52,8 +52,12 @@ pub struct LoopTiming {
     pub rt_status: String,
     pub sched_fifo_priority: Option<i32>,
     pub bad_estimates: u64,
-    /// Estimates that arrived after their frame's deadline (never applied).
+    /// Estimates that arrived after their frame's deadline (never applied), and those stamped
+    /// with a capture time in the future (dropped).
     pub late_estimates: u64,
+    pub future_estimates: u64,
+    /// Decisions the actuator guard turned into a safe stop (tracking error or stale readback).
+    pub guard_stops: u64,
     /// Telemetry samples the ring to the publisher thread could not take.
     pub telemetry_dropped: u64,
 }
@@ -107,6 +111,9 @@ pub struct ControlLoop {
     /// The servo bridge's measurements, when the actuator is a servo bus.
     sub_servo: ports::Subscriber<ServoStateMsg>,
     servo: Option<ServoStateMsg>,
+    /// The simulated plant's servo readback (its guard's measurement when actuator = sim).
+    sub_plant: ports::Subscriber<PlantStateMsg>,
+    measured_by: Actuator,
     command: CommandWriter,
     telemetry: heapless::spsc::Producer<'static, TelemetryMsg, TELEMETRY_RING>,
     /// Decisions the ring could not take (the publisher thread fell behind).
@@ -216,6 +223,11 @@ impl ControlLoop {
             consumer,
             rt_cfg.rt.control.cpu,
         )?;
+        let plant_name = rt_cfg.service("plant");
+        let sub_plant = ports::subscriber(
+            &ports::latest_only::<PlantStateMsg>(&node, &plant_name)?,
+            &plant_name,
+        )?;
         let sub_ibvs = ports::subscriber(&est_ibvs, &ibvs_name)?;
         let sub_dlbvs = ports::subscriber(&est_dlbvs, &dlbvs_name)?;
         let servo_name = rt_cfg.service("servo-state");
@@ -230,6 +242,7 @@ impl ControlLoop {
         let _ = ports::receive(&sub_ibvs, &ibvs_name);
         let _ = ports::receive(&sub_dlbvs, &dlbvs_name);
         let _ = ports::receive(&sub_servo, &servo_name);
+        let _ = ports::receive(&sub_plant, &plant_name);
         command.write(CommandMsg {
             t_ns: rt::monotonic_ns(),
             ..initial
@@ -239,13 +252,20 @@ impl ControlLoop {
             sub_dlbvs,
             sub_servo,
             servo: None,
+            sub_plant,
+            measured_by: rt_cfg.rt.actuator,
             command,
             telemetry: producer,
             telemetry_dropped: 0,
             _telemetry_thread: thread,
             _node: node,
             stop_requested,
-            task: ControlTask::new(rt_cfg.config.arbiter_config(method), timing, start),
+            task: ControlTask::new(rt_cfg.config.arbiter_config(method), timing, start).with_guard(
+                ActuatorGuard {
+                    max_tracking_error_mm: rt_cfg.rt.max_tracking_error_mm,
+                    max_state_age_ns: rt_cfg.rt.max_actuator_state_age_ms.map(ms_to_ns),
+                },
+            ),
             period_ns: period_ns(rt_cfg.rt.control_rate_hz),
             phase_ns: rt_cfg.rt.control.phase_us.map(|us| u64::from(us) * 1_000),
             wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
@@ -282,7 +302,23 @@ impl ControlLoop {
             }
         }
         while let Some(s) = ports::receive(&self.sub_servo, "servo-state")? {
-            self.servo = Some(*s.payload());
+            let s = *s.payload();
+            self.servo = Some(s);
+            if self.measured_by == Actuator::Dynamixel {
+                self.task.observe(Measured {
+                    q_mm: TendonMm::from(s.q_mm),
+                    t_ns: s.t_ns,
+                });
+            }
+        }
+        while let Some(p) = ports::receive(&self.sub_plant, "plant")? {
+            if self.measured_by == Actuator::Sim {
+                let p = p.payload();
+                self.task.observe(Measured {
+                    q_mm: TendonMm::from(p.q_servo_mm),
+                    t_ns: p.t_ns,
+                });
+            }
         }
         Ok(())
     }
@@ -382,6 +418,8 @@ impl ControlLoop {
             sched_fifo_priority: status.fifo_priority,
             bad_estimates: self.bad,
             late_estimates: self.task.late_estimates(),
+            future_estimates: self.task.future_estimates(),
+            guard_stops: self.task.guard_stops(),
             telemetry_dropped: self.telemetry_dropped,
         }
     }

@@ -69,6 +69,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
             t_ns: rt::monotonic_ns(),
             q_mm: pose.q_mm.into(),
             q_rest_mm: pose.q_rest_mm.into(),
+            q_servo_mm: q.into(),
             command_stale: u32::from(freshness == CommandFreshness::Stale),
             stale_events: watchdog.stale_events as u32,
             refused_commands: refused,

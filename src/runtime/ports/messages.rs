@@ -127,6 +127,9 @@ pub struct PlantStateMsg {
     /// Where the robot rests without the noise (servo output plus impact displacements): the
     /// pose task completion is judged on, as in the lockstep simulator.
     pub q_rest_mm: [f64; 2],
+    /// What the servos' encoders read (the servo output, without noise and impacts): the
+    /// actuator state the control loop's guard compares its command with.
+    pub q_servo_mm: [f64; 2],
     /// 1 while the plant holds because the newest command is older than `command_max_age_ms`.
     pub command_stale: u32,
     /// Times the command went stale so far, and commands refused (non-finite or out of limits).
