@@ -388,3 +388,42 @@ fn an_estimator_in_a_crash_loop_is_restarted_with_backoff_then_the_run_ends() {
         "the tree is stopped"
     );
 }
+
+#[test]
+fn a_hung_estimator_is_killed_and_restarted() {
+    let _serial = serial();
+    let instance = format!("test-hang-{}", std::process::id());
+    let out = common::tmpdir("rt-hang");
+    let mut run = run_until_control_is_up(&instance, &out);
+    // rt.toml's [supervisor] defaults: watched after a 10 s start-up grace, hung after 1 s.
+    std::thread::sleep(Duration::from_secs(11));
+    let infer = [
+        "infer",
+        "--instance",
+        instance.as_str(),
+        "--method",
+        "dlbvs",
+    ];
+    let hung = common::pids_with(&infer);
+    assert_eq!(hung.len(), 1, "{hung:?}");
+    // SAFETY: kill(2) of a process of this test's run.
+    unsafe { libc::kill(hung[0], libc::SIGSTOP) };
+    let t0 = Instant::now();
+    loop {
+        let now = common::pids_with(&infer);
+        if now.len() == 1 && now[0] != hung[0] {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "not replaced: {now:?}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // SAFETY: kill(2) on our own child.
+    assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGINT) }, 0);
+    assert!(run.wait().unwrap().success());
+    let s = summary(&out);
+    assert_eq!(s["estimator_restarts"], 1, "{s}");
+    assert_eq!(s["estimator_hangs"], 1, "{s}");
+}

@@ -83,6 +83,10 @@ pub struct SupervisorConfig {
     pub restart_delay_max_ms: f64,
     pub max_quick_restarts: u32,
     pub healthy_after_s: f64,
+    /// An estimator that has published nothing for this long (after `startup_grace_s` from its
+    /// start) is hung: it is killed and restarted like a crashed one. 0: not watched.
+    pub hang_after_ms: f64,
+    pub startup_grace_s: f64,
 }
 
 impl Default for SupervisorConfig {
@@ -92,6 +96,8 @@ impl Default for SupervisorConfig {
             restart_delay_max_ms: 2_000.0,
             max_quick_restarts: 5,
             healthy_after_s: 10.0,
+            hang_after_ms: 1_000.0,
+            startup_grace_s: 10.0,
         }
     }
 }

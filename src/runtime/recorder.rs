@@ -159,6 +159,8 @@ impl Recorder {
 #[derive(Debug, Clone, Default)]
 pub struct RunEnd {
     pub estimator_restarts: u64,
+    /// Estimators killed because they published nothing for too long.
+    pub estimator_hangs: u64,
     pub duration_s: f64,
     /// Why it ended early (a child exited, a crash loop), if it did.
     pub failure: Option<String>,
@@ -181,6 +183,7 @@ pub fn finish(
         final_plant_q_mm: rec.plant_q_mm,
         telemetry_lost: rec.lost,
         estimator_restarts: end.estimator_restarts,
+        estimator_hangs: end.estimator_hangs,
         duration_s: end.duration_s,
         failure: end.failure,
         control_timing_path,

@@ -29,6 +29,8 @@ struct Child {
     backoff: Option<Backoff>,
     /// Dead and to be started again at this time.
     restart_at_ns: Option<u64>,
+    /// When it was last started (CLOCK_MONOTONIC).
+    started_ns: u64,
     /// Its stdout, kept open when it was read (`hvs plant --serial` prints its line there).
     _stdout: Option<std::io::BufReader<std::process::ChildStdout>>,
 }
@@ -142,6 +144,7 @@ fn check_children(
             if now >= t {
                 c.proc = spawn(exe, &c.args)?;
                 c.restart_at_ns = None;
+                c.started_ns = now;
                 if let Some(b) = c.backoff.as_mut() {
                     b.started(now);
                 }
@@ -179,6 +182,85 @@ fn check_children(
     Ok(None)
 }
 
+/// Watches the estimators' output: one that published nothing for `hang_after` (past its
+/// start-up grace) is hung (SIGSTOP, a deadlock, an endless loop) and is killed, so that the
+/// crash path restarts it.
+struct HangWatch {
+    _node: super::ports::IpcNode,
+    /// (child name, service, subscriber, last output time).
+    watched: Vec<(
+        &'static str,
+        String,
+        super::ports::Subscriber<super::ports::EstimateMsg>,
+        u64,
+    )>,
+    hang_after_ns: u64,
+    grace_ns: u64,
+    hangs: u64,
+}
+
+impl HangWatch {
+    fn new(rt_cfg: &Runtime, method: Method) -> Result<Self, RuntimeError> {
+        use super::ports;
+        let (node, _) = ports::node()?;
+        let mut watched = Vec::new();
+        for (child, topic, used) in [
+            ("infer-ibvs", "estimate-ibvs", method.uses_ibvs()),
+            ("infer-dlbvs", "estimate-dlbvs", method.uses_dlbvs()),
+        ] {
+            if !used {
+                continue;
+            }
+            let name = rt_cfg.service(topic);
+            let sub = ports::subscriber(
+                &ports::latest_only::<ports::EstimateMsg>(&node, &name)?,
+                &name,
+            )?;
+            watched.push((child, name, sub, 0));
+        }
+        let s = &rt_cfg.rt.supervisor;
+        Ok(Self {
+            _node: node,
+            watched,
+            hang_after_ns: crate::config::ms_to_ns(s.hang_after_ms),
+            grace_ns: (s.startup_grace_s * 1e9) as u64,
+            hangs: 0,
+        })
+    }
+
+    /// Kills the estimators that have been silent too long.
+    fn check(&mut self, children: &mut [Child]) -> Result<(), RuntimeError> {
+        let now = rt::monotonic_ns();
+        for (child, name, sub, last_ns) in &mut self.watched {
+            while super::ports::receive(sub, name)?.is_some() {
+                *last_ns = now;
+            }
+            if self.hang_after_ns == 0 {
+                continue;
+            }
+            let Some(c) = children
+                .iter_mut()
+                .find(|c| c.name == *child && c.restart_at_ns.is_none())
+            else {
+                continue;
+            };
+            let since = (*last_ns).max(c.started_ns + self.grace_ns);
+            if now > since && now - since > self.hang_after_ns {
+                tracing::warn!(
+                    "run: {} published nothing for {} ms: hung; killing it",
+                    c.name,
+                    (now - (*last_ns).max(c.started_ns)) / 1_000_000
+                );
+                let _ = c.proc.kill();
+                let _ = c.proc.wait();
+                self.hangs += 1;
+                *last_ns = now;
+            }
+        }
+        Ok(())
+    }
+}
+
 /// rt.toml's `[supervisor]` in nanoseconds.
 fn restart_policy(rt_cfg: &Runtime) -> RestartPolicy {
     let s = &rt_cfg.rt.supervisor;
@@ -205,6 +287,7 @@ fn start_actuator(
         proc,
         backoff: None,
         restart_at_ns: None,
+        started_ns: rt::monotonic_ns(),
         _stdout: stdout,
     };
     if rt_cfg.rt.actuator == Actuator::Sim {
@@ -304,9 +387,11 @@ pub fn run(
             proc,
             backoff: restart.then(|| Backoff::new(restart_policy(rt_cfg), rt::monotonic_ns())),
             restart_at_ns: None,
+            started_ns: rt::monotonic_ns(),
             _stdout: None,
         });
     }
+    let mut hang_watch = HangWatch::new(rt_cfg, method)?;
     let t0 = rt::monotonic_ns();
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
     let mut restarts = 0u64;
@@ -314,6 +399,7 @@ pub fn run(
     while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
         recorder.wait()?;
         recorder.drain(&mut rec)?;
+        hang_watch.check(&mut tree.0)?;
         failure = check_children(&exe, &mut tree.0, &mut restarts)?;
         if failure.is_some() {
             break;
@@ -323,6 +409,7 @@ pub fn run(
     recorder.drain(&mut rec)?;
     let end = recorder::RunEnd {
         estimator_restarts: restarts,
+        estimator_hangs: hang_watch.hangs,
         duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,
         failure: failure.as_ref().map(ToString::to_string),
     };

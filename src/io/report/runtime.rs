@@ -52,6 +52,8 @@ pub struct RunRecord {
     pub decisions_by_control: Option<u64>,
     pub telemetry_reconciled: bool,
     pub estimator_restarts: u64,
+    /// Estimators killed as hung (no output for `[supervisor] hang_after_ms`), then restarted.
+    pub estimator_hangs: u64,
     /// Why the run ended early (null: it ran its duration or was stopped by a signal).
     pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
@@ -80,6 +82,7 @@ pub struct RunFiles<'a> {
     pub final_plant_q_mm: [f64; 2],
     pub telemetry_lost: u64,
     pub estimator_restarts: u64,
+    pub estimator_hangs: u64,
     pub duration_s: f64,
     pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
@@ -191,6 +194,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         decisions: f.rows.len() as u64,
         telemetry_lost: f.telemetry_lost,
         estimator_restarts: f.estimator_restarts,
+        estimator_hangs: f.estimator_hangs,
         failure: f.failure.clone(),
         start_q_mm: f.start_q_mm,
         target_q_mm: f.target_q_mm,
