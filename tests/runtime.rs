@@ -60,6 +60,10 @@ fn run_through_the_servo_bus_completes_scenario2() {
     assert_eq!(s["failure"], serde_json::Value::Null);
     // One row per decision the control process counted, none missing.
     assert_eq!(s["telemetry_reconciled"], true, "{s}");
+    assert!(
+        !out.join("telemetry.partial.csv").exists(),
+        "the journal is removed at the end"
+    );
     assert_eq!(s["decisions_by_control"], s["decisions"]);
     let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
@@ -269,9 +273,11 @@ fn a_sigkilled_run_leaves_no_process_after_a_second() {
     let instance = format!("test-sigkill-{}", std::process::id());
     let out = common::tmpdir("rt-sigkill");
     let mut run = run_until_control_is_up(&instance, &out);
-    std::thread::sleep(Duration::from_millis(500));
+    let t_up = Instant::now();
+    std::thread::sleep(Duration::from_secs(4));
     assert!(common::pids_with(&["--instance", instance.as_str()]).len() >= 5);
     run.kill().unwrap();
+    let ran_s = t_up.elapsed().as_secs_f64();
     let _ = run.wait();
     let t0 = Instant::now();
     // Each child gets SIGTERM from the kernel when the supervisor dies (PR_SET_PDEATHSIG).
@@ -286,6 +292,23 @@ fn a_sigkilled_run_leaves_no_process_after_a_second() {
         );
         std::thread::sleep(Duration::from_millis(5));
     }
+    // What was recorded up to the last flush (1 s) is on disk: rows from 1 without a gap,
+    // the last at most 1 s (plus start-up and the way from control) before the kill.
+    let journal = String::from_utf8(common::read(&out.join("telemetry.partial.csv"))).unwrap();
+    let rows: Vec<Vec<&str>> = journal
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    assert!(!rows.is_empty(), "{journal}");
+    for (k, r) in rows.iter().enumerate() {
+        assert_eq!(r[0], (k + 1).to_string(), "no gap");
+    }
+    let last_t_s: f64 = rows.last().unwrap()[1].parse().unwrap();
+    assert!(
+        last_t_s > ran_s - 2.5,
+        "recorded to {last_t_s} s of {ran_s} s"
+    );
 }
 
 #[test]

@@ -8,7 +8,75 @@ use super::ports::{self, PlantStateMsg, TelemetryMsg};
 use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
 use crate::config::Method;
 use crate::core::hybrid::{MethodId, Reason};
-use crate::io::report::runtime::{write_run, RunFiles, RunRecord, RunRow};
+use crate::io::report::runtime::{
+    run_telemetry_row, write_run, RunFiles, RunRecord, RunRow, RUN_TELEMETRY_HEADER,
+};
+
+/// The journal is flushed this often: a SIGKILLed `hvs run` loses at most the decisions of
+/// the last interval (and those still on their way from control).
+pub const JOURNAL_FLUSH_NS: u64 = 1_000_000_000;
+/// The journal's name in the output folder (removed once telemetry.csv is written).
+pub const JOURNAL_NAME: &str = "telemetry.partial.csv";
+
+/// `telemetry.partial.csv`: the rows recorded so far, appended and flushed every
+/// [`JOURNAL_FLUSH_NS`] while the run goes on (same columns as telemetry.csv), so that a run
+/// killed without warning keeps what it recorded.
+pub struct Journal {
+    file: std::io::BufWriter<std::fs::File>,
+    path: std::path::PathBuf,
+    written: usize,
+    last_flush_ns: u64,
+}
+
+impl Journal {
+    pub fn create(out: &Path) -> Result<Self, RuntimeError> {
+        use std::io::Write;
+        let path = out.join(JOURNAL_NAME);
+        let io = |op| {
+            let path = path.clone();
+            move |source| RuntimeError::Io { path, op, source }
+        };
+        let mut file = std::io::BufWriter::new(
+            std::fs::File::create(&path).map_err(io("create the journal"))?,
+        );
+        writeln!(file, "{RUN_TELEMETRY_HEADER}").map_err(io("write the journal"))?;
+        Ok(Self {
+            file,
+            path,
+            written: 0,
+            last_flush_ns: 0,
+        })
+    }
+
+    /// Appends the rows not written yet and flushes them to the kernel, at most every
+    /// [`JOURNAL_FLUSH_NS`] (always when `now_ns` is None: the end of the run).
+    pub fn append(&mut self, rec: &Recording, now_ns: Option<u64>) -> Result<(), RuntimeError> {
+        use std::io::Write;
+        if now_ns.is_some_and(|t| t.saturating_sub(self.last_flush_ns) < JOURNAL_FLUSH_NS) {
+            return Ok(());
+        }
+        let io = |source| RuntimeError::Io {
+            path: self.path.clone(),
+            op: "write the journal",
+            source,
+        };
+        let t_first = rec.rows.first().map_or(0, |r| r.t_ns);
+        for r in &rec.rows[self.written..] {
+            self.file
+                .write_all(run_telemetry_row(r, t_first).as_bytes())
+                .map_err(io)?;
+        }
+        self.written = rec.rows.len();
+        self.file.flush().map_err(io)?;
+        self.last_flush_ns = now_ns.unwrap_or(u64::MAX);
+        Ok(())
+    }
+
+    /// The run's files are written: the journal is no longer needed.
+    pub fn remove(self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
 
 /// The recorder's copy of the control loop's telemetry, each sample beside the plant's newest
 /// state when it arrived.

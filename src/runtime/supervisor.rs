@@ -392,6 +392,7 @@ pub fn run(
         });
     }
     let mut hang_watch = HangWatch::new(rt_cfg, method)?;
+    let mut journal = recorder::Journal::create(out)?;
     let t0 = rt::monotonic_ns();
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
     let mut restarts = 0u64;
@@ -399,6 +400,7 @@ pub fn run(
     while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
         recorder.wait()?;
         recorder.drain(&mut rec)?;
+        journal.append(&rec, Some(rt::monotonic_ns()))?;
         hang_watch.check(&mut tree.0)?;
         failure = check_children(&exe, &mut tree.0, &mut restarts)?;
         if failure.is_some() {
@@ -414,7 +416,9 @@ pub fn run(
         failure: failure.as_ref().map(ToString::to_string),
     };
     // A failed run still writes what it recorded, with the reason; then it fails.
+    journal.append(&rec, None)?;
     let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
+    journal.remove();
     match failure {
         Some(f) => Err(f),
         None => Ok(record),

@@ -109,32 +109,37 @@ pub fn run_telemetry_csv(rows: &[RunRow]) -> String {
     csv.push('\n');
     let t_first = rows.first().map_or(0, |r| r.t_ns);
     for r in rows {
-        csv.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-            r.seq,
-            r.t_ns.saturating_sub(t_first) as f64 * 1e-9,
-            r.frame_seq,
-            capture_to_decision_ms(r).unwrap_or(f64::NAN),
-            r.q_target_mm[0],
-            r.q_target_mm[1],
-            r.dq_mm[0],
-            r.dq_mm[1],
-            r.sad,
-            u8::from(r.features_found),
-            method_name(r.preferred),
-            method_name(r.applied),
-            r.reason.map_or("?", Reason::name),
-            r.total_misses,
-            r.wake_latency_ns as f64 * 1e-3,
-            r.cycle_time_ns as f64 * 1e-3,
-            r.plant_q_mm[0],
-            r.plant_q_mm[1],
-            r.q_measured_mm[0],
-            r.q_measured_mm[1],
-            u8::from(r.servo_holding),
-        ));
+        csv.push_str(&run_telemetry_row(r, t_first));
     }
     csv
+}
+
+/// One line of `telemetry.csv` (times relative to `t_first_ns`, the run's first decision).
+pub fn run_telemetry_row(r: &RunRow, t_first_ns: u64) -> String {
+    format!(
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+        r.seq,
+        r.t_ns.saturating_sub(t_first_ns) as f64 * 1e-9,
+        r.frame_seq,
+        capture_to_decision_ms(r).unwrap_or(f64::NAN),
+        r.q_target_mm[0],
+        r.q_target_mm[1],
+        r.dq_mm[0],
+        r.dq_mm[1],
+        r.sad,
+        u8::from(r.features_found),
+        method_name(r.preferred),
+        method_name(r.applied),
+        r.reason.map_or("?", Reason::name),
+        r.total_misses,
+        r.wake_latency_ns as f64 * 1e-3,
+        r.cycle_time_ns as f64 * 1e-3,
+        r.plant_q_mm[0],
+        r.plant_q_mm[1],
+        r.q_measured_mm[0],
+        r.q_measured_mm[1],
+        u8::from(r.servo_holding),
+    )
 }
 
 /// p50 and p99 of the capture -> decision latency per method.
