@@ -450,3 +450,27 @@ fn a_hung_estimator_is_killed_and_restarted() {
     assert_eq!(s["estimator_restarts"], 1, "{s}");
     assert_eq!(s["estimator_hangs"], 1, "{s}");
 }
+
+#[test]
+fn telemetry_reconciles_exactly_after_the_recorder_stalls_for_three_seconds() {
+    let _serial = serial();
+    let instance = format!("test-slow-recorder-{}", std::process::id());
+    let out = common::tmpdir("rt-slow-recorder");
+    let mut run = run_until_control_is_up(&instance, &out);
+    std::thread::sleep(Duration::from_secs(1));
+    // The recorder (hvs run itself) stops reading for 3 s: ~90 decisions wait in the telemetry
+    // queue (rt.toml telemetry_depth = 1024) and none is lost.
+    // SAFETY: kill(2) on our own child.
+    unsafe { libc::kill(run.id() as i32, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(3));
+    // SAFETY: as above.
+    unsafe { libc::kill(run.id() as i32, libc::SIGCONT) };
+    std::thread::sleep(Duration::from_secs(1));
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(run.id() as i32, libc::SIGINT) }, 0);
+    assert!(run.wait().unwrap().success());
+    let s = summary(&out);
+    assert_eq!(s["telemetry_lost"], 0, "{s}");
+    assert_eq!(s["telemetry_reconciled"], true, "{s}");
+    assert!(s["decisions"].as_u64().unwrap() > 100, "{s}");
+}
