@@ -53,31 +53,58 @@ fn inf_norm(q: [f64; 2]) -> f64 {
     q[0].abs().max(q[1].abs())
 }
 
-#[test]
-fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
-    let instance = format!("test-failsafe-{}", std::process::id());
+/// The DLBVS runtime of `instance` started by hand (plant, capture, infer, control), the plant
+/// state subscribed; returns once control servoes (the plant left Scenario 2's start).
+struct Servoing {
+    sub: ports::Subscriber<PlantStateMsg>,
+    plant: Guard,
+    capture: Guard,
+    _infer: Guard,
+    control: Guard,
+    /// The plant state when servoing was seen.
+    moving: PlantStateMsg,
+    _node: ports::IpcNode,
+}
+
+fn servoing(instance: &str) -> Servoing {
     let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "plant");
+    let name = ports::service_name(instance, "plant");
     let sub = ports::subscriber(
         &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
         &name,
     )
     .unwrap();
-    let _plant = hvs(&instance, &["plant"]);
-    let _capture = hvs(&instance, &["capture"]);
-    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
-    let mut control = hvs(&instance, &["control", "--method", "dlbvs"]);
-    // Scenario 2's start (10, -8) mm: kill control once it is on its way to q* = 0.
+    let plant = hvs(instance, &["plant"]);
+    let capture = hvs(instance, &["capture"]);
+    let infer = hvs(instance, &["infer", "--method", "dlbvs"]);
+    let control = hvs(instance, &["control", "--method", "dlbvs"]);
+    // Scenario 2's start is (10, -8) mm: on its way to q* = 0.
     let moving = plant_until(&sub, Duration::from_secs(30), |s| {
         inf_norm(s.q_rest_mm) < 9.0
     })
     .expect("control servoes");
+    Servoing {
+        sub,
+        plant,
+        capture,
+        _infer: infer,
+        control,
+        moving,
+        _node: node,
+    }
+}
+
+#[test]
+fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
+    let instance = format!("test-failsafe-{}", std::process::id());
+    let mut run = servoing(&instance);
+    let (sub, moving) = (&run.sub, run.moving);
     assert_eq!(moving.command_stale, 0);
-    control.0.kill().unwrap();
+    run.control.0.kill().unwrap();
     let t_kill = Instant::now();
-    let _ = control.0.wait();
+    let _ = run.control.0.wait();
     // rt.toml: command_max_age_ms = 50; the plant flags it at the first cycle past that.
-    let stale = plant_until(&sub, Duration::from_secs(2), |s| s.command_stale == 1)
+    let stale = plant_until(sub, Duration::from_secs(2), |s| s.command_stale == 1)
         .expect("the plant flags the stale command");
     let flagged_after = t_kill.elapsed();
     assert!(
@@ -87,9 +114,9 @@ fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
     assert_eq!(stale.stale_events, 1);
     // Held: the setpoint no longer moves (the servo lag settles on it).
     std::thread::sleep(Duration::from_millis(300));
-    let settled = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    let settled = plant_until(sub, Duration::from_secs(1), |_| true).unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    let later = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    let later = plant_until(sub, Duration::from_secs(1), |_| true).unwrap();
     assert_eq!(later.command_stale, 1);
     let drift = inf_norm([
         later.q_rest_mm[0] - settled.q_rest_mm[0],
@@ -102,9 +129,9 @@ fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
     );
     // A new control takes over the board (the plant still holds it open) and finishes the task.
     let _control2 = hvs(&instance, &["control", "--method", "dlbvs"]);
-    plant_until(&sub, Duration::from_secs(10), |s| s.command_stale == 0)
+    plant_until(sub, Duration::from_secs(10), |s| s.command_stale == 0)
         .expect("fresh commands again");
-    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+    let done = plant_until(sub, Duration::from_secs(30), |s| {
         inf_norm(s.q_rest_mm) < 0.05
     });
     assert!(done.is_some(), "the new control completes the task");
@@ -116,33 +143,20 @@ fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
 #[test]
 fn a_restarted_capture_starts_a_new_epoch_and_servoing_completes() {
     let instance = format!("test-epoch-{}", std::process::id());
-    let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "plant");
-    let sub = ports::subscriber(
-        &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
-        &name,
-    )
-    .unwrap();
-    let _plant = hvs(&instance, &["plant"]);
-    let mut capture = hvs(&instance, &["capture"]);
-    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
-    let _control = hvs(&instance, &["control", "--method", "dlbvs"]);
-    plant_until(&sub, Duration::from_secs(30), |s| {
-        inf_norm(s.q_rest_mm) < 9.0
-    })
-    .expect("control servoes");
+    let mut run = servoing(&instance);
+    let sub = &run.sub;
     // The camera dies and comes back: its sequence numbers start at 1 again, far below the
     // ones the estimator and control have seen.
-    capture.0.kill().unwrap();
-    let _ = capture.0.wait();
+    run.capture.0.kill().unwrap();
+    let _ = run.capture.0.wait();
     std::thread::sleep(Duration::from_millis(300));
-    let stopped = plant_until(&sub, Duration::from_secs(1), |_| true).unwrap();
+    let stopped = plant_until(sub, Duration::from_secs(1), |_| true).unwrap();
     assert!(
         inf_norm(stopped.q_rest_mm) > 0.5,
         "not done yet: {stopped:?}"
     );
     let _capture2 = hvs(&instance, &["capture"]);
-    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+    let done = plant_until(sub, Duration::from_secs(30), |s| {
         inf_norm(s.q_rest_mm) < 0.05
     });
     assert!(
@@ -155,23 +169,10 @@ fn a_restarted_capture_starts_a_new_epoch_and_servoing_completes() {
 fn a_stalled_plant_trips_the_guard_before_the_setpoint_runs_away_and_servoing_resumes() {
     use hvs::runtime::ports::CommandReader;
     let instance = format!("test-stall-{}", std::process::id());
-    let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "plant");
-    let sub = ports::subscriber(
-        &ports::latest_only::<PlantStateMsg>(&node, &name).unwrap(),
-        &name,
-    )
-    .unwrap();
-    let plant = hvs(&instance, &["plant"]);
-    let _capture = hvs(&instance, &["capture"]);
-    let _infer = hvs(&instance, &["infer", "--method", "dlbvs"]);
-    let _control = hvs(&instance, &["control", "--method", "dlbvs"]);
-    let stalled = plant_until(&sub, Duration::from_secs(30), |s| {
-        inf_norm(s.q_rest_mm) < 9.0
-    })
-    .expect("control servoes");
+    let run = servoing(&instance);
+    let (sub, plant, stalled, node) = (&run.sub, &run.plant, run.moving, &run._node);
     let board_name = ports::service_name(&instance, "command");
-    let board = CommandReader::open(&node, &board_name).unwrap();
+    let board = CommandReader::open(node, &board_name).unwrap();
     // The plant freezes: the camera keeps rendering its last pose with fresh stamps, so every
     // frame asks for the same step again; without the guard the setpoint would run to the limit.
     // SAFETY: kill(2) on our own child.
@@ -186,7 +187,7 @@ fn a_stalled_plant_trips_the_guard_before_the_setpoint_runs_away_and_servoing_re
     );
     // SAFETY: as above.
     unsafe { libc::kill(plant.0.id() as i32, libc::SIGCONT) };
-    let done = plant_until(&sub, Duration::from_secs(30), |s| {
+    let done = plant_until(sub, Duration::from_secs(30), |s| {
         inf_norm(s.q_rest_mm) < 0.05
     });
     assert!(done.is_some(), "servoing resumes and completes");

@@ -17,19 +17,25 @@ fn hvs_run(instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
     hvs_run_with("rt.toml", instance, duration_s, out)
 }
 
-fn hvs_run_with(config: &str, instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args([
-            "run",
-            "--instance",
-            instance,
-            "--duration-s",
-            &duration_s.to_string(),
-        ])
+/// `hvs run` of rt-config/`config` for `duration_s` into `out`, not started yet.
+fn hvs_run_command(
+    config: &str,
+    instance: &str,
+    duration_s: f64,
+    out: &std::path::Path,
+) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_hvs"));
+    c.args(["run", "--instance", instance])
+        .args(["--duration-s", &duration_s.to_string()])
         .arg("--config")
         .arg(common::config_dir().join(config))
         .arg("--out")
-        .arg(out)
+        .arg(out);
+    c
+}
+
+fn hvs_run_with(config: &str, instance: &str, duration_s: f64, out: &std::path::Path) -> Child {
+    hvs_run_command(config, instance, duration_s, out)
         .spawn()
         .unwrap()
 }
@@ -317,18 +323,7 @@ fn a_second_run_of_the_same_instance_is_refused_and_the_first_goes_on() {
     let instance = format!("test-twice-{}", std::process::id());
     let out = common::tmpdir("rt-twice");
     let mut first = run_until_control_is_up(&instance, &out);
-    let second = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args([
-            "run",
-            "--instance",
-            &instance,
-            "--duration-s",
-            "5",
-            "--config",
-        ])
-        .arg(common::config_dir().join("rt.toml"))
-        .arg("--out")
-        .arg(common::tmpdir("rt-twice-2"))
+    let second = hvs_run_command("rt.toml", &instance, 5.0, &common::tmpdir("rt-twice-2"))
         .output()
         .unwrap();
     assert!(!second.status.success());
@@ -354,18 +349,7 @@ fn an_estimator_in_a_crash_loop_is_restarted_with_backoff_then_the_run_ends() {
     let _serial = serial();
     let instance = format!("test-crashloop-{}", std::process::id());
     let out = common::tmpdir("rt-crashloop");
-    let mut run = Command::new(env!("CARGO_BIN_EXE_hvs"))
-        .args([
-            "run",
-            "--instance",
-            &instance,
-            "--duration-s",
-            "60",
-            "--config",
-        ])
-        .arg(common::config_dir().join("rt.toml"))
-        .arg("--out")
-        .arg(&out)
+    let mut run = hvs_run_command("rt.toml", &instance, 60.0, &out)
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();

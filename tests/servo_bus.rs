@@ -69,6 +69,25 @@ fn stop(guard: Guard) {
     end_with(guard, libc::SIGTERM);
 }
 
+/// A subscriber of `instance`'s servo-state (with its node and service name).
+fn servo_state(
+    instance: &str,
+) -> (
+    hvs::runtime::ports::IpcNode,
+    hvs::runtime::ports::Subscriber<hvs::runtime::ports::ServoStateMsg>,
+    String,
+) {
+    use hvs::runtime::ports::{self, ServoStateMsg};
+    let (node, _) = ports::node().unwrap();
+    let name = ports::service_name(instance, "servo-state");
+    let sub = ports::subscriber(
+        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
+        &name,
+    )
+    .unwrap();
+    (node, sub, name)
+}
+
 /// The servos at rt.toml's start, (10, -8) mm, to within a tick (0.015 mm).
 fn assert_at_start(s: &hvs::runtime::ports::ServoStateMsg) {
     assert!(
@@ -166,17 +185,11 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
     let _one = one_at_a_time();
     use hvs::core::dynamixel::xl430 as x;
     use hvs::io::dynamixel::{Bus, ReplyTiming};
-    use hvs::runtime::ports::{self, ServoStateMsg};
+    use hvs::runtime::ports;
     let instance = format!("test-servo-bridge-{}", std::process::id());
     let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
     let bridge = actuate(&instance, &port);
-    let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "servo-state");
-    let sub = ports::subscriber(
-        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
-        &name,
-    )
-    .unwrap();
+    let (_node, sub, name) = servo_state(&instance);
     let t0 = std::time::Instant::now();
     let mut last = None;
     while t0.elapsed() < std::time::Duration::from_secs(10) {
@@ -243,13 +256,7 @@ fn injected_bus_faults_are_detected_counted_held_and_recovered_from() {
     let (emu, port) = emulator_of(config, &instance);
     let timing = std::env::temp_dir().join(format!("{instance}-bus-timing.json"));
     let bridge = actuate_of(config, &instance, &port, &timing);
-    let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "servo-state");
-    let sub = ports::subscriber(
-        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
-        &name,
-    )
-    .unwrap();
+    let (_node, sub, name) = servo_state(&instance);
     let (mut held, mut overload, mut last) = (false, false, None::<ServoStateMsg>);
     let t0 = std::time::Instant::now();
     while t0.elapsed() < std::time::Duration::from_secs(30) {
@@ -367,19 +374,13 @@ fn the_servo_bench_measures_a_bus_cycle_no_faster_than_its_wire_time() {
 
 #[test]
 fn the_bridge_holds_a_stale_command_and_follows_again_when_commands_are_fresh() {
-    use hvs::runtime::ports::{self, CommandMsg, CommandWriter, ServoStateMsg};
+    use hvs::runtime::ports::{self, CommandMsg, CommandWriter};
     use std::time::{Duration, Instant};
     let _one = one_at_a_time();
     let instance = format!("test-servo-stale-{}", std::process::id());
     let (emu, port) = emulator_of("rt-dynamixel.toml", &instance);
     let _bridge = actuate(&instance, &port);
-    let (node, _) = ports::node().unwrap();
-    let name = ports::service_name(&instance, "servo-state");
-    let sub = ports::subscriber(
-        &ports::latest_only::<ServoStateMsg>(&node, &name).unwrap(),
-        &name,
-    )
-    .unwrap();
+    let (node, sub, name) = servo_state(&instance);
     let board = ports::service_name(&instance, "command");
     let command = |cycle, q1| CommandMsg {
         cycle,

@@ -432,9 +432,11 @@ pub fn control(
     method: Method,
     max_cycles: Option<u64>,
 ) -> Result<LoopTiming, RuntimeError> {
-    let mut lp = ControlLoop::new(rt_cfg, method)?;
+    // Real-time set-up first (mlockall can take a while): the command board, created by
+    // ControlLoop::new, must not go stale before the first cycle (the actuator side would hold).
     let status = rt::setup(&rt_cfg.rt.control);
     super::log_rt_status("control", &status);
+    let mut lp = ControlLoop::new(rt_cfg, method)?;
     let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
     lp.run_periodic(spin_ns, |n, _| max_cycles.is_none_or(|m| n < m))?;
     Ok(lp.timing(&status))

@@ -156,6 +156,14 @@ fn hold_zero_dma_latency() -> std::io::Result<()> {
 }
 
 /// The calling thread's scheduling policy and priority (for tests and logs).
+/// Puts the calling thread back on the default scheduler (a helper thread of the real-time
+/// process must not inherit its SCHED_FIFO priority). Returns whether it worked.
+pub fn best_effort_thread() -> bool {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: sched_setscheduler(2) on the calling thread with a valid parameter.
+    unsafe { libc::sched_setscheduler(0, libc::SCHED_OTHER, &param) == 0 }
+}
+
 pub fn current_policy() -> (i32, i32) {
     // SAFETY: plain syscalls on the calling thread.
     unsafe {

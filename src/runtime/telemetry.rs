@@ -89,6 +89,10 @@ pub fn spawn(
     let handle = std::thread::Builder::new()
         .name("telemetry".into())
         .spawn(move || {
+            // Off the control loop's priority and CPU: it only forwards telemetry.
+            if !rt::best_effort_thread() {
+                tracing::warn!("telemetry thread: cannot leave the real-time scheduler");
+            }
             if let Some(cpu) = control_cpu {
                 if let Err(e) = rt::avoid_cpu(cpu) {
                     tracing::warn!(
