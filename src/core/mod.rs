@@ -6,6 +6,7 @@ pub mod command_watchdog;
 pub mod control;
 pub mod dlbvs;
 pub mod dynamixel;
+pub mod estimate;
 pub mod estimators;
 pub mod features;
 pub mod hybrid;

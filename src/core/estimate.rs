@@ -1,0 +1,78 @@
+//! What an estimator hands the controller: one estimate for one frame, the method that made it,
+//! and where its frame stands among the others ([`FrameKey`]). Plain data, the same in the
+//! lockstep loop and over IPC.
+
+/// Which estimator produced an estimate.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MethodId {
+    Ibvs = 1,
+    Dlbvs = 2,
+}
+
+impl MethodId {
+    pub fn other(self) -> Self {
+        match self {
+            MethodId::Ibvs => MethodId::Dlbvs,
+            MethodId::Dlbvs => MethodId::Ibvs,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            MethodId::Ibvs => "ibvs",
+            MethodId::Dlbvs => "dlbvs",
+        }
+    }
+}
+
+/// Where a frame stands among the others: by capture run (`epoch`, the capture process's start
+/// time), then capture time; the sequence number only tells one frame's estimates from
+/// another's. So a capture restart (sequence back to 1) or a replay with recorded numbers starts
+/// fresh, and one bogus sequence number cannot make every later frame look old.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default)]
+pub struct FrameKey {
+    pub epoch: u64,
+    pub t_capture_ns: u64,
+    pub seq: u64,
+}
+
+/// One estimator output for one frame (plain data: the same in the lockstep loop and over IPC).
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[repr(C)]
+pub struct Estimate {
+    pub method: MethodId,
+    /// The capture run, sequence number and capture time of the frame the estimate was
+    /// computed from (see [`FrameKey`]).
+    pub epoch: u64,
+    pub frame_seq: u64,
+    pub t_capture_ns: u64,
+    /// When the estimator finished.
+    pub t_done_ns: u64,
+    /// The tendon step it proposes.
+    pub dq_mm: [f64; 2],
+    /// SAD of the frame against the target and whether the four features were found.
+    pub sad: f64,
+    pub features_found: bool,
+    /// False when the estimator could not produce a step (features lost, invalid network output).
+    pub valid: bool,
+}
+
+impl Estimate {
+    /// The frame it belongs to.
+    pub fn frame(&self) -> FrameKey {
+        FrameKey {
+            epoch: self.epoch,
+            t_capture_ns: self.t_capture_ns,
+            seq: self.frame_seq,
+        }
+    }
+}
+
+/// The estimate of the newer frame (`a` on a tie).
+pub fn newer<'a>(a: Option<&'a Estimate>, b: Option<&'a Estimate>) -> Option<&'a Estimate> {
+    match (a, b) {
+        (Some(a), Some(b)) => Some(if b.frame() > a.frame() { b } else { a }),
+        (a, b) => a.or(b),
+    }
+}
