@@ -243,5 +243,8 @@ fn a_thousand_bus_cycles_of_the_servo_bridge_allocate_nothing() {
         (s.q_mm[0] - runtime.rt.plant.start_q_mm[0]).abs() < 0.6,
         "the servos follow the goals: {s:?}"
     );
-    assert_eq!(counted, 0, "allocations inside {healthy} healthy bus cycles");
+    assert_eq!(
+        counted, 0,
+        "allocations inside {healthy} healthy bus cycles"
+    );
 }
