@@ -53,9 +53,11 @@ fn assert_names(msg: &str, parts: &[&str]) {
 #[test]
 fn the_shipped_configuration_loads() {
     Config::load_dir(&common::config_dir()).unwrap();
-    for entry in std::fs::read_dir(common::config_dir().join("scenarios")).unwrap() {
-        let path = entry.unwrap().path();
-        Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    for dir in ["scenarios", "faults"] {
+        for entry in std::fs::read_dir(common::config_dir().join(dir)).unwrap() {
+            let path = entry.unwrap().path();
+            Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        }
     }
 }
 
@@ -294,6 +296,24 @@ fn a_bad_emulator_fault_is_named_with_its_field() {
             "crc@three:300",
             "bad servo ID",
         ],
+    );
+}
+
+#[test]
+fn a_frame_fault_without_its_size_or_with_a_bad_window_is_refused() {
+    let dir = config_with("sc-fault-size", "scenarios/ibvs-basin.toml", |t| {
+        t.to_string() + "\n[[frame_faults]]\nkind = \"late\"\nprobability = 0.5\n"
+    });
+    let msg = sim_fails(&dir);
+    assert_names(&msg, &["ibvs-basin.toml", "frame_faults[0].delay_ms", "0"]);
+    let dir = config_with("sc-fault-window", "scenarios/ibvs-basin.toml", |t| {
+        t.to_string()
+            + "\n[[frame_faults]]\nkind = \"drop\"\nfrom_iteration = 9\nto_iteration = 3\n"
+    });
+    let msg = sim_fails(&dir);
+    assert_names(
+        &msg,
+        &["ibvs-basin.toml", "frame_faults[0].to_iteration", "3"],
     );
 }
 

@@ -36,8 +36,8 @@ pub use self::runtime::{
     TimedImpact, TELEMETRY_RING,
 };
 pub use self::scenario::{
-    ImpactConfig, LatencyConfig, LightChangeConfig, Method, OcclusionConfig, RandomPairsConfig,
-    RandomStartsConfig, Scenario, ScenarioFile,
+    FrameFaultConfig, FrameFaultKind, ImpactConfig, LatencyConfig, LightChangeConfig, Method,
+    OcclusionConfig, RandomPairsConfig, RandomStartsConfig, Scenario, ScenarioFile,
 };
 pub use self::scene::{LightConfig, PropConfig, SceneConfig, MAX_PROPS};
 

@@ -161,6 +161,81 @@ pub struct ScenarioFile {
     /// Directory of robot/camera/scene/controller.toml, relative to this file.
     #[serde(default = "default_config_dir")]
     pub config_dir: PathBuf,
+    /// Faults on what the controller receives of the frames (a fault plan, `rt-config/faults/`).
+    #[serde(default)]
+    pub frame_faults: Vec<FrameFaultConfig>,
+}
+
+/// One fault of a plan: `kind` hits each frame of `from_iteration ..= to_iteration` with
+/// `probability`; `delay_ms` (late), `dq_mm` (absurd) and `ahead_ms` (future_dated) are its size.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct FrameFaultConfig {
+    pub kind: FrameFaultKind,
+    #[serde(default = "default_from_iteration")]
+    pub from_iteration: u32,
+    #[serde(default = "default_to_iteration")]
+    pub to_iteration: u32,
+    #[serde(default = "default_probability")]
+    pub probability: f64,
+    #[serde(default)]
+    pub delay_ms: f64,
+    #[serde(default)]
+    pub dq_mm: f64,
+    #[serde(default)]
+    pub ahead_ms: f64,
+}
+
+/// The kinds of [`crate::core::frame_faults::FrameFault`].
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameFaultKind {
+    Drop,
+    Late,
+    Duplicate,
+    NonFinite,
+    Absurd,
+    FutureDated,
+    HugeSequence,
+    CaptureRestart,
+}
+
+fn default_from_iteration() -> u32 {
+    1
+}
+
+fn default_to_iteration() -> u32 {
+    u32::MAX
+}
+
+fn default_probability() -> f64 {
+    1.0
+}
+
+impl From<&FrameFaultConfig> for crate::core::frame_faults::PlannedFault {
+    fn from(c: &FrameFaultConfig) -> Self {
+        use crate::core::frame_faults::FrameFault as F;
+        let fault = match c.kind {
+            FrameFaultKind::Drop => F::Drop,
+            FrameFaultKind::Late => F::Late {
+                delay_ns: crate::config::ms_to_ns(c.delay_ms),
+            },
+            FrameFaultKind::Duplicate => F::Duplicate,
+            FrameFaultKind::NonFinite => F::NonFinite,
+            FrameFaultKind::Absurd => F::Absurd { dq_mm: c.dq_mm },
+            FrameFaultKind::FutureDated => F::FutureDated {
+                ahead_ns: crate::config::ms_to_ns(c.ahead_ms),
+            },
+            FrameFaultKind::HugeSequence => F::HugeSequence,
+            FrameFaultKind::CaptureRestart => F::CaptureRestart,
+        };
+        Self {
+            fault,
+            from_iteration: c.from_iteration,
+            to_iteration: c.to_iteration,
+            probability: c.probability,
+        }
+    }
 }
 
 /// Modelled estimator compute time (ms).
@@ -216,7 +291,41 @@ impl ScenarioFile {
         self.check_methods(c)?;
         self.check_timing(c)?;
         self.check_starts(c, config.robot.tendon_limit_mm)?;
-        self.check_disturbances(c, config)
+        self.check_disturbances(c, config)?;
+        self.check_frame_faults(c)
+    }
+
+    /// Windows, probabilities and sizes of the frame faults.
+    fn check_frame_faults(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let max = crate::core::frame_faults::MAX_PLANNED_FAULTS;
+        if self.frame_faults.len() > max {
+            return Err(c.error(
+                "frame_faults",
+                self.frame_faults.len(),
+                format!("at most {max} faults"),
+            ));
+        }
+        for (i, f) in self.frame_faults.iter().enumerate() {
+            let field = |name: &str| format!("frame_faults[{i}].{name}");
+            if f.from_iteration < 1 || f.to_iteration < f.from_iteration {
+                return Err(c.error(
+                    &field("to_iteration"),
+                    f.to_iteration,
+                    format!(">= from_iteration ({}) >= 1", f.from_iteration),
+                ));
+            }
+            c.range(&field("probability"), f.probability, 0.0, 1.0)?;
+            let size = match f.kind {
+                FrameFaultKind::Late => Some(("delay_ms", f.delay_ms)),
+                FrameFaultKind::Absurd => Some(("dq_mm", f.dq_mm)),
+                FrameFaultKind::FutureDated => Some(("ahead_ms", f.ahead_ms)),
+                _ => None,
+            };
+            if let Some((name, v)) = size {
+                c.range_open_min(&field(name), v, 0.0, 1e6)?;
+            }
+        }
+        Ok(())
     }
 
     /// Name and methods.

@@ -52,6 +52,8 @@ pub struct Decided {
     pub decision: Decision,
     /// The frame decided; None when a deadline passed without any estimate of a new frame.
     pub frame_seq: Option<u64>,
+    /// The same frame's full key (its capture run and time).
+    pub frame: Option<FrameKey>,
     /// The setpoint before the decision (`decision.q_mm` is the one after).
     pub setpoint_before_mm: TendonMm,
 }
@@ -309,6 +311,7 @@ impl ControlTask {
         Decided {
             decision: d,
             frame_seq: new_frame.map(|n| n.frame_seq),
+            frame: new_frame.map(|n| n.frame()),
             setpoint_before_mm: before,
         }
     }

@@ -9,6 +9,7 @@ pub mod dynamixel;
 pub mod estimate;
 pub mod estimators;
 pub mod features;
+pub mod frame_faults;
 pub mod hybrid;
 pub mod ibvs;
 pub mod kinematics;

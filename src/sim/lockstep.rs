@@ -19,6 +19,7 @@ use crate::core::camera::PinholeCamera;
 use crate::core::control::{ControlTask, ControlTiming, Decided};
 use crate::core::estimators::{Computed, Estimators};
 use crate::core::features::NotDetected;
+use crate::core::frame_faults::{FrameFaults, PlannedFault};
 use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId, Policy, Reason, Rejection};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::plant::{Impact, LockstepPlant};
@@ -30,6 +31,8 @@ use crate::sim::runs::{run_seed, RunSpec};
 
 /// The lockstep camera's one capture run.
 const SIM_EPOCH: u64 = 1;
+/// Mixed into a run's seed for its frame faults' stream.
+const FRAME_FAULT_STREAM: u64 = 0x6661_756c_7473;
 
 /// One telemetry row: everything deterministic about one decision of the control task.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -148,6 +151,7 @@ pub struct Lockstep {
     disturbances: Disturbances,
     impacts: Vec<Impact>,
     actuator_noise_sigma_mm: f64,
+    frame_faults: Vec<PlannedFault>,
     seed: u64,
     frame: Vec<u8>,
 }
@@ -176,6 +180,7 @@ impl Lockstep {
             },
             impacts: spec.impacts.iter().map(Impact::from).collect(),
             actuator_noise_sigma_mm: spec.actuator_noise_sigma_mm,
+            frame_faults: spec.frame_faults.iter().map(PlannedFault::from).collect(),
             seed: spec.seed,
             frame,
         })
@@ -228,6 +233,8 @@ impl Lockstep {
             newest_frame: FrameRecord::none(),
             pending: Vec::new(),
             next_tick_ns: 0,
+            // Its own stream, so that a plan does not shift the noise.
+            faults: FrameFaults::new(&self.frame_faults, seed ^ FRAME_FAULT_STREAM),
             sim: self,
         })
     }
@@ -284,6 +291,8 @@ pub struct LockstepRun<'a> {
     pending: Vec<Pending>,
     /// The control task's next cycle.
     next_tick_ns: u64,
+    /// The scenario's frame faults (a fault plan), seeded per run.
+    faults: FrameFaults,
 }
 
 impl LockstepRun<'_> {
@@ -387,6 +396,7 @@ impl LockstepRun<'_> {
         else {
             return; // control() without a new capture: nothing to estimate.
         };
+        self.faults.begin_frame(record.iteration);
         let q = self.task.command_at(record.t_ns);
         let obs = sim.estimators.observe(&sim.frame);
         record.sad = obs.sad;
@@ -414,10 +424,12 @@ impl LockstepRun<'_> {
             if m == MethodId::Ibvs {
                 record.feature_error_px = c.feature_error_px;
             }
-            self.pending.push(Pending {
-                arrives_ns: done,
-                estimate: c.estimate,
-            });
+            for (arrives_ns, estimate) in self.faults.apply(done, c.estimate) {
+                self.pending.push(Pending {
+                    arrives_ns,
+                    estimate,
+                });
+            }
             c
         };
         let first = send(preferred, record);
@@ -457,11 +469,12 @@ impl LockstepRun<'_> {
     /// The telemetry of one decision, from the record of the frame it decided.
     fn row(&mut self, decided: &Decided, now_ns: u64) -> TelemetryRow {
         let d = &decided.decision;
-        let frame = decided.frame_seq.and_then(|seq| {
+        // The frame by its capture time (its sequence number may be a faulted one).
+        let frame = decided.frame.and_then(|key| {
             let k = self
                 .frames
                 .iter()
-                .position(|f| u64::from(f.iteration) == seq)?;
+                .position(|f| f.t_ns == key.t_capture_ns)?;
             // Frames up to the decided one are done with (older ones can no longer be decided).
             self.frames.drain(..=k).next_back()
         });

@@ -1,0 +1,204 @@
+//! Faults injected into what the controller receives of each frame (fault plans): a frame whose
+//! estimates never arrive or arrive late, twice, with a non-finite or absurd step, stamped in
+//! the future, with a corrupt sequence number, or a camera that restarts. Pure and seeded: the
+//! same plan and seed hit the same frames every run, so a fault test is exact.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::core::estimate::Estimate;
+
+/// What happens to the estimates of a frame the fault hits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FrameFault {
+    /// They never arrive (a dropped frame).
+    Drop,
+    /// They arrive this much later.
+    Late { delay_ns: u64 },
+    /// Each arrives twice.
+    Duplicate,
+    /// Their step is NaN.
+    NonFinite,
+    /// Their step is this many mm on both tendons.
+    Absurd { dq_mm: f64 },
+    /// Their capture time lies this far in the future.
+    FutureDated { ahead_ns: u64 },
+    /// Their sequence number is corrupt (huge).
+    HugeSequence,
+    /// The camera restarts at this frame: a new capture run, numbers from 1 again.
+    CaptureRestart,
+}
+
+impl FrameFault {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Drop => "drop",
+            Self::Late { .. } => "late",
+            Self::Duplicate => "duplicate",
+            Self::NonFinite => "non-finite",
+            Self::Absurd { .. } => "absurd",
+            Self::FutureDated { .. } => "future-dated",
+            Self::HugeSequence => "huge-sequence",
+            Self::CaptureRestart => "capture-restart",
+        }
+    }
+}
+
+/// A fault of a plan: which frames it may hit (1-based, inclusive) and how likely.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlannedFault {
+    pub fault: FrameFault,
+    pub from_iteration: u32,
+    pub to_iteration: u32,
+    pub probability: f64,
+}
+
+/// Most planned faults of one plan (the frame's hits are kept inline).
+pub const MAX_PLANNED_FAULTS: usize = 16;
+
+/// A plan in progress: which faults hit the current frame, and how often each hit so far.
+#[derive(Debug, Clone)]
+pub struct FrameFaults {
+    plan: heapless::Vec<PlannedFault, MAX_PLANNED_FAULTS>,
+    rng: ChaCha8Rng,
+    hit: [bool; MAX_PLANNED_FAULTS],
+    injected: [u64; MAX_PLANNED_FAULTS],
+    /// Capture restarts so far, and the sequence number the current run starts after.
+    restarts: u64,
+    seq_base: u64,
+}
+
+impl FrameFaults {
+    /// The plan's faults beyond [`MAX_PLANNED_FAULTS`] are dropped (the config refuses them).
+    pub fn new(plan: &[PlannedFault], seed: u64) -> Self {
+        Self {
+            plan: plan.iter().copied().take(MAX_PLANNED_FAULTS).collect(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            hit: [false; MAX_PLANNED_FAULTS],
+            injected: [0; MAX_PLANNED_FAULTS],
+            restarts: 0,
+            seq_base: 0,
+        }
+    }
+
+    /// Draws which faults hit frame `iteration` (one draw per fault and frame, inside its window
+    /// or not, so that a window does not shift the others' draws).
+    pub fn begin_frame(&mut self, iteration: u32) {
+        for (k, f) in self.plan.iter().enumerate() {
+            let draw: f64 = self.rng.gen();
+            let inside = (f.from_iteration..=f.to_iteration).contains(&iteration);
+            self.hit[k] = inside && draw < f.probability;
+            if self.hit[k] {
+                self.injected[k] += 1;
+                if f.fault == FrameFault::CaptureRestart {
+                    self.restarts += 1;
+                    self.seq_base = u64::from(iteration) - 1;
+                }
+            }
+        }
+    }
+
+    /// Frames each planned fault hit so far (in plan order).
+    pub fn injected(&self) -> &[u64] {
+        &self.injected[..self.plan.len()]
+    }
+
+    /// What becomes of one estimate of the current frame, due at `arrives_ns`: none, one or two
+    /// deliveries `(arrival time, estimate)`.
+    pub fn apply(&self, arrives_ns: u64, e: Estimate) -> heapless::Vec<(u64, Estimate), 2> {
+        let mut e = Estimate {
+            epoch: e.epoch + self.restarts,
+            frame_seq: e.frame_seq - self.seq_base.min(e.frame_seq - 1),
+            ..e
+        };
+        let (mut at, mut copies) = (arrives_ns, 1);
+        for (f, _) in self.plan.iter().zip(&self.hit).filter(|(_, h)| **h) {
+            match f.fault {
+                FrameFault::Drop => copies = 0,
+                FrameFault::Late { delay_ns } => at += delay_ns,
+                FrameFault::Duplicate => copies = copies.min(1) * 2,
+                FrameFault::NonFinite => e.dq_mm = [f64::NAN; 2],
+                FrameFault::Absurd { dq_mm } => e.dq_mm = [dq_mm; 2],
+                FrameFault::FutureDated { ahead_ns } => e.t_capture_ns += ahead_ns,
+                FrameFault::HugeSequence => e.frame_seq += u64::MAX / 2,
+                FrameFault::CaptureRestart => {}
+            }
+        }
+        (0..copies).map(|_| (at, e)).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::core::estimate::MethodId;
+
+    fn est(seq: u64) -> Estimate {
+        Estimate {
+            method: MethodId::Dlbvs,
+            epoch: 1,
+            frame_seq: seq,
+            t_capture_ns: seq * 1_000,
+            t_done_ns: seq * 1_000,
+            dq_mm: [0.1, 0.2],
+            sad: 0.3,
+            features_found: false,
+            valid: true,
+        }
+    }
+
+    fn planned(fault: FrameFault, from: u32, to: u32, p: f64) -> PlannedFault {
+        PlannedFault {
+            fault,
+            from_iteration: from,
+            to_iteration: to,
+            probability: p,
+        }
+    }
+
+    #[test]
+    fn scheduled_faults_hit_their_frames_and_transform_the_estimates() {
+        let plan = [
+            planned(FrameFault::Drop, 2, 3, 1.0),
+            planned(FrameFault::Late { delay_ns: 50 }, 4, 4, 1.0),
+            planned(FrameFault::Duplicate, 5, 5, 1.0),
+            planned(FrameFault::NonFinite, 6, 6, 1.0),
+            planned(FrameFault::CaptureRestart, 7, 7, 1.0),
+        ];
+        let mut f = FrameFaults::new(&plan, 1);
+        let mut out = Vec::new();
+        for k in 1..=8u32 {
+            f.begin_frame(k);
+            out.push(f.apply(10, est(u64::from(k))));
+        }
+        assert_eq!(out[0].len(), 1);
+        assert!(out[1].is_empty() && out[2].is_empty(), "dropped");
+        assert_eq!(out[3][0].0, 60, "late by 50");
+        assert_eq!(out[4].len(), 2, "twice");
+        assert!(out[5][0].1.dq_mm[0].is_nan());
+        // The restart: a new epoch, numbers from 1 at frame 7.
+        assert_eq!((out[6][0].1.epoch, out[6][0].1.frame_seq), (2, 1));
+        assert_eq!((out[7][0].1.epoch, out[7][0].1.frame_seq), (2, 2));
+        assert_eq!(f.injected(), [2, 1, 1, 1, 1]);
+    }
+
+    #[test]
+    fn random_faults_are_seeded() {
+        let plan = [planned(FrameFault::Drop, 1, u32::MAX, 0.3)];
+        let run = |seed| {
+            let mut f = FrameFaults::new(&plan, seed);
+            (1..=1000u32)
+                .map(|k| {
+                    f.begin_frame(k);
+                    f.apply(0, est(u64::from(k))).is_empty()
+                })
+                .collect::<Vec<bool>>()
+        };
+        assert_eq!(run(7), run(7));
+        let dropped = run(7).iter().filter(|d| **d).count();
+        assert!(
+            (250..350).contains(&dropped),
+            "{dropped} of 1000 at p = 0.3"
+        );
+    }
+}

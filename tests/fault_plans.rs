@@ -1,0 +1,90 @@
+//! Every fault plan of `rt-config/faults/` through the lockstep simulator (the runtime's control
+//! task under a simulated clock): the invariants of `hvs::sim::invariants`, checked from the
+//! telemetry rows, hold in every plan, and a plan's faults hit the same frames every run.
+
+mod common;
+
+use hvs::config::{Method, Scenario};
+use hvs::sim::invariants::{self, Limits};
+use hvs::sim::runs::{self as sim, RunResult};
+
+fn plans() -> Vec<Scenario> {
+    let mut paths: Vec<_> = std::fs::read_dir(common::config_dir().join("faults"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    paths.sort();
+    paths
+        .iter()
+        .map(|p| Scenario::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .collect()
+}
+
+fn run(plan: &Scenario) -> RunResult {
+    let spec = sim::run_specs(plan)[0];
+    sim::run_one(plan, Method::Hvs, &spec).unwrap()
+}
+
+#[test]
+fn every_invariant_holds_in_every_fault_plan() {
+    let plans = plans();
+    assert!(plans.len() >= 12, "{} plans", plans.len());
+    let mut failed = Vec::new();
+    for plan in &plans {
+        let cfg = &plan.config;
+        let limits = Limits {
+            tendon_limit_mm: cfg.robot.tendon_limit_mm,
+            max_step_mm: cfg.controller.hybrid.max_step_mm,
+            completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
+        };
+        let r = run(plan);
+        // The plans whose faults make the controller refuse a frame's estimates show it as
+        // misses: the faults were really injected.
+        let refusing = !plan.spec.name.starts_with("late-within")
+            && ["drop", "late", "non-finite", "absurd", "future", "combined"]
+                .iter()
+                .any(|k| plan.spec.name.starts_with(k));
+        let misses = r.rows.iter().filter(|row| row.applied.is_none()).count();
+        if refusing && misses == 0 {
+            failed.push(format!("{}: no frame was refused", plan.spec.name));
+        }
+        for v in invariants::check(plan, &r.rows, r.final_q_mm.into(), limits) {
+            eprintln!(
+                "{:<22} {:<48} {} {}",
+                plan.spec.name,
+                v.name,
+                if v.holds { "ok  " } else { "FAIL" },
+                v.detail
+            );
+            if !v.holds {
+                failed.push(format!("{}: {} ({})", plan.spec.name, v.name, v.detail));
+            }
+        }
+    }
+    assert!(failed.is_empty(), "{failed:#?}");
+}
+
+#[test]
+fn a_scheduled_burst_misses_exactly_its_frames_and_a_random_plan_is_repeatable() {
+    let plans = plans();
+    let by_name = |n: &str| plans.iter().find(|p| p.spec.name == n).unwrap();
+    let burst = by_name("drop-burst-1s");
+    assert_eq!(invariants::scheduled_drops(burst), Some(30));
+    let r = run(burst);
+    let misses: Vec<u32> = r
+        .rows
+        .iter()
+        .filter(|row| row.applied.is_none())
+        .map(|row| row.iteration)
+        .collect();
+    assert_eq!(misses.len(), 30, "{misses:?}");
+    let random = by_name("combined");
+    let (a, b) = (run(random), run(random));
+    let key = |r: &RunResult| -> Vec<(u32, Option<&'static str>)> {
+        r.rows
+            .iter()
+            .map(|row| (row.iteration, row.applied.map(|m| m.name())))
+            .collect()
+    };
+    assert_eq!(key(&a), key(&b), "the same frames are hit every run");
+}
