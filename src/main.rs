@@ -53,6 +53,9 @@ enum Command {
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate(cli::calibrate::Args),
+    /// Fault plans (rt-config/faults/*.toml) through the lockstep simulator, each run checked
+    /// against the invariants from its telemetry: `run PLAN` or `matrix` (writes matrix.md).
+    Faults(cli::faults::Args),
     /// The DYNAMIXEL bus by hand, for the wiring check: scan, ping, read, write, move, reboot
     /// (ID, model, firmware, mode, position, temperature, torque, hardware errors).
     Servo(cli::servo::Args),
@@ -85,6 +88,7 @@ fn main() -> std::process::ExitCode {
         Command::Calibrate(a) => cli::calibrate::run(a),
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),
+        Command::Faults(a) => cli::faults::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

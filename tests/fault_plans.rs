@@ -88,3 +88,54 @@ fn a_scheduled_burst_misses_exactly_its_frames_and_a_random_plan_is_repeatable()
     };
     assert_eq!(key(&a), key(&b), "the same frames are hit every run");
 }
+
+#[test]
+fn hvs_faults_matrix_writes_the_table_and_fails_when_an_invariant_breaks() {
+    let dir = common::tmpdir("fault-matrix");
+    let plans = dir.join("plans");
+    std::fs::create_dir_all(&plans).unwrap();
+    let src = common::config_dir().join("faults/drop-burst-1s.toml");
+    let text = std::fs::read_to_string(&src).unwrap();
+    let at = format!(
+        "config_dir = {:?}\n",
+        common::config_dir().display().to_string()
+    );
+    std::fs::write(plans.join("a-burst.toml"), format!("{at}{text}")).unwrap();
+    // Every frame dropped: the robot never moves, so "servoing completes" must fail.
+    let never = text
+        .replace("name = \"drop-burst-1s\"", "name = \"drop-everything\"")
+        .replace("from_iteration = 10\nto_iteration = 39\n", "");
+    assert_ne!(never, text);
+    let out = dir.join("out");
+    let matrix = |plans: &std::path::Path| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(["faults", "matrix", "--jobs", "2", "--dir"])
+            .arg(plans)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let ok = matrix(&plans);
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let md = std::fs::read_to_string(out.join("matrix.md")).unwrap();
+    assert!(
+        md.contains("| drop-burst-1s | sim | hvs | 0 | drop p=1 | 30 |"),
+        "{md}"
+    );
+    assert!(md.contains("all 5 hold"), "{md}");
+    std::fs::write(plans.join("b-never.toml"), format!("{at}{never}")).unwrap();
+    let failed = matrix(&plans);
+    assert!(!failed.status.success());
+    let md = std::fs::read_to_string(out.join("matrix.md")).unwrap();
+    assert!(md.contains("| drop-everything | sim | hvs | 0 |"), "{md}");
+    assert!(
+        md.contains("FAILED: servoing completes after the faults"),
+        "{md}"
+    );
+    assert!(String::from_utf8_lossy(&failed.stderr).contains("1 of 2 run(s) broke an invariant"));
+}

@@ -12,6 +12,7 @@ pub mod basin;
 pub mod bench;
 pub mod calibrate;
 pub mod dataset;
+pub mod faults;
 pub mod model_check;
 pub mod render;
 pub mod report;

@@ -200,6 +200,22 @@ pub enum FrameFaultKind {
     CaptureRestart,
 }
 
+impl FrameFaultKind {
+    /// The name in a plan file.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Drop => "drop",
+            Self::Late => "late",
+            Self::Duplicate => "duplicate",
+            Self::NonFinite => "non_finite",
+            Self::Absurd => "absurd",
+            Self::FutureDated => "future_dated",
+            Self::HugeSequence => "huge_sequence",
+            Self::CaptureRestart => "capture_restart",
+        }
+    }
+}
+
 fn default_from_iteration() -> u32 {
     1
 }

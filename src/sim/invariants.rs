@@ -24,7 +24,8 @@ pub struct Limits {
 }
 
 /// Frames a plan drops for certain: its `drop` faults with probability 1, when nothing else in
-/// it can make a frame miss (None otherwise: the count is not known in advance).
+/// it can make a frame miss (None otherwise: the count is not known in advance). The last frame
+/// does not count: its miss would fall due one frame period after the run has ended.
 pub fn scheduled_drops(scenario: &Scenario) -> Option<u64> {
     let faults = &scenario.spec.frame_faults;
     let all_scheduled_drops = !faults.is_empty()
@@ -37,7 +38,7 @@ pub fn scheduled_drops(scenario: &Scenario) -> Option<u64> {
     let n = scenario.spec.iterations;
     let mut hit = vec![false; n as usize + 1];
     for f in faults {
-        for k in f.from_iteration.max(1)..=f.to_iteration.min(n) {
+        for k in f.from_iteration.max(1)..=f.to_iteration.min(n.saturating_sub(1)) {
             hit[k as usize] = true;
         }
     }

@@ -1,0 +1,191 @@
+//! `hvs faults run PLAN | matrix`: fault plans (`rt-config/faults/*.toml`) through the lockstep
+//! simulator, the runtime's control task under a simulated clock; every run is checked against
+//! the invariants of `hvs::sim::invariants` from its telemetry rows, and the command fails when
+//! one does not hold.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+
+use super::{default_jobs, run_dir};
+use hvs::config::Scenario;
+use hvs::io::report;
+use hvs::sim::invariants::{self, Limits, Verdict};
+use hvs::sim::runs as sim;
+
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(subcommand)]
+    what: What,
+}
+
+#[derive(clap::Subcommand, Debug)]
+enum What {
+    /// One plan: its runs (files as `hvs sim` writes them) and their invariants.
+    Run {
+        plan: PathBuf,
+        /// Output folder (default: runs/faults/<plan name>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Every plan of a folder: `matrix.md` with each run's faults, misses, late estimates,
+    /// completion and invariants.
+    Matrix {
+        #[arg(long, default_value = "rt-config/faults")]
+        dir: PathBuf,
+        #[arg(long, default_value = "runs/faults")]
+        out: PathBuf,
+        /// Plans run at once (each one single-threaded).
+        #[arg(long, default_value_t = default_jobs())]
+        jobs: usize,
+    },
+}
+
+/// One run of a plan and its verdicts.
+struct Checked {
+    plan: String,
+    method: &'static str,
+    run: usize,
+    faults: String,
+    misses: usize,
+    late: u64,
+    final_error_mm: f64,
+    verdicts: Vec<Verdict>,
+}
+
+impl Checked {
+    fn holds(&self) -> bool {
+        self.verdicts.iter().all(|v| v.holds)
+    }
+}
+
+pub fn run(args: Args) -> Result<()> {
+    let checked = match args.what {
+        What::Run { plan, out } => {
+            let scenario = Scenario::load(&plan)?;
+            let out = out.unwrap_or_else(|| Path::new("runs/faults").join(&scenario.spec.name));
+            check_plan(&scenario, &out)?
+        }
+        What::Matrix { dir, out, jobs } => {
+            let checked = matrix(&dir, &out, jobs)?;
+            let path = out.join("matrix.md");
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            report::write_atomic(&path, matrix_md(&checked).as_bytes())?;
+            println!("matrix: {}", path.display());
+            checked
+        }
+    };
+    for c in &checked {
+        for v in &c.verdicts {
+            let mark = if v.holds { "ok  " } else { "FAIL" };
+            println!(
+                "{:<22} {:<6} {mark} {:<48} {}",
+                c.plan, c.method, v.name, v.detail
+            );
+        }
+    }
+    let failed = checked.iter().filter(|c| !c.holds()).count();
+    if failed > 0 {
+        bail!("{failed} of {} run(s) broke an invariant", checked.len());
+    }
+    println!("every invariant holds in {} run(s)", checked.len());
+    Ok(())
+}
+
+/// Runs every plan of `dir` (`jobs` at a time) into `out/<plan name>`.
+fn matrix(dir: &Path, out: &Path, jobs: usize) -> Result<Vec<Checked>> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
+        .collect();
+    paths.sort();
+    let plans = paths
+        .iter()
+        .map(|p| Scenario::load(p).map_err(anyhow::Error::from))
+        .collect::<Result<Vec<_>>>()?;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(Vec::new());
+    std::thread::scope(|s| {
+        for _ in 0..jobs.clamp(1, plans.len().max(1)) {
+            s.spawn(|| loop {
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(plan) = plans.get(k) else { break };
+                let r = check_plan(plan, &out.join(&plan.spec.name));
+                results
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push((k, r));
+            });
+        }
+    });
+    let mut results = results.into_inner().unwrap_or_else(|e| e.into_inner());
+    results.sort_by_key(|(k, _)| *k);
+    let mut all = Vec::new();
+    for (_, r) in results {
+        all.extend(r?);
+    }
+    Ok(all)
+}
+
+/// The runs of one plan, their files and their verdicts.
+fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
+    let cfg = &plan.config;
+    let limits = Limits {
+        tendon_limit_mm: cfg.robot.tendon_limit_mm,
+        max_step_mm: cfg.controller.hybrid.max_step_mm,
+        completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
+    };
+    let faults: Vec<String> = plan
+        .spec
+        .frame_faults
+        .iter()
+        .map(|f| format!("{} p={}", f.kind.name(), f.probability))
+        .collect();
+    let runs = sim::run_specs(plan);
+    let mut checked = Vec::new();
+    for &method in &plan.spec.methods {
+        for spec in &runs {
+            let r = sim::run_one(plan, method, spec)?;
+            let dir = run_dir(out, method, plan.spec.methods.len(), spec.index, runs.len());
+            report::write_run(&dir, plan, &r)?;
+            checked.push(Checked {
+                plan: plan.spec.name.clone(),
+                method: method.name(),
+                run: spec.index,
+                faults: faults.join(", "),
+                misses: r.rows.iter().filter(|row| row.applied.is_none()).count(),
+                late: r.late_estimates,
+                final_error_mm: r.metrics.final_q_error_mm,
+                verdicts: invariants::check(plan, &r.rows, r.final_q_mm.into(), limits),
+            });
+        }
+    }
+    Ok(checked)
+}
+
+fn matrix_md(checked: &[Checked]) -> String {
+    let mut md = String::from(
+        "| plan | mode | method | run | faults | misses | late estimates | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
+    for c in checked {
+        let broken: Vec<&str> = c
+            .verdicts
+            .iter()
+            .filter(|v| !v.holds)
+            .map(|v| v.name)
+            .collect();
+        let verdict = if broken.is_empty() {
+            format!("all {} hold", c.verdicts.len())
+        } else {
+            format!("FAILED: {}", broken.join("; "))
+        };
+        let _ = writeln!(
+            md,
+            "| {} | sim | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
+            c.plan, c.method, c.run, c.faults, c.misses, c.late, c.final_error_mm
+        );
+    }
+    md
+}
