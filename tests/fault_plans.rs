@@ -44,6 +44,9 @@ fn every_invariant_holds_in_every_fault_plan() {
             && ["drop", "late", "non-finite", "absurd", "future", "combined"]
                 .iter()
                 .any(|k| plan.spec.name.starts_with(k));
+        if r.faults_injected == 0 {
+            failed.push(format!("{}: no fault was injected", plan.spec.name));
+        }
         let misses = r.rows.iter().filter(|row| row.applied.is_none()).count();
         if refusing && misses == 0 {
             failed.push(format!("{}: no frame was refused", plan.spec.name));

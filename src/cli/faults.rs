@@ -48,8 +48,10 @@ struct Checked {
     method: &'static str,
     run: usize,
     faults: String,
+    injected: u64,
     misses: usize,
     late: u64,
+    future: u64,
     final_error_mm: f64,
     verdicts: Vec<Verdict>,
 }
@@ -155,8 +157,10 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
                 method: method.name(),
                 run: spec.index,
                 faults: faults.join(", "),
+                injected: r.faults_injected,
                 misses: r.rows.iter().filter(|row| row.applied.is_none()).count(),
                 late: r.late_estimates,
+                future: r.future_estimates,
                 final_error_mm: r.metrics.final_q_error_mm,
                 verdicts: invariants::check(plan, &r.rows, r.final_q_mm.into(), limits),
             });
@@ -167,7 +171,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
 
 fn matrix_md(checked: &[Checked]) -> String {
     let mut md = String::from(
-        "| plan | mode | method | run | faults | misses | late estimates | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|\n",
+        "| plan | mode | method | run | faults | frames hit | misses | late estimates | future-dated dropped | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for c in checked {
         let broken: Vec<&str> = c
@@ -183,8 +187,16 @@ fn matrix_md(checked: &[Checked]) -> String {
         };
         let _ = writeln!(
             md,
-            "| {} | sim | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
-            c.plan, c.method, c.run, c.faults, c.misses, c.late, c.final_error_mm
+            "| {} | sim | {} | {} | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
+            c.plan,
+            c.method,
+            c.run,
+            c.faults,
+            c.injected,
+            c.misses,
+            c.late,
+            c.future,
+            c.final_error_mm
         );
     }
     md

@@ -306,6 +306,11 @@ impl LockstepRun<'_> {
         &self.task
     }
 
+    /// Frames the fault plan's faults hit so far (summed over its faults).
+    pub fn faults_injected(&self) -> u64 {
+        self.faults.injected().iter().sum()
+    }
+
     /// Where the robot rests at `iteration` for `setpoint_mm` (impacts, no noise).
     pub fn rest_pose_mm(&self, setpoint_mm: &TendonMm, iteration: u32) -> TendonMm {
         self.plant.rest_pose(setpoint_mm, iteration)

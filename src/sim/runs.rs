@@ -91,6 +91,10 @@ pub struct RunResult {
     pub control_time_s: Vec<f64>,
     /// Estimates that reached the control task after their frame's deadline (never applied).
     pub late_estimates: u64,
+    /// Estimates stamped with a capture time in the future (dropped by the control task).
+    pub future_estimates: u64,
+    /// Frames a fault plan's faults hit (summed over its faults; 0 without a plan).
+    pub faults_injected: u64,
     /// Setpoint and rest pose (without noise) after the last iteration.
     pub final_setpoint_mm: TendonMm,
     pub final_q_mm: TendonMm,
@@ -184,6 +188,8 @@ pub fn run(
     let late_estimates = run.task().late_estimates();
     Ok(RunResult {
         late_estimates,
+        future_estimates: run.task().future_estimates(),
+        faults_injected: run.faults_injected(),
         method,
         spec: *spec,
         metrics: metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm),
