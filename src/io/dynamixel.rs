@@ -94,8 +94,14 @@ pub struct ReplyTiming {
 impl ReplyTiming {
     /// How long to wait for `reply_bytes` of one servo's reply.
     pub fn timeout(&self, reply_bytes: usize) -> Duration {
-        let wire_us = reply_bytes as u64 * 10 * 1_000_000 / u64::from(self.baud.max(1));
-        Duration::from_micros(wire_us + self.return_delay_us + self.margin_us)
+        self.earliest(reply_bytes) + Duration::from_micros(self.margin_us)
+    }
+
+    /// The soonest `bytes` can be on the wire: their wire time (10 bits a byte) plus the
+    /// return delay, without the margin.
+    pub fn earliest(&self, bytes: usize) -> Duration {
+        let wire_us = bytes as u64 * 10 * 1_000_000 / u64::from(self.baud.max(1));
+        Duration::from_micros(wire_us + self.return_delay_us)
     }
 }
 
@@ -192,9 +198,9 @@ impl Bus {
     /// before the deadline (their wire time and the return delay; the wait for it is cut at
     /// the deadline whatever the margin).
     pub fn fits(&self, request_bytes: usize, data_len: usize) -> bool {
-        let bytes = (request_bytes + STATUS_OVERHEAD + data_len) as u64;
-        let wire_us = bytes * 10 * 1_000_000 / u64::from(self.timing.baud.max(1));
-        let need = Duration::from_micros(wire_us + self.timing.return_delay_us);
+        let need = self
+            .timing
+            .earliest(request_bytes + STATUS_OVERHEAD + data_len);
         self.deadline.is_none_or(|d| Instant::now() + need <= d)
     }
 

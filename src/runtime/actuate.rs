@@ -59,18 +59,12 @@ fn set_up_all(bus: &mut Bus, rt_cfg: &Runtime, map: &ServoMap) -> Result<(), Run
             file: rt_cfg.file.clone(),
             source,
         })?;
-    let lo = ends
+    let (lo, hi) = ends
         .iter()
         .flatten()
-        .copied()
-        .min()
-        .unwrap_or(map.zero_tick);
-    let hi = ends
-        .iter()
-        .flatten()
-        .copied()
-        .max()
-        .unwrap_or(map.zero_tick);
+        .fold((map.zero_tick, map.zero_tick), |(lo, hi), &t| {
+            (lo.min(t), hi.max(t))
+        });
     let params = SetupParams {
         travel_ticks: (lo, hi),
         bus_watchdog: watchdog_units(d.bus_watchdog_ms),
