@@ -56,6 +56,16 @@ fn the_shipped_configuration_loads() {
     for dir in ["scenarios", "faults"] {
         for entry in std::fs::read_dir(common::config_dir().join(dir)).unwrap() {
             let path = entry.unwrap().path();
+            if hvs::config::plan_mode(&path).unwrap() == hvs::config::PlanMode::Rt {
+                // A real-process plan: its merged runtime config must load too.
+                let plan = hvs::config::RtPlanFile::load(&path).unwrap();
+                let (table, _) = plan.merged(&path).unwrap();
+                let merged = common::tmpdir("shipped-rt-plan").join(format!("{}.toml", plan.name));
+                std::fs::write(&merged, toml::to_string(&table).unwrap()).unwrap();
+                hvs::runtime::Runtime::load(&merged)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                continue;
+            }
             Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         }
     }

@@ -1,4 +1,5 @@
-//! Every fault plan of `rt-config/faults/` through the lockstep simulator (the runtime's control
+//! Every simulator fault plan of `rt-config/faults/` (`tests/fault_plans_rt.rs` runs the
+//! real-process ones) through the lockstep simulator (the runtime's control
 //! task under a simulated clock): the invariants of `hvs::sim::invariants`, checked from the
 //! telemetry rows, hold in every plan, and a plan's faults hit the same frames every run.
 
@@ -16,6 +17,7 @@ fn plans() -> Vec<Scenario> {
     paths.sort();
     paths
         .iter()
+        .filter(|p| hvs::config::plan_mode(p).unwrap() == hvs::config::PlanMode::Sim)
         .map(|p| Scenario::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
         .collect()
 }

@@ -242,7 +242,8 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
     let status = wait_exit(&mut child, Duration::from_secs(5)).expect("replay ends by itself");
     assert!(status.success(), "{status:?}");
 
-    // A corrupt recording is refused with the file, frame and field named.
+    // A recording cut short replays its whole frames; the cut one is reported with the file,
+    // frame and field named.
     let mut bytes = std::fs::read(&file).unwrap();
     bytes.truncate(bytes.len() - 7);
     std::fs::write(&file, &bytes).unwrap();
@@ -251,10 +252,32 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
         .arg(&file)
         .output()
         .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("stream.hvsframes") && err.contains("frame 23") && err.contains("truncated"),
+        "{err}"
+    );
+    assert!(err.contains("published 23 frames"), "{err}");
+    // A corrupt record (a pose that is not finite) stops the replay there, named.
+    // (a 24-byte file header, then records of a 32-byte header and the pixels)
+    let record_bytes = hvs::io::replay::FrameReplay::open(&file)
+        .unwrap()
+        .frame_bytes()
+        + 32;
+    let mut corrupt = bytes[..bytes.len() - (bytes.len() - 24) % record_bytes].to_vec();
+    let at = 24 + 5 * record_bytes + 16; // q1 of frame 5 (numbered from 0)
+    corrupt[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
+    std::fs::write(&file, &corrupt).unwrap();
+    let out = capture_cmd(&instance)
+        .arg("--replay")
+        .arg(&file)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        err.contains("stream.hvsframes") && err.contains("frame 23") && err.contains("truncated"),
+        err.contains("stream.hvsframes") && err.contains("frame 5"),
         "{err}"
     );
 }
@@ -301,4 +324,32 @@ fn frame_hop_latency_does_not_grow_with_payload_size() {
         growth < 0.5 * copy_1m,
         "hop p50: 1 KB {hop_1k} us, 150 KB {hop_150k} us, 1 MB {hop_1m} us; one 1 MB copy {copy_1m} us"
     );
+}
+
+/// A capture source of another frame size than camera.toml's is refused at start-up, with the
+/// file and both sizes named, before anything is published.
+#[test]
+fn a_recording_of_another_frame_size_is_refused_naming_both_sizes() {
+    let dir = common::tmpdir("replay-size");
+    let file = dir.join("small.hvsframes");
+    let mut r = hvs::io::replay::FrameRecorder::create(&file, 8, 6).unwrap();
+    let f = hvs::io::replay::RecordedFrame {
+        seq: 1,
+        t_capture_ns: 0,
+        q_mm: [0.0, 0.0],
+    };
+    r.append(&f, &[0u8; 8 * 6 * 3]).unwrap();
+    r.finish().unwrap();
+    let out = capture_cmd("ipc-replay-size")
+        .arg("--replay")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("small.hvsframes") && err.contains("8 x 6 px") && err.contains("camera.toml"),
+        "{err}"
+    );
+    assert!(!err.contains("published"), "{err}");
 }

@@ -9,6 +9,8 @@ cd "$(dirname "$0")/.."
 need=()
 dpkg -s fonts-dejavu-core >/dev/null 2>&1 || need+=(fonts-dejavu-core)
 dpkg -s libclang1-14 >/dev/null 2>&1 || need+=(libclang1-14)
+# stress-ng: the CPU-load fault plan and the latency bench's loaded phase.
+dpkg -s stress-ng >/dev/null 2>&1 || need+=(stress-ng)
 if [ ${#need[@]} -gt 0 ]; then
   sudo_cmd=()
   [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 
-use super::{default_jobs, run_dir};
-use hvs::config::Scenario;
+use super::{default_jobs, faults_rt, run_dir};
+use hvs::config::{PlanMode, Scenario};
 use hvs::io::report;
 use hvs::sim::invariants::{self, Limits, Verdict};
 use hvs::sim::runs as sim;
@@ -22,12 +22,19 @@ pub struct Args {
 
 #[derive(clap::Subcommand, Debug)]
 enum What {
-    /// One plan: its runs (files as `hvs sim` writes them) and their invariants.
+    /// One plan: its runs (files as `hvs sim` or `hvs run` write them) and their invariants.
     Run {
         plan: PathBuf,
         /// Output folder (default: runs/faults/<plan name>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// sim (the lockstep simulator) or rt (real processes); default: the plan's `mode`. A
+        /// simulator plan runs in rt mode on --base with its frame faults, start and target.
+        #[arg(long)]
+        mode: Option<PlanModeArg>,
+        /// The runtime config a simulator plan runs on in rt mode.
+        #[arg(long, default_value = "rt-config/rt.toml")]
+        base: PathBuf,
     },
     /// Every plan of a folder: `matrix.md` with each run's faults, misses, late estimates,
     /// completion and invariants.
@@ -42,18 +49,28 @@ enum What {
     },
 }
 
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+enum PlanModeArg {
+    Sim,
+    Rt,
+}
+
 /// One run of a plan and its verdicts.
-struct Checked {
-    plan: String,
-    method: &'static str,
-    run: usize,
-    faults: String,
-    injected: u64,
-    misses: usize,
-    late: u64,
-    future: u64,
-    final_error_mm: f64,
-    verdicts: Vec<Verdict>,
+pub(super) struct Checked {
+    pub plan: String,
+    pub mode: &'static str,
+    pub method: &'static str,
+    pub run: usize,
+    pub faults: String,
+    /// Faults carried out (frames hit, processes hit) where they were injected.
+    pub injected: u64,
+    pub misses: usize,
+    pub late: u64,
+    pub future: u64,
+    /// What else noticed them (refused frames, restarts, guard stops), real processes only.
+    pub detected: String,
+    pub final_error_mm: f64,
+    pub verdicts: Vec<Verdict>,
 }
 
 impl Checked {
@@ -64,10 +81,38 @@ impl Checked {
 
 pub fn run(args: Args) -> Result<()> {
     let checked = match args.what {
-        What::Run { plan, out } => {
-            let scenario = Scenario::load(&plan)?;
-            let out = out.unwrap_or_else(|| Path::new("runs/faults").join(&scenario.spec.name));
-            check_plan(&scenario, &out)?
+        What::Run {
+            plan,
+            out,
+            mode,
+            base,
+        } => {
+            let plan_mode = faults_rt::mode_of(&plan)?;
+            match (plan_mode, mode) {
+                (PlanMode::Sim, None | Some(PlanModeArg::Sim)) => {
+                    let scenario = Scenario::load(&plan)?;
+                    let out =
+                        out.unwrap_or_else(|| Path::new("runs/faults").join(&scenario.spec.name));
+                    check_plan(&scenario, &out)?
+                }
+                (PlanMode::Sim, Some(PlanModeArg::Rt)) => {
+                    let rt_plan = faults_rt::from_sim_plan(&plan, &base)?;
+                    let out = out.unwrap_or_else(|| {
+                        Path::new("runs/faults").join(format!("{}-rt", rt_plan.name))
+                    });
+                    // The base is absolute: the plan's folder does not matter.
+                    vec![faults_rt::check_plan(&plan, &rt_plan, &out)?]
+                }
+                (PlanMode::Rt, Some(PlanModeArg::Sim)) => bail!(
+                    "{}: an rt plan (processes, serial line, CPU load) runs with real processes only",
+                    plan.display()
+                ),
+                (PlanMode::Rt, _) => {
+                    let rt_plan = faults_rt::load(&plan)?;
+                    let out = out.unwrap_or_else(|| Path::new("runs/faults").join(&rt_plan.name));
+                    vec![faults_rt::check_plan(&plan, &rt_plan, &out)?]
+                }
+            }
         }
         What::Matrix { dir, out, jobs } => {
             let checked = matrix(&dir, &out, jobs)?;
@@ -82,8 +127,8 @@ pub fn run(args: Args) -> Result<()> {
         for v in &c.verdicts {
             let mark = if v.holds { "ok  " } else { "FAIL" };
             println!(
-                "{:<22} {:<6} {mark} {:<48} {}",
-                c.plan, c.method, v.name, v.detail
+                "{:<24} {:<3} {:<6} {mark} {:<48} {}",
+                c.plan, c.mode, c.method, v.name, v.detail
             );
         }
     }
@@ -95,7 +140,8 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Runs every plan of `dir` (`jobs` at a time) into `out/<plan name>`.
+/// Runs every plan of `dir` into `out/<plan name>`: the simulator's `jobs` at a time, then
+/// the real-process ones one after another (each owns the machine's real-time setup).
 fn matrix(dir: &Path, out: &Path, jobs: usize) -> Result<Vec<Checked>> {
     let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("reading {}", dir.display()))?
@@ -103,6 +149,23 @@ fn matrix(dir: &Path, out: &Path, jobs: usize) -> Result<Vec<Checked>> {
         .filter(|p| p.extension().is_some_and(|e| e == "toml"))
         .collect();
     paths.sort();
+    let mut sim_paths = Vec::new();
+    let mut rt_plans = Vec::new();
+    for p in paths {
+        match faults_rt::mode_of(&p)? {
+            PlanMode::Sim => sim_paths.push(p),
+            PlanMode::Rt => rt_plans.push((faults_rt::load(&p)?, p)),
+        }
+    }
+    let mut all = sim_matrix(&sim_paths, out, jobs)?;
+    for (plan, path) in &rt_plans {
+        all.push(faults_rt::check_plan(path, plan, &out.join(&plan.name))?);
+    }
+    Ok(all)
+}
+
+/// The simulator's plans, `jobs` at a time.
+fn sim_matrix(paths: &[PathBuf], out: &Path, jobs: usize) -> Result<Vec<Checked>> {
     let plans = paths
         .iter()
         .map(|p| Scenario::load(p).map_err(anyhow::Error::from))
@@ -154,6 +217,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
             report::write_run(&dir, plan, &r)?;
             checked.push(Checked {
                 plan: plan.spec.name.clone(),
+                mode: "sim",
                 method: method.name(),
                 run: spec.index,
                 faults: faults.join(", "),
@@ -161,6 +225,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
                 misses: r.rows.iter().filter(|row| row.applied.is_none()).count(),
                 late: r.late_estimates,
                 future: r.future_estimates,
+                detected: String::new(),
                 final_error_mm: r.metrics.final_q_error_mm,
                 verdicts: invariants::check(plan, &r.rows, r.final_q_mm.into(), limits),
             });
@@ -171,7 +236,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
 
 fn matrix_md(checked: &[Checked]) -> String {
     let mut md = String::from(
-        "| plan | mode | method | run | faults | frames hit | misses | late estimates | future-dated dropped | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| plan | mode | method | run | faults | injected | misses | late estimates | future-dated dropped | also detected | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for c in checked {
         let broken: Vec<&str> = c
@@ -187,8 +252,9 @@ fn matrix_md(checked: &[Checked]) -> String {
         };
         let _ = writeln!(
             md,
-            "| {} | sim | {} | {} | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
             c.plan,
+            c.mode,
             c.method,
             c.run,
             c.faults,
@@ -196,6 +262,11 @@ fn matrix_md(checked: &[Checked]) -> String {
             c.misses,
             c.late,
             c.future,
+            if c.detected.is_empty() {
+                "–"
+            } else {
+                &c.detected
+            },
             c.final_error_mm
         );
     }

@@ -13,6 +13,7 @@ pub mod bench;
 pub mod calibrate;
 pub mod dataset;
 pub mod faults;
+mod faults_rt;
 pub mod model_check;
 pub mod render;
 pub mod report;

@@ -53,6 +53,9 @@ pub struct CaptureArgs {
     /// Also append every published frame to this recording (replay it with --replay).
     #[arg(long)]
     pub record: Option<PathBuf>,
+    /// On exit, write the faults injected (rt.toml's fault plan) to this JSON file.
+    #[arg(long)]
+    pub fault_log: Option<PathBuf>,
 }
 
 /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
@@ -73,6 +76,10 @@ pub struct PlantArgs {
     /// With --serial: emulate the bus at this rate instead of rt.toml's [dynamixel] baud.
     #[arg(long, requires = "serial")]
     pub baud: Option<u32>,
+    /// On exit, write the disturbances and faults injected and the stale or refused commands
+    /// seen to this JSON file.
+    #[arg(long)]
+    pub fault_log: Option<PathBuf>,
 }
 
 /// Runtime process: one estimator on every new frame (read in place), estimates out.
@@ -83,6 +90,9 @@ pub struct InferArgs {
     /// ibvs or dlbvs.
     #[arg(long)]
     pub method: Method,
+    /// On exit, write the faults injected and the frames refused to this JSON file.
+    #[arg(long)]
+    pub fault_log: Option<PathBuf>,
 }
 
 /// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
@@ -164,12 +174,15 @@ pub fn plant(args: PlantArgs) -> Result<()> {
         }
         runtime.rt.dynamixel.baud = baud;
     }
-    match args.serial {
+    let r = match args.serial {
         None => hvs::runtime::plant::plant(&runtime, None)?,
         Some(device) => {
             hvs::runtime::servo_plant::plant_serial(&runtime, device.as_deref(), args.faults, None)?
         }
     };
+    if let Some(path) = args.fault_log {
+        report::write_json(&path, &r.log)?;
+    }
     Ok(())
 }
 
@@ -180,7 +193,10 @@ pub fn infer(args: InferArgs) -> Result<()> {
         Method::Dlbvs => MethodId::Dlbvs,
         Method::Hvs => bail!("--method: infer runs one estimator (ibvs or dlbvs)"),
     };
-    hvs::runtime::infer::infer(&runtime, id, None)?;
+    let r = hvs::runtime::infer::infer(&runtime, id, None)?;
+    if let Some(path) = args.fault_log {
+        report::write_json(&path, &r.log)?;
+    }
     Ok(())
 }
 
@@ -238,6 +254,7 @@ pub fn capture(args: CaptureArgs) -> Result<()> {
         replay,
         v4l2,
         record,
+        fault_log,
     } = args;
     let runtime = rt.load()?;
     let source = match (replay, v4l2) {
@@ -245,7 +262,10 @@ pub fn capture(args: CaptureArgs) -> Result<()> {
         (None, Some(device)) => CaptureSource::V4l2(device),
         (None, None) => CaptureSource::Render,
     };
-    let n = hvs::runtime::capture::capture(&runtime, &source, record.as_deref(), frames)?;
-    tracing::info!("capture: published {n} frames");
+    let r = hvs::runtime::capture::capture(&runtime, &source, record.as_deref(), frames)?;
+    tracing::info!("capture: published {} frames", r.published);
+    if let Some(path) = fault_log {
+        report::write_json(&path, &r.log)?;
+    }
     Ok(())
 }

@@ -18,6 +18,7 @@ mod calibrate;
 mod camera;
 mod controller;
 mod dataset;
+mod faults;
 mod robot;
 mod runtime;
 mod scenario;
@@ -30,6 +31,9 @@ pub use self::controller::{
     InteractionAt, MetricsConfig,
 };
 pub use self::dataset::{AugmentConfig, ConditionedConfig, DatasetConfig, SpiralConfig};
+pub use self::faults::{
+    plan_mode, PlanMode, ProcessFaultConfig, ProcessFaultKind, RtPlanFile, PROCESSES,
+};
 pub use self::robot::{RobotConfig, ServoConfig};
 pub use self::runtime::{
     Actuator, DynamixelConfig, PlantConfig, RuntimeConfig, SchedConfig, SupervisorConfig,

@@ -52,6 +52,19 @@ pub struct RuntimeConfig {
     pub capture: SchedConfig,
     pub infer: SchedConfig,
     pub control: SchedConfig,
+    /// An estimator refuses a frame whose pixels equal the previous frame's while the robot has
+    /// moved more than this (|dq|inf, mm) since: a frozen camera. Absent: not checked.
+    #[serde(default)]
+    pub frozen_frame_motion_mm: Option<f64>,
+    /// Fault injection (fault plans, `hvs faults run --mode rt`): faults on the frames, seeded
+    /// by `fault_seed` (capture and estimators inject them), and on the processes (the
+    /// supervisor). Empty in a deployment.
+    #[serde(default)]
+    pub frame_faults: Vec<super::FrameFaultConfig>,
+    #[serde(default)]
+    pub fault_seed: u64,
+    #[serde(default)]
+    pub process_faults: Vec<super::ProcessFaultConfig>,
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -392,6 +405,11 @@ impl Validate for RuntimeConfig {
                 ));
             }
         }
+        if let Some(m) = self.frozen_frame_motion_mm {
+            c.range_open_min("frozen_frame_motion_mm", m, 0.0, 100.0)?;
+        }
+        super::faults::check_frame_faults(c, &self.frame_faults)?;
+        super::faults::check_process_faults(c, &self.process_faults)?;
         check_dynamixel(c, &self.dynamixel)?;
         check_supervisor(c, &self.supervisor)?;
         check_sched(c, "capture", &self.capture)?;

@@ -198,6 +198,8 @@ pub enum FrameFaultKind {
     FutureDated,
     HugeSequence,
     CaptureRestart,
+    /// The camera delivers the same pixels again with a fresh stamp (real processes only).
+    Frozen,
 }
 
 impl FrameFaultKind {
@@ -212,6 +214,7 @@ impl FrameFaultKind {
             Self::FutureDated => "future_dated",
             Self::HugeSequence => "huge_sequence",
             Self::CaptureRestart => "capture_restart",
+            Self::Frozen => "frozen",
         }
     }
 }
@@ -244,6 +247,7 @@ impl From<&FrameFaultConfig> for crate::core::frame_faults::PlannedFault {
             },
             FrameFaultKind::HugeSequence => F::HugeSequence,
             FrameFaultKind::CaptureRestart => F::CaptureRestart,
+            FrameFaultKind::Frozen => F::Frozen,
         };
         Self {
             fault,
@@ -311,35 +315,19 @@ impl ScenarioFile {
         self.check_frame_faults(c)
     }
 
-    /// Windows, probabilities and sizes of the frame faults.
+    /// The frame faults: as in rt.toml, except that a frozen camera needs real processes.
     fn check_frame_faults(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        let max = crate::core::frame_faults::MAX_PLANNED_FAULTS;
-        if self.frame_faults.len() > max {
+        super::faults::check_frame_faults(c, &self.frame_faults)?;
+        if let Some(i) = self
+            .frame_faults
+            .iter()
+            .position(|f| f.kind == FrameFaultKind::Frozen)
+        {
             return Err(c.error(
-                "frame_faults",
-                self.frame_faults.len(),
-                format!("at most {max} faults"),
+                &format!("frame_faults[{i}].kind"),
+                "frozen",
+                "a fault of the capture process: only in rt.toml or an rt fault plan (`mode = \"rt\"`)",
             ));
-        }
-        for (i, f) in self.frame_faults.iter().enumerate() {
-            let field = |name: &str| format!("frame_faults[{i}].{name}");
-            if f.from_iteration < 1 || f.to_iteration < f.from_iteration {
-                return Err(c.error(
-                    &field("to_iteration"),
-                    f.to_iteration,
-                    format!(">= from_iteration ({}) >= 1", f.from_iteration),
-                ));
-            }
-            c.range(&field("probability"), f.probability, 0.0, 1.0)?;
-            let size = match f.kind {
-                FrameFaultKind::Late => Some(("delay_ms", f.delay_ms)),
-                FrameFaultKind::Absurd => Some(("dq_mm", f.dq_mm)),
-                FrameFaultKind::FutureDated => Some(("ahead_ms", f.ahead_ms)),
-                _ => None,
-            };
-            if let Some((name, v)) = size {
-                c.range_open_min(&field(name), v, 0.0, 1e6)?;
-            }
         }
         Ok(())
     }

@@ -27,6 +27,10 @@ pub enum FrameFault {
     HugeSequence,
     /// The camera restarts at this frame: a new capture run, numbers from 1 again.
     CaptureRestart,
+    /// The camera delivers the previous frame's pixels again with a fresh stamp (a frozen
+    /// driver): a fault of the capture process only; estimates pass [`FrameFaults::apply`] as
+    /// they are.
+    Frozen,
 }
 
 impl FrameFault {
@@ -40,8 +44,34 @@ impl FrameFault {
             Self::FutureDated { .. } => "future-dated",
             Self::HugeSequence => "huge-sequence",
             Self::CaptureRestart => "capture-restart",
+            Self::Frozen => "frozen",
         }
     }
+
+    /// Whether the real-time runtime injects it in the capture process (what is published of a
+    /// frame) rather than in the estimator (what is estimated of it).
+    pub fn in_capture(&self) -> bool {
+        !matches!(self, Self::NonFinite | Self::Absurd { .. })
+    }
+}
+
+/// What the capture process does with the current frame under its faults.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct CaptureEffects {
+    /// Not published at all.
+    pub dropped: bool,
+    /// Published this much after its capture.
+    pub delay_ns: u64,
+    /// Published twice.
+    pub duplicated: bool,
+    /// Stamped this far in the future.
+    pub ahead_ns: u64,
+    /// Its sequence number is corrupt (huge).
+    pub huge_sequence: bool,
+    /// A new capture run starts with it (new epoch, numbers from 1).
+    pub restart: bool,
+    /// The previous frame's pixels again.
+    pub frozen: bool,
 }
 
 /// A fault of a plan: which frames it may hit (1-based, inclusive) and how likely.
@@ -121,10 +151,28 @@ impl FrameFaults {
                 FrameFault::Absurd { dq_mm } => e.dq_mm = [dq_mm; 2],
                 FrameFault::FutureDated { ahead_ns } => e.t_capture_ns += ahead_ns,
                 FrameFault::HugeSequence => e.frame_seq += u64::MAX / 2,
-                FrameFault::CaptureRestart => {}
+                FrameFault::CaptureRestart | FrameFault::Frozen => {}
             }
         }
         (0..copies).map(|_| (at, e)).collect()
+    }
+
+    /// The capture process's share of the current frame's hits.
+    pub fn capture_effects(&self) -> CaptureEffects {
+        let mut fx = CaptureEffects::default();
+        for (f, _) in self.plan.iter().zip(&self.hit).filter(|(_, h)| **h) {
+            match f.fault {
+                FrameFault::Drop => fx.dropped = true,
+                FrameFault::Late { delay_ns } => fx.delay_ns += delay_ns,
+                FrameFault::Duplicate => fx.duplicated = true,
+                FrameFault::FutureDated { ahead_ns } => fx.ahead_ns += ahead_ns,
+                FrameFault::HugeSequence => fx.huge_sequence = true,
+                FrameFault::CaptureRestart => fx.restart = true,
+                FrameFault::Frozen => fx.frozen = true,
+                FrameFault::NonFinite | FrameFault::Absurd { .. } => {}
+            }
+        }
+        fx
     }
 }
 
@@ -180,6 +228,24 @@ mod tests {
         assert_eq!((out[6][0].1.epoch, out[6][0].1.frame_seq), (2, 1));
         assert_eq!((out[7][0].1.epoch, out[7][0].1.frame_seq), (2, 2));
         assert_eq!(f.injected(), [2, 1, 1, 1, 1]);
+    }
+
+    #[test]
+    fn capture_effects_sum_the_capture_faults_of_a_frame() {
+        let plan = [
+            planned(FrameFault::Late { delay_ns: 5 }, 1, 2, 1.0),
+            planned(FrameFault::Frozen, 2, 2, 1.0),
+            planned(FrameFault::NonFinite, 1, 2, 1.0),
+        ];
+        let mut f = FrameFaults::new(&plan, 3);
+        f.begin_frame(1);
+        let one = f.capture_effects();
+        assert_eq!((one.delay_ns, one.frozen, one.dropped), (5, false, false));
+        f.begin_frame(2);
+        assert!(f.capture_effects().frozen);
+        f.begin_frame(3);
+        assert_eq!(f.capture_effects(), CaptureEffects::default());
+        assert!(!FrameFault::NonFinite.in_capture() && FrameFault::Frozen.in_capture());
     }
 
     #[test]

@@ -10,6 +10,7 @@ pub mod estimate;
 pub mod estimators;
 pub mod features;
 pub mod frame_faults;
+pub mod frozen_frame;
 pub mod hybrid;
 pub mod ibvs;
 pub mod kinematics;

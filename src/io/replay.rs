@@ -129,10 +129,12 @@ pub struct FrameReplay {
     frames: u64,
     next: u64,
     last_seq: Option<u64>,
+    cut: Option<ReplayError>,
 }
 
 impl FrameReplay {
-    /// Opens `path` and checks its header and length (a whole number of frames).
+    /// Opens `path` and checks its header. A file that ends inside a frame (a recording cut
+    /// short) replays its whole frames; [`Self::cut`] reports the cut one.
     pub fn open(path: &Path) -> Result<Self, ReplayError> {
         let header_err =
             |field: &'static str, value: String, requirement: String| ReplayError::Header {
@@ -183,16 +185,15 @@ impl FrameReplay {
         }
         let record = RECORD_HEADER_BYTES as u64 + frame_bytes;
         let body = len - HEADER_BYTES;
-        if !body.is_multiple_of(record) {
-            return Err(ReplayError::Record {
-                path: path.to_path_buf(),
-                index: body / record,
-                field: "length",
-                value: format!("{} bytes", body % record),
-                requirement: format!("a whole frame of {record} bytes (file truncated?)"),
-            });
-        }
+        let cut = (!body.is_multiple_of(record)).then(|| ReplayError::Record {
+            path: path.to_path_buf(),
+            index: body / record,
+            field: "length",
+            value: format!("{} bytes", body % record),
+            requirement: format!("a whole frame of {record} bytes (file truncated?)"),
+        });
         Ok(Self {
+            cut,
             path: path.to_path_buf(),
             input,
             width_px,
@@ -203,9 +204,14 @@ impl FrameReplay {
         })
     }
 
-    /// Frames in the file.
+    /// Whole frames in the file.
     pub fn frames(&self) -> u64 {
         self.frames
+    }
+
+    /// The frame the file ends in, cut short (not replayed), if it does.
+    pub fn cut(&self) -> Option<&ReplayError> {
+        self.cut.as_ref()
     }
 
     /// Bytes of RGB per frame.
@@ -320,13 +326,17 @@ mod tests {
         record(&path, &[frame(1, 0.0), frame(2, 0.0)]);
         let bytes = std::fs::read(&path).unwrap();
 
-        // Truncated in the second frame.
+        // Truncated in the second frame: the first replays, the second is reported.
         std::fs::write(&path, &bytes[..bytes.len() - 5]).unwrap();
-        let e = FrameReplay::open(&path).err().unwrap().to_string();
+        let mut r = FrameReplay::open(&path).unwrap();
+        let e = r.cut().unwrap().to_string();
         assert!(
             e.contains("b.hvsframes") && e.contains("frame 1") && e.contains("truncated"),
             "{e}"
         );
+        let mut rgb = vec![0u8; r.frame_bytes()];
+        assert_eq!(r.next_into(&mut rgb).unwrap(), Some(frame(1, 0.0)));
+        assert_eq!(r.next_into(&mut rgb).unwrap(), None);
 
         // Not a recording.
         let mut other = bytes.clone();

@@ -4,11 +4,13 @@
 
 use std::path::{Path, PathBuf};
 
+use super::fault_log::{planned_faults, FaultLog};
 use super::ports::{self, Frame, FrameHeader, PlantStateMsg};
 use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
 use crate::config::period_ns;
 use crate::core::camera::PinholeCamera;
+use crate::core::frame_faults::{CaptureEffects, FrameFaults};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::render::{Light, Renderer};
 use crate::io::replay::{FrameRecorder, FrameReplay, RecordedFrame};
@@ -53,6 +55,12 @@ impl Camera {
             }),
             CaptureSource::Replay(path) => {
                 let r = FrameReplay::open(path)?;
+                if let Some(cut) = r.cut() {
+                    tracing::warn!(
+                        "capture: {cut}: replaying the {} whole frame(s) before it",
+                        r.frames()
+                    );
+                }
                 if (r.width_px, r.height_px) != (camera.width_px, camera.height_px) {
                     return Err(RuntimeError::ReplaySize {
                         path: path.clone(),
@@ -143,13 +151,13 @@ fn newest_pose(
 
 /// `hvs capture`: publishes frames of `source` until `max_frames`, the end of a replay, or
 /// SIGINT/SIGTERM; optionally every published frame is also appended to a recording (`record`).
-/// Returns the frames published.
+/// rt.toml's capture faults (fault plans) hit the frames it takes.
 pub fn capture(
     rt_cfg: &Runtime,
     source: &CaptureSource,
     record: Option<&Path>,
     max_frames: Option<u64>,
-) -> Result<u64, RuntimeError> {
+) -> Result<CaptureReport, RuntimeError> {
     let cfg = &rt_cfg.config;
     let robot = Tdcr::from(&cfg.robot);
     let camera = PinholeCamera::from(&cfg.camera);
@@ -179,48 +187,156 @@ pub fn capture(
     let mut q_mm = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
     let frame_len = camera.pixel_count() * 3;
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(rt_cfg.rt.camera_fps));
+    let mut faults = Injector::new(&rt_cfg.rt, frame_len);
     let mut published = 0u64;
     // This capture run: frames of a restarted (or replaying) capture are newer than any before.
-    let epoch = rt::monotonic_ns();
+    let mut epoch = rt::monotonic_ns();
+    let mut frames = 0u64;
+    let mut seq_base = 0u64;
     while ports::keep_running(&node) && max_frames.is_none_or(|n| published < n) {
         q_mm = newest_pose(&subscriber, &robot, q_mm)?;
-        let header = FrameHeader {
+        let fx = faults.begin_frame(frames + 1);
+        if fx.restart {
+            epoch = rt::monotonic_ns();
+            seq_base = frames;
+        }
+        frames += 1;
+        let huge = if fx.huge_sequence { u64::MAX / 2 } else { 0 };
+        let mut header = FrameHeader {
             epoch,
-            seq: published + 1,
+            seq: frames - seq_base + huge,
             t_capture_ns: 0,
             width_px: camera.width_px,
             height_px: camera.height_px,
             q_mm: q_mm.into(),
         };
-        let sent = ports::publish_frame(&publisher, header, |h, pixels| {
-            let rgb = &mut pixels[..frame_len];
-            if !cam.fill(&robot, h, rgb)? {
-                return Ok(false);
+        let mut copies = if fx.dropped {
+            0
+        } else {
+            1 + u32::from(fx.duplicated)
+        };
+        let mut first = true;
+        while copies > 0 {
+            copies -= 1;
+            let sent = ports::publish_frame(&publisher, header, |h, pixels| {
+                let rgb = &mut pixels[..frame_len];
+                if !first {
+                    // The duplicate: the same frame again (header, stamp and pixels).
+                    faults.pixels_into(rgb);
+                } else if fx.frozen && faults.pixels_into(rgb) {
+                    // A frozen camera: the last pixels with a fresh stamp.
+                    h.t_capture_ns = rt::monotonic_ns() + fx.ahead_ns;
+                } else {
+                    if !cam.fill(&robot, h, rgb)? {
+                        return Ok(false);
+                    }
+                    h.t_capture_ns += fx.ahead_ns;
+                    faults.keep(rgb);
+                }
+                if let Some(r) = recorder.as_mut().filter(|_| first) {
+                    let f = RecordedFrame {
+                        seq: h.seq,
+                        t_capture_ns: h.t_capture_ns,
+                        q_mm: h.q_mm,
+                    };
+                    r.append(&f, rgb)?;
+                }
+                if fx.delay_ns > 0 && first {
+                    rt::sleep_until_ns(h.t_capture_ns.saturating_add(fx.delay_ns));
+                }
+                Ok::<bool, RuntimeError>(true)
+            })?;
+            let Some(sent) = sent else {
+                tracing::info!("capture: end of the recording");
+                return finish(recorder, published, faults);
+            };
+            if first {
+                published += 1;
             }
-            if let Some(r) = recorder.as_mut() {
-                let f = RecordedFrame {
-                    seq: h.seq,
-                    t_capture_ns: h.t_capture_ns,
-                    q_mm: h.q_mm,
-                };
-                r.append(&f, rgb)?;
-            }
-            Ok::<bool, RuntimeError>(true)
-        })?;
-        if sent.is_none() {
-            tracing::info!("capture: end of the recording");
-            break;
+            first = false;
+            header = sent;
+            ports::notify(&notifier, &frames_name)?;
         }
-        published += 1;
-        ports::notify(&notifier, &frames_name)?;
         if !cam.self_paced() {
             rt::sleep_until_ns(clock.next_ns());
             clock.advance(rt::monotonic_ns());
         }
     }
+    finish(recorder, published, faults)
+}
+
+/// Closes the recording; what capture published and injected.
+fn finish(
+    recorder: Option<FrameRecorder>,
+    published: u64,
+    faults: Injector,
+) -> Result<CaptureReport, RuntimeError> {
     if let Some(r) = recorder {
         let n = r.finish()?;
         tracing::info!("capture: recorded {n} frames");
     }
-    Ok(published)
+    let mut log = FaultLog::new("capture");
+    if let Some((f, names)) = &faults.plan {
+        log.add_injected(f, names);
+    }
+    Ok(CaptureReport { published, log })
+}
+
+/// What `hvs capture` did: frames published, faults injected.
+#[derive(Debug, Clone)]
+pub struct CaptureReport {
+    pub published: u64,
+    pub log: FaultLog,
+}
+
+/// rt.toml's capture faults in progress, and the last pixels a frozen or duplicated frame
+/// shows again (allocated once, only when the plan has such faults).
+struct Injector {
+    plan: Option<(FrameFaults, Vec<&'static str>)>,
+    last_rgb: Vec<u8>,
+    kept: bool,
+}
+
+impl Injector {
+    fn new(rt: &crate::config::RuntimeConfig, frame_len: usize) -> Self {
+        use crate::config::FrameFaultKind as K;
+        let plan = planned_faults(rt, true);
+        let shows_again = rt
+            .frame_faults
+            .iter()
+            .any(|f| matches!(f.kind, K::Frozen | K::Duplicate));
+        Self {
+            plan,
+            last_rgb: if shows_again {
+                vec![0; frame_len]
+            } else {
+                Vec::new()
+            },
+            kept: false,
+        }
+    }
+
+    /// The faults that hit frame `k` (1-based, every frame capture takes).
+    fn begin_frame(&mut self, k: u64) -> CaptureEffects {
+        let Some((f, _)) = self.plan.as_mut() else {
+            return CaptureEffects::default();
+        };
+        f.begin_frame(u32::try_from(k).unwrap_or(u32::MAX));
+        f.capture_effects()
+    }
+
+    fn keep(&mut self, rgb: &[u8]) {
+        if self.last_rgb.len() == rgb.len() {
+            self.last_rgb.copy_from_slice(rgb);
+            self.kept = true;
+        }
+    }
+
+    /// Copies the kept pixels into `rgb`; false when none are kept.
+    fn pixels_into(&self, rgb: &mut [u8]) -> bool {
+        if self.kept && self.last_rgb.len() == rgb.len() {
+            rgb.copy_from_slice(&self.last_rgb);
+        }
+        self.kept
+    }
 }

@@ -2,10 +2,12 @@
 //! from shared memory, the method's estimate (with the frame's SAD and feature flag for
 //! Algorithm 1) is published on `estimate-<method>`.
 
+use super::fault_log::{planned_faults, FaultLog};
 use super::ports::{self, EstimateMsg, Frame};
 use super::rt;
 use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
 use crate::core::estimators::Estimators;
+use crate::core::frozen_frame::FrozenFrameDetector;
 use crate::core::hybrid::{Estimate, FrameKey, MethodId};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::io::model::load_estimators;
@@ -29,15 +31,43 @@ fn estimators(rt_cfg: &Runtime, method: MethodId) -> Result<Estimators, RuntimeE
     }
 }
 
-/// Runs the estimator for `max_estimates` (or until SIGINT/SIGTERM); returns the estimates
-/// published.
+/// Why an estimator passed over a frame.
+#[derive(Debug, Clone, Copy, Default)]
+struct Refused {
+    /// Not newer than the last one (repeated or reordered).
+    stale: u64,
+    wrong_size: u64,
+    /// Its pose is not finite or beyond the limits.
+    implausible: u64,
+    /// The same pixels while the robot moved (a frozen camera).
+    frozen: u64,
+    /// Stamped after this process's own clock (CLOCK_MONOTONIC, shared by the processes).
+    future: u64,
+}
+
+/// What `hvs infer` did: estimates published, frames refused, faults injected.
+#[derive(Debug, Clone)]
+pub struct InferReport {
+    pub estimates: u64,
+    pub log: FaultLog,
+}
+
+/// Runs the estimator for `max_estimates` (or until SIGINT/SIGTERM). Frames stamped in the
+/// future, not newer than the last, wrongly sized, at an implausible pose or frozen (rt.toml's
+/// `frozen_frame_motion_mm`) are refused and counted; rt.toml's estimate faults (fault plans)
+/// hit the estimates it publishes.
 pub fn infer(
     rt_cfg: &Runtime,
     method: MethodId,
     max_estimates: Option<u64>,
-) -> Result<u64, RuntimeError> {
+) -> Result<InferReport, RuntimeError> {
     let robot = Tdcr::from(&rt_cfg.config.robot);
     let mut est = estimators(rt_cfg, method)?;
+    let mut frozen = rt_cfg
+        .rt
+        .frozen_frame_motion_mm
+        .map(|m| FrozenFrameDetector::new(est.target_rgb().len(), m));
+    let mut faults = planned_faults(&rt_cfg.rt, false);
     let status = rt::setup(&rt_cfg.rt.infer);
     super::log_rt_status(&format!("infer {}", method.name()), &status);
     let (node, _) = ports::node()?;
@@ -56,6 +86,7 @@ pub fn infer(
     let listener = ports::listener(&frames_ready, &frames_event)?;
     let mut last = FrameKey::default();
     let mut count = 0u64;
+    let mut refused = Refused::default();
     while ports::keep_running(&node) && max_estimates.is_none_or(|n| count < n) {
         let Some(sample) = ports::receive(&sub, &frames_name)? else {
             // Sleep until capture announces a frame; the timeout keeps SIGINT/SIGTERM prompt.
@@ -65,9 +96,26 @@ pub fn infer(
         let frame: &Frame = sample.payload();
         let q = TendonMm::from(frame.q_mm);
         let rgb = frame.rgb();
-        if frame.key() <= last || rgb.len() != est.target_rgb().len() || !robot.within_limits(&q) {
-            // Repeated, reordered, wrongly sized or implausible frames never reach the estimator
-            // (ordered by capture run and time: a new run starts fresh, see `FrameKey`).
+        // Future-dated, repeated, reordered, wrongly sized, implausible or frozen frames never
+        // reach the estimator (ordered by capture run and time: a new run starts fresh, see `FrameKey`).
+        let counter = if frame.t_capture_ns > rt::monotonic_ns() {
+            Some(&mut refused.future)
+        } else if frame.key() <= last {
+            Some(&mut refused.stale)
+        } else if rgb.len() != est.target_rgb().len() {
+            Some(&mut refused.wrong_size)
+        } else if !robot.within_limits(&q) {
+            Some(&mut refused.implausible)
+        } else if frozen
+            .as_mut()
+            .is_some_and(|d| d.is_frozen(rgb, frame.q_mm))
+        {
+            Some(&mut refused.frozen)
+        } else {
+            None
+        };
+        if let Some(n) = counter {
+            *n += 1;
             continue;
         }
         last = frame.key();
@@ -85,8 +133,32 @@ pub fn infer(
         };
         let mut e = est.estimate(method, &q, rgb, &obs, base).estimate;
         e.t_done_ns = rt::monotonic_ns();
-        ports::send(&publ, EstimateMsg::from(&e), &estimate_name)?;
         count += 1;
+        if let Some((f, _)) = faults.as_mut() {
+            // A fault plan's estimate faults (non-finite, absurd) hit this estimate.
+            f.begin_frame(u32::try_from(count).unwrap_or(u32::MAX));
+            e = f.apply(0, e).first().map_or(e, |(_, e)| *e);
+        }
+        ports::send(&publ, EstimateMsg::from(&e), &estimate_name)?;
     }
-    Ok(count)
+    let mut log = FaultLog::new(&format!("infer-{}", method.name()));
+    if let Some((f, names)) = &faults {
+        log.add_injected(f, names);
+    }
+    log.detect("stale_frames", refused.stale);
+    log.detect("wrong_size_frames", refused.wrong_size);
+    log.detect("implausible_frames", refused.implausible);
+    log.detect("frozen_frames", refused.frozen);
+    log.detect("future_dated_frames", refused.future);
+    if refused.frozen > 0 {
+        tracing::warn!(
+            "infer {}: refused {} frozen frame(s)",
+            method.name(),
+            refused.frozen
+        );
+    }
+    Ok(InferReport {
+        estimates: count,
+        log,
+    })
 }

@@ -5,6 +5,7 @@
 //! servos keep their last setpoint), and so is a command older than `command_max_age_ms` (the
 //! plant holds and flags it in its state until a fresh one comes, e.g. from a new `control`).
 
+use super::fault_log::FaultLog;
 use super::ports::{self, CommandInput, PlantStateMsg};
 use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
@@ -16,8 +17,8 @@ use crate::core::plant::{LockstepPlant, ServoLag};
 /// Plant cycles between two attempts to open the command blackboard before control created it.
 const COMMAND_BOARD_RETRY_CYCLES: u64 = 50;
 
-/// Runs the plant for `max_cycles` (or until SIGINT/SIGTERM); returns the cycles run.
-pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeError> {
+/// Runs the plant for `max_cycles` (or until SIGINT/SIGTERM); returns the cycles run and what it injected and saw.
+pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, RuntimeError> {
     let robot = Tdcr::from(&rt_cfg.config.robot);
     let (node, _) = ports::node()?;
     let state_name = rt_cfg.service("plant");
@@ -89,5 +90,23 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<u64, RuntimeEr
             rt_cfg.rt.command_max_age_ms
         );
     }
-    Ok(cycles)
+    let mut log = FaultLog::new("plant");
+    let impacts = pc
+        .impacts_by_cycle()
+        .iter()
+        .filter(|i| u64::from(i.iteration) <= cycles)
+        .count() as u64;
+    if impacts > 0 {
+        log.injected.insert("impact".into(), impacts);
+    }
+    log.detect("stale_commands_held", watchdog.stale_events);
+    log.detect("commands_refused", refused);
+    Ok(PlantReport { cycles, log })
+}
+
+/// What a plant process did: cycles run, disturbances applied, bad commands seen.
+#[derive(Debug, Clone)]
+pub struct PlantReport {
+    pub cycles: u64,
+    pub log: FaultLog,
 }

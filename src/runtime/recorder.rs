@@ -87,6 +87,8 @@ pub struct Recording {
     pub plant_q_mm: [f64; 2],
     /// Samples missing from the sequence.
     pub lost: u64,
+    /// Where the newest control process's rows start (a restarted control numbers from 1).
+    pub last_control_first_row: usize,
 }
 
 impl Recording {
@@ -95,12 +97,21 @@ impl Recording {
             rows: Vec::new(),
             plant_q_mm: start_q_mm,
             lost: 0,
+            last_control_first_row: 0,
         }
     }
 
     /// Appends one decision (counting the ones missing before it).
     pub fn push(&mut self, m: TelemetryMsg) {
-        let expected = self.rows.last().map_or(1, |r| r.seq + 1);
+        let last = self.rows.last().map(|r| r.seq);
+        if last.is_some_and(|s| m.seq <= s) {
+            // A new control process (a restart): its numbers start again.
+            self.last_control_first_row = self.rows.len();
+        }
+        let expected = match last {
+            Some(s) if m.seq > s => s + 1,
+            _ => 1,
+        };
         self.lost += m.seq.saturating_sub(expected);
         self.rows.push(run_row(&m, self.plant_q_mm));
     }
@@ -229,6 +240,8 @@ pub struct RunEnd {
     pub estimator_restarts: u64,
     /// Estimators killed because they published nothing for too long.
     pub estimator_hangs: u64,
+    /// The fault plan's process faults carried out.
+    pub process_faults: std::collections::BTreeMap<String, u64>,
     pub duration_s: f64,
     /// Why it ended early (a child exited, a crash loop), if it did.
     pub failure: Option<String>,
@@ -252,6 +265,8 @@ pub fn finish(
         telemetry_lost: rec.lost,
         estimator_restarts: end.estimator_restarts,
         estimator_hangs: end.estimator_hangs,
+        last_control_first_row: rec.last_control_first_row,
+        process_faults: end.process_faults,
         duration_s: end.duration_s,
         failure: end.failure,
         control_timing_path,

@@ -10,6 +10,8 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 
+use super::fault_log::FaultLog;
+use super::plant::PlantReport;
 use super::ports::{self, PlantStateMsg};
 use super::rt::{self, Periodic};
 use super::{Runtime, RuntimeError};
@@ -105,7 +107,7 @@ pub fn plant_serial(
     device: Option<&Path>,
     faults: Vec<Fault>,
     max_cycles: Option<u64>,
-) -> Result<u64, RuntimeError> {
+) -> Result<PlantReport, RuntimeError> {
     let mut plan = FaultPlan::new(
         rt_cfg
             .rt
@@ -210,7 +212,11 @@ pub fn plant_serial(
     if !plan.injected.is_empty() {
         tracing::info!("plant --serial: faults injected {:?}", plan.injected);
     }
-    Ok(cycles)
+    let mut log = FaultLog::new("plant");
+    for (kind, n) in &plan.injected {
+        log.injected.insert(format!("serial {kind}"), u64::from(*n));
+    }
+    Ok(PlantReport { cycles, log })
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Child as Process;
 use std::time::Duration;
 
+use super::process_faults::{Action, ProcessFaults};
 use super::recorder::{self, Recorder, Recording};
 use super::restart::{Backoff, RestartPolicy, Verdict};
 use super::rt;
@@ -77,8 +78,9 @@ fn stop_child(c: &mut Child, within: Duration) {
     if c.proc.try_wait().ok().flatten().is_some() {
         return;
     }
-    // SAFETY: kill(2) on our own child's pid.
-    unsafe { libc::kill(c.proc.id() as i32, libc::SIGTERM) };
+    // A stopped child (a fault plan's hang) must run to handle SIGTERM.
+    signal(c, libc::SIGCONT);
+    signal(c, libc::SIGTERM);
     let t0 = std::time::Instant::now();
     while t0.elapsed() < within {
         if c.proc.try_wait().ok().flatten().is_some() {
@@ -89,6 +91,87 @@ fn stop_child(c: &mut Child, within: Duration) {
     tracing::warn!("{} did not stop within {within:?}; killing it", c.name);
     let _ = c.proc.kill();
     let _ = c.proc.wait();
+}
+
+/// Sends `sig` to a child that is still running (not reaped: its pid is still its own).
+fn signal(c: &mut Child, sig: i32) {
+    if c.restart_at_ns.is_none() && c.proc.try_wait().ok().flatten().is_none() {
+        // SAFETY: kill(2) on our own, unreaped child's pid.
+        unsafe { libc::kill(c.proc.id() as i32, sig) };
+    }
+}
+
+/// Carries out one action of the fault plan's schedule.
+fn inject(
+    action: Action,
+    children: &mut [Child],
+    load: &mut Option<Process>,
+    paused_until_ns: &mut u64,
+) -> Result<(), RuntimeError> {
+    let now = rt::monotonic_ns();
+    let find =
+        |children: &mut [Child], name: &str| children.iter_mut().position(|c| c.name == name);
+    match action {
+        Action::Kill {
+            process,
+            restart_after_ns,
+        } => {
+            if let Some(k) = find(children, &process) {
+                let c = &mut children[k];
+                tracing::warn!("fault plan: killing {}", c.name);
+                signal(c, libc::SIGKILL);
+                let _ = c.proc.wait();
+                if !c.restart && c.restart_at_ns.is_none() {
+                    c.restart_at_ns = Some(now + restart_after_ns);
+                }
+            }
+        }
+        Action::Stop { process } | Action::Continue { process }
+            if find(children, &process).is_none() => {}
+        Action::Stop { process } => {
+            let k = find(children, &process).expect("checked");
+            tracing::warn!("fault plan: stopping {process}");
+            signal(&mut children[k], libc::SIGSTOP);
+        }
+        Action::Continue { process } => {
+            let k = find(children, &process).expect("checked");
+            tracing::warn!("fault plan: continuing {process}");
+            signal(&mut children[k], libc::SIGCONT);
+        }
+        Action::StartLoad { cpus, for_ns } => {
+            let args = vec![
+                "--cpu".to_string(),
+                cpus.to_string(),
+                "--timeout".to_string(),
+                format!("{}s", for_ns.div_ceil(1_000_000_000).max(1)),
+                "--quiet".to_string(),
+            ];
+            tracing::warn!("fault plan: stress-ng {}", args.join(" "));
+            *load = Some(spawn_with(
+                Path::new("stress-ng"),
+                &args,
+                std::process::Stdio::null(),
+            )?);
+        }
+        Action::StopLoad => stop_load(load),
+        Action::PauseRecorder { for_ns } => {
+            tracing::warn!(
+                "fault plan: the recorder pauses for {} ms",
+                for_ns / 1_000_000
+            );
+            *paused_until_ns = now + for_ns;
+        }
+    }
+    Ok(())
+}
+
+/// Ends the fault plan's CPU load, if any.
+fn stop_load(load: &mut Option<Process>) {
+    if let Some(mut p) = load.take() {
+        // SAFETY: kill(2) on the process group of our own child (its own group).
+        unsafe { libc::kill(-(p.id() as i32), libc::SIGKILL) };
+        let _ = p.wait();
+    }
 }
 
 /// The arguments of subcommand `sub` of this instance, then `extra`.
@@ -109,15 +192,34 @@ fn base_args(rt_cfg: &Runtime, sub: &str, extra: &[&str]) -> Vec<String> {
 fn process_specs(
     rt_cfg: &Runtime,
     method: Method,
+    out: &Path,
     timing_path: &Path,
 ) -> Vec<(&'static str, Vec<String>, bool)> {
     let base = |sub: &str, extra: &[&str]| base_args(rt_cfg, sub, extra);
-    let mut specs = vec![("capture", base("capture", &[]), false)];
+    // What each injects of a fault plan and refuses of the frames.
+    let log = |name: &str| {
+        out.join(format!("faults-{name}.json"))
+            .display()
+            .to_string()
+    };
+    let mut specs = vec![(
+        "capture",
+        base("capture", &["--fault-log", &log("capture")]),
+        false,
+    )];
     if method.uses_ibvs() {
-        specs.push(("infer-ibvs", base("infer", &["--method", "ibvs"]), true));
+        let args = base(
+            "infer",
+            &["--method", "ibvs", "--fault-log", &log("infer-ibvs")],
+        );
+        specs.push(("infer-ibvs", args, true));
     }
     if method.uses_dlbvs() {
-        specs.push(("infer-dlbvs", base("infer", &["--method", "dlbvs"]), true));
+        let args = base(
+            "infer",
+            &["--method", "dlbvs", "--fault-log", &log("infer-dlbvs")],
+        );
+        specs.push(("infer-dlbvs", args, true));
     }
     let timing = timing_path.display().to_string();
     specs.push((
@@ -148,7 +250,10 @@ fn check_children(
                 if let Some(b) = c.backoff.as_mut() {
                     b.started(now);
                 }
-                *restarts += 1;
+                // Others are started again only after an injected crash (a fault plan).
+                if c.restart {
+                    *restarts += 1;
+                }
             }
             continue;
         }
@@ -278,6 +383,7 @@ fn start_actuator(
     rt_cfg: &Runtime,
     exe: &Path,
     bus_timing_path: &Path,
+    fault_log: &Path,
     base: impl Fn(&str, &[&str]) -> Vec<String>,
 ) -> Result<Vec<Child>, RuntimeError> {
     let child = |name, args: Vec<String>, proc, stdout| Child {
@@ -290,8 +396,9 @@ fn start_actuator(
         started_ns: rt::monotonic_ns(),
         _stdout: stdout,
     };
+    let log = fault_log.display().to_string();
     if rt_cfg.rt.actuator == Actuator::Sim {
-        let args = base("plant", &[]);
+        let args = base("plant", &["--fault-log", &log]);
         let proc = spawn(exe, &args)?;
         return Ok(vec![child("plant", args, proc, None)]);
     }
@@ -299,7 +406,7 @@ fn start_actuator(
     let port: PathBuf = match &rt_cfg.rt.dynamixel.port {
         Some(p) => p.clone(),
         None => {
-            let args = base("plant", &["--serial"]);
+            let args = base("plant", &["--serial", "--fault-log", &log]);
             let mut proc = spawn_with(exe, &args, std::process::Stdio::piped())?;
             let mut out = std::io::BufReader::new(proc.stdout.take().expect("piped"));
             let mut line = String::new();
@@ -376,9 +483,10 @@ pub fn run(
         rt_cfg,
         &exe,
         &bus_timing_path,
+        &out.join("faults-plant.json"),
         |sub, extra| base_args(rt_cfg, sub, extra),
     )?);
-    for (name, args, restart) in process_specs(rt_cfg, method, &timing_path) {
+    for (name, args, restart) in process_specs(rt_cfg, method, out, &timing_path) {
         let proc = spawn(&exe, &args)?;
         tree.0.push(Child {
             name,
@@ -397,19 +505,32 @@ pub fn run(
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
     let mut restarts = 0u64;
     let mut failure = None;
+    let mut faults = ProcessFaults::new(&rt_cfg.rt.process_faults);
+    let mut load = None;
+    let mut paused_until_ns = 0u64;
     while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
-        recorder.wait()?;
-        recorder.drain(&mut rec)?;
-        journal.append(&rec, Some(rt::monotonic_ns()))?;
+        for action in faults.due(rt::monotonic_ns() - t0) {
+            inject(action, &mut tree.0, &mut load, &mut paused_until_ns)?;
+        }
+        if rt::monotonic_ns() < paused_until_ns {
+            // A slow telemetry consumer (fault plan): the samples queue up meanwhile.
+            std::thread::sleep(Duration::from_millis(5));
+        } else {
+            recorder.wait()?;
+            recorder.drain(&mut rec)?;
+            journal.append(&rec, Some(rt::monotonic_ns()))?;
+        }
         hang_watch.check(&mut tree.0)?;
         failure = check_children(&exe, &mut tree.0, &mut restarts)?;
         if failure.is_some() {
             break;
         }
     }
+    stop_load(&mut load);
     stop_all(&mut tree.0);
     recorder.drain(&mut rec)?;
     let end = recorder::RunEnd {
+        process_faults: faults.injected,
         estimator_restarts: restarts,
         estimator_hangs: hang_watch.hangs,
         duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,

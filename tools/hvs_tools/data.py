@@ -63,7 +63,13 @@ class Dataset:
 def load(root: str | Path, factor: int, chunk: int = 512) -> Dataset:
     """Loads a complete dataset folder; images are reduced chunk by chunk to keep memory low."""
     root = Path(root)
-    meta = json.loads((root / "meta.json").read_text())
+    meta_path = root / "meta.json"
+    if not meta_path.is_file():
+        raise ValueError(f"{meta_path}: missing; is {root} a dataset made by `hvs dataset`?")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{meta_path}: not JSON ({e})") from e
     if meta.get("format") != FORMAT:
         raise ValueError(f"{root / 'meta.json'}: field `format` = {meta.get('format')!r}, expected {FORMAT!r}")
     if not meta.get("complete"):
@@ -76,11 +82,17 @@ def load(root: str | Path, factor: int, chunk: int = 512) -> Dataset:
     n = len(rows)
     if n != meta["count"]:
         raise ValueError(f"{root / 'samples.csv'}: {n} rows, meta.json says {meta['count']}")
+    t = meta["targets"]
+    for name, count in (("images.u8", n), ("targets.u8", t)):
+        path = root / name
+        want = count * h * w * c
+        got = path.stat().st_size if path.is_file() else None
+        if got != want:
+            raise ValueError(f"{path}: size = {got} bytes, expected {want} ({count} frames of {w}x{h}x{c}; cut short?)")
     frames = np.memmap(root / "images.u8", dtype=np.uint8, mode="r", shape=(n, h, w, c))
     images = np.empty((n, c, h // factor, w // factor), dtype=np.uint16)
     for s in range(0, n, chunk):
         images[s:s + chunk] = box_sums(np.asarray(frames[s:s + chunk]), factor)
-    t = meta["targets"]
     tframes = np.fromfile(root / "targets.u8", dtype=np.uint8).reshape(t, h, w, c)
     col = lambda k, dtype=np.float64: np.array([r[k] for r in rows], dtype=dtype)  # noqa: E731
     return Dataset(

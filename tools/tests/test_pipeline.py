@@ -98,6 +98,23 @@ def test_dataset_reads_in_python_with_paper_labels(tiny: Path) -> None:
         assert len(set(ds.heldout[24:][ds.target_id[24:] == t])) == 1
 
 
+def test_an_unreadable_dataset_is_refused_naming_the_file(tiny: Path, tmp_path: Path) -> None:
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny / "data", bad)
+    with open(bad / "images.u8", "r+b") as f:
+        f.truncate(1000)
+    with pytest.raises(ValueError, match=r"images\.u8: size = 1000 bytes"):
+        data.load(bad, 2)
+    (bad / "meta.json").write_text("{ not json")
+    with pytest.raises(ValueError, match=r"meta\.json: not JSON"):
+        data.load(bad, 2)
+    (bad / "meta.json").unlink()
+    with pytest.raises(ValueError, match=r"meta\.json: missing"):
+        data.load(bad, 2)
+
+
 def test_preprocessing_matches_a_direct_computation(tiny: Path) -> None:
     ds = data.load(tiny / "data", 2)
     target, current = data.raw_pair(ds, 30)

@@ -54,6 +54,11 @@ pub struct RunRecord {
     pub estimator_restarts: u64,
     /// Estimators killed as hung (no output for `[supervisor] hang_after_ms`), then restarted.
     pub estimator_hangs: u64,
+    /// Control processes after the first (a fault plan's crash): the telemetry numbers start
+    /// again with each, and the last one's rows reconcile with its count.
+    pub control_restarts: u64,
+    /// A fault plan's process faults the supervisor carried out, by `kind process`.
+    pub process_faults: std::collections::BTreeMap<String, u64>,
     /// Why the run ended early (null: it ran its duration or was stopped by a signal).
     pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
@@ -83,6 +88,9 @@ pub struct RunFiles<'a> {
     pub telemetry_lost: u64,
     pub estimator_restarts: u64,
     pub estimator_hangs: u64,
+    /// Where the last control process's rows start (after its predecessors', if any).
+    pub last_control_first_row: usize,
+    pub process_faults: std::collections::BTreeMap<String, u64>,
     pub duration_s: f64,
     pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
@@ -163,6 +171,11 @@ fn latency_per_method(rows: &[RunRow]) -> Vec<(String, f64, f64)> {
     out
 }
 
+/// Control processes after the first: each starts its telemetry numbers at 1 again.
+pub fn control_restarts(rows: &[RunRow]) -> u64 {
+    rows.windows(2).filter(|w| w[1].seq <= w[0].seq).count() as u64
+}
+
 /// Writes telemetry.csv, summary.json and plot.png into `out`; returns the summary.
 pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError> {
     let target = TendonMm::from(f.target_q_mm);
@@ -192,8 +205,11 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         .and_then(|t: &serde_json::Value| t["decisions"].as_u64());
     let record = RunRecord {
         decisions_by_control,
-        telemetry_reconciled: decisions_by_control == Some(f.rows.len() as u64)
+        telemetry_reconciled: decisions_by_control
+            == Some((f.rows.len() - f.last_control_first_row.min(f.rows.len())) as u64)
             && f.telemetry_lost == 0,
+        control_restarts: control_restarts(f.rows),
+        process_faults: f.process_faults.clone(),
         method: f.method.name().to_string(),
         duration_s: f.duration_s,
         decisions: f.rows.len() as u64,

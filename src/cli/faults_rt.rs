@@ -1,0 +1,216 @@
+//! `hvs faults run --mode rt`: a fault plan through real processes. The plan's changes are
+//! merged into its base runtime config (written beside the run's files as `rt.toml`, under an
+//! instance of the plan's own), `hvs run`'s supervisor runs it, and the invariants of
+//! `hvs::runtime::invariants` are checked from the `telemetry.csv` it wrote.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+
+use super::faults::Checked;
+use hvs::config::{PlanMode, RtPlanFile};
+use hvs::runtime::fault_log::FaultLog;
+use hvs::runtime::invariants::{self, RtLimits};
+use hvs::runtime::Runtime;
+
+/// Time a plan made for the simulator gets in real processes beyond its iterations' span (the
+/// processes start and the servos settle).
+const SIM_PLAN_EXTRA_S: f64 = 3.0;
+
+/// The plan's `mode` (absent: sim).
+pub fn mode_of(path: &Path) -> Result<PlanMode> {
+    Ok(hvs::config::plan_mode(path)?)
+}
+
+fn read_table(path: &Path) -> Result<toml::Table> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    text.parse::<toml::Table>()
+        .with_context(|| format!("{}: not TOML", path.display()))
+}
+
+/// An rt plan file, checked.
+pub fn load(path: &Path) -> Result<RtPlanFile> {
+    Ok(RtPlanFile::load(path)?)
+}
+
+/// A plan made for the simulator as an rt plan: its frame faults, start, target and seed on
+/// `base`, run for its iterations' span.
+pub fn from_sim_plan(path: &Path, base: &Path) -> Result<RtPlanFile> {
+    let scenario = hvs::config::Scenario::load(path)?;
+    let table = read_table(path)?;
+    let spec = &scenario.spec;
+    let mut rt = toml::Table::new();
+    if let Some(f) = table.get("frame_faults") {
+        rt.insert("frame_faults".into(), f.clone());
+    }
+    rt.insert("fault_seed".into(), toml::Value::Integer(spec.seed as i64));
+    let pair = |q: [f64; 2]| toml::Value::Array(q.iter().map(|v| toml::Value::Float(*v)).collect());
+    rt.insert("target_q_mm".into(), pair(spec.target_q_mm));
+    let mut plant = toml::Table::new();
+    plant.insert("start_q_mm".into(), pair(spec.start_q_mm[0]));
+    rt.insert("plant".into(), toml::Value::Table(plant));
+    Ok(RtPlanFile {
+        name: spec.name.clone(),
+        description: spec.description.clone(),
+        mode: PlanMode::Rt,
+        base: std::path::absolute(base)?,
+        method: spec.methods[0],
+        duration_s: f64::from(spec.iterations) * spec.period_s + SIM_PLAN_EXTRA_S,
+        rt,
+    })
+}
+
+/// Writes the plan's runtime config into `out/rt.toml` and loads it.
+fn derive_config(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Runtime> {
+    let (table, base_path) = plan.merged(plan_path)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("rt.toml");
+    let text = format!(
+        "# {} (fault plan {}, on {})\n{}",
+        plan.description,
+        plan_path.display(),
+        base_path.display(),
+        toml::to_string(&table)?
+    );
+    hvs::io::report::write_atomic(&path, text.as_bytes())?;
+    Runtime::load(&path).with_context(|| format!("fault plan {}", plan_path.display()))
+}
+
+/// Runs `plan` with real processes into `out` and checks its invariants.
+pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Checked> {
+    let rt = derive_config(plan_path, plan, out)?;
+    for old in fault_log_paths(out) {
+        let _ = std::fs::remove_file(old);
+    }
+    let mut faults: Vec<String> = rt
+        .rt
+        .frame_faults
+        .iter()
+        .map(|f| format!("{} p={}", f.kind.name(), f.probability))
+        .collect();
+    faults.extend(rt.rt.process_faults.iter().map(|f| f.describe()));
+    if !rt.rt.dynamixel.emulator_faults.is_empty() && rt.rt.actuator != Default::default() {
+        faults.push(format!(
+            "serial {}",
+            rt.rt.dynamixel.emulator_faults.join(" ")
+        ));
+    }
+    let plant = &rt.rt.plant;
+    if plant.actuator_noise_sigma_mm > 0.0 {
+        faults.push(format!(
+            "actuator noise {} mm",
+            plant.actuator_noise_sigma_mm
+        ));
+    }
+    if !plant.impacts.is_empty() {
+        let at: Vec<String> = plant
+            .impacts
+            .iter()
+            .map(|i| format!("{} s", i.at_s))
+            .collect();
+        faults.push(format!("impacts at {}", at.join(", ")));
+    }
+    // Nothing of an earlier run in the folder may count for this one.
+    let _ = std::fs::remove_file(out.join("bus-timing.json"));
+    println!(
+        "{}: running {:.1} s with real processes ...",
+        plan.name, plan.duration_s
+    );
+    let outcome = hvs::runtime::supervisor::run(&rt, plan.method, plan.duration_s, out);
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("summary.json"))
+            .with_context(|| format!("{}: no summary.json", out.display()))?,
+    )?;
+    let rows =
+        invariants::read_telemetry(&out.join("telemetry.csv")).map_err(anyhow::Error::msg)?;
+    let cfg = &rt.config;
+    let limits = RtLimits {
+        tendon_limit_mm: cfg.robot.tendon_limit_mm,
+        max_step_mm: cfg.controller.hybrid.max_step_mm,
+        completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
+        estimate_deadline_ms: rt.rt.estimate_deadline_ms,
+        control_period_ms: 1e3 / rt.rt.control_rate_hz,
+        target_q_mm: rt.rt.target_q_mm,
+    };
+    let mut verdicts = invariants::check(&rows, limits);
+    verdicts.push(hvs::sim::invariants::Verdict {
+        name: "the run ends without a failure",
+        holds: outcome.is_ok(),
+        detail: outcome.err().map_or(String::new(), |e| e.to_string()),
+    });
+    let logs = fault_logs(out);
+    let timing = &summary["control_timing"];
+    let count = |v: &serde_json::Value| v.as_u64().unwrap_or(0);
+    let process_faults: u64 = summary["process_faults"]
+        .as_object()
+        .map_or(0, |m| m.values().map(count).sum());
+    let injected = logs.iter().flat_map(|l| l.injected.values()).sum::<u64>() + process_faults;
+    let mut detected: Vec<String> = logs
+        .iter()
+        .flat_map(|l| {
+            l.detected
+                .iter()
+                .map(move |(k, v)| format!("{k} {v} ({})", l.process))
+        })
+        .collect();
+    let bus: serde_json::Value = std::fs::read_to_string(out.join("bus-timing.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or_default();
+    for (name, key) in [
+        ("bus holds", &bus["holds"]),
+        ("bus faults", &bus["bus_faults"]),
+        ("bus recoveries", &bus["recoveries"]),
+        ("estimator restarts", &summary["estimator_restarts"]),
+        ("estimator hangs", &summary["estimator_hangs"]),
+        ("control restarts", &summary["control_restarts"]),
+        ("guard stops", &timing["guard_stops"]),
+    ] {
+        if count(key) > 0 {
+            detected.push(format!("{name} {}", count(key)));
+        }
+    }
+    let last = rows.last().map_or([f64::NAN; 2], |r| r.plant_q_mm);
+    let t = rt.rt.target_q_mm;
+    Ok(Checked {
+        plan: plan.name.clone(),
+        mode: "rt",
+        method: plan.method.name(),
+        run: 1,
+        faults: faults.join(", "),
+        injected,
+        misses: rows
+            .iter()
+            .filter(|r| r.reason == "hold" || r.reason == "stop")
+            .count(),
+        late: count(&timing["late_estimates"]),
+        future: count(&timing["future_estimates"]),
+        detected: detected.join(", "),
+        final_error_mm: (last[0] - t[0]).abs().max((last[1] - t[1]).abs()),
+        verdicts,
+    })
+}
+
+/// The `faults-<process>.json` files the run's capture and estimators wrote.
+fn fault_logs(out: &Path) -> Vec<FaultLog> {
+    fault_log_paths(out)
+        .iter()
+        .filter_map(|p| serde_json::from_str(&std::fs::read_to_string(p).ok()?).ok())
+        .collect()
+}
+
+fn fault_log_paths(out: &Path) -> Vec<PathBuf> {
+    let mut paths: Vec<PathBuf> = std::fs::read_dir(out)
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("faults-") && n.ends_with(".json"))
+        })
+        .collect();
+    paths.sort();
+    paths
+}

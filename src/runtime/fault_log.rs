@@ -1,0 +1,57 @@
+//! What a process of a fault run injected and detected (`faults-<process>.json`, written by
+//! `hvs capture` / `hvs infer --fault-log FILE` when they stop), so that the fault matrix counts
+//! each fault where it happened.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::core::frame_faults::FrameFaults;
+
+/// Counts by name (fault kinds injected, refusals detected).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct FaultLog {
+    pub process: String,
+    pub injected: BTreeMap<String, u64>,
+    pub detected: BTreeMap<String, u64>,
+}
+
+impl FaultLog {
+    pub fn new(process: &str) -> Self {
+        Self {
+            process: process.to_string(),
+            ..Self::default()
+        }
+    }
+
+    /// Adds each planned fault's hits under its kind's name.
+    pub fn add_injected(&mut self, faults: &FrameFaults, kinds: &[&'static str]) {
+        for (name, n) in kinds.iter().zip(faults.injected()) {
+            *self.injected.entry((*name).to_string()).or_default() += n;
+        }
+    }
+
+    pub fn detect(&mut self, what: &str, n: u64) {
+        if n > 0 {
+            *self.detected.entry(what.to_string()).or_default() += n;
+        }
+    }
+}
+
+/// The frame faults of rt.toml that `hvs capture` (`in_capture`) or an estimator injects, with
+/// their kinds' names; None when there are none.
+pub fn planned_faults(
+    rt: &crate::config::RuntimeConfig,
+    in_capture: bool,
+) -> Option<(FrameFaults, Vec<&'static str>)> {
+    use crate::core::frame_faults::PlannedFault;
+    let (plan, names): (Vec<PlannedFault>, Vec<&'static str>) = rt
+        .frame_faults
+        .iter()
+        .map(|f| (PlannedFault::from(f), f.kind.name()))
+        .filter(|(p, _)| p.fault.in_capture() == in_capture)
+        .unzip();
+    // Capture and estimators draw from streams of their own.
+    let seed = rt.fault_seed ^ u64::from(in_capture);
+    (!plan.is_empty()).then(|| (FrameFaults::new(&plan, seed), names))
+}
