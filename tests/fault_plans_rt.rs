@@ -142,8 +142,31 @@ fn bad_estimates_and_sequences() {
     }
 }
 
+fn dropped_frames() {
+    let out = run_plan("rt-drop-burst-1s");
+    // faults.csv: each dropped frame, and that no decision applied it.
+    let events = std::fs::read_to_string(out.join("faults.csv")).unwrap();
+    let dropped: Vec<&str> = events
+        .lines()
+        .filter(|l| l.contains(",capture,drop,"))
+        .collect();
+    assert_eq!(dropped.len(), 30, "{events}");
+    assert!(
+        dropped.iter().all(|l| l.ends_with("never applied")),
+        "{events}"
+    );
+    let rows = rows(&out);
+    assert!(
+        rows.iter().any(|r| r.reason == "stop"),
+        "the safe stop during the burst"
+    );
+    // Half the frames lost at random: still completes (the plan's exit status says so).
+    run_plan("rt-drop-random-50");
+}
+
 #[test]
 fn real_process_fault_plans_keep_their_invariants_and_each_fault_is_detected() {
+    dropped_frames();
     frozen_camera();
     estimator_hang();
     control_crash();

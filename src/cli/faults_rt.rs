@@ -118,10 +118,11 @@ pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Che
         plan.name, plan.duration_s
     );
     let outcome = hvs::runtime::supervisor::run(&rt, plan.method, plan.duration_s, out);
-    let summary: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("summary.json"))
-            .with_context(|| format!("{}: no summary.json", out.display()))?,
-    )?;
+    let summary: serde_json::Value = match std::fs::read_to_string(out.join("summary.json")) {
+        Ok(text) => serde_json::from_str(&text)?,
+        // It never got as far as recording (a process did not start): a failed plan.
+        Err(_) => return Ok(not_run(plan, faults, outcome.err())),
+    };
     let rows =
         invariants::read_telemetry(&out.join("telemetry.csv")).map_err(anyhow::Error::msg)?;
     let cfg = &rt.config;
@@ -140,6 +141,7 @@ pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Che
         detail: outcome.err().map_or(String::new(), |e| e.to_string()),
     });
     let logs = fault_logs(out);
+    write_fault_events(out, &summary, &logs, &rows)?;
     let timing = &summary["control_timing"];
     let count = |v: &serde_json::Value| v.as_u64().unwrap_or(0);
     let process_faults: u64 = summary["process_faults"]
@@ -190,6 +192,78 @@ pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Che
         final_error_mm: (last[0] - t[0]).abs().max((last[1] - t[1]).abs()),
         verdicts,
     })
+}
+
+/// A plan whose processes never ran.
+fn not_run(
+    plan: &RtPlanFile,
+    faults: Vec<String>,
+    error: Option<hvs::runtime::RuntimeError>,
+) -> Checked {
+    Checked {
+        plan: plan.name.clone(),
+        mode: "rt",
+        method: plan.method.name(),
+        run: 1,
+        faults: faults.join(", "),
+        injected: 0,
+        misses: 0,
+        late: 0,
+        future: 0,
+        detected: String::new(),
+        final_error_mm: f64::NAN,
+        verdicts: vec![hvs::sim::invariants::Verdict {
+            name: "the run ends without a failure",
+            holds: false,
+            detail: error.map_or("no summary.json".into(), |e| e.to_string()),
+        }],
+    }
+}
+
+/// `faults.csv`: each injected fault and what the controller did. A process fault: when it
+/// started (s after the first decision, as telemetry.csv's `t_s`) and the decisions of the
+/// second after it by reason; a frame fault: the capture frame it hit and the decision that
+/// applied that frame, if one did (an estimate fault: the estimator's estimate number).
+fn write_fault_events(
+    out: &Path,
+    summary: &serde_json::Value,
+    logs: &[FaultLog],
+    rows: &[invariants::CsvRow],
+) -> Result<()> {
+    use std::fmt::Write as _;
+    let mut csv = String::from("t_s,frame,process,fault,decisions\n");
+    for e in summary["process_fault_events"]
+        .as_array()
+        .into_iter()
+        .flatten()
+    {
+        let (t_s, name) = (
+            e[0].as_f64().unwrap_or(f64::NAN),
+            e[1].as_str().unwrap_or(""),
+        );
+        let mut reasons = std::collections::BTreeMap::<&str, u32>::new();
+        for r in rows.iter().filter(|r| r.t_s >= t_s && r.t_s < t_s + 1.0) {
+            *reasons.entry(r.reason.as_str()).or_default() += 1;
+        }
+        let next: Vec<String> = reasons.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        let _ = writeln!(csv, "{t_s:.3},,supervisor,{name},{}", next.join(" "));
+    }
+    for log in logs {
+        for (kind, frames) in &log.frames {
+            for k in frames {
+                let decided = if log.process == "capture" {
+                    rows.iter()
+                        .find(|r| r.applied && r.frame_seq == *k)
+                        .map_or("never applied".to_string(), |r| r.reason.clone())
+                } else {
+                    String::new()
+                };
+                let _ = writeln!(csv, ",{k},{},{kind},{decided}", log.process);
+            }
+        }
+    }
+    hvs::io::report::write_atomic(&out.join("faults.csv"), csv.as_bytes())?;
+    Ok(())
 }
 
 /// The `faults-<process>.json` files the run's capture and estimators wrote.

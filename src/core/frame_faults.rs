@@ -128,6 +128,15 @@ impl FrameFaults {
         }
     }
 
+    /// Which planned faults hit the current frame: bit k for the plan's fault k.
+    pub fn hits(&self) -> u16 {
+        self.hit[..self.plan.len()]
+            .iter()
+            .enumerate()
+            .filter(|(_, h)| **h)
+            .fold(0, |m, (k, _)| m | 1 << k)
+    }
+
     /// Frames each planned fault hit so far (in plan order).
     pub fn injected(&self) -> &[u64] {
         &self.injected[..self.plan.len()]
@@ -228,6 +237,13 @@ mod tests {
         assert_eq!((out[6][0].1.epoch, out[6][0].1.frame_seq), (2, 1));
         assert_eq!((out[7][0].1.epoch, out[7][0].1.frame_seq), (2, 2));
         assert_eq!(f.injected(), [2, 1, 1, 1, 1]);
+        assert_eq!(f.hits(), 0, "frame 8: no fault");
+        f.begin_frame(5);
+        assert_eq!(
+            f.hits(),
+            0b100,
+            "frame 5: the duplicate (the plan's third fault)"
+        );
     }
 
     #[test]

@@ -275,7 +275,7 @@ fn finish(
         let n = r.finish()?;
         tracing::info!("capture: recorded {n} frames");
     }
-    let mut log = FaultLog::new("capture");
+    let mut log = faults.log;
     if let Some((f, names)) = &faults.plan {
         log.add_injected(f, names);
     }
@@ -295,6 +295,7 @@ struct Injector {
     plan: Option<(FrameFaults, Vec<&'static str>)>,
     last_rgb: Vec<u8>,
     kept: bool,
+    log: FaultLog,
 }
 
 impl Injector {
@@ -313,15 +314,17 @@ impl Injector {
                 Vec::new()
             },
             kept: false,
+            log: FaultLog::new("capture"),
         }
     }
 
     /// The faults that hit frame `k` (1-based, every frame capture takes).
     fn begin_frame(&mut self, k: u64) -> CaptureEffects {
-        let Some((f, _)) = self.plan.as_mut() else {
+        let Some((f, names)) = self.plan.as_mut() else {
             return CaptureEffects::default();
         };
         f.begin_frame(u32::try_from(k).unwrap_or(u32::MAX));
+        self.log.note_hits(f, names, k);
         f.capture_effects()
     }
 

@@ -14,7 +14,14 @@ pub struct FaultLog {
     pub process: String,
     pub injected: BTreeMap<String, u64>,
     pub detected: BTreeMap<String, u64>,
+    /// The frames (numbered as this process took them, from 1) each injected kind hit, the
+    /// first [`MAX_LISTED_FRAMES`] of them.
+    #[serde(default)]
+    pub frames: BTreeMap<String, Vec<u64>>,
 }
+
+/// Frames listed per fault kind in a fault log.
+pub const MAX_LISTED_FRAMES: usize = 10_000;
 
 impl FaultLog {
     pub fn new(process: &str) -> Self {
@@ -28,6 +35,21 @@ impl FaultLog {
     pub fn add_injected(&mut self, faults: &FrameFaults, kinds: &[&'static str]) {
         for (name, n) in kinds.iter().zip(faults.injected()) {
             *self.injected.entry((*name).to_string()).or_default() += n;
+        }
+    }
+
+    /// Notes that the current frame `k` of `faults` was hit by its kinds in `kinds`.
+    pub fn note_hits(&mut self, faults: &FrameFaults, kinds: &[&'static str], k: u64) {
+        let hits = faults.hits();
+        let hit = kinds
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| hits & (1 << i) != 0);
+        for (_, name) in hit {
+            let list = self.frames.entry((*name).to_string()).or_default();
+            if list.len() < MAX_LISTED_FRAMES {
+                list.push(k);
+            }
         }
     }
 

@@ -87,6 +87,7 @@ pub fn infer(
     let mut last = FrameKey::default();
     let mut count = 0u64;
     let mut refused = Refused::default();
+    let mut log = FaultLog::new(&format!("infer-{}", method.name()));
     while ports::keep_running(&node) && max_estimates.is_none_or(|n| count < n) {
         let Some(sample) = ports::receive(&sub, &frames_name)? else {
             // Sleep until capture announces a frame; the timeout keeps SIGINT/SIGTERM prompt.
@@ -134,14 +135,14 @@ pub fn infer(
         let mut e = est.estimate(method, &q, rgb, &obs, base).estimate;
         e.t_done_ns = rt::monotonic_ns();
         count += 1;
-        if let Some((f, _)) = faults.as_mut() {
+        if let Some((f, names)) = faults.as_mut() {
             // A fault plan's estimate faults (non-finite, absurd) hit this estimate.
             f.begin_frame(u32::try_from(count).unwrap_or(u32::MAX));
+            log.note_hits(f, names, count);
             e = f.apply(0, e).first().map_or(e, |(_, e)| *e);
         }
         ports::send(&publ, EstimateMsg::from(&e), &estimate_name)?;
     }
-    let mut log = FaultLog::new(&format!("infer-{}", method.name()));
     if let Some((f, names)) = &faults {
         log.add_injected(f, names);
     }

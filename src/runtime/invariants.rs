@@ -12,6 +12,8 @@ use crate::sim::invariants::Verdict;
 #[derive(Debug, Clone, PartialEq)]
 pub struct CsvRow {
     pub seq: u64,
+    /// The frame of the applied estimate (0 when none was applied).
+    pub frame_seq: u64,
     /// Capture -> decision (ms) of an applied estimate; NaN when none was applied.
     pub capture_to_decision_ms: f64,
     pub t_s: f64,
@@ -60,9 +62,10 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<CsvRow>, String> {
         "q1_plant_mm",
         "q2_plant_mm",
         "wake_latency_us",
+        "frame_seq",
     ]
     .map(col);
-    let mut k = [0usize; 12];
+    let mut k = [0usize; 13];
     for (i, c) in cols.into_iter().enumerate() {
         k[i] = c?;
     }
@@ -83,6 +86,7 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<CsvRow>, String> {
             reason: f.get(k[8]).ok_or_else(bad)?.to_string(),
             plant_q_mm: [num(9)?, num(10)?],
             wake_latency_us: num(11)?,
+            frame_seq: f.get(k[12]).and_then(|v| v.parse().ok()).ok_or_else(bad)?,
         });
     }
     Ok(rows)
@@ -176,6 +180,7 @@ mod tests {
     fn row(seq: u64, t_s: f64, c2d_ms: f64, dq: f64, q: f64) -> CsvRow {
         CsvRow {
             seq,
+            frame_seq: seq,
             capture_to_decision_ms: c2d_ms,
             t_s,
             setpoint_mm: [q, q],

@@ -44,9 +44,11 @@ struct Event {
 #[derive(Debug, Clone, Default)]
 pub struct ProcessFaults {
     /// Sorted by time, latest first (popped from the back).
-    events: Vec<Event>,
+    schedule: Vec<Event>,
     /// Faults started so far, by `kind process` (the fault matrix's "injected").
     pub injected: std::collections::BTreeMap<String, u64>,
+    /// Each fault's start: (time since the start of the run, `kind process`).
+    pub events: Vec<(u64, String)>,
 }
 
 fn s_to_ns(s: f64) -> u64 {
@@ -102,8 +104,9 @@ impl ProcessFaults {
         events.sort_by_key(|e| e.at_ns);
         events.reverse();
         Self {
-            events,
+            schedule: events,
             injected: Default::default(),
+            events: Vec::new(),
         }
     }
 
@@ -111,11 +114,11 @@ impl ProcessFaults {
     pub fn due(&mut self, since_start_ns: u64) -> Vec<Action> {
         let mut out = Vec::new();
         while self
-            .events
+            .schedule
             .last()
             .is_some_and(|e| e.at_ns <= since_start_ns)
         {
-            let e = self.events.pop().expect("checked");
+            let e = self.schedule.pop().expect("checked");
             let started = match &e.action {
                 Action::Kill { process, .. } => Some(format!("kill {process}")),
                 Action::Stop { process } => Some(format!("stop {process}")),
@@ -124,7 +127,8 @@ impl ProcessFaults {
                 Action::Continue { .. } | Action::StopLoad => None,
             };
             if let Some(name) = started {
-                *self.injected.entry(name).or_default() += 1;
+                *self.injected.entry(name.clone()).or_default() += 1;
+                self.events.push((since_start_ns, name));
             }
             out.push(e.action);
         }
@@ -133,7 +137,7 @@ impl ProcessFaults {
 
     /// Whether every fault has started and ended.
     pub fn done(&self) -> bool {
-        self.events.is_empty()
+        self.schedule.is_empty()
     }
 }
 
@@ -183,5 +187,7 @@ mod tests {
         assert!(f.done());
         assert_eq!(f.injected["stop control"], 2);
         assert_eq!(f.injected["kill infer-ibvs"], 1);
+        let times: Vec<u64> = f.events.iter().map(|(t, _)| *t).collect();
+        assert_eq!(times, [1_000_000_000, 2_600_000_000, 10_000_000_000]);
     }
 }

@@ -242,6 +242,8 @@ pub struct RunEnd {
     pub estimator_hangs: u64,
     /// The fault plan's process faults carried out.
     pub process_faults: std::collections::BTreeMap<String, u64>,
+    /// When each started (CLOCK_MONOTONIC ns) and what it was.
+    pub process_fault_events: Vec<(u64, String)>,
     pub duration_s: f64,
     /// Why it ended early (a child exited, a crash loop), if it did.
     pub failure: Option<String>,
@@ -267,6 +269,15 @@ pub fn finish(
         estimator_hangs: end.estimator_hangs,
         last_control_first_row: rec.last_control_first_row,
         process_faults: end.process_faults,
+        // On the telemetry's clock: seconds after the first decision.
+        process_fault_events: end
+            .process_fault_events
+            .iter()
+            .map(|(t, name)| {
+                let first = rec.rows.first().map_or(*t, |r| r.t_ns);
+                ((*t as f64 - first as f64) * 1e-9, name.clone())
+            })
+            .collect(),
         duration_s: end.duration_s,
         failure: end.failure,
         control_timing_path,

@@ -531,6 +531,11 @@ pub fn run(
     recorder.drain(&mut rec)?;
     let end = recorder::RunEnd {
         process_faults: faults.injected,
+        process_fault_events: faults
+            .events
+            .into_iter()
+            .map(|(t, name)| (t0 + t, name))
+            .collect(),
         estimator_restarts: restarts,
         estimator_hangs: hang_watch.hangs,
         duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,

@@ -64,6 +64,9 @@ pub struct TelemetryRow {
     pub reason: Reason,
     /// Why the preferred estimate was not used (empty when it was).
     pub detail: &'static str,
+    /// The fault plan's faults that hit the decided frame, or the newest one when none was
+    /// decided (bit k: the plan's fault k).
+    pub faults: u16,
 }
 
 /// A decision of the simulated control task: its telemetry and the setpoint it left.
@@ -253,6 +256,8 @@ struct FrameRecord {
     feature_error_px: f64,
     /// Why each method's estimate of the frame was invalid (empty if valid or not computed).
     detail: [&'static str; 2],
+    /// The fault plan's faults that hit the frame (bit k: its fault k).
+    faults: u16,
 }
 
 impl FrameRecord {
@@ -267,6 +272,7 @@ impl FrameRecord {
             features_found: false,
             feature_error_px: f64::NAN,
             detail: [""; 2],
+            faults: 0,
         }
     }
 }
@@ -351,6 +357,7 @@ impl LockstepRun<'_> {
             features_found: false,
             feature_error_px: f64::NAN,
             detail: [""; 2],
+            faults: 0,
         };
         self.frames.push(self.newest_frame);
     }
@@ -402,6 +409,8 @@ impl LockstepRun<'_> {
             return; // control() without a new capture: nothing to estimate.
         };
         self.faults.begin_frame(record.iteration);
+        record.faults = self.faults.hits();
+        self.newest_frame.faults = record.faults;
         let q = self.task.command_at(record.t_ns);
         let obs = sim.estimators.observe(&sim.frame);
         record.sad = obs.sad;
@@ -514,6 +523,7 @@ impl LockstepRun<'_> {
             applied: d.applied.map(|e| e.method),
             reason: d.reason,
             detail,
+            faults: f.faults,
         }
     }
 }

@@ -130,7 +130,14 @@ pub fn write_run(
 ) -> Result<Summary, ReportError> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let telemetry = dir.join("telemetry.csv");
-    write_atomic(&telemetry, telemetry_csv(&result.rows).as_bytes())?;
+    let faults = &scenario.spec.frame_faults;
+    let csv = if faults.is_empty() {
+        telemetry_csv(&result.rows)
+    } else {
+        let names: Vec<&str> = faults.iter().map(|f| f.kind.name()).collect();
+        telemetry::telemetry_csv_with_faults(&result.rows, &names)
+    };
+    write_atomic(&telemetry, csv.as_bytes())?;
 
     let timing = dir.join("timing.csv");
     let mut t = String::from("iteration,capture_time_s,control_time_s\n");

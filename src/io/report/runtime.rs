@@ -57,8 +57,10 @@ pub struct RunRecord {
     /// Control processes after the first (a fault plan's crash): the telemetry numbers start
     /// again with each, and the last one's rows reconcile with its count.
     pub control_restarts: u64,
-    /// A fault plan's process faults the supervisor carried out, by `kind process`.
+    /// A fault plan's process faults the supervisor carried out, by `kind process`, and when
+    /// each started (s after the first decision, as telemetry.csv's `t_s`).
     pub process_faults: std::collections::BTreeMap<String, u64>,
+    pub process_fault_events: Vec<(f64, String)>,
     /// Why the run ended early (null: it ran its duration or was stopped by a signal).
     pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
@@ -91,6 +93,7 @@ pub struct RunFiles<'a> {
     /// Where the last control process's rows start (after its predecessors', if any).
     pub last_control_first_row: usize,
     pub process_faults: std::collections::BTreeMap<String, u64>,
+    pub process_fault_events: Vec<(f64, String)>,
     pub duration_s: f64,
     pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
@@ -210,6 +213,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
             && f.telemetry_lost == 0,
         control_restarts: control_restarts(f.rows),
         process_faults: f.process_faults.clone(),
+        process_fault_events: f.process_fault_events.clone(),
         method: f.method.name().to_string(),
         duration_s: f.duration_s,
         decisions: f.rows.len() as u64,

@@ -15,12 +15,25 @@ detail";
 
 /// One CSV line per row; floats in shortest round-trip form, so the file is bit-exact.
 pub fn telemetry_csv(rows: &[TelemetryRow]) -> String {
+    telemetry_csv_of(rows, None)
+}
+
+/// As [`telemetry_csv`], for a fault plan: a last column `faults` names the plan's faults
+/// that hit each row's frame (`fault_names[k]` for bit k, joined by `+`).
+pub fn telemetry_csv_with_faults(rows: &[TelemetryRow], fault_names: &[&str]) -> String {
+    telemetry_csv_of(rows, Some(fault_names))
+}
+
+fn telemetry_csv_of(rows: &[TelemetryRow], fault_names: Option<&[&str]>) -> String {
     let mut out = String::with_capacity(rows.len() * 160 + 128);
     out.push_str(TELEMETRY_HEADER);
+    if fault_names.is_some() {
+        out.push_str(",faults");
+    }
     out.push('\n');
     for r in rows {
         out.push_str(&format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.iteration,
             r.t_s,
             r.frame_seq,
@@ -40,6 +53,21 @@ pub fn telemetry_csv(rows: &[TelemetryRow]) -> String {
             r.reason.name(),
             r.detail,
         ));
+        if let Some(names) = fault_names {
+            out.push(',');
+            let hit = names
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| r.faults & (1 << k) != 0)
+                .map(|(_, n)| *n);
+            for (i, n) in hit.enumerate() {
+                if i > 0 {
+                    out.push('+');
+                }
+                out.push_str(n);
+            }
+        }
+        out.push('\n');
     }
     out
 }
