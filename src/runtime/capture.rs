@@ -189,51 +189,37 @@ pub fn capture(
     let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(rt_cfg.rt.camera_fps));
     let mut faults = Injector::new(&rt_cfg.rt, frame_len);
     let mut published = 0u64;
-    // This capture run: frames of a restarted (or replaying) capture are newer than any before.
-    let mut epoch = rt::monotonic_ns();
-    let mut frames = 0u64;
-    let mut seq_base = 0u64;
+    let mut numbering = Numbering::new(rt::monotonic_ns());
     while ports::keep_running(&node) && max_frames.is_none_or(|n| published < n) {
         q_mm = newest_pose(&subscriber, &robot, q_mm)?;
-        let fx = faults.begin_frame(frames + 1);
-        if fx.restart {
-            epoch = rt::monotonic_ns();
-            seq_base = frames;
-        }
-        frames += 1;
-        let huge = if fx.huge_sequence { u64::MAX / 2 } else { 0 };
+        let fx = faults.begin_frame(numbering.frames + 1);
+        let (epoch, seq) = numbering.next(&fx, rt::monotonic_ns());
         let mut header = FrameHeader {
             epoch,
-            seq: frames - seq_base + huge,
+            seq,
             t_capture_ns: 0,
             width_px: camera.width_px,
             height_px: camera.height_px,
             q_mm: q_mm.into(),
         };
-        let mut copies = if fx.dropped {
+        let copies = if fx.dropped {
             0
         } else {
             1 + u32::from(fx.duplicated)
         };
-        let mut first = true;
-        while copies > 0 {
-            copies -= 1;
+        for copy in 0..copies {
+            let first = copy == 0;
             let sent = ports::publish_frame(&publisher, header, |h, pixels| {
                 let rgb = &mut pixels[..frame_len];
                 if !first {
                     // The duplicate: the same frame again (header, stamp and pixels).
                     faults.pixels_into(rgb);
-                } else if fx.frozen && faults.pixels_into(rgb) {
-                    // A frozen camera: the last pixels with a fresh stamp.
-                    h.t_capture_ns = rt::monotonic_ns() + fx.ahead_ns;
-                } else {
-                    if !cam.fill(&robot, h, rgb)? {
-                        return Ok(false);
-                    }
-                    h.t_capture_ns += fx.ahead_ns;
-                    faults.keep(rgb);
+                    return Ok(true);
                 }
-                if let Some(r) = recorder.as_mut().filter(|_| first) {
+                if !take(&mut cam, &robot, &mut faults, &fx, h, rgb)? {
+                    return Ok(false);
+                }
+                if let Some(r) = recorder.as_mut() {
                     let f = RecordedFrame {
                         seq: h.seq,
                         t_capture_ns: h.t_capture_ns,
@@ -241,7 +227,7 @@ pub fn capture(
                     };
                     r.append(&f, rgb)?;
                 }
-                if fx.delay_ns > 0 && first {
+                if fx.delay_ns > 0 {
                     rt::sleep_until_ns(h.t_capture_ns.saturating_add(fx.delay_ns));
                 }
                 Ok::<bool, RuntimeError>(true)
@@ -250,10 +236,7 @@ pub fn capture(
                 tracing::info!("capture: end of the recording");
                 return finish(recorder, published, faults);
             };
-            if first {
-                published += 1;
-            }
-            first = false;
+            published += u64::from(first);
             header = sent;
             ports::notify(&notifier, &frames_name)?;
         }
@@ -263,6 +246,61 @@ pub fn capture(
         }
     }
     finish(recorder, published, faults)
+}
+
+/// Takes one frame into `rgb` and stamps `h`, as the frame's faults say: a frozen camera shows
+/// the last pixels with a fresh stamp, a future-dated frame is stamped ahead. `Ok(false)` when
+/// the source has no more frames.
+fn take(
+    cam: &mut Camera,
+    robot: &Tdcr,
+    faults: &mut Injector,
+    fx: &CaptureEffects,
+    h: &mut FrameHeader,
+    rgb: &mut [u8],
+) -> Result<bool, RuntimeError> {
+    if fx.frozen && faults.pixels_into(rgb) {
+        h.t_capture_ns = rt::monotonic_ns();
+    } else {
+        if !cam.fill(robot, h, rgb)? {
+            return Ok(false);
+        }
+        faults.keep(rgb);
+    }
+    h.t_capture_ns += fx.ahead_ns;
+    Ok(true)
+}
+
+/// The frames' numbering of this capture process: a capture run (`epoch`, its start time, so
+/// frames of a restarted or replaying capture are newer than any before) and a sequence number
+/// from 1; a fault may restart the run or corrupt a number.
+struct Numbering {
+    epoch: u64,
+    /// Frames taken so far.
+    frames: u64,
+    /// Frames taken before the current run.
+    seq_base: u64,
+}
+
+impl Numbering {
+    fn new(now_ns: u64) -> Self {
+        Self {
+            epoch: now_ns,
+            frames: 0,
+            seq_base: 0,
+        }
+    }
+
+    /// (epoch, sequence number) of the next frame.
+    fn next(&mut self, fx: &CaptureEffects, now_ns: u64) -> (u64, u64) {
+        if fx.restart {
+            self.epoch = now_ns;
+            self.seq_base = self.frames;
+        }
+        self.frames += 1;
+        let huge = if fx.huge_sequence { u64::MAX / 2 } else { 0 };
+        (self.epoch, self.frames - self.seq_base + huge)
+    }
 }
 
 /// Closes the recording; what capture published and injected.
