@@ -200,6 +200,8 @@ pub enum FrameFaultKind {
     CaptureRestart,
     /// The camera delivers the same pixels again with a fresh stamp (real processes only).
     Frozen,
+    /// The frame's pixels are garbled (real processes only).
+    Corrupt,
 }
 
 impl FrameFaultKind {
@@ -215,6 +217,7 @@ impl FrameFaultKind {
             Self::HugeSequence => "huge_sequence",
             Self::CaptureRestart => "capture_restart",
             Self::Frozen => "frozen",
+            Self::Corrupt => "corrupt",
         }
     }
 }
@@ -248,6 +251,7 @@ impl From<&FrameFaultConfig> for crate::core::frame_faults::PlannedFault {
             FrameFaultKind::HugeSequence => F::HugeSequence,
             FrameFaultKind::CaptureRestart => F::CaptureRestart,
             FrameFaultKind::Frozen => F::Frozen,
+            FrameFaultKind::Corrupt => F::Corrupt,
         };
         Self {
             fault,
@@ -291,6 +295,13 @@ pub struct Scenario {
 impl Scenario {
     /// Loads and validates a scenario file and the configuration directory it names.
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
+        if super::plan_mode(file)? == super::PlanMode::Rt {
+            return Err(ConfigError::Parse {
+                file: file.to_path_buf(),
+                field: "mode".into(),
+                message: "\"rt\": a fault plan for real processes, not a scenario; run it with `hvs faults run`".into(),
+            });
+        }
         let spec: ScenarioFile = load_toml(file)?;
         let dir = file
             .parent()
@@ -318,14 +329,15 @@ impl ScenarioFile {
     /// The frame faults: as in rt.toml, except that a frozen camera needs real processes.
     fn check_frame_faults(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         super::faults::check_frame_faults(c, &self.frame_faults)?;
-        if let Some(i) = self
+        if let Some((i, f)) = self
             .frame_faults
             .iter()
-            .position(|f| f.kind == FrameFaultKind::Frozen)
+            .enumerate()
+            .find(|(_, f)| matches!(f.kind, FrameFaultKind::Frozen | FrameFaultKind::Corrupt))
         {
             return Err(c.error(
                 &format!("frame_faults[{i}].kind"),
-                "frozen",
+                f.kind.name(),
                 "a fault of the capture process: only in rt.toml or an rt fault plan (`mode = \"rt\"`)",
             ));
         }

@@ -31,6 +31,9 @@ pub enum FrameFault {
     /// driver): a fault of the capture process only; estimates pass [`FrameFaults::apply`] as
     /// they are.
     Frozen,
+    /// The frame's pixels are garbled (a torn or corrupted transfer); its header is intact.
+    /// A fault of the capture process only, like [`Self::Frozen`].
+    Corrupt,
 }
 
 impl FrameFault {
@@ -45,6 +48,7 @@ impl FrameFault {
             Self::HugeSequence => "huge-sequence",
             Self::CaptureRestart => "capture-restart",
             Self::Frozen => "frozen",
+            Self::Corrupt => "corrupt",
         }
     }
 
@@ -72,6 +76,8 @@ pub struct CaptureEffects {
     pub restart: bool,
     /// The previous frame's pixels again.
     pub frozen: bool,
+    /// Garbled pixels.
+    pub corrupt: bool,
 }
 
 /// A fault of a plan: which frames it may hit (1-based, inclusive) and how likely.
@@ -160,7 +166,7 @@ impl FrameFaults {
                 FrameFault::Absurd { dq_mm } => e.dq_mm = [dq_mm; 2],
                 FrameFault::FutureDated { ahead_ns } => e.t_capture_ns += ahead_ns,
                 FrameFault::HugeSequence => e.frame_seq += u64::MAX / 2,
-                FrameFault::CaptureRestart | FrameFault::Frozen => {}
+                FrameFault::CaptureRestart | FrameFault::Frozen | FrameFault::Corrupt => {}
             }
         }
         (0..copies).map(|_| (at, e)).collect()
@@ -178,6 +184,7 @@ impl FrameFaults {
                 FrameFault::HugeSequence => fx.huge_sequence = true,
                 FrameFault::CaptureRestart => fx.restart = true,
                 FrameFault::Frozen => fx.frozen = true,
+                FrameFault::Corrupt => fx.corrupt = true,
                 FrameFault::NonFinite | FrameFault::Absurd { .. } => {}
             }
         }

@@ -249,7 +249,8 @@ pub fn capture(
 }
 
 /// Takes one frame into `rgb` and stamps `h`, as the frame's faults say: a frozen camera shows
-/// the last pixels with a fresh stamp, a future-dated frame is stamped ahead. `Ok(false)` when
+/// the last pixels with a fresh stamp, a corrupt frame garbled pixels, a future-dated frame is
+/// stamped ahead. `Ok(false)` when
 /// the source has no more frames.
 fn take(
     cam: &mut Camera,
@@ -267,8 +268,23 @@ fn take(
         }
         faults.keep(rgb);
     }
+    if fx.corrupt {
+        garble(rgb, h.seq);
+    }
     h.t_capture_ns += fx.ahead_ns;
     Ok(true)
+}
+
+/// A corrupt transfer: every byte of the frame scrambled (deterministically, by its number).
+fn garble(rgb: &mut [u8], seq: u64) {
+    let mut x = seq | 1;
+    for b in rgb.iter_mut() {
+        // xorshift64: cheap, and no picture survives it.
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *b = x as u8;
+    }
 }
 
 /// The frames' numbering of this capture process: a capture run (`epoch`, its start time, so
