@@ -70,12 +70,34 @@ pub(super) struct Checked {
     /// What else noticed them (refused frames, restarts, guard stops), real processes only.
     pub detected: String,
     pub final_error_mm: f64,
+    /// The last fault's time and when the pose entered the completion tolerance for good (s
+    /// after the first decision; the simulator's: after the first frame).
+    pub last_fault_s: Option<f64>,
+    pub settled_s: Option<f64>,
     pub verdicts: Vec<Verdict>,
+}
+
+impl Checked {
+    /// Time from the last fault to the pose settling within the tolerance (0 when it was
+    /// settled before and stayed), as the matrix shows it.
+    fn time_to_recover(&self) -> String {
+        match (self.settled_s, self.last_fault_s) {
+            (None, _) => "never".into(),
+            (Some(_), None) => "–".into(),
+            (Some(s), Some(f)) => format!("{:.2}", (s - f).max(0.0)),
+        }
+    }
 }
 
 impl Checked {
     fn holds(&self) -> bool {
         self.verdicts.iter().all(|v| v.holds)
+    }
+
+    fn completed(&self) -> bool {
+        self.verdicts
+            .iter()
+            .any(|v| v.name == "servoing completes after the faults" && v.holds)
     }
 }
 
@@ -227,6 +249,17 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
                 future: r.future_estimates,
                 detected: String::new(),
                 final_error_mm: r.metrics.final_q_error_mm,
+                last_fault_s: r
+                    .rows
+                    .iter()
+                    .rev()
+                    .find(|row| row.faults != 0)
+                    .map(|row| row.t_s),
+                settled_s: invariants::settled_at_s(
+                    r.rows.iter().map(|row| (row.t_s, row.q_plant_mm)),
+                    plan.spec.target_q_mm,
+                    limits.completion_tolerance_mm,
+                ),
                 verdicts: invariants::check(plan, &r.rows, r.final_q_mm.into(), limits),
             });
         }
@@ -236,7 +269,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
 
 fn matrix_md(checked: &[Checked]) -> String {
     let mut md = String::from(
-        "| plan | mode | method | run | faults | injected | misses | late estimates | future-dated dropped | also detected | final \\|q − q*\\|∞ (mm) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n",
+        "| plan | mode | method | run | faults | injected | misses | late estimates | future-dated dropped | also detected | final \\|q − q*\\|∞ (mm) | servoing completed | time to recover (s) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for c in checked {
         let broken: Vec<&str> = c
@@ -252,7 +285,7 @@ fn matrix_md(checked: &[Checked]) -> String {
         };
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.4} | {verdict} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.4} | {} | {} | {verdict} |",
             c.plan,
             c.mode,
             c.method,
@@ -267,7 +300,9 @@ fn matrix_md(checked: &[Checked]) -> String {
             } else {
                 &c.detected
             },
-            c.final_error_mm
+            c.final_error_mm,
+            if c.completed() { "yes" } else { "no" },
+            c.time_to_recover()
         );
     }
     md

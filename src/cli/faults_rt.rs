@@ -175,7 +175,28 @@ pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Che
     }
     let last = rows.last().map_or([f64::NAN; 2], |r| r.plant_q_mm);
     let t = rt.rt.target_q_mm;
+    // The last fault: the end of the last process fault, or the last frame or estimate hit.
+    let first_ns = summary["first_decision_ns"].as_u64().unwrap_or(0) as f64;
+    let last_fault_s = summary["process_fault_events"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|e| e[1].as_f64())
+        .chain(
+            logs.iter()
+                .filter_map(|l| l.last_hit_ns)
+                .map(|t| (t as f64 - first_ns) * 1e-9),
+        )
+        .fold(None, |m: Option<f64>, t| Some(m.map_or(t, |m| m.max(t))));
+    let tolerance = cfg.controller.metrics.completion_tolerance_mm;
+    let settled_s = hvs::sim::invariants::settled_at_s(
+        rows.iter().map(|r| (r.t_s, r.plant_q_mm)),
+        t,
+        tolerance,
+    );
     Ok(Checked {
+        last_fault_s,
+        settled_s,
         plan: plan.name.clone(),
         mode: "rt",
         method: plan.method.name(),
@@ -212,6 +233,8 @@ fn not_run(
         future: 0,
         detected: String::new(),
         final_error_mm: f64::NAN,
+        last_fault_s: None,
+        settled_s: None,
         verdicts: vec![hvs::sim::invariants::Verdict {
             name: "the run ends without a failure",
             holds: false,
@@ -239,7 +262,7 @@ fn write_fault_events(
     {
         let (t_s, name) = (
             e[0].as_f64().unwrap_or(f64::NAN),
-            e[1].as_str().unwrap_or(""),
+            e[2].as_str().unwrap_or(""),
         );
         let mut reasons = std::collections::BTreeMap::<&str, u32>::new();
         for r in rows.iter().filter(|r| r.t_s >= t_s && r.t_s < t_s + 1.0) {

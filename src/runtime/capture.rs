@@ -378,7 +378,7 @@ impl Injector {
             return CaptureEffects::default();
         };
         f.begin_frame(u32::try_from(k).unwrap_or(u32::MAX));
-        self.log.note_hits(f, names, k);
+        self.log.note_hits(f, names, k, rt::monotonic_ns());
         f.capture_effects()
     }
 

@@ -18,6 +18,9 @@ pub struct FaultLog {
     /// first [`MAX_LISTED_FRAMES`] of them.
     #[serde(default)]
     pub frames: BTreeMap<String, Vec<u64>>,
+    /// When the latest fault hit (CLOCK_MONOTONIC ns).
+    #[serde(default)]
+    pub last_hit_ns: Option<u64>,
 }
 
 /// Frames listed per fault kind in a fault log.
@@ -38,9 +41,13 @@ impl FaultLog {
         }
     }
 
-    /// Notes that the current frame `k` of `faults` was hit by its kinds in `kinds`.
-    pub fn note_hits(&mut self, faults: &FrameFaults, kinds: &[&'static str], k: u64) {
+    /// Notes that the current frame `k` of `faults`, taken at `now_ns`, was hit by its kinds
+    /// in `kinds`.
+    pub fn note_hits(&mut self, faults: &FrameFaults, kinds: &[&'static str], k: u64, now_ns: u64) {
         let hits = faults.hits();
+        if hits != 0 {
+            self.last_hit_ns = Some(now_ns);
+        }
         let hit = kinds
             .iter()
             .enumerate()

@@ -138,7 +138,7 @@ pub fn infer(
         if let Some((f, names)) = faults.as_mut() {
             // A fault plan's estimate faults (non-finite, absurd) hit this estimate.
             f.begin_frame(u32::try_from(count).unwrap_or(u32::MAX));
-            log.note_hits(f, names, count);
+            log.note_hits(f, names, count, rt::monotonic_ns());
             e = f.apply(0, e).first().map_or(e, |(_, e)| *e);
         }
         ports::send(&publ, EstimateMsg::from(&e), &estimate_name)?;

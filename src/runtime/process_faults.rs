@@ -37,6 +37,8 @@ pub enum Action {
 #[derive(Debug, Clone, PartialEq)]
 struct Event {
     at_ns: u64,
+    /// How long the fault it starts lasts (0 for an end).
+    for_ns: u64,
     action: Action,
 }
 
@@ -47,8 +49,9 @@ pub struct ProcessFaults {
     schedule: Vec<Event>,
     /// Faults started so far, by `kind process` (the fault matrix's "injected").
     pub injected: std::collections::BTreeMap<String, u64>,
-    /// Each fault's start: (time since the start of the run, `kind process`).
-    pub events: Vec<(u64, String)>,
+    /// Each fault: (start, end as scheduled, both since the start of the run; `kind process`).
+    /// A killed estimator's end is its kill: the supervisor's backoff decides its restart.
+    pub events: Vec<(u64, u64, String)>,
 }
 
 fn s_to_ns(s: f64) -> u64 {
@@ -90,11 +93,13 @@ impl ProcessFaults {
                 };
                 events.push(Event {
                     at_ns,
+                    for_ns,
                     action: start,
                 });
                 if let Some(action) = end {
                     events.push(Event {
                         at_ns: at_ns + for_ns,
+                        for_ns: 0,
                         action,
                     });
                 }
@@ -128,7 +133,7 @@ impl ProcessFaults {
             };
             if let Some(name) = started {
                 *self.injected.entry(name.clone()).or_default() += 1;
-                self.events.push((since_start_ns, name));
+                self.events.push((e.at_ns, e.at_ns + e.for_ns, name));
             }
             out.push(e.action);
         }
@@ -187,7 +192,15 @@ mod tests {
         assert!(f.done());
         assert_eq!(f.injected["stop control"], 2);
         assert_eq!(f.injected["kill infer-ibvs"], 1);
-        let times: Vec<u64> = f.events.iter().map(|(t, _)| *t).collect();
-        assert_eq!(times, [1_000_000_000, 2_600_000_000, 10_000_000_000]);
+        let times: Vec<(u64, u64)> = f.events.iter().map(|(a, b, _)| (*a, *b)).collect();
+        let s = 1_000_000_000;
+        assert_eq!(
+            times,
+            [
+                (s, s + s / 2),
+                (2 * s, 2 * s + s / 2),
+                (3 * s, 3 * s + s / 2)
+            ]
+        );
     }
 }

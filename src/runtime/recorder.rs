@@ -242,8 +242,8 @@ pub struct RunEnd {
     pub estimator_hangs: u64,
     /// The fault plan's process faults carried out.
     pub process_faults: std::collections::BTreeMap<String, u64>,
-    /// When each started (CLOCK_MONOTONIC ns) and what it was.
-    pub process_fault_events: Vec<(u64, String)>,
+    /// When each started and ended (CLOCK_MONOTONIC ns) and what it was.
+    pub process_fault_events: Vec<(u64, u64, String)>,
     pub duration_s: f64,
     /// Why it ended early (a child exited, a crash loop), if it did.
     pub failure: Option<String>,
@@ -273,9 +273,13 @@ pub fn finish(
         process_fault_events: end
             .process_fault_events
             .iter()
-            .map(|(t, name)| {
-                let first = rec.rows.first().map_or(*t, |r| r.t_ns);
-                ((*t as f64 - first as f64) * 1e-9, name.clone())
+            .map(|(a, b, name)| {
+                let first = rec.rows.first().map_or(*a, |r| r.t_ns) as f64;
+                (
+                    (*a as f64 - first) * 1e-9,
+                    (*b as f64 - first) * 1e-9,
+                    name.clone(),
+                )
             })
             .collect(),
         duration_s: end.duration_s,

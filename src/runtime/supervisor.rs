@@ -534,7 +534,7 @@ pub fn run(
         process_fault_events: faults
             .events
             .into_iter()
-            .map(|(t, name)| (t0 + t, name))
+            .map(|(a, b, name)| (t0 + a, t0 + b, name))
             .collect(),
         estimator_restarts: restarts,
         estimator_hangs: hang_watch.hangs,

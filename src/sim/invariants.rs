@@ -45,6 +45,26 @@ pub fn scheduled_drops(scenario: &Scenario) -> Option<u64> {
     Some(hit.iter().filter(|h| **h).count() as u64)
 }
 
+/// When a run settled: the time of the first of the rows from which the pose stays within
+/// `tolerance_mm` of the target to the end (None when the last row is outside it). `rows` are
+/// (time, pose) in time order.
+pub fn settled_at_s<I>(rows: I, target_q_mm: [f64; 2], tolerance_mm: f64) -> Option<f64>
+where
+    I: DoubleEndedIterator<Item = (f64, [f64; 2])>,
+{
+    let mut settled = None;
+    for (t_s, q) in rows.rev() {
+        let err = (q[0] - target_q_mm[0])
+            .abs()
+            .max((q[1] - target_q_mm[1]).abs());
+        if err.is_nan() || err >= tolerance_mm {
+            break;
+        }
+        settled = Some(t_s);
+    }
+    settled
+}
+
 /// The invariants of one run of `scenario`.
 pub fn check(
     scenario: &Scenario,
@@ -116,4 +136,24 @@ pub fn check(
         format!("final |q - q*|inf {err:.4} mm"),
     ));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_run_settles_when_it_enters_the_tolerance_for_good() {
+        let q = |e: f64| [e, -e];
+        let rows = [
+            (0.0, q(5.0)),
+            (1.0, q(0.01)),
+            (2.0, q(0.2)),
+            (3.0, q(0.02)),
+            (4.0, q(0.0)),
+        ];
+        assert_eq!(settled_at_s(rows.into_iter(), [0.0; 2], 0.05), Some(3.0));
+        let unsettled = [(0.0, q(0.0)), (1.0, q(0.1))];
+        assert_eq!(settled_at_s(unsettled.into_iter(), [0.0; 2], 0.05), None);
+    }
 }

@@ -58,9 +58,11 @@ pub struct RunRecord {
     /// again with each, and the last one's rows reconcile with its count.
     pub control_restarts: u64,
     /// A fault plan's process faults the supervisor carried out, by `kind process`, and when
-    /// each started (s after the first decision, as telemetry.csv's `t_s`).
+    /// each started and ended (s after the first decision, as telemetry.csv's `t_s`).
     pub process_faults: std::collections::BTreeMap<String, u64>,
-    pub process_fault_events: Vec<(f64, String)>,
+    pub process_fault_events: Vec<(f64, f64, String)>,
+    /// The first decision's time (CLOCK_MONOTONIC ns): telemetry.csv's `t_s` = 0.
+    pub first_decision_ns: Option<u64>,
     /// Why the run ended early (null: it ran its duration or was stopped by a signal).
     pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
@@ -93,7 +95,7 @@ pub struct RunFiles<'a> {
     /// Where the last control process's rows start (after its predecessors', if any).
     pub last_control_first_row: usize,
     pub process_faults: std::collections::BTreeMap<String, u64>,
-    pub process_fault_events: Vec<(f64, String)>,
+    pub process_fault_events: Vec<(f64, f64, String)>,
     pub duration_s: f64,
     pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
@@ -214,6 +216,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         control_restarts: control_restarts(f.rows),
         process_faults: f.process_faults.clone(),
         process_fault_events: f.process_fault_events.clone(),
+        first_decision_ns: f.rows.first().map(|r| r.t_ns),
         method: f.method.name().to_string(),
         duration_s: f.duration_s,
         decisions: f.rows.len() as u64,
