@@ -17,6 +17,17 @@ fn capture_cmd(instance: &str) -> Command {
     cmd
 }
 
+/// `hvs capture --replay FILE`, which must fail; its stderr.
+fn replay_fails(instance: &str, file: &std::path::Path) -> String {
+    let out = capture_cmd(instance)
+        .arg("--replay")
+        .arg(file)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 fn spawn_capture(instance: &str, frames: Option<u64>) -> Child {
     let mut cmd = capture_cmd(instance);
     if let Some(n) = frames {
@@ -269,13 +280,7 @@ fn a_recorded_stream_replays_bit_for_bit_and_wakes_the_consumer() {
     let at = 24 + 5 * record_bytes + 16; // q1 of frame 5 (numbered from 0)
     corrupt[at..at + 8].copy_from_slice(&f64::NAN.to_le_bytes());
     std::fs::write(&file, &corrupt).unwrap();
-    let out = capture_cmd(&instance)
-        .arg("--replay")
-        .arg(&file)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = replay_fails(&instance, &file);
     assert!(
         err.contains("stream.hvsframes") && err.contains("frame 5"),
         "{err}"
@@ -340,13 +345,7 @@ fn a_recording_of_another_frame_size_is_refused_naming_both_sizes() {
     };
     r.append(&f, &[0u8; 8 * 6 * 3]).unwrap();
     r.finish().unwrap();
-    let out = capture_cmd("ipc-replay-size")
-        .arg("--replay")
-        .arg(&file)
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = replay_fails("ipc-replay-size", &file);
     assert!(
         err.contains("small.hvsframes") && err.contains("8 x 6 px") && err.contains("camera.toml"),
         "{err}"

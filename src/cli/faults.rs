@@ -256,7 +256,7 @@ fn check_plan(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
                     .find(|row| row.faults != 0)
                     .map(|row| row.t_s),
                 settled_s: invariants::settled_at_s(
-                    r.rows.iter().map(|row| (row.t_s, row.q_plant_mm)),
+                    r.rows.iter().map(|row| (row.t_s, row.q_rest_mm)),
                     plan.spec.target_q_mm,
                     limits.completion_tolerance_mm,
                 ),

@@ -46,6 +46,8 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
     let mut cycles = 0u64;
     let mut refused = 0u64;
     let mut watchdog = CommandWatchdog::new(ms_to_ns(rt_cfg.rt.command_max_age_ms));
+    let impact_cycles: Vec<u32> = pc.impacts_by_cycle().iter().map(|i| i.iteration).collect();
+    let mut last_impact_ns = None;
     while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
         let command = input.poll(&node, cycles);
         let freshness = watchdog.check(rt::monotonic_ns(), command.map(|c| c.t_ns));
@@ -66,6 +68,9 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
         let q = servos.step(&setpoint);
         let cycle = u32::try_from(cycles + 1).unwrap_or(u32::MAX);
         let pose = disturbances.pose(&q, cycle);
+        if impact_cycles.contains(&cycle) {
+            last_impact_ns = Some(rt::monotonic_ns());
+        }
         let state = PlantStateMsg {
             t_ns: rt::monotonic_ns(),
             q_mm: pose.q_mm.into(),
@@ -91,6 +96,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
         );
     }
     let mut log = FaultLog::new("plant");
+    log.last_hit_ns = last_impact_ns;
     let impacts = pc
         .impacts_by_cycle()
         .iter()

@@ -145,6 +145,7 @@ pub fn plant_serial(
     let mut clock = Periodic::new(t0, period_ns(pc.rate_hz));
     let mut framer = Framer::default();
     let mut due: VecDeque<(u64, Vec<u8>)> = VecDeque::new();
+    let mut last_fault_ns = None;
     let mut wire_free_ns = 0u64;
     let mut chunk = [0u8; 512];
     let mut out = [0u8; 2048];
@@ -178,6 +179,7 @@ pub fn plant_serial(
         let received = rt::monotonic_ns();
         while let Some(packet) = framer.next_packet() {
             if plan.on_packet() {
+                last_fault_ns = Some(received);
                 continue; // disconnected: no servo hears it
             }
             let replies = bus.handle(&packet, received - t0, &mut out);
@@ -187,7 +189,11 @@ pub fn plant_serial(
             for r in &replies {
                 t += u64::from(r.delay_us) * 1_000 + wire_ns(r.len, d.baud);
                 let mut bytes = out[r.start..r.start + r.len].to_vec();
-                match plan.on_reply(r.id) {
+                let fault = plan.on_reply(r.id);
+                if fault.is_some() {
+                    last_fault_ns = Some(received);
+                }
+                match fault {
                     None => {}
                     // (on_reply never answers Disconnect: a cut bus was handled above)
                     Some(FaultKind::Drop | FaultKind::Disconnect) => continue,
@@ -213,6 +219,7 @@ pub fn plant_serial(
         tracing::info!("plant --serial: faults injected {:?}", plan.injected);
     }
     let mut log = FaultLog::new("plant");
+    log.last_hit_ns = last_fault_ns;
     for (kind, n) in &plan.injected {
         log.injected.insert(format!("serial {kind}"), u64::from(*n));
     }

@@ -47,6 +47,9 @@ pub struct TelemetryRow {
     pub q_mm: [f64; 2],
     /// Where the robot really was (setpoint + impacts + actuator noise): the rendered pose.
     pub q_plant_mm: [f64; 2],
+    /// The same without the actuator noise (setpoint + impacts): where it rests. Not in
+    /// telemetry.csv (the fault matrix's settling time uses it).
+    pub q_rest_mm: [f64; 2],
     /// Step applied by the decision (zero when holding).
     pub dq_mm: [f64; 2],
     pub sad: f64,
@@ -249,6 +252,7 @@ struct FrameRecord {
     iteration: u32,
     t_ns: u64,
     q_plant_mm: TendonMm,
+    q_rest_mm: TendonMm,
     light_intensity: f64,
     occluded: bool,
     sad: f64,
@@ -266,6 +270,7 @@ impl FrameRecord {
             iteration: 0,
             t_ns: 0,
             q_plant_mm: TendonMm::zeros(),
+            q_rest_mm: TendonMm::zeros(),
             light_intensity: f64::NAN,
             occluded: false,
             sad: f64::NAN,
@@ -351,6 +356,7 @@ impl LockstepRun<'_> {
             iteration,
             t_ns,
             q_plant_mm: pose.q_mm,
+            q_rest_mm: pose.q_rest_mm,
             light_intensity: light.intensity,
             occluded,
             sad: f64::NAN,
@@ -495,6 +501,7 @@ impl LockstepRun<'_> {
         let f = frame.unwrap_or_else(|| FrameRecord {
             t_ns: now_ns,
             q_plant_mm: self.task.command_at(now_ns),
+            q_rest_mm: self.task.command_at(now_ns),
             sad: f64::NAN,
             features_found: false,
             feature_error_px: f64::NAN,
@@ -513,6 +520,7 @@ impl LockstepRun<'_> {
             frame_seq: decided.frame_seq.unwrap_or(0),
             q_mm: decided.setpoint_before_mm.into(),
             q_plant_mm: f.q_plant_mm.into(),
+            q_rest_mm: f.q_rest_mm.into(),
             dq_mm: (d.q_mm - decided.setpoint_before_mm).into(),
             sad: f.sad,
             features_found: f.features_found,
