@@ -343,3 +343,21 @@ fn a_scenario_deadline_beyond_its_frame_period_is_refused() {
         ],
     );
 }
+
+#[test]
+fn an_occlusion_beyond_the_image_is_refused_before_anything_runs() {
+    // x + w would overflow u32: refused by the check, never reaching the renderer.
+    let dir = config_with("sc-occluder", "scenarios/ibvs-basin.toml", |t| {
+        format!("{t}\n[[occlusions]]\nfrom_iteration = 1\nto_iteration = 2\nrect_px = [4294967295, 30, 80, 60]\n")
+    });
+    let msg = sim_fails(&dir);
+    assert_names(
+        &msg,
+        &[
+            "ibvs-basin.toml",
+            "occlusions[0].rect_px",
+            "4294967295",
+            "inside the 224x224 image",
+        ],
+    );
+}
