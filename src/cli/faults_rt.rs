@@ -111,8 +111,16 @@ pub fn check_plan(plan_path: &Path, plan: &RtPlanFile, out: &Path) -> Result<Che
             .collect();
         faults.push(format!("impacts at {}", at.join(", ")));
     }
-    // Nothing of an earlier run in the folder may count for this one.
-    let _ = std::fs::remove_file(out.join("bus-timing.json"));
+    // Nothing of an earlier run in the folder may count for this one (a run that cannot start
+    // writes no summary: an old one would pass for it).
+    for old in [
+        "bus-timing.json",
+        "summary.json",
+        "telemetry.csv",
+        "faults.csv",
+    ] {
+        let _ = std::fs::remove_file(out.join(old));
+    }
     println!(
         "{}: running {:.1} s with real processes ...",
         plan.name, plan.duration_s

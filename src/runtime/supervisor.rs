@@ -34,6 +34,8 @@ struct Child {
     started_ns: u64,
     /// Its stdout, kept open when it was read (`hvs plant --serial` prints its line there).
     _stdout: Option<std::io::BufReader<std::process::ChildStdout>>,
+    /// Stopped by a fault plan (SIGSTOP) and not continued yet.
+    stopped: bool,
 }
 
 fn spawn(exe: &Path, args: &[String]) -> Result<Process, RuntimeError> {
@@ -78,8 +80,15 @@ fn stop_child(c: &mut Child, within: Duration) {
     if c.proc.try_wait().ok().flatten().is_some() {
         return;
     }
-    // A stopped child (a fault plan's hang) must run to handle SIGTERM.
-    signal(c, libc::SIGCONT);
+    // A stopped child (a fault plan's hang) must run to handle SIGTERM. Only then: SIGCONT and
+    // SIGTERM pending together are delivered in signal-number order, SIGTERM first, and the
+    // SIGCONT after it would then be the last signal the child's handler saw (iceoryx2 keeps
+    // only the last), losing the termination request.
+    if c.stopped {
+        signal(c, libc::SIGCONT);
+        c.stopped = false;
+        std::thread::sleep(Duration::from_millis(20));
+    }
     signal(c, libc::SIGTERM);
     let t0 = std::time::Instant::now();
     while t0.elapsed() < within {
@@ -132,11 +141,13 @@ fn inject(
             let k = find(children, &process).expect("checked");
             tracing::warn!("fault plan: stopping {process}");
             signal(&mut children[k], libc::SIGSTOP);
+            children[k].stopped = true;
         }
         Action::Continue { process } => {
             let k = find(children, &process).expect("checked");
             tracing::warn!("fault plan: continuing {process}");
             signal(&mut children[k], libc::SIGCONT);
+            children[k].stopped = false;
         }
         Action::StartLoad { cpus, for_ns } => {
             let args = vec![
@@ -245,6 +256,7 @@ fn check_children(
         if let Some(t) = c.restart_at_ns {
             if now >= t {
                 c.proc = spawn(exe, &c.args)?;
+                c.stopped = false;
                 c.restart_at_ns = None;
                 c.started_ns = now;
                 if let Some(b) = c.backoff.as_mut() {
@@ -395,6 +407,7 @@ fn start_actuator(
         restart_at_ns: None,
         started_ns: rt::monotonic_ns(),
         _stdout: stdout,
+        stopped: false,
     };
     let log = fault_log.display().to_string();
     if rt_cfg.rt.actuator == Actuator::Sim {
@@ -497,6 +510,7 @@ pub fn run(
             restart_at_ns: None,
             started_ns: rt::monotonic_ns(),
             _stdout: None,
+            stopped: false,
         });
     }
     let mut hang_watch = HangWatch::new(rt_cfg, method)?;
