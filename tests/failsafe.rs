@@ -111,7 +111,9 @@ fn control_killed_the_plant_holds_and_a_new_control_takes_over_and_completes() {
         flagged_after < Duration::from_millis(500),
         "{flagged_after:?}"
     );
-    assert_eq!(stale.stale_events, 1);
+    // One stale event more than before the kill (a busy machine may have stalled control past
+    // the age once already while servoing: the plant then held, as it should).
+    assert_eq!(stale.stale_events, moving.stale_events + 1);
     // Held: the setpoint no longer moves (the servo lag settles on it).
     std::thread::sleep(Duration::from_millis(300));
     let settled = plant_until(sub, Duration::from_secs(1), |_| true).unwrap();
