@@ -163,12 +163,10 @@ pub fn check(rows: &[CsvRow], limits: RtLimits) -> Vec<Verdict> {
         gap.map_or(String::new(), |w| format!("{} -> {}", w[0].seq, w[1].seq)),
     ));
     let last = rows.last().map_or([f64::NAN; 2], |r| r.plant_q_mm);
-    let t = limits.target_q_mm;
-    let err = (last[0] - t[0]).abs().max((last[1] - t[1]).abs());
-    out.push(verdict(
-        "servoing completes after the faults",
-        err < limits.completion_tolerance_mm,
-        format!("final |q - q*|inf {err:.4} mm"),
+    out.push(crate::sim::invariants::completion(
+        last,
+        limits.target_q_mm,
+        limits.completion_tolerance_mm,
     ));
     out
 }

@@ -126,16 +126,24 @@ pub fn check(
             format!("{misses} misses, {drops} dropped"),
         ));
     }
-    let target = scenario.spec.target_q_mm;
-    let err = (final_q_mm[0] - target[0])
-        .abs()
-        .max((final_q_mm[1] - target[1]).abs());
-    out.push(verdict(
-        "servoing completes after the faults",
-        err < limits.completion_tolerance_mm,
-        format!("final |q - q*|inf {err:.4} mm"),
+    out.push(completion(
+        final_q_mm,
+        scenario.spec.target_q_mm,
+        limits.completion_tolerance_mm,
     ));
     out
+}
+
+/// "Servoing completes after the faults": the final pose within `tolerance_mm` of the target.
+pub fn completion(final_q_mm: [f64; 2], target_q_mm: [f64; 2], tolerance_mm: f64) -> Verdict {
+    let err = (final_q_mm[0] - target_q_mm[0])
+        .abs()
+        .max((final_q_mm[1] - target_q_mm[1]).abs());
+    Verdict {
+        name: "servoing completes after the faults",
+        holds: err < tolerance_mm,
+        detail: format!("final |q - q*|inf {err:.4} mm"),
+    }
 }
 
 #[cfg(test)]
