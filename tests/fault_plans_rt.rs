@@ -52,15 +52,6 @@ fn rows(out: &Path) -> Vec<CsvRow> {
     read_telemetry(&out.join("telemetry.csv")).unwrap()
 }
 
-/// The frame an applied row's estimate came from (0 for none).
-fn frame_of(out: &Path) -> Vec<u64> {
-    let text = std::fs::read_to_string(out.join("telemetry.csv")).unwrap();
-    text.lines()
-        .skip(1)
-        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
-        .collect()
-}
-
 fn frozen_camera() {
     let out = run_plan("rt-frozen-camera");
     let logs = logs(&out);
@@ -71,7 +62,8 @@ fn frozen_camera() {
     }
     // The setpoint while the pictures are frozen: from the last frame before the freeze to the
     // first after it, it moves at most the configured motion plus one step.
-    let (rows, frames) = (rows(&out), frame_of(&out));
+    let rows = rows(&out);
+    let frames: Vec<u64> = rows.iter().map(|r| r.frame_seq).collect();
     let cfg = hvs::config::Config::load_dir(&common::config_dir()).unwrap();
     let bound = 0.2 + cfg.controller.hybrid.max_step_mm;
     let start = frames.iter().rposition(|&f| (1..5).contains(&f)).unwrap();

@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 
 use super::{default_jobs, faults_rt, run_dir};
-use hvs::config::{PlanMode, Scenario};
+use hvs::config::{PlanMode, RtPlanFile, Scenario};
 use hvs::io::report;
 use hvs::sim::invariants::{self, Limits, Verdict};
 use hvs::sim::runs as sim;
@@ -109,7 +109,7 @@ pub fn run(args: Args) -> Result<()> {
             mode,
             base,
         } => {
-            let plan_mode = faults_rt::mode_of(&plan)?;
+            let plan_mode = hvs::config::plan_mode(&plan)?;
             match (plan_mode, mode) {
                 (PlanMode::Sim, None | Some(PlanModeArg::Sim)) => {
                     let scenario = Scenario::load(&plan)?;
@@ -130,7 +130,7 @@ pub fn run(args: Args) -> Result<()> {
                     plan.display()
                 ),
                 (PlanMode::Rt, _) => {
-                    let rt_plan = faults_rt::load(&plan)?;
+                    let rt_plan = RtPlanFile::load(&plan)?;
                     let out = out.unwrap_or_else(|| Path::new("runs/faults").join(&rt_plan.name));
                     vec![faults_rt::check_plan(&plan, &rt_plan, &out)?]
                 }
@@ -174,9 +174,9 @@ fn matrix(dir: &Path, out: &Path, jobs: usize) -> Result<Vec<Checked>> {
     let mut sim_paths = Vec::new();
     let mut rt_plans = Vec::new();
     for p in paths {
-        match faults_rt::mode_of(&p)? {
+        match hvs::config::plan_mode(&p)? {
             PlanMode::Sim => sim_paths.push(p),
-            PlanMode::Rt => rt_plans.push((faults_rt::load(&p)?, p)),
+            PlanMode::Rt => rt_plans.push((RtPlanFile::load(&p)?, p)),
         }
     }
     let mut all = sim_matrix(&sim_paths, out, jobs)?;

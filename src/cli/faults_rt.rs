@@ -17,21 +17,11 @@ use hvs::runtime::Runtime;
 /// processes start and the servos settle).
 const SIM_PLAN_EXTRA_S: f64 = 3.0;
 
-/// The plan's `mode` (absent: sim).
-pub fn mode_of(path: &Path) -> Result<PlanMode> {
-    Ok(hvs::config::plan_mode(path)?)
-}
-
 fn read_table(path: &Path) -> Result<toml::Table> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read", path.display()))?;
     text.parse::<toml::Table>()
         .with_context(|| format!("{}: not TOML", path.display()))
-}
-
-/// An rt plan file, checked.
-pub fn load(path: &Path) -> Result<RtPlanFile> {
-    Ok(RtPlanFile::load(path)?)
 }
 
 /// A plan made for the simulator as an rt plan: its frame faults, start, target and seed on

@@ -76,8 +76,11 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<CsvRow>, String> {
         let num = |i: usize| -> Result<f64, String> {
             f.get(k[i]).and_then(|v| v.parse().ok()).ok_or_else(bad)
         };
+        let int = |i: usize| -> Result<u64, String> {
+            f.get(k[i]).and_then(|v| v.parse().ok()).ok_or_else(bad)
+        };
         rows.push(CsvRow {
-            seq: f.get(k[0]).and_then(|v| v.parse().ok()).ok_or_else(bad)?,
+            seq: int(0)?,
             t_s: num(1)?,
             capture_to_decision_ms: num(2)?,
             setpoint_mm: [num(3)?, num(4)?],
@@ -86,7 +89,7 @@ pub fn read_telemetry(path: &Path) -> Result<Vec<CsvRow>, String> {
             reason: f.get(k[8]).ok_or_else(bad)?.to_string(),
             plant_q_mm: [num(9)?, num(10)?],
             wake_latency_us: num(11)?,
-            frame_seq: f.get(k[12]).and_then(|v| v.parse().ok()).ok_or_else(bad)?,
+            frame_seq: int(12)?,
         });
     }
     Ok(rows)

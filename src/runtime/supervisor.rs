@@ -18,6 +18,8 @@ use crate::io::report::runtime::RunRecord;
 
 /// How long a child gets to stop on SIGTERM before it is killed.
 const STOP_GRACE: Duration = Duration::from_secs(1);
+/// How long a child stopped by a fault plan gets to run after SIGCONT before SIGTERM follows.
+const CONTINUE_BEFORE_TERM: Duration = Duration::from_millis(20);
 
 /// One process of the runtime under supervision.
 struct Child {
@@ -87,7 +89,7 @@ fn stop_child(c: &mut Child, within: Duration) {
     if c.stopped {
         signal(c, libc::SIGCONT);
         c.stopped = false;
-        std::thread::sleep(Duration::from_millis(20));
+        std::thread::sleep(CONTINUE_BEFORE_TERM);
     }
     signal(c, libc::SIGTERM);
     let t0 = std::time::Instant::now();
