@@ -98,6 +98,13 @@ pub enum RuntimeError {
         lock: std::path::PathBuf,
         holder_pid: String,
     },
+    /// SIGINT or SIGTERM came while the services were being opened (iceoryx2 then gives up the
+    /// open with an interrupt); nothing had started.
+    #[error("stopped by SIGINT/SIGTERM while opening the services, before any process started")]
+    StoppedWhileStarting {
+        #[source]
+        source: Box<RuntimeError>,
+    },
     #[error("cannot start `{command}`")]
     Spawn {
         command: String,

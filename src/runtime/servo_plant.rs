@@ -125,8 +125,6 @@ pub fn plant_serial(
         None => SerialLine::pty()?,
         Some(path) => SerialLine::device(path, d.baud)?,
     };
-    println!("serial bus: {}", line.path().display());
-    let _ = std::io::stdout().flush();
     let mut bus = start_bus(rt_cfg, &map)?;
     let (node, _) = ports::node()?;
     let state_name = rt_cfg.service("plant");
@@ -134,6 +132,10 @@ pub fn plant_serial(
         &ports::latest_only::<PlantStateMsg>(&node, &state_name)?,
         &state_name,
     )?;
+    // Announced once the servos answer: the servo bridge is started on this line and pings
+    // them at once.
+    println!("serial bus: {}", line.path().display());
+    let _ = std::io::stdout().flush();
     let pc = &rt_cfg.rt.plant;
     let mut disturbances = LockstepPlant::new(
         pc.actuator_noise_sigma_mm,

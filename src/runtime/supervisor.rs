@@ -490,7 +490,17 @@ pub fn run(
         source,
     })?;
     let _lock = super::instance_lock::acquire(&rt_cfg.rt.instance)?;
-    let recorder = Recorder::open(rt_cfg)?;
+    // Every service this process uses is opened before the first child starts: a stop request
+    // after that point ends the run through the one path below, which stops and records.
+    let (recorder, mut hang_watch) = Recorder::open(rt_cfg)
+        .and_then(|r| Ok((r, HangWatch::new(rt_cfg, method)?)))
+        .map_err(|source| match super::ports::take_stop_request() {
+            true => RuntimeError::StoppedWhileStarting {
+                source: Box::new(source),
+            },
+            false => source,
+        })?;
+    let mut journal = recorder::Journal::create(out)?;
     let timing_path = out.join("control-timing.json");
     // The servo bridge's timing and fault counts (when the actuator is a servo bus).
     let bus_timing_path = out.join("bus-timing.json");
@@ -515,8 +525,6 @@ pub fn run(
             stopped: false,
         });
     }
-    let mut hang_watch = HangWatch::new(rt_cfg, method)?;
-    let mut journal = recorder::Journal::create(out)?;
     let t0 = rt::monotonic_ns();
     let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
     let mut restarts = 0u64;

@@ -82,11 +82,24 @@ pub fn node() -> Result<(IpcNode, usize), IpcError> {
     // iceoryx2 warns on every start that no config file exists; the defaults are what we use.
     // IOX2_LOG_LEVEL still overrides.
     set_log_level_from_env_or(LogLevel::Error);
+    catch_stop_signals();
     let cleaned = cleanup_dead_nodes()?;
     let node = NodeBuilder::new()
         .create::<Service>()
         .map_err(port_err("(node)", "create the node"))?;
     Ok((node, cleaned))
+}
+
+/// Installs iceoryx2's handler of SIGINT/SIGTERM now, once per process. iceoryx2 installs it
+/// lazily, at the first `Node::wait`: a process stopped in its start-up (a Ctrl-C right after
+/// `hvs run`, the supervisor stopping a child that is still loading its model) died of the
+/// signal instead of stopping cleanly and writing its files.
+fn catch_stop_signals() {
+    static INSTALLED: std::sync::Once = std::sync::Once::new();
+    // Nothing can have been recorded before the handler existed: the first read consumes nothing.
+    INSTALLED.call_once(|| {
+        take_stop_request();
+    });
 }
 
 /// Removes the resources of nodes whose processes died; how many.
@@ -424,8 +437,8 @@ impl CommandReader {
     }
 }
 
-/// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it; the
-/// first call, or a [`Node`] with its default signal handling, installs it). An uncontended
+/// Whether SIGINT or SIGTERM arrived since the last call (iceoryx2's handler records it;
+/// [`node`] installs it). An uncontended
 /// process-local lock and an atomic swap, no system call, unlike `Node::wait(ZERO)` (a
 /// `nanosleep`): for the control cycle. It consumes the request: the caller must act on `true`.
 pub fn take_stop_request() -> bool {
