@@ -56,6 +56,10 @@ enum Command {
     /// Fault plans (rt-config/faults/*.toml) through the lockstep simulator, each run checked
     /// against the invariants from its telemetry: `run PLAN` or `matrix` (writes matrix.md).
     Faults(cli::faults::Args),
+    /// Check this PC for real-time readiness (PREEMPT_RT, SCHED_FIFO, memory locking, isolated
+    /// CPUs, governor, devices, ...): PASS / WARN / FAIL per check with the fix; exit status 0
+    /// when nothing FAILs. docs/deploy.md walks through the fixes.
+    Doctor(cli::doctor::Args),
     /// The DYNAMIXEL bus by hand, for the wiring check: scan, ping, read, write, move, reboot
     /// (ID, model, firmware, mode, position, temperature, torque, hardware errors).
     Servo(cli::servo::Args),
@@ -89,6 +93,7 @@ fn main() -> std::process::ExitCode {
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),
         Command::Faults(a) => cli::faults::run(a),
+        Command::Doctor(a) => cli::doctor::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

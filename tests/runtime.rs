@@ -105,8 +105,38 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     let _serial = serial();
     let instance = format!("test-run-{}", std::process::id());
     let out = common::tmpdir("rt-run");
-    let status = hvs_run(&instance, 10.0, &out).wait().unwrap();
-    assert!(status.success());
+    let run = hvs_run_command("rt.toml", &instance, 10.0, &out)
+        .stdout(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    assert!(run.status.success());
+    // One status line a second: state, method, SAD, |e|, wake-up, misses, rates.
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with("t ")).collect();
+    assert!((9..=11).contains(&lines.len()), "{stdout}");
+    let states = [
+        "waiting",
+        "servoing",
+        "fallback",
+        "holding",
+        "safe stop",
+        "converged",
+    ];
+    assert!(
+        lines.iter().all(|l| states.iter().any(|s| l.contains(s))),
+        "{stdout}"
+    );
+    let last = lines.last().unwrap();
+    assert!(
+        last.contains("converged") && last.contains("wake p50"),
+        "{stdout}"
+    );
+    assert!(
+        lines[3..].iter().all(|l| l.contains("estimates ibvs")
+            && l.contains("dlbvs")
+            && !l.contains("applied 0/s")),
+        "{stdout}"
+    );
     let s = summary(&out);
     assert_eq!(s["task_completed"], true, "{s}");
     assert_eq!(s["telemetry_lost"], 0);

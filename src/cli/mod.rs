@@ -12,6 +12,7 @@ pub mod basin;
 pub mod bench;
 pub mod calibrate;
 pub mod dataset;
+pub mod doctor;
 pub mod faults;
 mod faults_rt;
 pub mod model_check;

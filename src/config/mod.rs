@@ -18,6 +18,7 @@ mod calibrate;
 mod camera;
 mod controller;
 mod dataset;
+mod doctor;
 mod faults;
 mod robot;
 mod runtime;
@@ -31,6 +32,7 @@ pub use self::controller::{
     InteractionAt, MetricsConfig,
 };
 pub use self::dataset::{AugmentConfig, ConditionedConfig, DatasetConfig, SpiralConfig};
+pub use self::doctor::DoctorConfig;
 pub use self::faults::{
     plan_mode, PlanMode, ProcessFaultConfig, ProcessFaultKind, RtPlanFile, PROCESSES,
 };

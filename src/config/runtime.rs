@@ -100,6 +100,8 @@ pub struct SupervisorConfig {
     /// start) is hung: it is killed and restarted like a crashed one. 0: not watched.
     pub hang_after_ms: f64,
     pub startup_grace_s: f64,
+    /// `hvs run` prints a status line this often (0: never).
+    pub status_every_s: f64,
 }
 
 impl Default for SupervisorConfig {
@@ -111,11 +113,13 @@ impl Default for SupervisorConfig {
             healthy_after_s: 10.0,
             hang_after_ms: 1_000.0,
             startup_grace_s: 10.0,
+            status_every_s: 1.0,
         }
     }
 }
 
 fn check_supervisor(c: &Checker<'_>, s: &SupervisorConfig) -> Result<(), ConfigError> {
+    c.range("supervisor.status_every_s", s.status_every_s, 0.0, 3_600.0)?;
     c.range(
         "supervisor.restart_delay_ms",
         s.restart_delay_ms,

@@ -9,6 +9,7 @@ pub mod bridge;
 pub mod capture;
 pub mod control;
 pub mod fault_log;
+mod hang_watch;
 pub mod infer;
 pub mod instance_lock;
 pub mod invariants;
@@ -19,6 +20,7 @@ pub mod recorder;
 pub mod restart;
 pub mod rt;
 pub mod servo_plant;
+pub mod status;
 pub mod supervisor;
 mod telemetry;
 

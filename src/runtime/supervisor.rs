@@ -8,10 +8,12 @@ use std::path::{Path, PathBuf};
 use std::process::Child as Process;
 use std::time::Duration;
 
+use super::hang_watch::HangWatch;
 use super::process_faults::{Action, ProcessFaults};
 use super::recorder::{self, Recorder, Recording};
 use super::restart::{Backoff, RestartPolicy, Verdict};
 use super::rt;
+use super::status::StatusClock;
 use super::{Runtime, RuntimeError};
 use crate::config::{Actuator, Method};
 use crate::io::report::runtime::RunRecord;
@@ -301,85 +303,6 @@ fn check_children(
     Ok(None)
 }
 
-/// Watches the estimators' output: one that published nothing for `hang_after` (past its
-/// start-up grace) is hung (SIGSTOP, a deadlock, an endless loop) and is killed, so that the
-/// crash path restarts it.
-struct HangWatch {
-    _node: super::ports::IpcNode,
-    /// (child name, service, subscriber, last output time).
-    watched: Vec<(
-        &'static str,
-        String,
-        super::ports::Subscriber<super::ports::EstimateMsg>,
-        u64,
-    )>,
-    hang_after_ns: u64,
-    grace_ns: u64,
-    hangs: u64,
-}
-
-impl HangWatch {
-    fn new(rt_cfg: &Runtime, method: Method) -> Result<Self, RuntimeError> {
-        use super::ports;
-        let (node, _) = ports::node()?;
-        let mut watched = Vec::new();
-        for (child, topic, used) in [
-            ("infer-ibvs", "estimate-ibvs", method.uses_ibvs()),
-            ("infer-dlbvs", "estimate-dlbvs", method.uses_dlbvs()),
-        ] {
-            if !used {
-                continue;
-            }
-            let name = rt_cfg.service(topic);
-            let sub = ports::subscriber(
-                &ports::latest_only::<ports::EstimateMsg>(&node, &name)?,
-                &name,
-            )?;
-            watched.push((child, name, sub, 0));
-        }
-        let s = &rt_cfg.rt.supervisor;
-        Ok(Self {
-            _node: node,
-            watched,
-            hang_after_ns: crate::config::ms_to_ns(s.hang_after_ms),
-            grace_ns: (s.startup_grace_s * 1e9) as u64,
-            hangs: 0,
-        })
-    }
-
-    /// Kills the estimators that have been silent too long.
-    fn check(&mut self, children: &mut [Child]) -> Result<(), RuntimeError> {
-        let now = rt::monotonic_ns();
-        for (child, name, sub, last_ns) in &mut self.watched {
-            while super::ports::receive(sub, name)?.is_some() {
-                *last_ns = now;
-            }
-            if self.hang_after_ns == 0 {
-                continue;
-            }
-            let Some(c) = children
-                .iter_mut()
-                .find(|c| c.name == *child && c.restart_at_ns.is_none())
-            else {
-                continue;
-            };
-            let since = (*last_ns).max(c.started_ns + self.grace_ns);
-            if now > since && now - since > self.hang_after_ns {
-                tracing::warn!(
-                    "run: {} published nothing for {} ms: hung; killing it",
-                    c.name,
-                    (now - (*last_ns).max(c.started_ns)) / 1_000_000
-                );
-                let _ = c.proc.kill();
-                let _ = c.proc.wait();
-                self.hangs += 1;
-                *last_ns = now;
-            }
-        }
-        Ok(())
-    }
-}
-
 /// rt.toml's `[supervisor]` in nanoseconds.
 fn restart_policy(rt_cfg: &Runtime) -> RestartPolicy {
     let s = &rt_cfg.rt.supervisor;
@@ -532,6 +455,7 @@ pub fn run(
     let mut faults = ProcessFaults::new(&rt_cfg.rt.process_faults);
     let mut load = None;
     let mut paused_until_ns = 0u64;
+    let mut status = StatusClock::new(t0, rt_cfg);
     while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
         for action in faults.due(rt::monotonic_ns() - t0) {
             inject(action, &mut tree.0, &mut load, &mut paused_until_ns)?;
@@ -544,7 +468,21 @@ pub fn run(
             recorder.drain(&mut rec)?;
             journal.append(&rec, Some(rt::monotonic_ns()))?;
         }
-        hang_watch.check(&mut tree.0)?;
+        let now = rt::monotonic_ns();
+        let running = |name: &str| {
+            (tree.0.iter())
+                .find(|c| c.name == name && c.restart_at_ns.is_none())
+                .map(|c| c.started_ns)
+        };
+        for hung in hang_watch.check(now, running)? {
+            if let Some(c) = tree.0.iter_mut().find(|c| c.name == hung) {
+                let _ = c.proc.kill();
+                let _ = c.proc.wait();
+            }
+        }
+        if status.due(now) {
+            println!("{}", status.line(now, &rec, &hang_watch.take_counts()));
+        }
         failure = check_children(&exe, &mut tree.0, &mut restarts)?;
         if failure.is_some() {
             break;

@@ -117,6 +117,20 @@ pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
     Ok(cleaned)
 }
 
+/// How many nodes on this machine are dead (their process is gone, their resources are not).
+pub fn dead_nodes() -> Result<usize, IpcError> {
+    set_log_level_from_env_or(LogLevel::Error);
+    let mut dead = 0;
+    let list = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Dead(_) = state {
+            dead += 1;
+        }
+        CallbackProgression::Continue
+    });
+    list.map_err(port_err("(nodes)", "list the nodes"))?;
+    Ok(dead)
+}
+
 /// A node that leaves SIGINT/SIGTERM alone (for a helper thread of a process that has its own).
 pub fn quiet_node() -> Result<IpcNode, IpcError> {
     NodeBuilder::new()
