@@ -204,8 +204,12 @@ fn the_bridge_publishes_servo_state_and_leaves_the_servos_holding_on_sigint() {
     }
     let s = last.expect("servo-state published");
     assert_at_start(&s);
+    // Healthy: not holding, no fault outstanding, no servo error. Not "no bus fault ever": one VM
+    // stall beyond the 5 ms reply margin times out the replies of all four servos of a SYNC READ
+    // (seen once in fresh-clone-check: bus_faults 4, recovered); exact fault counting is tested
+    // with injected faults below.
     assert_eq!(
-        (s.holding, s.bus_faults, s.hardware_error),
+        (s.holding, s.consecutive_faults, s.hardware_error),
         (0, 0, [0; 4]),
         "{s:?}"
     );
