@@ -75,6 +75,8 @@ proptest! {
                         epoch: 1,
                         frame_seq: seq,
                         t_capture_ns: seq * PERIOD_NS,
+                        t_published_ns: seq * PERIOD_NS,
+                        t_received_ns: seq * PERIOD_NS,
                         t_done_ns: seq * PERIOD_NS + 5_000_000,
                         dq_mm: dq,
                         sad,

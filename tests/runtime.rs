@@ -154,9 +154,78 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     assert!(csv.lines().any(|l| l.contains(",dlbvs,dlbvs,preferred,")));
     assert!(csv.lines().any(|l| l.contains(",ibvs,ibvs,preferred,")));
     assert_eq!(&common::read(&out.join("plot.png"))[1..4], b"PNG");
+    assert_eq!(&common::read(&out.join("stages.png"))[1..4], b"PNG");
+    assert_stages_add_up(&csv, &s, &stdout);
     assert!(hvs::runtime::ports::services_of(&instance)
         .unwrap()
         .is_empty());
+}
+
+/// Every applied decision's latency stages (capture, hop, estimate, wait, decide) are there,
+/// none negative, and add up to its capture -> command time within 1 us; the actuator side
+/// reported taking most commands; the summary and the printed table have every stage.
+fn assert_stages_add_up(csv: &str, s: &serde_json::Value, stdout: &str) {
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let stages = [
+        "capture_us",
+        "hop_us",
+        "estimate_us",
+        "wait_us",
+        "decide_us",
+    ]
+    .map(col);
+    let (total, actuator, applied) = (
+        col("capture_to_command_us"),
+        col("command_to_actuator_us"),
+        col("applied"),
+    );
+    let (mut checked, mut actuated) = (0usize, 0usize);
+    for line in lines {
+        let f: Vec<&str> = line.split(',').collect();
+        if f[applied] == "none" {
+            continue;
+        }
+        let v = |k: usize| f[k].parse::<f64>().unwrap();
+        let parts = stages.map(v);
+        assert!(parts.iter().all(|p| *p >= 0.0), "a negative stage: {line}");
+        let sum: f64 = parts.iter().sum();
+        assert!(
+            (sum - v(total)).abs() <= 1.0,
+            "stages {sum} us vs total {} us: {line}",
+            v(total)
+        );
+        assert!(v(total) > 0.0 && v(total) < 200_000.0, "{line}");
+        checked += 1;
+        actuated += usize::from(v(actuator).is_finite() && v(actuator) >= 0.0);
+    }
+    assert!(checked >= 200, "{checked} applied decisions");
+    assert!(
+        actuated * 10 >= checked * 9,
+        "actuator reported {actuated} of {checked}"
+    );
+    for m in ["ibvs", "dlbvs"] {
+        let t = &s["latency_stages_us"][m];
+        for stage in [
+            "capture",
+            "hop",
+            "estimate",
+            "wait",
+            "decide",
+            "capture_to_command",
+            "command_to_actuator",
+        ] {
+            assert!(
+                t[stage]["p99"].as_f64().unwrap() >= t[stage]["p50"].as_f64().unwrap(),
+                "{m} {stage}: {t}"
+            );
+        }
+    }
+    assert!(
+        stdout.contains("latency by stage") && stdout.contains("command_to_actuator"),
+        "{stdout}"
+    );
 }
 
 /// Scenario 3 in real time: actuator noise on every plant cycle, a small knock at 4 s and a hard

@@ -243,6 +243,10 @@ pub fn run(args: RunArgs) -> Result<()> {
     for (m, p50, p99) in &r.capture_to_command_ms {
         println!("capture -> command ({m}): p50 {p50:.2} ms, p99 {p99:.2} ms");
     }
+    if !r.latency_stages_us.is_empty() {
+        println!("latency by stage (applied decisions):");
+        print!("{}", report::stages::stage_table_text(&r.latency_stages_us));
+    }
     println!("outputs in {}", out.display());
     Ok(())
 }

@@ -344,6 +344,8 @@ mod tests {
             epoch: 1,
             frame_seq: seq,
             t_capture_ns: seq * 33 * MS,
+            t_published_ns: seq * 33 * MS,
+            t_received_ns: seq * 33 * MS,
             t_done_ns: seq * 33 * MS + 5 * MS,
             dq_mm: dq,
             sad,

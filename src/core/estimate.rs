@@ -47,6 +47,10 @@ pub struct Estimate {
     pub epoch: u64,
     pub frame_seq: u64,
     pub t_capture_ns: u64,
+    /// When capture published the frame and when the estimator took it (the frame's hop
+    /// between processes; both the capture time in the lockstep loop).
+    pub t_published_ns: u64,
+    pub t_received_ns: u64,
     /// When the estimator finished.
     pub t_done_ns: u64,
     /// The tendon step it proposes.

@@ -203,6 +203,8 @@ mod tests {
             epoch: 1,
             frame_seq: seq,
             t_capture_ns: seq * 1_000,
+            t_published_ns: seq * 1_000,
+            t_received_ns: seq * 1_000,
             t_done_ns: seq * 1_000,
             dq_mm: [0.1, 0.2],
             sad: 0.3,

@@ -457,6 +457,8 @@ mod tests {
             epoch: 1,
             frame_seq: seq,
             t_capture_ns: t_ns,
+            t_published_ns: t_ns,
+            t_received_ns: t_ns,
             t_done_ns: t_ns + 1_000_000,
             dq_mm: dq,
             sad,

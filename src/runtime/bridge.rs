@@ -63,6 +63,8 @@ pub struct Bridge {
     /// The goals sent (the last command's ticks, or what is held).
     goals: [u32; 4],
     last_command_cycle: u64,
+    /// The command the goals came from (its `cycle`; 0: the start pose).
+    goals_cycle: u64,
     recovery: [Recovery; 4],
     /// The hold came from bus faults (the bus may have been cut: check the watchdogs).
     bus_hold: bool,
@@ -90,6 +92,7 @@ impl Bridge {
             reboot_after_ns: d.reboot_after_hardware_error_ms.map(|ms| ms * 1_000_000),
             goals: start_ticks,
             last_command_cycle: 0,
+            goals_cycle: 0,
             recovery: [Recovery::Healthy; 4],
             bus_hold: false,
             watchdog: CommandWatchdog::new(command_max_age_ns),
@@ -99,6 +102,8 @@ impl Bridge {
                 t_ns: 0,
                 q_mm: map.from_ticks(&start_ticks).into(),
                 present_ticks: start_ticks.map(|t| t as i32),
+                command_cycle: 0,
+                t_command_written_ns: 0,
                 hardware_error: [0; 4],
                 holding: 0,
                 command_stale: 0,
@@ -137,7 +142,10 @@ impl Bridge {
             return;
         }
         match self.map.to_ticks(&TendonMm::from(c.q_mm)) {
-            Ok(ticks) => self.goals = ticks,
+            Ok(ticks) => {
+                self.goals = ticks;
+                self.goals_cycle = c.cycle;
+            }
             Err(_) => self.state.refused_commands = self.state.refused_commands.saturating_add(1),
         }
     }
@@ -158,6 +166,11 @@ impl Bridge {
         let goals = [0, 1, 2, 3].map(|k| (self.ids[k], self.goals[k]));
         let write_fault = u32::from(bus.sync_write4(x::GOAL_POSITION, &goals).is_err());
         let t2 = Instant::now();
+        if write_fault == 0 && self.goals_cycle != self.state.command_cycle {
+            // New goals written: the end of their command's command -> actuator stage.
+            self.state.command_cycle = self.goals_cycle;
+            self.state.t_command_written_ns = now_ns + (t2 - t0).as_nanos() as u64;
+        }
         let (faults, unread, alert) = self.read_present(bus);
         let t3 = Instant::now();
         if alert {

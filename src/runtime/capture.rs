@@ -198,6 +198,7 @@ pub fn capture(
             epoch,
             seq,
             t_capture_ns: 0,
+            t_published_ns: 0,
             width_px: camera.width_px,
             height_px: camera.height_px,
             q_mm: q_mm.into(),
@@ -230,6 +231,8 @@ pub fn capture(
                 if fx.delay_ns > 0 {
                     rt::sleep_until_ns(h.t_capture_ns.saturating_add(fx.delay_ns));
                 }
+                // The end of the capture stage (a duplicate keeps the original's stamps).
+                h.t_published_ns = rt::monotonic_ns();
                 Ok::<bool, RuntimeError>(true)
             })?;
             let Some(sent) = sent else {

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use super::ports::{
     self, CommandMsg, CommandWriter, EstimateMsg, PlantStateMsg, ServoStateMsg, TelemetryMsg,
+    ACTUATION_UNKNOWN,
 };
 use super::rt::{self, Periodic};
 use super::telemetry::{self, TelemetryThread};
@@ -88,6 +89,42 @@ impl LatencySummary {
     }
 }
 
+/// When the actuator side took each decision's command: the command -> actuator stage of the
+/// latency (the plant's pick-up, or the servo bridge's SYNC WRITE of the new goals).
+#[derive(Debug, Clone, Copy)]
+struct Actuation {
+    /// The newest decision's command (its cycle and when it was written), until taken.
+    pending: Option<(u64, u64)>,
+    /// Command -> actuator of the newest decision taken ([`ACTUATION_UNKNOWN`] if not yet).
+    newest_ns: u64,
+}
+
+impl Actuation {
+    const fn new() -> Self {
+        Self {
+            pending: None,
+            newest_ns: ACTUATION_UNKNOWN,
+        }
+    }
+
+    /// The actuator side reports the newest command it took (a restarted control's numbers
+    /// start again: a report from before the command was written is not it).
+    fn observe(&mut self, command_cycle: u64, t_taken_ns: u64) {
+        if let Some((cycle, t_command_ns)) = self.pending {
+            if command_cycle >= cycle && t_taken_ns >= t_command_ns {
+                self.newest_ns = t_taken_ns - t_command_ns;
+                self.pending = None;
+            }
+        }
+    }
+
+    /// A new decision's command: returns the previous decision's figure.
+    fn decided(&mut self, cycle: u64, t_command_ns: u64) -> u64 {
+        self.pending = Some((cycle, t_command_ns));
+        std::mem::replace(&mut self.newest_ns, ACTUATION_UNKNOWN)
+    }
+}
+
 /// The wire code of a decision's reason.
 fn reason_code(r: Reason) -> u8 {
     match r {
@@ -115,6 +152,7 @@ pub struct ControlLoop {
     sub_plant: ports::Subscriber<PlantStateMsg>,
     measured_by: Actuator,
     command: CommandWriter,
+    actuation: Actuation,
     telemetry: heapless::spsc::Producer<'static, TelemetryMsg, TELEMETRY_RING>,
     /// Decisions the ring could not take (the publisher thread fell behind).
     pub telemetry_dropped: u64,
@@ -255,6 +293,7 @@ impl ControlLoop {
             sub_plant,
             measured_by: rt_cfg.rt.actuator,
             command,
+            actuation: Actuation::new(),
             telemetry: producer,
             telemetry_dropped: 0,
             _telemetry_thread: thread,
@@ -305,6 +344,8 @@ impl ControlLoop {
             let s = *s.payload();
             self.servo = Some(s);
             if self.measured_by == Actuator::Dynamixel {
+                self.actuation
+                    .observe(s.command_cycle, s.t_command_written_ns);
                 self.task.observe(Measured {
                     q_mm: TendonMm::from(s.q_mm),
                     t_ns: s.t_ns,
@@ -314,6 +355,8 @@ impl ControlLoop {
         while let Some(p) = ports::receive(&self.sub_plant, "plant")? {
             if self.measured_by == Actuator::Sim {
                 let p = p.payload();
+                self.actuation
+                    .observe(p.command_cycle, p.t_command_taken_ns);
                 self.task.observe(Measured {
                     q_mm: TendonMm::from(p.q_servo_mm),
                     t_ns: p.t_ns,
@@ -323,22 +366,34 @@ impl ControlLoop {
         Ok(())
     }
 
-    /// The telemetry of one decision.
-    fn telemetry_of(&self, d: &Decided, woke_ns: u64, latency_ns: u64) -> TelemetryMsg {
+    /// The telemetry of one decision, its command written at `t_command_ns`.
+    fn telemetry_of(
+        &self,
+        d: &Decided,
+        woke_ns: u64,
+        latency_ns: u64,
+        t_command_ns: u64,
+        prev_actuator_ns: u64,
+    ) -> TelemetryMsg {
         let applied = d.decision.applied;
         TelemetryMsg {
             seq: self.decisions,
             t_ns: woke_ns,
             frame_seq: applied.map_or(0, |e| e.frame_seq),
             t_capture_ns: applied.map_or(0, |e| e.t_capture_ns),
+            t_published_ns: applied.map_or(0, |e| e.t_published_ns),
+            t_received_ns: applied.map_or(0, |e| e.t_received_ns),
             t_estimate_done_ns: applied.map_or(0, |e| e.t_done_ns),
+            t_command_ns,
+            prev_actuator_ns,
+            overruns: self.overruns,
             q_target_mm: d.decision.q_mm.into(),
             dq_mm: applied.map_or([0.0; 2], |e| e.dq_mm),
             // When holding, the SAD of the newest frame seen (NaN before any).
             sad: applied.or(self.task.newest()).map_or(f64::NAN, |e| e.sad),
             total_misses: self.task.arbiter().total_misses(),
             wake_latency_ns: latency_ns,
-            cycle_time_ns: rt::monotonic_ns().saturating_sub(woke_ns),
+            cycle_time_ns: t_command_ns.saturating_sub(woke_ns),
             q_measured_mm: self.servo.map_or([f64::NAN; 2], |s| s.q_mm),
             features_found: applied.map_or(0, |e| u8::from(e.features_found)),
             preferred: d.decision.preferred as u8,
@@ -359,14 +414,17 @@ impl ControlLoop {
         }
         self.receive_estimates(woke_ns)?;
         let out = self.task.cycle(woke_ns);
+        let command_cycle = self.cycles + 1;
         self.command.write(CommandMsg {
-            cycle: self.cycles + 1,
+            cycle: command_cycle,
             t_ns: woke_ns,
             q_mm: out.command_mm.into(),
         });
         if let Some(d) = out.decided {
+            let t_command_ns = rt::monotonic_ns();
             self.decisions += 1;
-            let msg = self.telemetry_of(&d, woke_ns, latency_ns);
+            let prev_actuator_ns = self.actuation.decided(command_cycle, t_command_ns);
+            let msg = self.telemetry_of(&d, woke_ns, latency_ns, t_command_ns, prev_actuator_ns);
             if self.telemetry.enqueue(msg).is_err() {
                 self.telemetry_dropped += 1;
             }

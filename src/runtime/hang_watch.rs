@@ -1,9 +1,9 @@
 //! The supervisor's watch on the estimators' output: one that published nothing for
 //! `[supervisor] hang_after_ms` (past its start-up grace) is hung (SIGSTOP, a deadlock, an
 //! endless loop) and is to be killed, so that the crash path restarts it. It also counts the
-//! estimates, for the status line.
+//! estimates and capture's frames, for the status line.
 
-use super::ports::{self, EstimateMsg, IpcNode, Subscriber};
+use super::ports::{self, EstimateMsg, Frame, IpcNode, Subscriber};
 use super::{Runtime, RuntimeError};
 use crate::config::Method;
 
@@ -17,9 +17,49 @@ struct Watched {
     count: u64,
 }
 
+/// Capture's frames by their numbers (the latest-only service may skip some between two looks;
+/// the numbers do not): frames published = newest number - the number at the window's start.
+struct FrameCount {
+    service: String,
+    sub: Subscriber<Frame>,
+    /// The capture run and the newest number seen, and the number the window started at.
+    epoch: u64,
+    newest_seq: u64,
+    window_start_seq: u64,
+}
+
+impl FrameCount {
+    fn take_new(&mut self) -> Result<(), RuntimeError> {
+        while let Some(f) = ports::receive(&self.sub, &self.service)? {
+            let f = f.payload();
+            if f.epoch != self.epoch {
+                // A new capture run numbers from 1: its frames count from its first.
+                (self.epoch, self.window_start_seq) = (f.epoch, f.seq.saturating_sub(1));
+            }
+            self.newest_seq = self.newest_seq.max(f.seq);
+        }
+        Ok(())
+    }
+
+    fn take_count(&mut self) -> u64 {
+        let n = self.newest_seq.saturating_sub(self.window_start_seq);
+        self.window_start_seq = self.newest_seq;
+        n
+    }
+}
+
+/// What the processes published since the last [`HangWatch::take_counts`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Counts {
+    pub frames: u64,
+    /// Per estimator (short names: ibvs, dlbvs).
+    pub estimates: Vec<(&'static str, u64)>,
+}
+
 pub struct HangWatch {
     _node: IpcNode,
     watched: Vec<Watched>,
+    frames: FrameCount,
     hang_after_ns: u64,
     grace_ns: u64,
     /// Estimators found hung.
@@ -50,10 +90,22 @@ impl HangWatch {
                 count: 0,
             });
         }
+        let frames_name = rt_cfg.service("frames");
+        let frames = FrameCount {
+            sub: ports::subscriber(
+                &ports::latest_only::<Frame>(&node, &frames_name)?,
+                &frames_name,
+            )?,
+            service: frames_name,
+            epoch: 0,
+            newest_seq: 0,
+            window_start_seq: 0,
+        };
         let s = &rt_cfg.rt.supervisor;
         Ok(Self {
             _node: node,
             watched,
+            frames,
             hang_after_ns: crate::config::ms_to_ns(s.hang_after_ms),
             grace_ns: (s.startup_grace_s * 1e9) as u64,
             hangs: 0,
@@ -68,6 +120,7 @@ impl HangWatch {
         started_ns: impl Fn(&str) -> Option<u64>,
     ) -> Result<Vec<&'static str>, RuntimeError> {
         let mut hung = Vec::new();
+        self.frames.take_new()?;
         for w in &mut self.watched {
             while ports::receive(&w.sub, &w.service)?.is_some() {
                 w.last_ns = now_ns;
@@ -94,14 +147,18 @@ impl HangWatch {
         Ok(hung)
     }
 
-    /// Estimates per estimator since the last call (short names: ibvs, dlbvs).
-    pub fn take_counts(&mut self) -> Vec<(&'static str, u64)> {
-        self.watched
-            .iter_mut()
-            .map(|w| {
-                let n = std::mem::take(&mut w.count);
-                (w.child.trim_start_matches("infer-"), n)
-            })
-            .collect()
+    /// Frames and estimates per estimator since the last call.
+    pub fn take_counts(&mut self) -> Counts {
+        Counts {
+            frames: self.frames.take_count(),
+            estimates: self
+                .watched
+                .iter_mut()
+                .map(|w| {
+                    let n = std::mem::take(&mut w.count);
+                    (w.child.trim_start_matches("infer-"), n)
+                })
+                .collect(),
+        }
     }
 }

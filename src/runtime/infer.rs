@@ -94,6 +94,7 @@ pub fn infer(
             ports::wait_for_event(&listener, &frames_event, WAKEUP_TIMEOUT)?;
             continue;
         };
+        let t_received_ns = rt::monotonic_ns();
         let frame: &Frame = sample.payload();
         let q = TendonMm::from(frame.q_mm);
         let rgb = frame.rgb();
@@ -126,6 +127,8 @@ pub fn infer(
             epoch: frame.epoch,
             frame_seq: frame.seq,
             t_capture_ns: frame.t_capture_ns,
+            t_published_ns: frame.t_published_ns,
+            t_received_ns,
             t_done_ns: 0,
             dq_mm: [0.0; 2],
             sad: obs.sad,

@@ -31,6 +31,8 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
     // never does) the servos hold the start pose.
     let mut input = CommandInput::new(command_name, COMMAND_BOARD_RETRY_CYCLES);
     let mut last_cycle = 0u64;
+    // The newest command the servos took, and when.
+    let mut taken = (0u64, 0u64);
     let pc = &rt_cfg.rt.plant;
     let start = TendonMm::from(pc.start_q_mm);
     let mut setpoint = start;
@@ -60,6 +62,7 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
                 let cmd = TendonMm::from(c.q_mm);
                 if robot.within_limits(&cmd) {
                     setpoint = cmd;
+                    taken = (c.cycle, rt::monotonic_ns());
                 } else {
                     refused += 1;
                 }
@@ -76,6 +79,8 @@ pub fn plant(rt_cfg: &Runtime, max_cycles: Option<u64>) -> Result<PlantReport, R
             q_mm: pose.q_mm.into(),
             q_rest_mm: pose.q_rest_mm.into(),
             q_servo_mm: q.into(),
+            command_cycle: taken.0,
+            t_command_taken_ns: taken.1,
             command_stale: u32::from(freshness == CommandFreshness::Stale),
             stale_events: watchdog.stale_events as u32,
             refused_commands: refused,

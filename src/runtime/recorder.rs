@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use super::ports::{self, PlantStateMsg, TelemetryMsg};
+use super::ports::{self, PlantStateMsg, TelemetryMsg, ACTUATION_UNKNOWN};
 use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
 use crate::config::Method;
 use crate::core::hybrid::{MethodId, Reason};
@@ -113,6 +113,11 @@ impl Recording {
             _ => 1,
         };
         self.lost += m.seq.saturating_sub(expected);
+        // The sample reports its predecessor's command -> actuator time.
+        if let Some(prev) = self.rows.last_mut().filter(|r| r.seq + 1 == m.seq) {
+            prev.actuator_ns =
+                (m.prev_actuator_ns != ACTUATION_UNKNOWN).then_some(m.prev_actuator_ns);
+        }
         self.rows.push(run_row(&m, self.plant_q_mm));
     }
 }
@@ -145,6 +150,12 @@ fn run_row(m: &TelemetryMsg, plant_q_mm: [f64; 2]) -> RunRow {
         t_ns: m.t_ns,
         frame_seq: m.frame_seq,
         t_capture_ns: m.t_capture_ns,
+        t_published_ns: m.t_published_ns,
+        t_received_ns: m.t_received_ns,
+        t_estimate_done_ns: m.t_estimate_done_ns,
+        t_command_ns: m.t_command_ns,
+        actuator_ns: None,
+        overruns: m.overruns,
         q_target_mm: m.q_target_mm,
         dq_mm: m.dq_mm,
         sad: m.sad,

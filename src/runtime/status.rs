@@ -1,6 +1,7 @@
 //! `hvs run`'s status line, printed once a second from the decisions of the last second and the
 //! estimates the supervisor saw (a pure function of them).
 
+use super::hang_watch::Counts;
 use crate::core::hybrid::{MethodId, Reason};
 use crate::io::report::runtime::RunRow;
 
@@ -17,8 +18,8 @@ pub struct StatusInputs<'a> {
     pub target_q_mm: [f64; 2],
     pub plant_q_mm: [f64; 2],
     pub completion_tolerance_mm: f64,
-    /// Estimates published per estimator in the window.
-    pub estimates: &'a [(&'static str, u64)],
+    /// Frames capture published and estimates per estimator in the window.
+    pub counts: &'a Counts,
 }
 
 /// The controller's state as a word (waiting, servoing, fallback, holding, safe stop, converged).
@@ -66,13 +67,14 @@ pub fn status_line(s: &StatusInputs<'_>) -> String {
     applied_frames.dedup();
     let per_s = |n: usize| n as f64 / s.window_s.max(1e-9);
     let estimates: Vec<String> = s
+        .counts
         .estimates
         .iter()
         .map(|(name, n)| format!("{name} {:.0}/s", per_s(*n as usize)))
         .collect();
     let newest = s.newest;
     format!(
-        "t {:>4.0} s  {:<9}  method {:<5}  SAD {:.4}  |q-q*| {:.4} mm  wake p50 {:.1} p99 {:.1} max {:.1} us  misses {}  decisions {:.0}/s  applied {:.0}/s  estimates {}",
+        "t {:>4.0} s  {:<9}  method {:<5}  SAD {:.4}  |q-q*| {:.4} mm  wake p50 {:.1} p99 {:.1} max {:.1} us  overruns {}  misses {}  frames {:.0}/s  decisions {:.0}/s  applied {:.0}/s  estimates {}",
         s.elapsed_s,
         state(newest, error_mm, s.completion_tolerance_mm),
         method_name(newest.and_then(|r| r.applied)),
@@ -81,7 +83,9 @@ pub fn status_line(s: &StatusInputs<'_>) -> String {
         quantile(&wake_ns, 0.5) as f64 * 1e-3,
         quantile(&wake_ns, 0.99) as f64 * 1e-3,
         wake_ns.last().copied().unwrap_or(0) as f64 * 1e-3,
+        newest.map_or(0, |r| r.overruns),
         newest.map_or(0, |r| r.total_misses),
+        per_s(s.counts.frames as usize),
         per_s(s.window.len()),
         per_s(applied_frames.len()),
         if estimates.is_empty() { "-".to_string() } else { estimates.join(", ") },
@@ -123,7 +127,7 @@ impl StatusClock {
         &mut self,
         now_ns: u64,
         rec: &super::recorder::Recording,
-        estimates: &[(&'static str, u64)],
+        counts: &Counts,
     ) -> String {
         let window_s = (now_ns - (self.next_ns - self.every_ns)) as f64 * 1e-9;
         let first = self.first_row.min(rec.rows.len());
@@ -135,7 +139,7 @@ impl StatusClock {
             target_q_mm: self.target_q_mm,
             plant_q_mm: rec.plant_q_mm,
             completion_tolerance_mm: self.completion_tolerance_mm,
-            estimates,
+            counts,
         });
         self.first_row = rec.rows.len();
         self.next_ns = now_ns + self.every_ns;
@@ -153,6 +157,12 @@ mod tests {
             t_ns: seq * 33_000_000,
             frame_seq,
             t_capture_ns: 0,
+            t_published_ns: 0,
+            t_received_ns: 0,
+            t_estimate_done_ns: 0,
+            t_command_ns: 0,
+            actuator_ns: None,
+            overruns: 3,
             q_target_mm: [0.0; 2],
             dq_mm: [0.0; 2],
             sad: 0.25,
@@ -172,7 +182,7 @@ mod tests {
     fn inputs<'a>(
         rows: &'a [RunRow],
         plant_q_mm: [f64; 2],
-        estimates: &'a [(&'static str, u64)],
+        counts: &'a Counts,
     ) -> StatusInputs<'a> {
         StatusInputs {
             elapsed_s: 3.0,
@@ -182,7 +192,7 @@ mod tests {
             target_q_mm: [0.0, 0.0],
             plant_q_mm,
             completion_tolerance_mm: 0.05,
-            estimates,
+            counts,
         }
     }
 
@@ -203,21 +213,27 @@ mod tests {
         let rows: Vec<RunRow> = (1..=30)
             .map(|i| row(i, i.div_ceil(2), Reason::Preferred, i * 1000))
             .collect();
-        let line = status_line(&inputs(&rows, [0.2, -0.1], &[("ibvs", 30), ("dlbvs", 29)]));
+        let counts = Counts {
+            frames: 31,
+            estimates: vec![("ibvs", 30), ("dlbvs", 29)],
+        };
+        let line = status_line(&inputs(&rows, [0.2, -0.1], &counts));
         for part in [
             "servoing",
             "method ibvs",
             "SAD 0.2500",
             "|q-q*| 0.2000 mm",
             "wake p50 15.0 p99 30.0 max 30.0 us",
+            "overruns 3",
             "misses 2",
+            "frames 31/s",
             "decisions 30/s",
             "applied 15/s",
             "estimates ibvs 30/s, dlbvs 29/s",
         ] {
             assert!(line.contains(part), "{part:?} not in {line:?}");
         }
-        let empty = status_line(&inputs(&[], [1.0, 0.0], &[]));
+        let empty = status_line(&inputs(&[], [1.0, 0.0], &Counts::default()));
         assert!(
             empty.contains("waiting") && empty.contains("estimates -"),
             "{empty}"

@@ -426,6 +426,9 @@ impl LockstepRun<'_> {
             epoch: SIM_EPOCH,
             frame_seq: self.frame_seq,
             t_capture_ns: record.t_ns,
+            // No process hop in the lockstep loop: the frame is "published" as it is taken.
+            t_published_ns: record.t_ns,
+            t_received_ns: record.t_ns,
             t_done_ns: record.t_ns,
             dq_mm: [0.0; 2],
             sad: obs.sad,

@@ -348,6 +348,10 @@ fn end_to_end(runtime: &Runtime, duration_s: f64) -> Result<Value> {
     for (method, p50, p99) in &record.capture_to_command_ms {
         println!("end-to-end capture -> command, {method}: p50 {p50:.1} ms, p99 {p99:.1} ms");
     }
+    print!(
+        "{}",
+        report::stages::stage_table_text(&record.latency_stages_us)
+    );
     let _ = std::fs::remove_dir_all(&dir);
     Ok(json!({
         "duration_s": duration_s,
@@ -357,6 +361,7 @@ fn end_to_end(runtime: &Runtime, duration_s: f64) -> Result<Value> {
             .iter()
             .map(|(m, p50, p99)| json!({ "method": m, "p50": p50, "p99": p99 }))
             .collect::<Vec<_>>(),
+        "latency_stages_us": record.latency_stages_us,
     }))
 }
 

@@ -12,14 +12,14 @@ use crate::sim::lockstep::TelemetryRow;
 use crate::sim::runs::RunResult;
 
 /// Candidate system fonts for plot text (Debian: `fonts-dejavu-core`).
-const FONT_PATHS: &[&str] = &[
+pub(super) const FONT_PATHS: &[&str] = &[
     "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
     "/usr/share/fonts/TTF/DejaVuSans.ttf",
     "/usr/share/fonts/dejavu/DejaVuSans.ttf",
 ];
 
 /// Registers the first usable system font with plotters, once; false when there is none.
-fn ensure_font() -> bool {
+pub(super) fn ensure_font() -> bool {
     static FONT: OnceLock<bool> = OnceLock::new();
     *FONT.get_or_init(|| {
         FONT_PATHS.iter().any(|path| {
@@ -32,7 +32,7 @@ fn ensure_font() -> bool {
 }
 
 /// A plotters error, kept as the cause.
-type PlotCause = Box<dyn std::error::Error + Send + Sync + 'static>;
+pub(super) type PlotCause = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 fn boxed<E: std::error::Error + Send + Sync + 'static>(e: E) -> PlotCause {
     Box::new(e)

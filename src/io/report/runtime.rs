@@ -20,6 +20,16 @@ pub struct RunRow {
     /// Frame of the applied estimate (0 when holding).
     pub frame_seq: u64,
     pub t_capture_ns: u64,
+    /// The applied frame published and taken, its estimate done, the command written (ns; 0
+    /// when holding): the latency stages (`stages`).
+    pub t_published_ns: u64,
+    pub t_received_ns: u64,
+    pub t_estimate_done_ns: u64,
+    pub t_command_ns: u64,
+    /// Command -> actuator, where the actuator side reported taking the command.
+    pub actuator_ns: Option<u64>,
+    /// The control loop's overruns so far.
+    pub overruns: u64,
     /// The setpoint the decision leads to, and the step applied (0 when holding).
     pub q_target_mm: [f64; 2],
     pub dq_mm: [f64; 2],
@@ -71,6 +81,9 @@ pub struct RunRecord {
     pub completion_tolerance_mm: f64,
     /// Capture -> decision latency of applied estimates per method (ms): p50, p99.
     pub capture_to_command_ms: Vec<(String, f64, f64)>,
+    /// The same latency by stage, per method: p50 / p99 / max (us) of capture, hop, estimate,
+    /// wait, decide, their total capture_to_command, and command_to_actuator.
+    pub latency_stages_us: super::stages::StageTable,
     /// Table 2 metrics, defined as in `hvs sim`: `final_q_error_mm` is |q - q*|inf of the pose
     /// the run ends in (here the plant's final rest pose), `task_completed` whether it is
     /// within the completion tolerance. One value per name: nothing else in the record is
@@ -104,7 +117,9 @@ pub struct RunFiles<'a> {
 
 pub const RUN_TELEMETRY_HEADER: &str = "seq,t_s,frame_seq,capture_to_decision_ms,q1_mm,q2_mm,\
 dq1_mm,dq2_mm,sad,features_found,preferred,applied,reason,total_misses,wake_latency_us,\
-cycle_time_us,q1_plant_mm,q2_plant_mm,q1_measured_mm,q2_measured_mm,servo_holding";
+cycle_time_us,q1_plant_mm,q2_plant_mm,q1_measured_mm,q2_measured_mm,servo_holding,\
+capture_us,hop_us,estimate_us,wait_us,decide_us,capture_to_command_us,command_to_actuator_us,\
+overruns";
 
 fn method_name(m: Option<MethodId>) -> &'static str {
     m.map_or("none", MethodId::name)
@@ -129,8 +144,10 @@ pub fn run_telemetry_csv(rows: &[RunRow]) -> String {
 
 /// One line of `telemetry.csv` (times relative to `t_first_ns`, the run's first decision).
 pub fn run_telemetry_row(r: &RunRow, t_first_ns: u64) -> String {
+    let stages = super::stages::StageRow::of(r);
+    let stage = |k: usize| stages.map_or(f64::NAN, |s| s.stages_us[k]);
     format!(
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
+        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
         r.seq,
         r.t_ns.saturating_sub(t_first_ns) as f64 * 1e-9,
         r.frame_seq,
@@ -152,6 +169,16 @@ pub fn run_telemetry_row(r: &RunRow, t_first_ns: u64) -> String {
         r.q_measured_mm[0],
         r.q_measured_mm[1],
         u8::from(r.servo_holding),
+        stage(0),
+        stage(1),
+        stage(2),
+        stage(3),
+        stage(4),
+        stages.map_or(f64::NAN, |s| s.capture_to_command_us),
+        stages
+            .and_then(|s| s.command_to_actuator_us)
+            .unwrap_or(f64::NAN),
+        r.overruns,
     )
 }
 
@@ -229,6 +256,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         final_plant_q_mm: f.final_plant_q_mm,
         completion_tolerance_mm: m.completion_tolerance_mm,
         capture_to_command_ms: latency_per_method(f.rows),
+        latency_stages_us: super::stages::stage_table(f.rows),
         metrics,
         control_timing,
     };
@@ -249,5 +277,8 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
             .collect(),
     };
     plot_runs(&out.join("plot.png"), "hvs run", &[run])?;
+    if !record.latency_stages_us.is_empty() {
+        super::stages::plot_stages(&out.join("stages.png"), &record.latency_stages_us)?;
+    }
     Ok(record)
 }

@@ -21,6 +21,9 @@ pub struct Frame {
     pub seq: u64,
     /// Monotonic capture time (CLOCK_MONOTONIC, ns).
     pub t_capture_ns: u64,
+    /// When capture handed the frame to the service (CLOCK_MONOTONIC, ns): capture time to
+    /// here is the capture stage of the latency.
+    pub t_published_ns: u64,
     pub width_px: u32,
     pub height_px: u32,
     /// Tendon configuration when the frame was taken (plant state or servo readback): the IBVS
@@ -54,6 +57,8 @@ pub struct EstimateMsg {
     pub epoch: u64,
     pub frame_seq: u64,
     pub t_capture_ns: u64,
+    pub t_published_ns: u64,
+    pub t_received_ns: u64,
     pub t_done_ns: u64,
     pub dq_mm: [f64; 2],
     pub sad: f64,
@@ -70,6 +75,8 @@ impl From<&Estimate> for EstimateMsg {
             epoch: e.epoch,
             frame_seq: e.frame_seq,
             t_capture_ns: e.t_capture_ns,
+            t_published_ns: e.t_published_ns,
+            t_received_ns: e.t_received_ns,
             t_done_ns: e.t_done_ns,
             dq_mm: e.dq_mm,
             sad: e.sad,
@@ -107,6 +114,8 @@ impl TryFrom<&EstimateMsg> for Estimate {
             epoch: m.epoch,
             frame_seq: m.frame_seq,
             t_capture_ns: m.t_capture_ns,
+            t_published_ns: m.t_published_ns,
+            t_received_ns: m.t_received_ns,
             t_done_ns: m.t_done_ns,
             dq_mm: m.dq_mm,
             sad: m.sad,
@@ -130,6 +139,9 @@ pub struct PlantStateMsg {
     /// What the servos' encoders read (the servo output, without noise and impacts): the
     /// actuator state the control loop's guard compares its command with.
     pub q_servo_mm: [f64; 2],
+    /// The newest command the servos took (its `cycle`) and when they took it (ns).
+    pub command_cycle: u64,
+    pub t_command_taken_ns: u64,
     /// 1 while the plant holds because the newest command is older than `command_max_age_ms`.
     pub command_stale: u32,
     /// Times the command went stale so far, and commands refused (non-finite or out of limits).
@@ -157,6 +169,9 @@ pub struct ServoStateMsg {
     /// The tendon displacements the servos' Present Positions give.
     pub q_mm: [f64; 2],
     pub present_ticks: [i32; 4],
+    /// The newest command written to the servos (its `cycle`) and when its SYNC WRITE ended.
+    pub command_cycle: u64,
+    pub t_command_written_ns: u64,
     /// Hardware Error Status per servo (0: none).
     pub hardware_error: [u8; 4],
     /// 1 while the bridge holds the last command (a servo fault, too many bus faults, or a
@@ -194,7 +209,17 @@ pub struct TelemetryMsg {
     /// Frame of the newest estimate at the decision (0 if none yet).
     pub frame_seq: u64,
     pub t_capture_ns: u64,
+    /// The applied estimate's frame: published by capture, taken by the estimator, estimated;
+    /// then the command written (CLOCK_MONOTONIC ns; 0 when holding). The latency stages.
+    pub t_published_ns: u64,
+    pub t_received_ns: u64,
     pub t_estimate_done_ns: u64,
+    pub t_command_ns: u64,
+    /// The previous decision's command -> actuator time (plant pick-up or SYNC WRITE done;
+    /// [`ACTUATION_UNKNOWN`] when the actuator side has not reported it).
+    pub prev_actuator_ns: u64,
+    /// Cycles woken later than one period so far.
+    pub overruns: u64,
     /// The setpoint the decision leads to, and the step applied (0 when holding).
     pub q_target_mm: [f64; 2],
     pub dq_mm: [f64; 2],
@@ -217,12 +242,16 @@ pub struct TelemetryMsg {
     pub _reserved: [u8; 3],
 }
 
+/// [`TelemetryMsg::prev_actuator_ns`] of a decision the actuator side has not reported taking.
+pub const ACTUATION_UNKNOWN: u64 = u64::MAX;
+
 /// The header of a frame (everything but the pixels).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameHeader {
     pub epoch: u64,
     pub seq: u64,
     pub t_capture_ns: u64,
+    pub t_published_ns: u64,
     pub width_px: u32,
     pub height_px: u32,
     pub q_mm: [f64; 2],
@@ -252,6 +281,8 @@ mod tests {
             epoch: 3,
             frame_seq: 7,
             t_capture_ns: 100,
+            t_published_ns: 120,
+            t_received_ns: 130,
             t_done_ns: 250,
             dq_mm: [0.25, -0.5],
             sad: 0.07,

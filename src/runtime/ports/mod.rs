@@ -16,7 +16,7 @@ mod messages;
 
 pub use self::messages::{
     check_frame_size, BadEstimate, CommandMsg, EstimateMsg, Frame, FrameHeader, PlantStateMsg,
-    ServoStateMsg, TelemetryMsg, FRAME_CAPACITY_BYTES,
+    ServoStateMsg, TelemetryMsg, ACTUATION_UNKNOWN, FRAME_CAPACITY_BYTES,
 };
 
 /// The service variant of every port: inter-process shared memory.
@@ -515,6 +515,7 @@ pub fn publish_frame<E: From<IpcError>>(
         core::ptr::addr_of_mut!((*frame).epoch).write(header.epoch);
         core::ptr::addr_of_mut!((*frame).seq).write(header.seq);
         core::ptr::addr_of_mut!((*frame).t_capture_ns).write(header.t_capture_ns);
+        core::ptr::addr_of_mut!((*frame).t_published_ns).write(header.t_published_ns);
         core::ptr::addr_of_mut!((*frame).width_px).write(header.width_px);
         core::ptr::addr_of_mut!((*frame).height_px).write(header.height_px);
         core::ptr::addr_of_mut!((*frame).q_mm).write(header.q_mm);
