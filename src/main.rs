@@ -50,6 +50,9 @@ enum Command {
     /// Launch and supervise plant, capture, the estimators and control as separate processes;
     /// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
     Run(cli::runtime::RunArgs),
+    /// Follow a running `hvs run` from another terminal, read-only: its status each second (or
+    /// a live terminal view); ends with the run.
+    Monitor(cli::monitor::Args),
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate(cli::calibrate::Args),
@@ -89,6 +92,7 @@ fn main() -> std::process::ExitCode {
         Command::Infer(a) => cli::runtime::infer(a),
         Command::Control(a) => cli::runtime::control(a),
         Command::Run(a) => cli::runtime::run(a),
+        Command::Monitor(a) => cli::monitor::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),

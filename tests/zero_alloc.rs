@@ -58,10 +58,70 @@ static ALLOC: Counting = Counting;
 
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing() {
+    control_cycles_allocate_nothing("test-alloc", false);
+}
+
+/// The same with `hvs monitor` attached to the loop's telemetry from another process: the loop
+/// still allocates nothing, and the monitor sees every decision.
+#[test]
+fn ten_thousand_control_cycles_allocate_nothing_with_a_monitor_attached() {
+    control_cycles_allocate_nothing("test-alloc-mon", true);
+}
+
+/// `hvs monitor` of `instance`, its stdout read line by line on a thread.
+struct Monitor {
+    child: std::process::Child,
+    lines: std::sync::mpsc::Receiver<String>,
+}
+
+impl Monitor {
+    fn attach(instance: &str) -> Self {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+            .args(["monitor", "--instance", instance, "--wait-s", "10"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in stdout.lines().map_while(Result::ok) {
+                let _ = tx.send(line);
+            }
+        });
+        let m = Self { child, lines };
+        let first = m.lines.recv_timeout(std::time::Duration::from_secs(20));
+        assert!(
+            first.as_deref().is_ok_and(|l| l.contains("attached")),
+            "{first:?}"
+        );
+        m
+    }
+
+    /// Its last line once it exited by itself (the loop's telemetry publisher went away).
+    fn end(mut self) -> String {
+        let t0 = std::time::Instant::now();
+        let status = loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                break s;
+            }
+            assert!(
+                t0.elapsed().as_secs() < 10,
+                "the monitor did not end with the loop"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        };
+        assert!(status.success(), "{status}");
+        self.lines.try_iter().last().unwrap_or_default()
+    }
+}
+
+fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/rt.toml");
     let mut runtime = Runtime::load(&file).unwrap();
-    runtime.rt.instance = format!("test-alloc-{}", std::process::id());
+    runtime.rt.instance = format!("{tag}-{}", std::process::id());
     let mut lp = ControlLoop::new(&runtime, hvs::config::Method::Hvs).unwrap();
+    let monitor = with_monitor.then(|| Monitor::attach(&runtime.rt.instance));
 
     let (node, _) = ports::node().unwrap();
     let ibvs = ports::latest_only::<EstimateMsg>(&node, &runtime.service("estimate-ibvs")).unwrap();
@@ -153,6 +213,16 @@ fn ten_thousand_control_cycles_allocate_nothing() {
     assert!(decisions >= 300, "the loop decided {decisions} times");
     assert_eq!(lp.telemetry_dropped, 0);
     assert_eq!(counted, 0, "allocations inside 10,000 control cycles");
+    if let Some(m) = monitor {
+        drop(lp);
+        let last = m.end();
+        assert!(
+            last.contains(&format!(
+                "the run ended ({decisions} decisions seen, 0 lost)"
+            )),
+            "{last}"
+        );
+    }
 }
 
 /// `hvs plant --serial` of rt-dynamixel.toml, killed when dropped.

@@ -16,6 +16,7 @@ pub mod doctor;
 pub mod faults;
 mod faults_rt;
 pub mod model_check;
+pub mod monitor;
 pub mod render;
 pub mod report;
 pub mod runtime;

@@ -3,7 +3,7 @@
 //! endless loop) and is to be killed, so that the crash path restarts it. It also counts the
 //! estimates and capture's frames, for the status line.
 
-use super::ports::{self, EstimateMsg, Frame, IpcNode, Subscriber};
+use super::ports::{self, EstimateMsg, Frame, IpcNode, Opening, PubSub, Subscriber};
 use super::{Runtime, RuntimeError};
 use crate::config::Method;
 
@@ -59,16 +59,34 @@ pub struct Counts {
 pub struct HangWatch {
     _node: IpcNode,
     watched: Vec<Watched>,
-    frames: FrameCount,
+    /// None when attached to a run without capture.
+    frames: Option<FrameCount>,
     hang_after_ns: u64,
     grace_ns: u64,
     /// Estimators found hung.
     pub hangs: u64,
 }
 
+/// The latest-only service `name`, opened as `opening` says (None: an observer found none).
+fn latest_only<T: ports::ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &IpcNode,
+    name: &str,
+    opening: Opening,
+) -> Result<Option<PubSub<T>>, RuntimeError> {
+    Ok(match opening {
+        Opening::OrCreate => Some(ports::latest_only::<T>(node, name)?),
+        Opening::Existing => ports::existing::<T>(node, name)?,
+    })
+}
+
 impl HangWatch {
-    pub fn new(rt_cfg: &Runtime, method: Method) -> Result<Self, RuntimeError> {
-        let (node, _) = ports::node()?;
+    /// The watch of `method`'s estimators; as an observer (`Opening::Existing`) it only counts
+    /// what the services that exist carry.
+    pub fn new(rt_cfg: &Runtime, method: Method, opening: Opening) -> Result<Self, RuntimeError> {
+        let node = match opening {
+            Opening::OrCreate => ports::node()?.0,
+            Opening::Existing => ports::observer_node()?,
+        };
         let mut watched = Vec::new();
         for (child, topic, used) in [
             ("infer-ibvs", "estimate-ibvs", method.uses_ibvs()),
@@ -78,10 +96,10 @@ impl HangWatch {
                 continue;
             }
             let service = rt_cfg.service(topic);
-            let sub = ports::subscriber(
-                &ports::latest_only::<EstimateMsg>(&node, &service)?,
-                &service,
-            )?;
+            let Some(factory) = latest_only::<EstimateMsg>(&node, &service, opening)? else {
+                continue;
+            };
+            let sub = ports::subscriber(&factory, &service)?;
             watched.push(Watched {
                 child,
                 service,
@@ -91,15 +109,15 @@ impl HangWatch {
             });
         }
         let frames_name = rt_cfg.service("frames");
-        let frames = FrameCount {
-            sub: ports::subscriber(
-                &ports::latest_only::<Frame>(&node, &frames_name)?,
-                &frames_name,
-            )?,
-            service: frames_name,
-            epoch: 0,
-            newest_seq: 0,
-            window_start_seq: 0,
+        let frames = match latest_only::<Frame>(&node, &frames_name, opening)? {
+            Some(factory) => Some(FrameCount {
+                sub: ports::subscriber(&factory, &frames_name)?,
+                service: frames_name,
+                epoch: 0,
+                newest_seq: 0,
+                window_start_seq: 0,
+            }),
+            None => None,
         };
         let s = &rt_cfg.rt.supervisor;
         Ok(Self {
@@ -120,7 +138,9 @@ impl HangWatch {
         started_ns: impl Fn(&str) -> Option<u64>,
     ) -> Result<Vec<&'static str>, RuntimeError> {
         let mut hung = Vec::new();
-        self.frames.take_new()?;
+        if let Some(f) = &mut self.frames {
+            f.take_new()?;
+        }
         for w in &mut self.watched {
             while ports::receive(&w.sub, &w.service)?.is_some() {
                 w.last_ns = now_ns;
@@ -150,7 +170,7 @@ impl HangWatch {
     /// Frames and estimates per estimator since the last call.
     pub fn take_counts(&mut self) -> Counts {
         Counts {
-            frames: self.frames.take_count(),
+            frames: self.frames.as_mut().map_or(0, FrameCount::take_count),
             estimates: self
                 .watched
                 .iter_mut()

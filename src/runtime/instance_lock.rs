@@ -53,6 +53,33 @@ pub fn acquire(instance: &str) -> Result<InstanceLock, RuntimeError> {
     Ok(InstanceLock { _file: file, path })
 }
 
+/// The process holding the lock of `instance`, if one does: read from `/proc/locks`, so an
+/// observer (`hvs monitor`) never takes the lock itself (a run starting in that instant would
+/// be refused).
+pub fn holder(instance: &str) -> Option<u32> {
+    use std::os::unix::fs::MetadataExt;
+    let meta = std::fs::metadata(lock_path(instance)).ok()?;
+    let dev = format!(
+        "{:02x}:{:02x}:{}",
+        libc::major(meta.dev()),
+        libc::minor(meta.dev()),
+        meta.ino()
+    );
+    let locks = std::fs::read_to_string("/proc/locks").ok()?;
+    holder_in(&locks, &dev)
+}
+
+/// The pid of the `FLOCK` on the file `dev` (`major:minor:inode`, as `/proc/locks` writes it).
+fn holder_in(locks: &str, dev: &str) -> Option<u32> {
+    locks.lines().find_map(|line| {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        // "1: FLOCK  ADVISORY  WRITE 2715 fe:00:10014749 0 EOF" (blocked waiters start "->").
+        (f.len() >= 6 && f[1] == "FLOCK" && f[5] == dev)
+            .then(|| f[4].parse().ok())
+            .flatten()
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -69,8 +96,23 @@ mod tests {
             text.contains(&name) && text.contains(&std::process::id().to_string()),
             "{text}"
         );
+        assert_eq!(holder(&name), Some(std::process::id()));
         drop(first);
+        assert_eq!(holder(&name), None);
         let again = acquire(&name).unwrap();
         let _ = std::fs::remove_file(&again.path);
+    }
+
+    #[test]
+    fn the_holder_is_read_from_proc_locks_lines() {
+        let locks = "1: POSIX  ADVISORY  WRITE 77 fe:00:10 0 EOF\n\
+                     2: FLOCK  ADVISORY  WRITE 2715 fe:00:10014749 0 EOF\n";
+        assert_eq!(holder_in(locks, "fe:00:10014749"), Some(2715));
+        assert_eq!(
+            holder_in(locks, "fe:00:10"),
+            None,
+            "a POSIX lock is not ours"
+        );
+        assert_eq!(holder_in(locks, "fe:00:1"), None);
     }
 }

@@ -13,6 +13,8 @@ mod hang_watch;
 pub mod infer;
 pub mod instance_lock;
 pub mod invariants;
+pub mod monitor;
+pub mod monitor_view;
 pub mod plant;
 pub mod ports;
 pub mod process_faults;
@@ -100,6 +102,8 @@ pub enum RuntimeError {
         lock: std::path::PathBuf,
         holder_pid: String,
     },
+    #[error("no run of instance `{instance}` to monitor: its telemetry service did not appear within {waited_s} s (start `hvs run`, or pass its --instance and --config)")]
+    NothingToMonitor { instance: String, waited_s: f64 },
     /// SIGINT or SIGTERM came while the services were being opened (iceoryx2 then gives up the
     /// open with an interrupt); nothing had started.
     #[error("stopped by SIGINT/SIGTERM while opening the services, before any process started")]

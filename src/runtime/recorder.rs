@@ -177,10 +177,12 @@ pub struct Recorder {
     _node: ports::IpcNode,
     telemetry_name: String,
     plant_name: String,
+    telemetry_service: ports::PubSub<TelemetryMsg>,
     telemetry: ports::Subscriber<TelemetryMsg>,
-    plant: ports::Subscriber<PlantStateMsg>,
-    _events: ports::EventService,
-    listener: ports::Listener,
+    /// None when attached to a run whose plant service is not there.
+    plant: Option<ports::Subscriber<PlantStateMsg>>,
+    /// None when attached to a run without the wake-up service (then it polls).
+    wakeup: Option<(ports::EventService, ports::Listener)>,
     event_name: String,
 }
 
@@ -197,24 +199,62 @@ impl Recorder {
         let plant_name = rt_cfg.service("plant");
         let telemetry_service =
             ports::queued::<TelemetryMsg>(&node, &telemetry_name, rt_cfg.rt.telemetry_depth)?;
-        let telemetry = ports::subscriber(&telemetry_service, &telemetry_name)?;
-        let plant = ports::subscriber(
-            &ports::latest_only::<PlantStateMsg>(&node, &plant_name)?,
-            &plant_name,
-        )?;
+        let plant = ports::latest_only::<PlantStateMsg>(&node, &plant_name)?;
         let events = ports::wakeup(&node, &telemetry_name)?;
+        Self::with(node, rt_cfg, telemetry_service, Some(plant), Some(events))
+    }
+
+    /// Attaches to a running instance as one more subscriber, creating nothing and cleaning
+    /// nothing up (`hvs monitor`); None while its telemetry service does not exist.
+    pub fn attach(rt_cfg: &Runtime) -> Result<Option<Self>, RuntimeError> {
+        let node = ports::observer_node()?;
+        let telemetry_name = rt_cfg.service("telemetry");
+        let Some(telemetry_service) = ports::existing::<TelemetryMsg>(&node, &telemetry_name)?
+        else {
+            return Ok(None);
+        };
+        let plant = ports::existing::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
+        let events = ports::existing_wakeup(&node, &telemetry_name)?;
+        Self::with(node, rt_cfg, telemetry_service, plant, events).map(Some)
+    }
+
+    fn with(
+        node: ports::IpcNode,
+        rt_cfg: &Runtime,
+        telemetry_service: ports::PubSub<TelemetryMsg>,
+        plant: Option<ports::PubSub<PlantStateMsg>>,
+        events: Option<ports::EventService>,
+    ) -> Result<Self, RuntimeError> {
+        let telemetry_name = rt_cfg.service("telemetry");
+        let plant_name = rt_cfg.service("plant");
         let event_name = ports::wakeup_name(&telemetry_name);
-        let listener = ports::listener(&events, &event_name)?;
+        let telemetry = ports::subscriber(&telemetry_service, &telemetry_name)?;
+        let plant = match plant {
+            Some(p) => Some(ports::subscriber(&p, &plant_name)?),
+            None => None,
+        };
+        let wakeup = match events {
+            Some(e) => {
+                let listener = ports::listener(&e, &event_name)?;
+                Some((e, listener))
+            }
+            None => None,
+        };
         Ok(Self {
             _node: node,
             telemetry_name,
             plant_name,
+            telemetry_service,
             telemetry,
             plant,
-            _events: events,
-            listener,
+            wakeup,
             event_name,
         })
+    }
+
+    /// Publishers of telemetry connected now (a control process's telemetry thread).
+    pub fn telemetry_publishers(&self) -> usize {
+        ports::publishers(&self.telemetry_service)
     }
 
     /// Whether no SIGINT/SIGTERM reached the recorder.
@@ -225,17 +265,25 @@ impl Recorder {
     /// Blocks until the control loop's telemetry thread announces samples, or a short timeout
     /// (which bounds how late a crashed child or SIGINT is noticed).
     pub fn wait(&self) -> Result<(), RuntimeError> {
-        Ok(ports::wait_for_event(
-            &self.listener,
-            &self.event_name,
-            WAKEUP_TIMEOUT,
-        )?)
+        match &self.wakeup {
+            Some((_, listener)) => Ok(ports::wait_for_event(
+                listener,
+                &self.event_name,
+                WAKEUP_TIMEOUT,
+            )?),
+            None => {
+                std::thread::sleep(WAKEUP_TIMEOUT);
+                Ok(())
+            }
+        }
     }
 
     /// Takes everything that arrived into `rec`.
     pub fn drain(&self, rec: &mut Recording) -> Result<(), RuntimeError> {
-        while let Some(s) = ports::receive(&self.plant, &self.plant_name)? {
-            rec.plant_q_mm = s.q_rest_mm;
+        if let Some(plant) = &self.plant {
+            while let Some(s) = ports::receive(plant, &self.plant_name)? {
+                rec.plant_q_mm = s.q_rest_mm;
+            }
         }
         while let Some(s) = ports::receive(&self.telemetry, &self.telemetry_name)? {
             rec.push(*s.payload());

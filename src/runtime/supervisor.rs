@@ -416,7 +416,12 @@ pub fn run(
     // Every service this process uses is opened before the first child starts: a stop request
     // after that point ends the run through the one path below, which stops and records.
     let (recorder, mut hang_watch) = Recorder::open(rt_cfg)
-        .and_then(|r| Ok((r, HangWatch::new(rt_cfg, method)?)))
+        .and_then(|r| {
+            Ok((
+                r,
+                HangWatch::new(rt_cfg, method, super::ports::Opening::OrCreate)?,
+            ))
+        })
         .map_err(|source| match super::ports::take_stop_request() {
             true => RuntimeError::StoppedWhileStarting {
                 source: Box::new(source),

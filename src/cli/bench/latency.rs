@@ -49,6 +49,10 @@ pub struct Args {
     /// samplers of the same machine differ in late cycles.
     #[arg(long)]
     pub no_aa: bool,
+    /// Attach `hvs monitor` (another process, one more telemetry subscriber) to the loop while
+    /// it is measured: the figures with and without it show whether an observer costs the loop.
+    #[arg(long)]
+    pub with_monitor: bool,
 }
 
 /// What every phase of the bench shares: the runtime, the CPUs, the samplers' places.
@@ -73,6 +77,9 @@ struct Bench {
     /// later: a VM stall then delays both at nearly the same instant, and only a stall that
     /// begins or ends within the phase counts as late for one of them alone.
     aligned: bool,
+    /// rt.toml, for the monitor.
+    config: PathBuf,
+    with_monitor: bool,
 }
 
 impl Bench {
@@ -114,6 +121,8 @@ impl Bench {
             },
             ct_prio,
             aligned,
+            config: args.config.clone(),
+            with_monitor: args.with_monitor,
         })
     }
 
@@ -169,12 +178,19 @@ impl Bench {
         let mut ct = Cyclictest::start(&self.ct_place(), limit_s)?;
         std::thread::sleep(CYCLICTEST_CHECK_AFTER);
         ct.check_running()?;
+        let monitor = self
+            .with_monitor
+            .then(|| self.start_monitor())
+            .transpose()?;
         let run = measure_control_latency(
             &self.runtime,
             self.duration_s,
             Some(start_ns + CYCLICTEST_LEAD_NS),
         );
         let ct = ct.finish();
+        if let Some(m) = monitor {
+            end_monitor(m)?;
+        }
         // Our loop's error first: it is the cause if both failed.
         let (run, ct) = (run?, ct?);
         let aa = match (self.aa_control && self.aligned, self.sched.phase_us) {
@@ -187,6 +203,20 @@ impl Bench {
             ct,
             aa,
         })
+    }
+
+    /// `hvs monitor` of the bench's instance: it attaches once the loop's telemetry service
+    /// exists and ends when the loop does.
+    fn start_monitor(&self) -> Result<Child> {
+        let exe = std::env::current_exe().context("finding the hvs executable")?;
+        std::process::Command::new(exe)
+            .args(["monitor", "--plain", "--wait-s", "20"])
+            .args(["--instance", &self.runtime.rt.instance])
+            .arg("--config")
+            .arg(&self.config)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .context("starting hvs monitor")
     }
 
     /// The A/A control: cyclictest in our loop's place beside cyclictest.
@@ -295,6 +325,7 @@ impl Bench {
             "side_by_side": true,
             "phase_us_after_cyclictest": if self.aligned { self.sched.phase_us } else { None },
             "cyclictest_priority": self.ct_prio,
+            "with_monitor": self.with_monitor,
         })
     }
 }
@@ -393,6 +424,27 @@ pub fn run(args: Args) -> Result<()> {
         report::write_json(&path, &report)?;
     }
     Ok(())
+}
+
+/// Waits (a few seconds at most) for the monitor to end with the loop; it must have run
+/// throughout and ended cleanly.
+fn end_monitor(mut m: Child) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    loop {
+        if let Some(status) = m.try_wait()? {
+            if !status.success() {
+                bail!("hvs monitor attached to the loop failed ({status})");
+            }
+            println!("hvs monitor was attached throughout and ended with the loop");
+            return Ok(());
+        }
+        if t0.elapsed() > Duration::from_secs(5) {
+            let _ = m.kill();
+            let _ = m.wait();
+            bail!("hvs monitor did not end with the loop");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// What [`measure_control_latency`] measured.

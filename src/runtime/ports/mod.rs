@@ -12,7 +12,10 @@ use iceoryx2::service::port_factory::{blackboard, event, publish_subscribe};
 
 pub use iceoryx2::prelude::ZeroCopySend;
 
+mod attach;
 mod messages;
+
+pub use self::attach::{existing, existing_wakeup, publishers, Opening};
 
 pub use self::messages::{
     check_frame_size, BadEstimate, CommandMsg, EstimateMsg, Frame, FrameHeader, PlantStateMsg,
@@ -88,6 +91,16 @@ pub fn node() -> Result<(IpcNode, usize), IpcError> {
         .create::<Service>()
         .map_err(port_err("(node)", "create the node"))?;
     Ok((node, cleaned))
+}
+
+/// A node for an observer of a run (`hvs monitor`): stop signals caught as [`node`]'s, but no
+/// clean-up of other nodes' resources (an observer changes nothing).
+pub fn observer_node() -> Result<IpcNode, IpcError> {
+    set_log_level_from_env_or(LogLevel::Error);
+    catch_stop_signals();
+    NodeBuilder::new()
+        .create::<Service>()
+        .map_err(port_err("(node)", "create the node"))
 }
 
 /// Installs iceoryx2's handler of SIGINT/SIGTERM now, once per process. iceoryx2 installs it
