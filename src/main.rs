@@ -53,6 +53,9 @@ enum Command {
     /// Follow a running `hvs run` from another terminal, read-only: its status each second (or
     /// a live terminal view); ends with the run.
     Monitor(cli::monitor::Args),
+    /// Re-execute a recorded control task (`hvs run --record DIR`) from its inputs and check
+    /// its commands and decisions are byte-identical; --config for a what-if report.
+    Replay(cli::replay::Args),
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
     /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
     Calibrate(cli::calibrate::Args),
@@ -93,6 +96,7 @@ fn main() -> std::process::ExitCode {
         Command::Control(a) => cli::runtime::control(a),
         Command::Run(a) => cli::runtime::run(a),
         Command::Monitor(a) => cli::monitor::run(a),
+        Command::Replay(a) => cli::replay::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),

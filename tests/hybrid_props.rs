@@ -78,6 +78,7 @@ proptest! {
                         t_published_ns: seq * PERIOD_NS,
                         t_received_ns: seq * PERIOD_NS,
                         t_done_ns: seq * PERIOD_NS + 5_000_000,
+                        unit_step_mm: [0.0; 2],
                         dq_mm: dq,
                         sad,
                         features_found: found,

@@ -58,14 +58,21 @@ static ALLOC: Counting = Counting;
 
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing() {
-    control_cycles_allocate_nothing("test-alloc", false);
+    control_cycles_allocate_nothing("test-alloc", false, false);
+}
+
+/// The same while recording the task's inputs and outputs (`hvs run --record`): the loop only
+/// enqueues them; the record then replays to the same outputs.
+#[test]
+fn ten_thousand_control_cycles_allocate_nothing_while_recording() {
+    control_cycles_allocate_nothing("test-alloc-rec", false, true);
 }
 
 /// The same with `hvs monitor` attached to the loop's telemetry from another process: the loop
 /// still allocates nothing, and the monitor sees every decision.
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing_with_a_monitor_attached() {
-    control_cycles_allocate_nothing("test-alloc-mon", true);
+    control_cycles_allocate_nothing("test-alloc-mon", true, false);
 }
 
 /// `hvs monitor` of `instance`, its stdout read line by line on a thread.
@@ -116,11 +123,18 @@ impl Monitor {
     }
 }
 
-fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
+fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) {
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/rt.toml");
     let mut runtime = Runtime::load(&file).unwrap();
     runtime.rt.instance = format!("{tag}-{}", std::process::id());
     let mut lp = ControlLoop::new(&runtime, hvs::config::Method::Hvs).unwrap();
+    let record_dir = std::env::temp_dir().join(format!("hvs-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&record_dir);
+    if record {
+        lp = lp
+            .with_record(&record_dir, &runtime, hvs::config::Method::Hvs)
+            .unwrap();
+    }
     let monitor = with_monitor.then(|| Monitor::attach(&runtime.rt.instance));
 
     let (node, _) = ports::node().unwrap();
@@ -150,6 +164,7 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
             t_published_ns: now,
             t_received_ns: now,
             t_done_ns: now,
+            unit_step_mm: [0.0; 2],
             dq_mm: [0.0; 2],
             sad: 0.3,
             features_found: false,
@@ -173,6 +188,7 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
                 t_published_ns: now,
                 t_received_ns: now,
                 t_done_ns: now,
+                unit_step_mm: [0.0; 2],
                 dq_mm: [0.001, -0.001],
                 sad,
                 features_found: true,
@@ -188,6 +204,11 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
                     .send_copy(EstimateMsg::from(&make(MethodId::Ibvs, 0.05)))
                     .unwrap();
             }
+        }
+        if record && cycle % 1_000 == 0 {
+            // Cycles come faster than the real 1 kHz here: give the record's writer its time
+            // (its ring holds about 1.5 s of events at 1 kHz).
+            std::thread::sleep(std::time::Duration::from_millis(30));
         }
         COUNT.with(|c| c.set(0));
         COUNTING.with(|on| on.set(true));
@@ -213,6 +234,15 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool) {
     assert!(decisions >= 300, "the loop decided {decisions} times");
     assert_eq!(lp.telemetry_dropped, 0);
     assert_eq!(counted, 0, "allocations inside 10,000 control cycles");
+    if record {
+        drop(lp);
+        let r = hvs::io::control_record::load(&record_dir.join("control-1")).unwrap();
+        assert_eq!(r.info.cycles, 10_001);
+        let replayed = hvs::core::control_record::replay(&r.info.setup, &r.inputs, None);
+        assert!(replayed == r.outputs, "the record replays to its outputs");
+        let _ = std::fs::remove_dir_all(&record_dir);
+        return;
+    }
     if let Some(m) = monitor {
         drop(lp);
         let last = m.end();

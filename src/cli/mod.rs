@@ -18,6 +18,7 @@ mod faults_rt;
 pub mod model_check;
 pub mod monitor;
 pub mod render;
+pub mod replay;
 pub mod report;
 pub mod runtime;
 pub mod servo;

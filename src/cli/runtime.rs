@@ -109,6 +109,9 @@ pub struct ControlArgs {
     /// Write the loop's timing (latency histogram figures, overruns) as JSON here.
     #[arg(long)]
     pub timing_out: Option<PathBuf>,
+    /// Record the control task's inputs and outputs into DIR/control-N (`hvs replay DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
 }
 
 /// Launch and supervise plant, capture, the estimators and control as separate processes;
@@ -124,6 +127,10 @@ pub struct RunArgs {
     /// Output folder (default runs/rt-<method>).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Record every input of the control process (estimates with their arrival cycle, clock
+    /// readings, actuator readbacks) and its commands and decisions into DIR (`hvs replay DIR`).
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
 }
 
 /// Runtime process: the servo bridge. Reads the command blackboard at the bus rate, one SYNC WRITE
@@ -202,7 +209,8 @@ pub fn infer(args: InferArgs) -> Result<()> {
 
 pub fn control(args: ControlArgs) -> Result<()> {
     let runtime = args.rt.load()?;
-    let timing = hvs::runtime::control::control(&runtime, args.method, args.cycles)?;
+    let timing =
+        hvs::runtime::control::control(&runtime, args.method, args.cycles, args.record.as_deref())?;
     tracing::info!(
         "control: {} cycles, wake-up p50 {} us p99 {} us max {:.0} us, {} overruns",
         timing.cycles,
@@ -223,13 +231,20 @@ pub fn run(args: RunArgs) -> Result<()> {
         method,
         duration_s,
         out,
+        record,
     } = args;
     if !(duration_s.is_finite() && duration_s > 0.0) {
         bail!("--duration-s {duration_s}: must be a positive number of seconds");
     }
     let runtime = rt.load()?;
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/rt-{}", method.name())));
-    let r = hvs::runtime::supervisor::run(&runtime, method, duration_s, &out)?;
+    let r = hvs::runtime::supervisor::run_recording(
+        &runtime,
+        method,
+        duration_s,
+        &out,
+        record.as_deref(),
+    )?;
     println!(
         "hvs run ({}): {} decisions in {:.1} s, telemetry lost {}, estimator restarts {}, final |q - q*|_inf {:.4} mm: {}",
         r.method,

@@ -5,7 +5,9 @@ use std::path::PathBuf;
 use serde::Deserialize;
 
 use super::{Checker, ConfigError, Validate};
+use crate::core::estimators::StepLaw;
 use crate::core::features::FeatureParams;
+use crate::core::hybrid::{ArbiterConfig, Policy};
 use crate::core::ibvs::{self, AdaptiveGain, IbvsParams};
 
 /// Gains and thresholds of the estimators and of the convergence metrics.
@@ -41,6 +43,33 @@ pub struct HybridConfig {
     /// the first usable estimate ends it, as in the paper's runs).
     #[serde(default)]
     pub safe_stop_latch_ms: f64,
+}
+
+impl HybridConfig {
+    /// The arbiter limits these settings give (the policy and tendon limit come from elsewhere).
+    pub fn arbiter(&self, policy: Policy, tendon_limit_mm: f64) -> ArbiterConfig {
+        ArbiterConfig {
+            policy,
+            sad_threshold: self.sad_threshold,
+            max_age_ns: super::ms_to_ns(self.max_age_ms),
+            max_step_mm: self.max_step_mm,
+            tendon_limit_mm,
+            max_consecutive_misses: self.max_consecutive_misses,
+            bumpless_floor_mm: self.bumpless_floor_mm,
+            stop_latch_ns: super::ms_to_ns(self.safe_stop_latch_ms),
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// How the estimators' steps are made from their unit-gain steps.
+    pub fn step_law(&self) -> StepLaw {
+        StepLaw {
+            ibvs: IbvsParams::from(&self.ibvs),
+            dlbvs_alpha: self.dlbvs.alpha,
+            dlbvs_max_step_mm: self.dlbvs.max_step_mm,
+        }
+    }
 }
 
 /// Which feature set the interaction matrix is evaluated at.

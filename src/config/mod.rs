@@ -231,17 +231,9 @@ impl Config {
 
     /// The arbiter limits of `method` (the same in the lockstep simulator and `hvs control`).
     pub fn arbiter_config(&self, method: Method) -> ArbiterConfig {
-        let h = &self.controller.hybrid;
-        ArbiterConfig {
-            policy: method.policy(),
-            sad_threshold: h.sad_threshold,
-            max_age_ns: ms_to_ns(h.max_age_ms),
-            max_step_mm: h.max_step_mm,
-            tendon_limit_mm: self.robot.tendon_limit_mm,
-            max_consecutive_misses: h.max_consecutive_misses,
-            bumpless_floor_mm: h.bumpless_floor_mm,
-            stop_latch_ns: ms_to_ns(h.safe_stop_latch_ms),
-        }
+        self.controller
+            .hybrid
+            .arbiter(method.policy(), self.robot.tendon_limit_mm)
     }
 
     /// The scene's own light (no light changes).

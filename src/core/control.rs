@@ -19,7 +19,7 @@ use crate::core::hybrid::{
 use crate::core::kinematics::TendonMm;
 
 /// Timing of the control task.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ControlTiming {
     /// Camera frame period (also the time over which an applied step is spread).
     pub frame_period_ns: u64,
@@ -31,7 +31,7 @@ pub struct ControlTiming {
 /// task stop applying steps (safe stop) until it clears: a setpoint that runs away from a robot
 /// that does not follow it (a stalled plant, a servo without torque) or from a measurement
 /// that no longer comes is never chased.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct ActuatorGuard {
     /// |command - measured|inf above this trips it.
     pub max_tracking_error_mm: Option<f64>,
@@ -347,6 +347,7 @@ mod tests {
             t_published_ns: seq * 33 * MS,
             t_received_ns: seq * 33 * MS,
             t_done_ns: seq * 33 * MS + 5 * MS,
+            unit_step_mm: [0.0; 2],
             dq_mm: dq,
             sad,
             features_found: found,

@@ -3,7 +3,8 @@
 //! lockstep loop and over IPC.
 
 /// Which estimator produced an estimate.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 #[repr(u8)]
 pub enum MethodId {
     Ibvs = 1,
@@ -53,8 +54,10 @@ pub struct Estimate {
     pub t_received_ns: u64,
     /// When the estimator finished.
     pub t_done_ns: u64,
-    /// The tendon step it proposes.
+    /// The tendon step it proposes, and the same at unit gain before the step limit (what
+    /// [`crate::core::estimators::StepLaw`] makes the step from; 0 when invalid).
     pub dq_mm: [f64; 2],
+    pub unit_step_mm: [f64; 2],
     /// SAD of the frame against the target and whether the four features were found.
     pub sad: f64,
     pub features_found: bool,

@@ -6,9 +6,30 @@ use crate::core::camera::PinholeCamera;
 use crate::core::dlbvs::{self, DlbvsModel};
 use crate::core::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
 use crate::core::hybrid::{Estimate, MethodId};
-use crate::core::ibvs::{Ibvs, IbvsParams};
+use crate::core::ibvs::{gained_step, Ibvs, IbvsParams};
 use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
 use crate::core::sad::sad;
+
+/// How an estimator's unit-gain step becomes the step it proposes: eq. (5)'s lambda (or the
+/// adaptive gain) for IBVS, eq. (7)'s alpha for DLBVS, each with its step limit. The estimators
+/// use it, and a what-if replay re-applies it with other gains to recorded estimates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepLaw {
+    pub ibvs: IbvsParams,
+    pub dlbvs_alpha: f64,
+    pub dlbvs_max_step_mm: f64,
+}
+
+impl StepLaw {
+    /// The step of `method` from its unit-gain step (IBVS `-L_e^+ e`, DLBVS `-dq*`).
+    pub fn step(&self, method: MethodId, unit_step_mm: &TendonMm) -> TendonMm {
+        match method {
+            MethodId::Ibvs => gained_step(unit_step_mm, &self.ibvs),
+            // eq. (7), dq = -alpha dq* = alpha (-dq*).
+            MethodId::Dlbvs => limit_step(unit_step_mm * self.dlbvs_alpha, self.dlbvs_max_step_mm),
+        }
+    }
+}
 
 /// An estimator output with the cause of an invalid one and the IBVS feature error.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -45,8 +66,7 @@ pub struct Estimators {
     detector: FeatureDetector,
     ibvs: Ibvs,
     dlbvs: Option<DlbvsModel>,
-    dlbvs_alpha: f64,
-    dlbvs_max_step_mm: f64,
+    law: StepLaw,
     target_rgb: Vec<u8>,
     target_corners: Option<Corners>,
 }
@@ -60,8 +80,11 @@ impl Estimators {
             detector: FeatureDetector::new(params.features, camera.width_px, camera.height_px),
             ibvs: Ibvs::new(params.ibvs, camera),
             dlbvs,
-            dlbvs_alpha: params.dlbvs_alpha,
-            dlbvs_max_step_mm: params.dlbvs_max_step_mm,
+            law: StepLaw {
+                ibvs: params.ibvs,
+                dlbvs_alpha: params.dlbvs_alpha,
+                dlbvs_max_step_mm: params.dlbvs_max_step_mm,
+            },
             target_rgb: vec![0; camera.pixel_count() * 3],
             target_corners: None,
         }
@@ -103,6 +126,7 @@ impl Estimators {
                 method,
                 valid: false,
                 dq_mm: [0.0; 2],
+                unit_step_mm: [0.0; 2],
                 ..base
             },
             detail: "",
@@ -114,6 +138,7 @@ impl Estimators {
                     match self.ibvs.step(&self.robot, q_mm, corners, target) {
                         Ok(step) => {
                             out.estimate.dq_mm = step.dq_mm.into();
+                            out.estimate.unit_step_mm = step.unit_step_mm.into();
                             out.estimate.valid = true;
                             out.feature_error_px = step.error_rms_px;
                         }
@@ -130,11 +155,9 @@ impl Estimators {
                 };
                 match model.estimate_error_mm(&self.target_rgb, frame) {
                     Ok(Some(error_mm)) => {
-                        let dq = limit_step(
-                            dlbvs::control_law(&error_mm, self.dlbvs_alpha),
-                            self.dlbvs_max_step_mm,
-                        );
-                        out.estimate.dq_mm = dq.into();
+                        let unit = dlbvs::control_law(&error_mm, 1.0);
+                        out.estimate.dq_mm = self.law.step(MethodId::Dlbvs, &unit).into();
+                        out.estimate.unit_step_mm = unit.into();
                         out.estimate.valid = true;
                     }
                     Ok(None) => out.detail = "dlbvs-invalid",

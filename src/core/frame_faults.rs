@@ -162,8 +162,12 @@ impl FrameFaults {
                 FrameFault::Drop => copies = 0,
                 FrameFault::Late { delay_ns } => at += delay_ns,
                 FrameFault::Duplicate => copies = copies.min(1) * 2,
-                FrameFault::NonFinite => e.dq_mm = [f64::NAN; 2],
-                FrameFault::Absurd { dq_mm } => e.dq_mm = [dq_mm; 2],
+                // The unit-gain step too, so that a what-if replay with other gains keeps the
+                // fault (it re-derives the step from it).
+                FrameFault::NonFinite => (e.dq_mm, e.unit_step_mm) = ([f64::NAN; 2], [f64::NAN; 2]),
+                FrameFault::Absurd { dq_mm } => {
+                    (e.dq_mm, e.unit_step_mm) = ([dq_mm; 2], [dq_mm; 2])
+                }
                 FrameFault::FutureDated { ahead_ns } => e.t_capture_ns += ahead_ns,
                 FrameFault::HugeSequence => e.frame_seq += u64::MAX / 2,
                 FrameFault::CaptureRestart | FrameFault::Frozen | FrameFault::Corrupt => {}
@@ -206,6 +210,7 @@ mod tests {
             t_published_ns: seq * 1_000,
             t_received_ns: seq * 1_000,
             t_done_ns: seq * 1_000,
+            unit_step_mm: [0.0; 2],
             dq_mm: [0.1, 0.2],
             sad: 0.3,
             features_found: false,

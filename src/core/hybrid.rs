@@ -33,7 +33,7 @@ pub fn preferred_method(sad: f64, features_found: bool, threshold: f64) -> Metho
 }
 
 /// Which estimates the arbiter may apply.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum Policy {
     /// HVS: Algorithm 1 picks the preferred method; the other one is the fallback.
     Hybrid,
@@ -42,7 +42,7 @@ pub enum Policy {
 }
 
 /// Limits of the arbiter.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ArbiterConfig {
     pub policy: Policy,
     /// Algorithm 1's SAD threshold.
@@ -460,6 +460,7 @@ mod tests {
             t_published_ns: t_ns,
             t_received_ns: t_ns,
             t_done_ns: t_ns + 1_000_000,
+            unit_step_mm: [0.0; 2],
             dq_mm: dq,
             sad,
             features_found: found,

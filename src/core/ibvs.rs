@@ -118,6 +118,9 @@ pub enum IbvsError {
 pub struct IbvsStep {
     /// Tendon step, already limited to `max_step_mm`.
     pub dq_mm: Vector2<f64>,
+    /// The step at unit gain before the limit, `-L_e^+ (s - s*)` (mm): [`gained_step`] of it is
+    /// `dq_mm`.
+    pub unit_step_mm: Vector2<f64>,
     /// RMS feature error |s - s*| / 2 per point (px).
     pub error_rms_px: f64,
 }
@@ -196,22 +199,26 @@ impl Ibvs {
         let error = s - s_star;
         // eq. (5) at unit gain: -L_e^+ (s - s*), the tendon error estimate (mm).
         let unit = control_law(&l_e, &error, 1.0, p.svd_cutoff).ok_or(IbvsError::Degenerate)?;
-        let gain = match &p.adaptive_gain {
-            Some(a) => adaptive_gain(
-                unit.amax(),
-                a.at_zero,
-                a.at_infinity,
-                a.slope_at_zero_per_mm,
-            ),
-            None => p.gain,
-        };
-        let dq = unit * gain;
-        let dq = limit_step(dq, p.max_step_mm);
         Ok(IbvsStep {
-            dq_mm: dq,
+            dq_mm: gained_step(&unit, p),
+            unit_step_mm: unit,
             error_rms_px: (error.norm_squared() / 4.0).sqrt(),
         })
     }
+}
+
+/// eq. (5)'s gain (or ViSP's adaptive gain) applied to the unit-gain step, then the step limit.
+pub fn gained_step(unit_step_mm: &Vector2<f64>, p: &IbvsParams) -> Vector2<f64> {
+    let gain = match &p.adaptive_gain {
+        Some(a) => adaptive_gain(
+            unit_step_mm.amax(),
+            a.at_zero,
+            a.at_infinity,
+            a.slope_at_zero_per_mm,
+        ),
+        None => p.gain,
+    };
+    limit_step(unit_step_mm * gain, p.max_step_mm)
 }
 
 #[cfg(test)]

@@ -4,6 +4,7 @@
 pub mod camera;
 pub mod command_watchdog;
 pub mod control;
+pub mod control_record;
 pub mod dlbvs;
 pub mod dynamixel;
 pub mod estimate;

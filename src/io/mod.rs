@@ -1,5 +1,6 @@
 //! Files and devices: reports, recordings, the V4L2 camera, the host's readiness (`doctor`).
 
+pub mod control_record;
 pub mod doctor;
 pub mod dynamixel;
 pub mod model;

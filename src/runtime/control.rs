@@ -8,11 +8,13 @@ use super::ports::{
     self, CommandMsg, CommandWriter, EstimateMsg, PlantStateMsg, ServoStateMsg, TelemetryMsg,
     ACTUATION_UNKNOWN,
 };
+use super::record::{self, note};
 use super::rt::{self, Periodic};
 use super::telemetry::{self, TelemetryThread};
 use super::{Runtime, RuntimeError};
 use crate::config::{ms_to_ns, period_ns, Actuator, Method, TELEMETRY_RING};
 use crate::core::control::{ActuatorGuard, ControlTask, ControlTiming, Decided, Measured};
+use crate::core::control_record::{Input, TaskSetup};
 use crate::core::hybrid::{Estimate, Reason};
 use crate::core::kinematics::TendonMm;
 
@@ -158,6 +160,9 @@ pub struct ControlLoop {
     pub telemetry_dropped: u64,
     _telemetry_thread: TelemetryThread,
     task: ControlTask,
+    /// What the task was built from (for a record), and the record being written, if any.
+    setup: TaskSetup,
+    record: Option<record::Recorder>,
     pub period_ns: u64,
     /// Wake-up phase within the period (rt.toml `control.phase_us`).
     phase_ns: Option<u64>,
@@ -277,6 +282,15 @@ impl ControlLoop {
         // here, before the loop, so that no cycle allocates. (The stop check initialises
         // iceoryx2's signal handler; a request already pending is kept for the first cycle.)
         let stop_requested = ports::take_stop_request();
+        let setup = TaskSetup {
+            arbiter: rt_cfg.config.arbiter_config(method),
+            timing,
+            guard: ActuatorGuard {
+                max_tracking_error_mm: rt_cfg.rt.max_tracking_error_mm,
+                max_state_age_ns: rt_cfg.rt.max_actuator_state_age_ms.map(ms_to_ns),
+            },
+            start_q_mm: start.into(),
+        };
         let _ = ports::receive(&sub_ibvs, &ibvs_name);
         let _ = ports::receive(&sub_dlbvs, &dlbvs_name);
         let _ = ports::receive(&sub_servo, &servo_name);
@@ -299,12 +313,9 @@ impl ControlLoop {
             _telemetry_thread: thread,
             _node: node,
             stop_requested,
-            task: ControlTask::new(rt_cfg.config.arbiter_config(method), timing, start).with_guard(
-                ActuatorGuard {
-                    max_tracking_error_mm: rt_cfg.rt.max_tracking_error_mm,
-                    max_state_age_ns: rt_cfg.rt.max_actuator_state_age_ms.map(ms_to_ns),
-                },
-            ),
+            task: setup.task(),
+            setup,
+            record: None,
             period_ns: period_ns(rt_cfg.rt.control_rate_hz),
             phase_ns: rt_cfg.rt.control.phase_us.map(|us| u64::from(us) * 1_000),
             wake: rt::Histogram::new(HISTOGRAM_RANGE_US),
@@ -315,6 +326,27 @@ impl ControlLoop {
             cycles: 0,
             decisions: 0,
         })
+    }
+
+    /// Records the task's inputs and outputs into a new `parent/control-N` from the next cycle
+    /// on (`hvs replay` re-runs them).
+    pub fn with_record(
+        mut self,
+        parent: &std::path::Path,
+        rt_cfg: &Runtime,
+        method: Method,
+    ) -> Result<Self, RuntimeError> {
+        let info = record::RecordInfo {
+            method: method.name().to_string(),
+            setup: self.setup,
+            rt_config: rt_cfg.file.clone(),
+            inputs: 0,
+            cycles: 0,
+            dropped_events: 0,
+            complete: false,
+        };
+        self.record = Some(record::start(parent, info, rt_cfg.rt.control.cpu)?);
+        Ok(self)
     }
 
     fn record_wake(&mut self, woke_ns: u64, latency_ns: u64) {
@@ -335,7 +367,14 @@ impl ControlLoop {
         for sub in [&self.sub_ibvs, &self.sub_dlbvs] {
             while let Some(s) = ports::receive(sub, "estimates")? {
                 match Estimate::try_from(s.payload()) {
-                    Ok(e) => self.task.offer(e, now_ns),
+                    Ok(e) => {
+                        let estimate = Input::Estimate {
+                            estimate: e,
+                            now_ns,
+                        };
+                        note(&mut self.record, record::Event::In(estimate));
+                        self.task.offer(e, now_ns);
+                    }
                     Err(_) => self.bad += 1,
                 }
             }
@@ -346,10 +385,12 @@ impl ControlLoop {
             if self.measured_by == Actuator::Dynamixel {
                 self.actuation
                     .observe(s.command_cycle, s.t_command_written_ns);
-                self.task.observe(Measured {
+                let m = Measured {
                     q_mm: TendonMm::from(s.q_mm),
                     t_ns: s.t_ns,
-                });
+                };
+                note(&mut self.record, record::Event::In(Input::Measured(m)));
+                self.task.observe(m);
             }
         }
         while let Some(p) = ports::receive(&self.sub_plant, "plant")? {
@@ -357,10 +398,12 @@ impl ControlLoop {
                 let p = p.payload();
                 self.actuation
                     .observe(p.command_cycle, p.t_command_taken_ns);
-                self.task.observe(Measured {
+                let m = Measured {
                     q_mm: TendonMm::from(p.q_servo_mm),
                     t_ns: p.t_ns,
-                });
+                };
+                note(&mut self.record, record::Event::In(Input::Measured(m)));
+                self.task.observe(m);
             }
         }
         Ok(())
@@ -413,8 +456,17 @@ impl ControlLoop {
             return Ok(false);
         }
         self.receive_estimates(woke_ns)?;
+        note(
+            &mut self.record,
+            record::Event::In(Input::Cycle { now_ns: woke_ns }),
+        );
         let out = self.task.cycle(woke_ns);
         let command_cycle = self.cycles + 1;
+        let recorded = record::Event::Out {
+            cycle: command_cycle,
+            out,
+        };
+        note(&mut self.record, recorded);
         self.command.write(CommandMsg {
             cycle: command_cycle,
             t_ns: woke_ns,
@@ -489,12 +541,16 @@ pub fn control(
     rt_cfg: &Runtime,
     method: Method,
     max_cycles: Option<u64>,
+    record: Option<&std::path::Path>,
 ) -> Result<LoopTiming, RuntimeError> {
     // Real-time set-up first (mlockall can take a while): the command board, created by
     // ControlLoop::new, must not go stale before the first cycle (the actuator side would hold).
     let status = rt::setup(&rt_cfg.rt.control);
     super::log_rt_status("control", &status);
     let mut lp = ControlLoop::new(rt_cfg, method)?;
+    if let Some(dir) = record {
+        lp = lp.with_record(dir, rt_cfg, method)?;
+    }
     let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
     lp.run_periodic(spin_ns, |n, _| max_cycles.is_none_or(|m| n < m))?;
     Ok(lp.timing(&status))

@@ -130,6 +130,7 @@ pub fn infer(
             t_published_ns: frame.t_published_ns,
             t_received_ns,
             t_done_ns: 0,
+            unit_step_mm: [0.0; 2],
             dq_mm: [0.0; 2],
             sad: obs.sad,
             features_found: obs.detection.is_ok(),

@@ -18,6 +18,7 @@ pub mod monitor_view;
 pub mod plant;
 pub mod ports;
 pub mod process_faults;
+pub mod record;
 pub mod recorder;
 pub mod restart;
 pub mod rt;

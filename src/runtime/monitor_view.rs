@@ -155,8 +155,10 @@ mod tests {
         assert_eq!(v.latency_bins, [2, 1, 0, 0, 0, 1, 1]);
         let lines = histogram_lines(&v.latency_bins, 10);
         assert_eq!(lines.len(), 7);
-        assert!(lines[0].contains("< 10 us") && lines[0].contains("########## 2"));
-        assert!(lines[1].contains("10-50 us") && lines[1].contains("##### 1"));
+        let bar = |l: &str| l.chars().filter(|c| *c == '#').count();
+        assert!(lines[0].contains("< 10 us") && lines[0].ends_with(" 2") && bar(&lines[0]) == 10);
+        assert!(lines[1].contains("10-50 us") && lines[1].ends_with(" 1") && bar(&lines[1]) == 5);
+        assert_eq!(bar(&lines[2]), 0);
         assert!(lines[6].contains(">= 5000 us"));
     }
 

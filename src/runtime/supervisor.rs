@@ -209,6 +209,7 @@ fn process_specs(
     method: Method,
     out: &Path,
     timing_path: &Path,
+    record: Option<&Path>,
 ) -> Vec<(&'static str, Vec<String>, bool)> {
     let base = |sub: &str, extra: &[&str]| base_args(rt_cfg, sub, extra);
     // What each injects of a fault plan and refuses of the frames.
@@ -237,14 +238,12 @@ fn process_specs(
         specs.push(("infer-dlbvs", args, true));
     }
     let timing = timing_path.display().to_string();
-    specs.push((
-        "control",
-        base(
-            "control",
-            &["--method", method.name(), "--timing-out", &timing],
-        ),
-        false,
-    ));
+    let mut control = vec!["--method", method.name(), "--timing-out", &timing];
+    let record = record.map(|r| r.display().to_string());
+    if let Some(r) = &record {
+        control.extend(["--record", r]);
+    }
+    specs.push(("control", base("control", &control), false));
     specs
 }
 
@@ -402,6 +401,18 @@ pub fn run(
     duration_s: f64,
     out: &Path,
 ) -> Result<RunRecord, RuntimeError> {
+    run_recording(rt_cfg, method, duration_s, out, None)
+}
+
+/// [`run`], with the control process recording its task's inputs and outputs into
+/// `record/control-N` (`hvs run --record`, `hvs replay`).
+pub fn run_recording(
+    rt_cfg: &Runtime,
+    method: Method,
+    duration_s: f64,
+    out: &Path,
+    record: Option<&Path>,
+) -> Result<RunRecord, RuntimeError> {
     let exe = std::env::current_exe().map_err(|source| RuntimeError::Io {
         path: "/proc/self/exe".into(),
         op: "find this program",
@@ -439,7 +450,7 @@ pub fn run(
         &out.join("faults-plant.json"),
         |sub, extra| base_args(rt_cfg, sub, extra),
     )?);
-    for (name, args, restart) in process_specs(rt_cfg, method, out, &timing_path) {
+    for (name, args, restart) in process_specs(rt_cfg, method, out, &timing_path, record) {
         let proc = spawn(&exe, &args)?;
         tree.0.push(Child {
             name,

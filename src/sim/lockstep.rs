@@ -430,6 +430,7 @@ impl LockstepRun<'_> {
             t_published_ns: record.t_ns,
             t_received_ns: record.t_ns,
             t_done_ns: record.t_ns,
+            unit_step_mm: [0.0; 2],
             dq_mm: [0.0; 2],
             sad: obs.sad,
             features_found: record.features_found,
