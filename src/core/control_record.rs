@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 
 use crate::core::control::{ActuatorGuard, ControlTask, ControlTiming, CycleOutput, Measured};
 use crate::core::estimators::StepLaw;
-use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId, Reason};
+use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId};
 use crate::core::kinematics::TendonMm;
 
 /// What the task is built from (`record.json`).
@@ -82,15 +82,6 @@ fn hex(x: f64) -> String {
 
 fn method_code(m: MethodId) -> u8 {
     m as u8
-}
-
-fn reason_code(r: Reason) -> u8 {
-    match r {
-        Reason::Preferred => 0,
-        Reason::Fallback => 1,
-        Reason::Hold => 2,
-        Reason::Stop => 3,
-    }
 }
 
 /// Appends the line of `input` (newline included).
@@ -229,7 +220,7 @@ pub fn encode_output(cycle: u64, out: &CycleOutput, text: &mut String) {
             "d {cycle} {} {} {} {} {} {} {}",
             method_code(dec.preferred),
             dec.applied.map_or(0, |e| method_code(e.method)),
-            reason_code(dec.reason),
+            dec.reason.code(),
             dec.applied.map_or(0, |e| e.frame_seq),
             hex(dec.step_scale),
             hex(s[0]),

@@ -75,6 +75,16 @@ pub enum Reason {
 }
 
 impl Reason {
+    /// The reason's code on the wire and in records (0 preferred, 1 fallback, 2 hold, 3 stop).
+    pub fn code(self) -> u8 {
+        match self {
+            Reason::Preferred => 0,
+            Reason::Fallback => 1,
+            Reason::Hold => 2,
+            Reason::Stop => 3,
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             Reason::Preferred => "preferred",

@@ -15,7 +15,7 @@ use super::{Runtime, RuntimeError};
 use crate::config::{ms_to_ns, period_ns, Actuator, Method, TELEMETRY_RING};
 use crate::core::control::{ActuatorGuard, ControlTask, ControlTiming, Decided, Measured};
 use crate::core::control_record::{Input, TaskSetup};
-use crate::core::hybrid::{Estimate, Reason};
+use crate::core::hybrid::Estimate;
 use crate::core::kinematics::TendonMm;
 
 /// Late cycles whose index and latency the control loop keeps (in preallocated space).
@@ -124,16 +124,6 @@ impl Actuation {
     fn decided(&mut self, cycle: u64, t_command_ns: u64) -> u64 {
         self.pending = Some((cycle, t_command_ns));
         std::mem::replace(&mut self.newest_ns, ACTUATION_UNKNOWN)
-    }
-}
-
-/// The wire code of a decision's reason.
-fn reason_code(r: Reason) -> u8 {
-    match r {
-        Reason::Preferred => 0,
-        Reason::Fallback => 1,
-        Reason::Hold => 2,
-        Reason::Stop => 3,
     }
 }
 
@@ -441,7 +431,7 @@ impl ControlLoop {
             features_found: applied.map_or(0, |e| u8::from(e.features_found)),
             preferred: d.decision.preferred as u8,
             applied: applied.map_or(0, |e| e.method as u8),
-            reason: reason_code(d.decision.reason),
+            reason: d.decision.reason.code(),
             servo_holding: self.servo.map_or(0, |s| s.holding),
             _reserved: [0; 3],
         }

@@ -90,6 +90,14 @@ fn new_record_dir(parent: &Path) -> Result<PathBuf, RuntimeError> {
     unreachable!("an unbounded range")
 }
 
+fn write_err(path: PathBuf) -> impl FnOnce(std::io::Error) -> RuntimeError {
+    move |source| RuntimeError::Io {
+        path,
+        op: "write the record",
+        source,
+    }
+}
+
 /// The writer thread's files.
 struct Files {
     dir: PathBuf,
@@ -140,13 +148,7 @@ impl Files {
                 }
             }
         }
-        let io = |path: PathBuf| {
-            move |source| RuntimeError::Io {
-                path,
-                op: "write the record",
-                source,
-            }
-        };
+        let io = write_err;
         self.inputs
             .write_all(text.0.as_bytes())
             .map_err(io(self.dir.join(INPUTS_FILE)))?;
@@ -156,13 +158,7 @@ impl Files {
     }
 
     fn finish(mut self, dropped: u64) -> Result<(), RuntimeError> {
-        let io = |path: PathBuf| {
-            move |source| RuntimeError::Io {
-                path,
-                op: "write the record",
-                source,
-            }
-        };
+        let io = write_err;
         self.inputs
             .flush()
             .map_err(io(self.dir.join(INPUTS_FILE)))?;
