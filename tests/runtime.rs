@@ -94,6 +94,11 @@ fn run_through_the_servo_bus_completes_scenario2() {
         assert!(bus[stage]["p50"].as_f64().unwrap() >= 0.0, "{bus}");
     }
     assert!(bus["cycle_us"]["max"].as_f64().unwrap() > 0.0, "{bus}");
+    // Command -> actuator is the bridge's SYNC WRITE of the new goals here: within a bus cycle
+    // (5 ms at 200 Hz) plus the write, for most decisions.
+    let actuator = &s["latency_stages_us"]["ibvs"]["command_to_actuator"];
+    assert!(actuator["samples"].as_u64().unwrap() >= 100, "{s}");
+    assert!(actuator["p50"].as_f64().unwrap() < 10_000.0, "{actuator}");
     assert!(
         common::pids_with(&["--instance", &instance]).is_empty(),
         "no process of the run is left"
