@@ -70,6 +70,31 @@ fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
     }
 }
 
+/// `hvs bench dlbvs` runs tract and onnxruntime interleaved on the committed model (a few runs:
+/// this checks the two work together, not their speed).
+#[test]
+fn the_inference_bench_interleaves_tract_and_onnxruntime() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["bench", "dlbvs", "--runs", "5", "--card"])
+        .arg(card())
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        text.contains("5 runs interleaved with onnxruntime's"),
+        "{text}"
+    );
+    assert!(
+        text.contains("onnxruntime 1.") && text.contains("ratio tract / onnxruntime"),
+        "{text}"
+    );
+}
+
 #[test]
 fn missing_model_fails_at_start_up() {
     let path = copy_model("missing-onnx", |v| v["onnx"] = "nowhere.onnx".into());

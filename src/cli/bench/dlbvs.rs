@@ -1,14 +1,19 @@
 //! `hvs bench dlbvs`: DLBVS inference latency per frame, tract against onnxruntime on the same
-//! ONNX file in the same run (one thread each).
+//! ONNX file in the same run (one thread each), interleaved run by run: onnxruntime serves one
+//! run per request (`tools/hvs_tools/bench_ort.py --serve`), so a stall of the VM lands on both
+//! series alike instead of on whichever block happened to run then.
 
+use std::io::{BufRead, BufReader, Write};
 use std::path::{Path, PathBuf};
+use std::process::{Child, ChildStdin, ChildStdout, Stdio};
 
 use anyhow::{bail, Context, Result};
 
 use hvs::io::model;
 use hvs::io::report::percentile;
 
-/// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each).
+/// DLBVS inference latency: tract p50/p99 per frame vs onnxruntime (1 thread each),
+/// interleaved run by run.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     #[arg(long, default_value = "models/dlbvs.json")]
@@ -20,11 +25,83 @@ pub struct Args {
     pub python: String,
 }
 
+/// The onnxruntime server: one inference per request, its time in microseconds back.
+struct Ort {
+    child: Child,
+    stdin: ChildStdin,
+    stdout: BufReader<ChildStdout>,
+    runtime: String,
+}
+
+impl Ort {
+    fn start(python: &str, onnx: &Path, shape: &str) -> Result<Self> {
+        let mut child = std::process::Command::new(python)
+            .args(["-m", "hvs_tools.bench_ort", "--serve", "--onnx"])
+            .arg(std::fs::canonicalize(onnx)?)
+            .args(["--shape", shape])
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools"))
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("running {python} -m hvs_tools.bench_ort --serve"))?;
+        let stdin = child.stdin.take().context("onnxruntime's stdin")?;
+        let mut stdout = BufReader::new(child.stdout.take().context("onnxruntime's stdout")?);
+        let mut ready = String::new();
+        stdout.read_line(&mut ready)?;
+        let ready: serde_json::Value = serde_json::from_str(&ready)
+            .with_context(|| format!("onnxruntime baseline did not start: {ready:?}"))?;
+        Ok(Self {
+            runtime: ready["runtime"]
+                .as_str()
+                .unwrap_or("onnxruntime")
+                .to_string(),
+            child,
+            stdin,
+            stdout,
+        })
+    }
+
+    /// One onnxruntime inference, timed by the server (us).
+    fn run_once(&mut self) -> Result<f64> {
+        writeln!(self.stdin, "run")?;
+        self.stdin.flush()?;
+        let mut line = String::new();
+        if self.stdout.read_line(&mut line)? == 0 {
+            bail!("the onnxruntime baseline ended early");
+        }
+        line.trim()
+            .parse()
+            .with_context(|| format!("onnxruntime baseline answered {line:?}"))
+    }
+
+    fn finish(self) -> Result<()> {
+        let Self {
+            mut child, stdin, ..
+        } = self;
+        drop(stdin);
+        let status = child.wait()?;
+        if !status.success() {
+            bail!("onnxruntime baseline exited with {status}");
+        }
+        Ok(())
+    }
+}
+
+fn sorted(mut v: Vec<f64>) -> Vec<f64> {
+    v.sort_by(f64::total_cmp);
+    v
+}
+
 pub fn run(args: Args) -> Result<()> {
     let Args { card, runs, python } = args;
-    let (card_path, python) = (card.as_path(), python.as_str());
+    if runs == 0 {
+        bail!("--runs 0: at least one run");
+    }
+    let card_path = card.as_path();
     let card = model::load_card(card_path)?;
     let mut loaded = model::load(card_path, card.image_width_px, card.image_height_px)?;
+    let shape = card.spec().input_shape().map(|v| v.to_string()).join(",");
+    let mut ort = Ort::start(&python, &loaded.onnx_path, &shape)?;
     let model = &mut loaded.model;
     let n = (card.image_width_px * card.image_height_px * 3) as usize;
     let a: Vec<u8> = (0..n).map(|i| (i * 7 % 251) as u8).collect();
@@ -32,52 +109,43 @@ pub fn run(args: Args) -> Result<()> {
     for _ in 0..50 {
         model.infer(&a, &b)?;
     }
-    let mut pre_us = Vec::with_capacity(runs);
-    let mut t_us = Vec::with_capacity(runs);
-    for _ in 0..runs {
+    let (mut pre_us, mut t_us, mut o_us) = (
+        Vec::with_capacity(runs),
+        Vec::with_capacity(runs),
+        Vec::with_capacity(runs),
+    );
+    for k in 0..runs {
+        // Alternate which goes first, so neither always follows the other's cache traffic.
+        if k % 2 == 1 {
+            o_us.push(ort.run_once()?);
+        }
         let t0 = std::time::Instant::now();
         model.load_input(&a, &b)?;
         let t1 = std::time::Instant::now();
         std::hint::black_box(model.run_loaded()?);
         pre_us.push((t1 - t0).as_secs_f64() * 1e6);
         t_us.push(t1.elapsed().as_secs_f64() * 1e6);
+        if k % 2 == 0 {
+            o_us.push(ort.run_once()?);
+        }
     }
-    t_us.sort_by(f64::total_cmp);
-    pre_us.sort_by(f64::total_cmp);
+    let runtime = ort.runtime.clone();
+    ort.finish()?;
+    let (pre_us, t_us, o_us) = (sorted(pre_us), sorted(t_us), sorted(o_us));
     let (p50, p99) = (percentile(&t_us, 50.0), percentile(&t_us, 99.0));
+    let (o50, o99) = (percentile(&o_us, 50.0), percentile(&o_us, 99.0));
     println!(
         "pre-processing (the current 224x224 image -> input tensor; the target stays cached), {runs} runs: p50 {:.0} us, p99 {:.0} us",
         percentile(&pre_us, 50.0),
         percentile(&pre_us, 99.0)
     );
     println!(
-        "tract 0.23 (inference only), {runs} runs: p50 {:.0} us, p99 {:.0} us, max {:.0} us",
-        p50,
-        p99,
-        t_us.last().copied().unwrap_or(f64::NAN)
-    );
-    let shape = card.spec().input_shape().map(|v| v.to_string()).join(",");
-    let out = std::process::Command::new(python)
-        .args(["-m", "hvs_tools.bench_ort", "--onnx"])
-        .arg(std::fs::canonicalize(&loaded.onnx_path)?)
-        .args(["--shape", &shape, "--runs", &runs.to_string()])
-        .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tools"))
-        .output()
-        .with_context(|| format!("running {python} -m hvs_tools.bench_ort"))?;
-    if !out.status.success() {
-        bail!(
-            "onnxruntime baseline failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-    }
-    let ort: serde_json::Value = serde_json::from_slice(&out.stdout)?;
-    let (o50, o99) = (
-        ort["p50_us"].as_f64().unwrap_or(f64::NAN),
-        ort["p99_us"].as_f64().unwrap_or(f64::NAN),
+        "tract 0.23 (inference only), {runs} runs interleaved with onnxruntime's: p50 {p50:.0} us, p99 {p99:.0} us, max {:.0} us",
+        t_us[t_us.len() - 1]
     );
     println!(
-        "{} (inference only), {runs} runs: p50 {o50:.0} us, p99 {o99:.0} us",
-        ort["runtime"].as_str().unwrap_or("onnxruntime")
+        "{runtime} (inference only), {runs} runs: p50 {o50:.0} us, p99 {o99:.0} us, max {:.0} us",
+        o_us[o_us.len() - 1]
     );
     println!(
         "ratio tract / onnxruntime: p50 {:.2}x, p99 {:.2}x",
