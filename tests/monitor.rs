@@ -71,14 +71,7 @@ fn a_monitor_follows_a_run_live_and_ends_with_it() {
         status_lines.iter().filter(|(t, _)| *t < run_ended).count() >= 6,
         "the lines came while the run went on: {all}"
     );
-    let states = [
-        "waiting",
-        "servoing",
-        "fallback",
-        "holding",
-        "safe stop",
-        "converged",
-    ];
+    let states = common::CONTROLLER_STATES;
     assert!(
         status_lines
             .iter()

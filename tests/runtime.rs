@@ -119,14 +119,7 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     let stdout = String::from_utf8_lossy(&run.stdout);
     let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with("t ")).collect();
     assert!((9..=11).contains(&lines.len()), "{stdout}");
-    let states = [
-        "waiting",
-        "servoing",
-        "fallback",
-        "holding",
-        "safe stop",
-        "converged",
-    ];
+    let states = common::CONTROLLER_STATES;
     assert!(
         lines.iter().all(|l| states.iter().any(|s| l.contains(s))),
         "{stdout}"

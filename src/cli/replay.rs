@@ -75,8 +75,8 @@ fn replay_identical(r: &Record, out: &Path) -> Result<bool> {
     let path = out.join(OUTPUTS_FILE);
     report::write_atomic(&path, replayed.as_bytes())?;
     let name = r.dir.display();
+    let c = compare(&r.outputs, &replayed)?;
     if replayed == r.outputs {
-        let c = compare(&r.outputs, &replayed)?;
         println!(
             "{name}: identical ({} cycles, {} decisions, {} bytes): {}",
             c.cycles,
@@ -86,7 +86,6 @@ fn replay_identical(r: &Record, out: &Path) -> Result<bool> {
         );
         return Ok(true);
     }
-    let c = compare(&r.outputs, &replayed)?;
     let line = c.first_difference_line.unwrap_or(0);
     let nth = |t: &str| {
         t.lines()

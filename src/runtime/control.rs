@@ -166,6 +166,13 @@ pub struct ControlLoop {
     decisions: u64,
 }
 
+/// The actuator side's measurement to the task, and to the record if one is written (free
+/// function: the caller holds a sample borrowed from another field).
+fn measure(task: &mut ControlTask, rec: &mut Option<record::Recorder>, m: Measured) {
+    note(rec, record::Event::In(Input::Measured(m)));
+    task.observe(m);
+}
+
 /// How long a new control waits, beyond the actuator side's command age, for a board held by a
 /// dead writer to be released.
 const BOARD_RELEASE_WAIT: Duration = Duration::from_secs(2);
@@ -268,10 +275,6 @@ impl ControlLoop {
             &ports::latest_only::<ServoStateMsg>(&node, &servo_name)?,
             &servo_name,
         )?;
-        // Warm-up: the first call of each port operation initialises lazily (allocates); do it
-        // here, before the loop, so that no cycle allocates. (The stop check initialises
-        // iceoryx2's signal handler; a request already pending is kept for the first cycle.)
-        let stop_requested = ports::take_stop_request();
         let setup = TaskSetup {
             arbiter: rt_cfg.config.arbiter_config(method),
             timing,
@@ -281,6 +284,10 @@ impl ControlLoop {
             },
             start_q_mm: start.into(),
         };
+        // Warm-up: the first call of each port operation initialises lazily (allocates); do it
+        // here, before the loop, so that no cycle allocates. (The stop check initialises
+        // iceoryx2's signal handler; a request already pending is kept for the first cycle.)
+        let stop_requested = ports::take_stop_request();
         let _ = ports::receive(&sub_ibvs, &ibvs_name);
         let _ = ports::receive(&sub_dlbvs, &dlbvs_name);
         let _ = ports::receive(&sub_servo, &servo_name);
@@ -379,8 +386,7 @@ impl ControlLoop {
                     q_mm: TendonMm::from(s.q_mm),
                     t_ns: s.t_ns,
                 };
-                note(&mut self.record, record::Event::In(Input::Measured(m)));
-                self.task.observe(m);
+                measure(&mut self.task, &mut self.record, m);
             }
         }
         while let Some(p) = ports::receive(&self.sub_plant, "plant")? {
@@ -392,8 +398,7 @@ impl ControlLoop {
                     q_mm: TendonMm::from(p.q_servo_mm),
                     t_ns: p.t_ns,
                 };
-                note(&mut self.record, record::Event::In(Input::Measured(m)));
-                self.task.observe(m);
+                measure(&mut self.task, &mut self.record, m);
             }
         }
         Ok(())

@@ -3,7 +3,7 @@
 //! endless loop) and is to be killed, so that the crash path restarts it. It also counts the
 //! estimates and capture's frames, for the status line.
 
-use super::ports::{self, EstimateMsg, Frame, IpcNode, Opening, PubSub, Subscriber};
+use super::ports::{self, EstimateMsg, Frame, IpcNode, Opening, Subscriber};
 use super::{Runtime, RuntimeError};
 use crate::config::Method;
 
@@ -67,18 +67,6 @@ pub struct HangWatch {
     pub hangs: u64,
 }
 
-/// The latest-only service `name`, opened as `opening` says (None: an observer found none).
-fn latest_only<T: ports::ZeroCopySend + core::fmt::Debug + 'static>(
-    node: &IpcNode,
-    name: &str,
-    opening: Opening,
-) -> Result<Option<PubSub<T>>, RuntimeError> {
-    Ok(match opening {
-        Opening::OrCreate => Some(ports::latest_only::<T>(node, name)?),
-        Opening::Existing => ports::existing::<T>(node, name)?,
-    })
-}
-
 impl HangWatch {
     /// The watch of `method`'s estimators; as an observer (`Opening::Existing`) it only counts
     /// what the services that exist carry.
@@ -96,7 +84,8 @@ impl HangWatch {
                 continue;
             }
             let service = rt_cfg.service(topic);
-            let Some(factory) = latest_only::<EstimateMsg>(&node, &service, opening)? else {
+            let Some(factory) = ports::latest_only_as::<EstimateMsg>(&node, &service, opening)?
+            else {
                 continue;
             };
             let sub = ports::subscriber(&factory, &service)?;
@@ -109,7 +98,7 @@ impl HangWatch {
             });
         }
         let frames_name = rt_cfg.service("frames");
-        let frames = match latest_only::<Frame>(&node, &frames_name, opening)? {
+        let frames = match ports::latest_only_as::<Frame>(&node, &frames_name, opening)? {
             Some(factory) => Some(FrameCount {
                 sub: ports::subscriber(&factory, &frames_name)?,
                 service: frames_name,

@@ -42,7 +42,8 @@ pub struct Seen {
 /// Whether the run is still there: its supervisor holds the instance lock, or a control process
 /// (run on its own, as the benches do) publishes telemetry.
 fn run_is_live(instance: &str, recorder: &Recorder) -> bool {
-    instance_lock::holder(instance).is_some() || recorder.telemetry_publishers() > 0
+    // The publisher count is a shared-memory read; /proc/locks only when it is 0.
+    recorder.telemetry_publishers() > 0 || instance_lock::holder(instance).is_some()
 }
 
 /// Waits up to `wait_s` for the instance's telemetry service and attaches to it.
@@ -111,9 +112,7 @@ pub fn monitor(
             view.push_second(Second {
                 method: newest.and_then(|r| r.applied),
                 sad: newest.map_or(f64::NAN, |r| r.sad),
-                error_mm: (rec.plant_q_mm[0] - target[0])
-                    .abs()
-                    .max((rec.plant_q_mm[1] - target[1]).abs()),
+                error_mm: super::status::error_mm(rec.plant_q_mm, target),
             });
             match display {
                 Display::Lines => writeln!(out, "{line}"),

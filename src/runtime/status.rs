@@ -51,11 +51,16 @@ fn quantile(sorted: &[u64], p: f64) -> u64 {
     sorted[rank - 1]
 }
 
+/// |q - q*|inf of the plant's pose.
+pub fn error_mm(plant_q_mm: [f64; 2], target_q_mm: [f64; 2]) -> f64 {
+    (plant_q_mm[0] - target_q_mm[0])
+        .abs()
+        .max((plant_q_mm[1] - target_q_mm[1]).abs())
+}
+
 /// One status line.
 pub fn status_line(s: &StatusInputs<'_>) -> String {
-    let error_mm = (s.plant_q_mm[0] - s.target_q_mm[0])
-        .abs()
-        .max((s.plant_q_mm[1] - s.target_q_mm[1]).abs());
+    let error_mm = error_mm(s.plant_q_mm, s.target_q_mm);
     let mut wake_ns: Vec<u64> = s.window.iter().map(|r| r.wake_latency_ns).collect();
     wake_ns.sort_unstable();
     let mut applied_frames: Vec<u64> = s

@@ -179,3 +179,13 @@ pub fn json_without_duplicates(bytes: &[u8]) -> Result<serde_json::Value, String
     let mut de = serde_json::Deserializer::from_slice(bytes);
     de.deserialize_any(Strict).map_err(|e| e.to_string())
 }
+
+/// Every state `hvs run`'s and `hvs monitor`'s status line can show.
+pub const CONTROLLER_STATES: [&str; 6] = [
+    "waiting",
+    "servoing",
+    "fallback",
+    "holding",
+    "safe stop",
+    "converged",
+];

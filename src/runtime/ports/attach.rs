@@ -32,6 +32,18 @@ pub fn existing<T: ZeroCopySend + core::fmt::Debug + 'static>(
     }
 }
 
+/// The latest-only service `name` opened as `opening` says (None: an observer found none).
+pub fn latest_only_as<T: ZeroCopySend + core::fmt::Debug + 'static>(
+    node: &IpcNode,
+    name: &str,
+    opening: Opening,
+) -> Result<Option<PubSub<T>>, IpcError> {
+    match opening {
+        Opening::OrCreate => super::latest_only::<T>(node, name).map(Some),
+        Opening::Existing => existing::<T>(node, name),
+    }
+}
+
 /// The wake-up event service of `name` if it exists.
 pub fn existing_wakeup(node: &IpcNode, name: &str) -> Result<Option<EventService>, IpcError> {
     let event_name = wakeup_name(name);

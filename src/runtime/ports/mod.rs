@@ -15,7 +15,7 @@ pub use iceoryx2::prelude::ZeroCopySend;
 mod attach;
 mod messages;
 
-pub use self::attach::{existing, existing_wakeup, publishers, Opening};
+pub use self::attach::{existing, existing_wakeup, latest_only_as, publishers, Opening};
 
 pub use self::messages::{
     check_frame_size, BadEstimate, CommandMsg, EstimateMsg, Frame, FrameHeader, PlantStateMsg,
