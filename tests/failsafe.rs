@@ -179,10 +179,13 @@ fn a_stalled_plant_trips_the_guard_before_the_setpoint_runs_away_and_servoing_re
     // frame asks for the same step again; without the guard the setpoint would run to the limit.
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(plant.0.id() as i32, libc::SIGSTOP) };
+    // Where the robot froze: the newest state it published (servoing went on between `moving`
+    // and the stop, by millimetres on a loaded machine); `moving` if none came since.
+    let frozen = plant_until(sub, Duration::from_millis(200), |_| true).unwrap_or(stalled);
     std::thread::sleep(Duration::from_secs(2));
     let q = board.read().q_mm;
     // rt.toml: max_tracking_error_mm = 2, max_actuator_state_age_ms = 100.
-    let ran = inf_norm([q[0] - stalled.q_servo_mm[0], q[1] - stalled.q_servo_mm[1]]);
+    let ran = inf_norm([q[0] - frozen.q_servo_mm[0], q[1] - frozen.q_servo_mm[1]]);
     assert!(
         ran < 2.0 + 1.0,
         "the command ran {ran} mm past the frozen robot"
