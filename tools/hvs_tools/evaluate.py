@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Distance bands |q - q*| (mm) for the per-distance figures.
-BANDS_MM = [(0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 20.0)]
+#: Distance bands |q - q*| (mm) for the per-distance figures (0-0.5 lies inside 0-2: the last
+#: half millimetre is what the servo loop ends on).
+BANDS_MM = [(0.0, 0.5), (0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 20.0)]
 
 
 def to_mm(labels: np.ndarray, k_per_m: float) -> np.ndarray:
@@ -47,3 +48,16 @@ def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m:
                 "rms_mm": float(np.sqrt(np.mean(np.sum(err[m] ** 2, axis=1) / 2))),
             }
     return out
+
+
+def target_bias(pred_at_target: np.ndarray, k_per_m: float) -> dict:
+    """The network's answer at q = q* (current image = target image), one row per target: the
+    error DLBVS servoes to. Mean and max of |bias| over targets and tendons, in mm."""
+    if len(pred_at_target) == 0:
+        return {"targets": 0}
+    bias = np.abs(to_mm(pred_at_target, k_per_m))
+    return {
+        "targets": int(len(bias)),
+        "mean_abs_mm": float(np.mean(bias)),
+        "max_abs_mm": float(np.max(bias)),
+    }

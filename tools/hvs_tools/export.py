@@ -47,7 +47,17 @@ def fmt_block(name: str, r: dict) -> list[str]:
     for key in ("quadrants", "bands"):
         for k, v in r.get(key, {}).items():
             lines.append(f"  - {k}: {v['count']} samples, MSE {v['label_mse']:.3e}, RMS {v['rms_mm']:.3f} mm")
+    b = r.get("bias_at_target", {})
+    if b.get("targets"):
+        lines.append(f"  - bias at q = q* (current image = target image), {b['targets']} target(s): "
+                     f"mean |bias| {b['mean_abs_mm']:.3f} mm, max {b['max_abs_mm']:.3f} mm")
     return lines
+
+
+def train_command(a: dict) -> str:
+    """The exact training command that made the model (its recorded arguments)."""
+    opts = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in a.items() if k not in ("data", "out"))
+    return f"python3 -m hvs_tools.train --data DATA --out OUT {opts}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,7 +168,9 @@ def main(argv: list[str] | None = None) -> int:
         *fmt_block("held-out random targets", ho["conditioned"]),
         "",
         "## Retrain",
-        f"`{args.retrain_command}` (dataset, training, export; CPU).",
+        f"`{args.retrain_command}` (dataset, training, export; CPU). The training step that made "
+        f"this model, with every argument it recorded: `{train_command(a)}` (DATA: `hvs dataset "
+        f"--config rt-config/dataset.toml`).",
         "",
     ]
     (models / f"{args.name}.md").write_text("\n".join(md))

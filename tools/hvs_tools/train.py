@@ -1,6 +1,6 @@
 """Train the DLBVS network on an ``hvs dataset`` folder (CPU, fixed seeds).
 
-    python -m hvs_tools.train --data DATA --out OUT [--epochs 40] [--seed 0]
+    python -m hvs_tools.train --data DATA --out OUT [--epochs 20] [--seed 0]
 
 MSE on the mapped labels, Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate
 schedule (peak ``--lr``) instead of the paper's constant 1e-4, because the network is trained
@@ -56,7 +56,20 @@ def heldout_report(model, ds, mean, std) -> dict:
         idx = np.where(mask)[0]
         pred = predict(model, ds, idx, mean, std)
         report[name] = evaluate.summary(pred, ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k)
+        report[name]["bias_at_target"] = evaluate.target_bias(
+            predict_at_targets(model, ds, np.unique(ds.target_id[idx]), mean, std), k)
     return report
+
+
+@torch.no_grad()
+def predict_at_targets(model: torch.nn.Module, ds: data.Dataset, targets: np.ndarray, mean: float,
+                       std: float) -> np.ndarray:
+    """The network's output for (target image, the same image) of each target id."""
+    model.eval()
+    if len(targets) == 0:
+        return np.zeros((0, 2), np.float32)
+    t = data.normalise(ds.targets[targets], ds.factor, mean, std)
+    return model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
 
 
 def plot_curves(history: list[dict], path: Path) -> None:
@@ -82,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="hvs dataset folder")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
     p.add_argument("--seed", type=int, default=0)

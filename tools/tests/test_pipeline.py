@@ -131,6 +131,16 @@ def test_mm_metrics() -> None:
     assert s["bands"]["2-5 mm"]["count"] == 1 and s["bands"]["5-10 mm"]["count"] == 1
     assert "0-2 mm" not in s["bands"]
     assert abs(s["bands"]["2-5 mm"]["rms_mm"] - 0.1 / np.sqrt(2)) < 1e-4
+    near = evaluate.summary(pred, labels, np.array([[0.3, 0.2], [1.5, 0.0]]), 10.0)["bands"]
+    assert near["0-0.5 mm"]["count"] == 1 and near["0-2 mm"]["count"] == 2
+
+
+def test_bias_at_the_target_is_the_mean_and_max_of_the_mm_answer() -> None:
+    at_target = np.tanh(10.0 * np.array([[0.01e-3, -0.03e-3], [0.0, 0.02e-3]])).astype(np.float32)
+    b = evaluate.target_bias(at_target, 10.0)
+    assert b["targets"] == 2
+    assert abs(b["mean_abs_mm"] - 0.015) < 1e-6 and abs(b["max_abs_mm"] - 0.03) < 1e-6
+    assert evaluate.target_bias(np.zeros((0, 2), np.float32), 10.0) == {"targets": 0}
 
 
 def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
@@ -144,6 +154,10 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
                         "--name", "smoke"]) == 0
     for f in ("smoke.onnx", "smoke.json", "smoke.md", "smoke-reference/reference.json"):
         assert (models / f).exists()
+    card = (models / "smoke.md").read_text()
+    # The exact command that made the model, and the near-target figures.
+    assert "python3 -m hvs_tools.train --data DATA --out OUT --epochs 1 --batch 32" in card, card
+    assert "--threads 1" in card and "bias at q = q*" in card
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
 
