@@ -2,10 +2,12 @@
 //! reordered, NaN, out of bounds, missing), no applied estimate is stale, repeated, non-finite or
 //! outside the limits, a usable estimate is never passed over, and misses are counted exactly;
 //! with the bumpless switch, an applied step is its estimate's scaled by a factor in (0, 1], and
-//! the first IBVS step after a DLBVS step is no larger than it (or than the floor).
+//! the first IBVS step after a DLBVS step is no larger than it (or than the floor); with the
+//! noise band, each tendon's step is further scaled by a factor in (0, 1].
 
 use hvs::core::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
 use hvs::core::kinematics::TendonMm;
+use hvs::core::noise_band::NoiseBandConfig;
 use proptest::prelude::*;
 
 const CFG: ArbiterConfig = ArbiterConfig {
@@ -17,8 +19,17 @@ const CFG: ArbiterConfig = ArbiterConfig {
     max_consecutive_misses: 4,
     bumpless_floor_mm: None,
     stop_latch_ns: 0,
+    noise_band: None,
 };
 const PERIOD_NS: u64 = 33_000_000;
+const BAND: NoiseBandConfig = NoiseBandConfig {
+    noise_weight: 0.2,
+    band_sigmas: 5.0,
+    min_scale: 0.02,
+    clip_sigmas: 4.0,
+    warmup: 3,
+    learn_max_step_mm: 0.5,
+};
 
 fn dq_value() -> impl Strategy<Value = f64> {
     prop_oneof![
@@ -57,8 +68,9 @@ proptest! {
             1 => Just(Policy::Only(MethodId::Dlbvs)),
         ],
         bumpless_floor_mm in prop::option::of(0.001f64..0.5),
+        noise_band in prop::option::of(Just(BAND)),
     ) {
-        let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, ..CFG });
+        let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, noise_band, ..CFG });
         let mut last_step: Option<(MethodId, f64, Reason)> = None;
         let mut q = TendonMm::new(q0.0, q0.1);
         let mut last_applied: Option<u64> = None;
@@ -78,7 +90,7 @@ proptest! {
                         t_published_ns: seq * PERIOD_NS,
                         t_received_ns: seq * PERIOD_NS,
                         t_done_ns: seq * PERIOD_NS + 5_000_000,
-                        unit_step_mm: [0.0; 2],
+                        unit_step_mm: [dq[0] / 0.35, dq[1] / 0.35],
                         dq_mm: dq,
                         sad,
                         features_found: found,
@@ -101,7 +113,8 @@ proptest! {
                     prop_assert!(e.dq_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.max_step_mm));
                     prop_assert!(decision.q_mm.iter().all(|v| v.is_finite() && v.abs() <= CFG.tendon_limit_mm));
                     prop_assert_eq!(decision.q_mm, q + TendonMm::from(e.dq_mm));
-                    // The applied step is the estimate's, scaled only by the bumpless switch.
+                    // The applied step is the estimate's, scaled only by the bumpless switch and
+                    // the noise band.
                     let given = match e.method { MethodId::Ibvs => i, MethodId::Dlbvs => d }.unwrap();
                     prop_assert_eq!(given.frame_seq, e.frame_seq);
                     let s = decision.step_scale;
@@ -109,17 +122,23 @@ proptest! {
                     if bumpless_floor_mm.is_none() || policy != Policy::Hybrid || e.method == MethodId::Dlbvs {
                         prop_assert_eq!(s, 1.0);
                     }
-                    for k in 0..2 {
-                        prop_assert_eq!(e.dq_mm[k], given.dq_mm[k] * s);
+                    let n = decision.noise_scale;
+                    prop_assert!(n.iter().all(|&f| f > 0.0 && f <= 1.0), "noise scale {n:?}");
+                    if noise_band.is_none() {
+                        prop_assert_eq!(n, [1.0; 2]);
+                    }
+                    for ((applied, asked), nk) in e.dq_mm.iter().zip(given.dq_mm).zip(n) {
+                        prop_assert_eq!(*applied, asked * s * nk);
                     }
                     let inf = e.dq_mm[0].abs().max(e.dq_mm[1].abs());
+                    let capped = (given.dq_mm[0] * s).abs().max((given.dq_mm[1] * s).abs());
                     if let (Some(floor), Policy::Hybrid, MethodId::Ibvs, Some((MethodId::Dlbvs, prev, Reason::Preferred))) =
                         (bumpless_floor_mm, policy, e.method, last_step)
                     {
                         prop_assert!(inf <= prev.max(floor) * (1.0 + 1e-12), "jump {prev} -> {inf}");
                     }
                     if let (Some(floor), true) = (bumpless_floor_mm, s < 1.0) {
-                        prop_assert!(inf >= floor * (1.0 - 1e-12), "capped below the floor: {inf}");
+                        prop_assert!(capped >= floor * (1.0 - 1e-12), "capped below the floor: {capped}");
                     }
                     last_step = Some((e.method, inf, decision.reason));
                     prop_assert!(matches!(decision.reason, Reason::Preferred | Reason::Fallback));

@@ -27,6 +27,10 @@ pub struct Args {
     /// Worker threads (runs are independent; 1 keeps the measured iteration times clean).
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
+    /// Controller settings instead of the configuration directory's controller.toml (a what-if:
+    /// other gains, the noise band off; its model_card stays relative to that directory).
+    #[arg(long)]
+    pub controller: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -35,9 +39,13 @@ pub fn run(args: Args) -> Result<()> {
         out,
         methods: only,
         jobs,
+        controller,
     } = args;
     let scenario_path = scenario_path.as_path();
-    let scenario = Scenario::load(scenario_path)?;
+    let mut scenario = Scenario::load(scenario_path)?;
+    if let Some(file) = &controller {
+        scenario.config.controller = hvs::config::load_validated(file)?;
+    }
     let methods = selected_methods(&scenario, only)?;
     let runs = sim::run_specs(&scenario);
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));

@@ -9,6 +9,7 @@ use crate::core::estimators::StepLaw;
 use crate::core::features::FeatureParams;
 use crate::core::hybrid::{ArbiterConfig, Policy};
 use crate::core::ibvs::{self, AdaptiveGain, IbvsParams};
+use crate::core::noise_band::NoiseBandConfig;
 
 /// Gains and thresholds of the estimators and of the convergence metrics.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -43,6 +44,9 @@ pub struct HybridConfig {
     /// the first usable estimate ends it, as in the paper's runs).
     #[serde(default)]
     pub safe_stop_latch_ms: f64,
+    /// `[hybrid.noise_band]`: noise-aware step scaling (`src/core/noise_band.rs`). Absent = off.
+    #[serde(default)]
+    pub noise_band: Option<NoiseBandConfig>,
 }
 
 impl HybridConfig {
@@ -57,6 +61,7 @@ impl HybridConfig {
             max_consecutive_misses: self.max_consecutive_misses,
             bumpless_floor_mm: self.bumpless_floor_mm,
             stop_latch_ns: super::ms_to_ns(self.safe_stop_latch_ms),
+            noise_band: self.noise_band,
         }
     }
 }
@@ -270,6 +275,15 @@ impl ControllerConfig {
             0.0,
             600_000.0,
         )?;
+        if let Some(b) = &self.hybrid.noise_band {
+            let key = |f: &str| format!("hybrid.noise_band.{f}");
+            c.range_open_min(&key("noise_weight"), b.noise_weight, 0.0, 1.0)?;
+            c.range_open_min(&key("band_sigmas"), b.band_sigmas, 0.0, 100.0)?;
+            c.range_open_min(&key("min_scale"), b.min_scale, 0.0, 1.0)?;
+            c.range(&key("clip_sigmas"), b.clip_sigmas, 1.0, 100.0)?;
+            c.range_u64(&key("warmup"), b.warmup.into(), 0, 1_000_000)?;
+            c.range(&key("learn_max_step_mm"), b.learn_max_step_mm, 0.0, 20.0)?;
+        }
         c.range_u64(
             "hybrid.max_consecutive_misses",
             self.hybrid.max_consecutive_misses.into(),

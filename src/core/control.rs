@@ -331,6 +331,7 @@ mod tests {
         max_consecutive_misses: 3,
         bumpless_floor_mm: None,
         stop_latch_ns: 0,
+        noise_band: None,
     };
     const TIMING: ControlTiming = ControlTiming {
         frame_period_ns: 33_000_000,

@@ -390,6 +390,7 @@ mod tests {
                 max_consecutive_misses: 10,
                 bumpless_floor_mm: Some(0.01),
                 stop_latch_ns: 0,
+                noise_band: None,
             },
             timing: ControlTiming {
                 frame_period_ns: 33_000_000,

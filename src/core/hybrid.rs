@@ -17,9 +17,12 @@
 //!   at least `bumpless_floor_mm`), so the tendon velocity does not jump up at the switch; the cap
 //!   holds for that IBVS segment until the step IBVS asks for exceeds the one it asked for at the
 //!   switch (the error grew past it: a disturbance, corrected at the full step from then on). A
-//!   hold forgets the last step, so IBVS resumes after a miss uncapped.
+//!   hold forgets the last step, so IBVS resumes after a miss uncapped;
+//! - noise band (optional, [`crate::core::noise_band`]): each method's step is scaled down per
+//!   tendon once the error it sees is inside the noise it shows (estimated online).
 
 use crate::core::kinematics::TendonMm;
+use crate::core::noise_band::{NoiseBand, NoiseBandConfig};
 
 pub use crate::core::estimate::{newer, Estimate, FrameKey, MethodId};
 
@@ -59,6 +62,9 @@ pub struct ArbiterConfig {
     pub bumpless_floor_mm: Option<f64>,
     /// A safe stop lasts at least this long (0: it clears on the first usable estimate).
     pub stop_latch_ns: u64,
+    /// Noise-aware step scaling per method (see the module docs); None = off.
+    #[serde(default)]
+    pub noise_band: Option<NoiseBandConfig>,
 }
 
 /// Why an estimate was applied, or why nothing was.
@@ -135,6 +141,8 @@ pub struct Decision {
     pub q_mm: TendonMm,
     /// Factor in (0, 1] the applied estimate's step was scaled by (bumpless switch), 1 if not.
     pub step_scale: f64,
+    /// Factors in (0, 1] per tendon of the noise band (after the bumpless one), 1 if off.
+    pub noise_scale: [f64; 2],
 }
 
 /// State of the freshness arbiter.
@@ -151,6 +159,8 @@ pub struct Arbiter {
     last_step: Option<(MethodId, f64, Reason)>,
     /// Bumpless cap of the current IBVS segment: (cap, step IBVS asked for at the switch).
     ibvs_cap: Option<(f64, f64)>,
+    /// The noise band of IBVS and of DLBVS, when on.
+    noise: Option<[NoiseBand; 2]>,
 }
 
 impl Arbiter {
@@ -164,7 +174,26 @@ impl Arbiter {
             stopped_at_ns: 0,
             last_step: None,
             ibvs_cap: None,
+            noise: cfg.noise_band.map(|c| [NoiseBand::new(c); 2]),
         }
+    }
+
+    /// The noise band's estimate of `method`'s noise per tendon (mm), when on.
+    pub fn noise_sigma_mm(&self, method: MethodId) -> Option<[f64; 2]> {
+        self.noise
+            .as_ref()
+            .map(|b| b[noise_slot(method)].sigma_mm())
+    }
+
+    /// The noise band: scales a checked step per tendon by factors in (0, 1], which keeps it
+    /// finite, within the step limit and within the tendon limits (as for the bumpless switch).
+    fn noise_scaled(&mut self, mut e: Estimate, q_mm: &TendonMm) -> (Estimate, [f64; 2]) {
+        let Some(bands) = &mut self.noise else {
+            return (e, [1.0; 2]);
+        };
+        let s = bands[noise_slot(e.method)].apply(&e.unit_step_mm, q_mm);
+        e.dq_mm = [e.dq_mm[0] * s[0], e.dq_mm[1] * s[1]];
+        (e, s)
     }
 
     pub fn total_misses(&self) -> u64 {
@@ -294,6 +323,7 @@ impl Arbiter {
                 preferred_rejection: None,
                 q_mm: *q_mm,
                 step_scale: 1.0,
+                noise_scale: [1.0; 2],
             };
         }
         let pick = |m: MethodId| match m {
@@ -313,6 +343,7 @@ impl Arbiter {
         match chosen {
             Some(e) => {
                 let (e, step_scale) = self.bumpless(e);
+                let (e, noise_scale) = self.noise_scaled(e, q_mm);
                 self.last_step = Some((e.method, amax(&e.dq_mm), reason));
                 self.last_applied_frame = Some(e.frame());
                 self.consecutive_misses = 0;
@@ -324,6 +355,7 @@ impl Arbiter {
                     preferred_rejection,
                     q_mm: q_mm + TendonMm::from(e.dq_mm),
                     step_scale,
+                    noise_scale,
                 }
             }
             None => {
@@ -345,9 +377,17 @@ impl Arbiter {
                     preferred_rejection,
                     q_mm: *q_mm,
                     step_scale: 1.0,
+                    noise_scale: [1.0; 2],
                 }
             }
         }
+    }
+}
+
+fn noise_slot(m: MethodId) -> usize {
+    match m {
+        MethodId::Ibvs => 0,
+        MethodId::Dlbvs => 1,
     }
 }
 
@@ -369,6 +409,7 @@ mod tests {
         max_consecutive_misses: 3,
         bumpless_floor_mm: None,
         stop_latch_ns: 0,
+        noise_band: None,
     };
 
     #[test]

@@ -16,6 +16,7 @@ pub mod hybrid;
 pub mod ibvs;
 pub mod kinematics;
 pub mod metrics;
+pub mod noise_band;
 pub mod num;
 pub mod plant;
 pub mod render;
