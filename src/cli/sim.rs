@@ -31,6 +31,10 @@ pub struct Args {
     /// other gains, the noise band off; its model_card stays relative to that directory).
     #[arg(long)]
     pub controller: Option<PathBuf>,
+    /// Turn the noise band off (`[hybrid.noise_band]`): the paper's constant gains, the control
+    /// experiment of the noise-robustness scenario.
+    #[arg(long)]
+    pub no_noise_band: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -40,11 +44,15 @@ pub fn run(args: Args) -> Result<()> {
         methods: only,
         jobs,
         controller,
+        no_noise_band,
     } = args;
     let scenario_path = scenario_path.as_path();
     let mut scenario = Scenario::load(scenario_path)?;
     if let Some(file) = &controller {
         scenario.config.controller = hvs::config::load_validated(file)?;
+    }
+    if no_noise_band {
+        scenario.config.controller.hybrid.noise_band = None;
     }
     let methods = selected_methods(&scenario, only)?;
     let runs = sim::run_specs(&scenario);

@@ -1,7 +1,18 @@
 """Held-out errors of the DLBVS network, in label units (the paper's MSE) and in millimetres of
-tendon displacement (DESIGN.md: label MSE alone hides mm errors)."""
+tendon displacement (DESIGN.md: label MSE alone hides mm errors).
+
+    python -m hvs_tools.evaluate --card ../models/dlbvs.json --data DATA [--json OUT]
+
+evaluates an exported model (its ONNX through onnxruntime) on a dataset's held-out samples and
+prints the model card's held-out lines.
+"""
 
 from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -61,3 +72,60 @@ def target_bias(pred_at_target: np.ndarray, k_per_m: float) -> dict:
         "mean_abs_mm": float(np.mean(bias)),
         "max_abs_mm": float(np.max(bias)),
     }
+
+
+def heldout_report(ds, predict_pairs: Callable[[np.ndarray], np.ndarray],
+                   predict_targets: Callable[[np.ndarray], np.ndarray]) -> dict:
+    """Held-out metrics overall, for the fixed-target spiral and for the held-out targets, with
+    each set's bias at q = q*. ``predict_pairs(idx)`` answers for samples, ``predict_targets(ids)``
+    for (target image, the same image) of target ids."""
+    k = ds.label_k_per_m
+    report = {}
+    for name, mask in [("all", ds.heldout), ("fixed_target", ds.heldout & ds.spiral),
+                       ("conditioned", ds.heldout & ~ds.spiral)]:
+        idx = np.where(mask)[0]
+        report[name] = summary(predict_pairs(idx), ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k)
+        report[name]["bias_at_target"] = target_bias(predict_targets(np.unique(ds.target_id[idx])), k)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    import onnxruntime as ort
+
+    from . import data, export
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--card", required=True, help="the model's JSON card (names its ONNX file)")
+    p.add_argument("--data", required=True, help="an hvs dataset folder")
+    p.add_argument("--json", help="write the report here too")
+    args = p.parse_args(argv)
+    card_path = Path(args.card)
+    card = json.loads(card_path.read_text())
+    ds = data.load(args.data, card["downsample"])
+    sess = ort.InferenceSession(str(card_path.parent / card["onnx"]), providers=["CPUExecutionProvider"])
+    mean, std = card["mean"], card["std"]
+
+    def run(target: np.ndarray, current: np.ndarray) -> np.ndarray:
+        x = np.concatenate([data.normalise(target, ds.factor, mean, std),
+                            data.normalise(current, ds.factor, mean, std)], axis=1)
+        return sess.run(None, {"input": x})[0]
+
+    def pairs(idx: np.ndarray) -> np.ndarray:
+        out = [run(ds.targets[ds.target_id[i:i + 1]], ds.images[i:i + 1]) for i in idx]
+        return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
+
+    def targets(ids: np.ndarray) -> np.ndarray:
+        out = [run(ds.targets[t:t + 1], ds.targets[t:t + 1]) for t in ids]
+        return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
+
+    report = heldout_report(ds, pairs, targets)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    for name, title in [("all", "all held-out samples"), ("fixed_target", "fixed target q* = 0 (spiral)"),
+                        ("conditioned", "held-out random targets")]:
+        print("\n".join(export.fmt_block(title, report[name])))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -48,17 +48,12 @@ def predict(model: torch.nn.Module, ds: data.Dataset, idx: np.ndarray, mean: flo
 
 
 def heldout_report(model, ds, mean, std) -> dict:
-    """Held-out metrics overall, for the fixed-target spiral and for the held-out targets."""
-    k = ds.label_k_per_m
-    report = {}
-    for name, mask in [("all", ds.heldout), ("fixed_target", ds.heldout & ds.spiral),
-                       ("conditioned", ds.heldout & ~ds.spiral)]:
-        idx = np.where(mask)[0]
-        pred = predict(model, ds, idx, mean, std)
-        report[name] = evaluate.summary(pred, ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k)
-        report[name]["bias_at_target"] = evaluate.target_bias(
-            predict_at_targets(model, ds, np.unique(ds.target_id[idx]), mean, std), k)
-    return report
+    """Held-out metrics of the torch model (see ``evaluate.heldout_report``)."""
+    return evaluate.heldout_report(
+        ds,
+        lambda idx: predict(model, ds, idx, mean, std),
+        lambda targets: predict_at_targets(model, ds, targets, mean, std),
+    )
 
 
 @torch.no_grad()

@@ -162,6 +162,26 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
     assert "reference pairs" in report
 
 
+def test_an_exported_model_evaluates_through_onnxruntime_as_in_training(tiny: Path) -> None:
+    import json
+
+    models = tiny / "models"
+    if not (models / "smoke.json").exists():
+        pytest.skip("needs the smoke export")
+    out = tiny / "evaluate.json"
+    assert evaluate.main(["--card", str(models / "smoke.json"), "--data", str(tiny / "data"),
+                          "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    want = json.loads((tiny / "train" / "metrics.json").read_text())["heldout"]
+    for name in ("all", "fixed_target", "conditioned"):
+        assert got[name]["count"] == want[name]["count"]
+        if want[name]["count"]:
+            assert abs(got[name]["rms_mm"] - want[name]["rms_mm"]) < 1e-3 * want[name]["rms_mm"]
+            gb, wb = got[name]["bias_at_target"], want[name]["bias_at_target"]
+            assert gb["targets"] == wb["targets"] > 0
+            assert abs(gb["mean_abs_mm"] - wb["mean_abs_mm"]) < 1e-3 * max(wb["mean_abs_mm"], 1e-3)
+
+
 def test_wrong_output_shape_is_refused_at_start_up(tiny: Path) -> None:
     import json
 
