@@ -20,7 +20,7 @@
 
 use crate::core::kinematics::TendonMm;
 
-/// The settings (controller.toml `[noise_band]`).
+/// The settings (controller.toml `[hybrid.noise_band]`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NoiseBandConfig {
@@ -64,7 +64,7 @@ impl NoiseBand {
         self.var_mm2.map(f64::sqrt)
     }
 
-    /// The factor per tendon for an error `|u| = error_mm` (1 with no noise estimate yet).
+    /// The factor per tendon for the unit-gain step `unit_step_mm` (1 with no noise estimate yet).
     pub fn scale(&self, unit_step_mm: &[f64; 2]) -> [f64; 2] {
         let c = &self.cfg;
         std::array::from_fn(|i| {
