@@ -119,13 +119,6 @@ pub struct ControlTask {
     guard_stops: u64,
 }
 
-fn slot(m: MethodId) -> usize {
-    match m {
-        MethodId::Ibvs => 0,
-        MethodId::Dlbvs => 1,
-    }
-}
-
 impl ControlTask {
     pub fn new(cfg: ArbiterConfig, timing: ControlTiming, start_mm: TendonMm) -> Self {
         Self {
@@ -210,7 +203,7 @@ impl ControlTask {
             self.late_estimates += 1;
             return;
         }
-        let held = &mut self.latest[slot(e.method)];
+        let held = &mut self.latest[e.method.slot()];
         if held.is_none_or(|h| e.frame() > h.frame()) {
             *held = Some(e);
         }
@@ -227,7 +220,9 @@ impl ControlTask {
     }
 
     fn of_frame(&self, m: MethodId, frame: FrameKey) -> Option<&Estimate> {
-        self.latest[slot(m)].as_ref().filter(|e| e.frame() == frame)
+        self.latest[m.slot()]
+            .as_ref()
+            .filter(|e| e.frame() == frame)
     }
 
     /// Whether the newest frame `n` can be decided before its deadline: Algorithm 1's choice

@@ -25,6 +25,14 @@ impl MethodId {
             MethodId::Dlbvs => "dlbvs",
         }
     }
+
+    /// Index of the method in per-method arrays `[ibvs, dlbvs]`.
+    pub fn slot(self) -> usize {
+        match self {
+            MethodId::Ibvs => 0,
+            MethodId::Dlbvs => 1,
+        }
+    }
 }
 
 /// Where a frame stands among the others: by capture run (`epoch`, the capture process's start

@@ -178,20 +178,13 @@ impl Arbiter {
         }
     }
 
-    /// The noise band's estimate of `method`'s noise per tendon (mm), when on.
-    pub fn noise_sigma_mm(&self, method: MethodId) -> Option<[f64; 2]> {
-        self.noise
-            .as_ref()
-            .map(|b| b[noise_slot(method)].sigma_mm())
-    }
-
     /// The noise band: scales a checked step per tendon by factors in (0, 1], which keeps it
     /// finite, within the step limit and within the tendon limits (as for the bumpless switch).
     fn noise_scaled(&mut self, mut e: Estimate, q_mm: &TendonMm) -> (Estimate, [f64; 2]) {
         let Some(bands) = &mut self.noise else {
             return (e, [1.0; 2]);
         };
-        let s = bands[noise_slot(e.method)].apply(&e.unit_step_mm, q_mm);
+        let s = bands[e.method.slot()].apply(&e.unit_step_mm, q_mm);
         e.dq_mm = [e.dq_mm[0] * s[0], e.dq_mm[1] * s[1]];
         (e, s)
     }
@@ -381,13 +374,6 @@ impl Arbiter {
                 }
             }
         }
-    }
-}
-
-fn noise_slot(m: MethodId) -> usize {
-    match m {
-        MethodId::Ibvs => 0,
-        MethodId::Dlbvs => 1,
     }
 }
 

@@ -125,14 +125,7 @@ impl SimTiming {
     }
 
     fn latency(&self, m: MethodId) -> u64 {
-        self.latency_ns[slot(m)]
-    }
-}
-
-fn slot(m: MethodId) -> usize {
-    match m {
-        MethodId::Ibvs => 0,
-        MethodId::Dlbvs => 1,
+        self.latency_ns[m.slot()]
     }
 }
 
@@ -444,7 +437,7 @@ impl LockstepRun<'_> {
                 ..base
             };
             let c = sim.estimators.estimate(m, &q, &sim.frame, &obs, base);
-            record.detail[slot(m)] = c.detail;
+            record.detail[m.slot()] = c.detail;
             if m == MethodId::Ibvs {
                 record.feature_error_px = c.feature_error_px;
             }
@@ -515,7 +508,7 @@ impl LockstepRun<'_> {
         let detail = match d.preferred_rejection {
             None if d.step_scale < 1.0 => "bumpless",
             None => "",
-            Some(Rejection::Invalid) => f.detail[slot(d.preferred)],
+            Some(Rejection::Invalid) => f.detail[d.preferred.slot()],
             Some(r) => r.name(),
         };
         TelemetryRow {
