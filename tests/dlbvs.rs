@@ -70,6 +70,28 @@ fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
     }
 }
 
+/// A `zero_at_target` card: every output is the network's output minus its output for
+/// (target, target), computed once per target, so (target, target) gives exactly zero; with
+/// targets switched back and forth, each pair gives what a fresh model gives.
+#[test]
+fn a_zero_at_target_model_is_exactly_zero_where_the_images_agree() {
+    let zero_card = copy_model("zero-at-target", |v| v["zero_at_target"] = true.into());
+    let mut raw = load(&card()).unwrap().model;
+    let mut zero = load(&zero_card).unwrap().model;
+    assert!(zero.spec.zero_at_target && !raw.spec.zero_at_target);
+    let img = |k: usize| -> Vec<u8> { (0..224 * 224 * 3).map(|i| ((i * k) % 251) as u8).collect() };
+    let (t1, t2, c1) = (img(7), img(11), img(13));
+    for (t, c) in [(&t1, &c1), (&t2, &c1), (&t1, &t1), (&t2, &t2), (&t1, &c1)] {
+        let (r, r0) = (raw.infer(t, c).unwrap(), raw.infer(t, t).unwrap());
+        assert_ne!(r0, [0.0, 0.0], "the raw network is not zero at the target");
+        let z = zero.infer(t, c).unwrap();
+        assert_eq!(z, [r[0] - r0[0], r[1] - r0[1]]);
+        let fresh = load(&zero_card).unwrap().model.infer(t, c).unwrap();
+        assert_eq!(z, fresh);
+    }
+    assert_eq!(zero.infer(&t2, &t2).unwrap(), [0.0, 0.0]);
+}
+
 /// `hvs bench dlbvs` runs tract and onnxruntime interleaved on the committed model (a few runs:
 /// this checks the two work together, not their speed).
 #[test]

@@ -62,6 +62,43 @@ fn simulation_starts_in_dlbvs_switches_to_ibvs_and_falls_back_during_each_occlus
     assert_eq!(result.segments().last().unwrap().2, 300);
 }
 
+/// The largest |q - q*|inf of the plant while the block is occluded after IBVS first converged
+/// (within the scenario's tolerance).
+fn worst_occluded_after_convergence_mm(r: &RunResult, tolerance_mm: f64) -> f64 {
+    let target = r.spec.target_q_mm;
+    let err = |q: [f64; 2]| (q[0] - target.x).abs().max((q[1] - target.y).abs());
+    let converged = r
+        .rows
+        .iter()
+        .position(|row| row.applied == Some(MethodId::Ibvs) && err(row.q_plant_mm) < tolerance_mm)
+        .expect("IBVS converges before the first occlusion");
+    r.rows[converged..]
+        .iter()
+        .filter(|row| row.occluded)
+        .map(|row| err(row.q_plant_mm))
+        .fold(0.0, f64::max)
+}
+
+/// Issue 15: while the block is occluded after IBVS has converged, HVS holds the pose within
+/// 0.05 mm: the handover re-references DLBVS to IBVS's last estimate. Without it (the control
+/// experiment, same run otherwise) the network's error on the occluded view moves the robot.
+#[test]
+fn simulation_holds_the_converged_pose_through_the_occlusions() {
+    let mut scenario = Scenario::load(&common::scenario("simulation.toml")).unwrap();
+    let tolerance_mm = scenario.config.controller.metrics.completion_tolerance_mm;
+    let spec = sim::run_specs(&scenario).remove(0);
+    let mut lockstep = Lockstep::new(&scenario, Method::Hvs).unwrap();
+    let with = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
+    let held = worst_occluded_after_convergence_mm(&with, tolerance_mm);
+    assert!(held < 0.05, "|q - q*| reached {held} mm while occluded");
+    scenario.config.controller.hybrid.handover = None;
+    let mut lockstep = Lockstep::new(&scenario, Method::Hvs).unwrap();
+    let without = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
+    let drifted = worst_occluded_after_convergence_mm(&without, tolerance_mm);
+    println!("while occluded: {held:.4} mm with the handover, {drifted:.4} mm without");
+    assert!(drifted > held, "{drifted} vs {held}");
+}
+
 #[test]
 fn scenario1_completes_from_all_four_quadrants() {
     let (_, results) = run_all("scenario1.toml", Method::Hvs);

@@ -20,6 +20,7 @@ const CFG: ArbiterConfig = ArbiterConfig {
     bumpless_floor_mm: None,
     stop_latch_ns: 0,
     noise_band: None,
+    handover: None,
 };
 const PERIOD_NS: u64 = 33_000_000;
 const BAND: NoiseBandConfig = NoiseBandConfig {

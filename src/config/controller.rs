@@ -7,6 +7,7 @@ use serde::Deserialize;
 use super::{Checker, ConfigError, Validate};
 use crate::core::estimators::StepLaw;
 use crate::core::features::FeatureParams;
+use crate::core::handover::HandoverConfig;
 use crate::core::hybrid::{ArbiterConfig, Policy};
 use crate::core::ibvs::{self, AdaptiveGain, IbvsParams};
 use crate::core::noise_band::NoiseBandConfig;
@@ -47,6 +48,10 @@ pub struct HybridConfig {
     /// `[hybrid.noise_band]`: noise-aware step scaling (`src/core/noise_band.rs`). Absent = off.
     #[serde(default)]
     pub noise_band: Option<NoiseBandConfig>,
+    /// `[hybrid.handover]`: DLBVS re-referenced to IBVS at the switch (`src/core/handover.rs`).
+    /// Absent = off.
+    #[serde(default)]
+    pub handover: Option<HandoverConfig>,
 }
 
 impl HybridConfig {
@@ -62,6 +67,7 @@ impl HybridConfig {
             bumpless_floor_mm: self.bumpless_floor_mm,
             stop_latch_ns: super::ms_to_ns(self.safe_stop_latch_ms),
             noise_band: self.noise_band,
+            handover: self.handover,
         }
     }
 }
@@ -283,6 +289,10 @@ impl ControllerConfig {
             c.range(&key("clip_sigmas"), b.clip_sigmas, 1.0, 100.0)?;
             c.range_u64(&key("warmup"), b.warmup.into(), 0, 1_000_000)?;
             c.range(&key("learn_max_step_mm"), b.learn_max_step_mm, 0.0, 20.0)?;
+        }
+        if let Some(h) = &self.hybrid.handover {
+            c.range("hybrid.handover.max_gap_ms", h.max_gap_ms, 0.0, 10_000.0)?;
+            c.range("hybrid.handover.max_offset_mm", h.max_offset_mm, 0.0, 20.0)?;
         }
         c.range_u64(
             "hybrid.max_consecutive_misses",

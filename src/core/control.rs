@@ -327,6 +327,7 @@ mod tests {
         bumpless_floor_mm: None,
         stop_latch_ns: 0,
         noise_band: None,
+        handover: None,
     };
     const TIMING: ControlTiming = ControlTiming {
         frame_period_ns: 33_000_000,

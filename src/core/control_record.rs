@@ -391,6 +391,7 @@ mod tests {
                 bumpless_floor_mm: Some(0.01),
                 stop_latch_ns: 0,
                 noise_band: None,
+                handover: None,
             },
             timing: ControlTiming {
                 frame_period_ns: 33_000_000,

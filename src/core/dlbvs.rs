@@ -55,6 +55,9 @@ pub struct ModelSpec {
     pub std: f32,
     /// k of the label mapping tanh(k (q - q*)), q in metres.
     pub label_k_per_m: f64,
+    /// Subtract the network's output for (target, target) from every estimate, so that the
+    /// estimate is zero exactly where the current image agrees with the target.
+    pub zero_at_target: bool,
 }
 
 impl ModelSpec {
@@ -122,6 +125,9 @@ pub struct DlbvsModel {
     input: Arc<Tensor>,
     /// The target image whose pre-processed planes the input tensor holds.
     loaded_target: Vec<u8>,
+    /// The network's output for (target, target) when `spec.zero_at_target`, else zero:
+    /// computed once per target and subtracted from every output.
+    target_output: [f32; 2],
 }
 
 impl std::fmt::Debug for DlbvsModel {
@@ -143,6 +149,7 @@ impl DlbvsModel {
             state,
             input,
             loaded_target: Vec::new(),
+            target_output: [0.0; 2],
         };
         let out = model.run_input()?;
         if out.shape() != [1, 2] {
@@ -161,7 +168,8 @@ impl DlbvsModel {
         Ok(out.remove(0).into_tensor())
     }
 
-    /// The raw network output (mapped labels) for a target and a current RGB8 image.
+    /// The network output (mapped labels, relative to the target's reference output for a
+    /// `zero_at_target` model) for a target and a current RGB8 image.
     pub fn infer(&mut self, target_rgb: &[u8], current_rgb: &[u8]) -> Result<[f32; 2], DlbvsError> {
         self.load_input(target_rgb, current_rgb)?;
         self.run_loaded()
@@ -175,28 +183,55 @@ impl DlbvsModel {
                 return Err(DlbvsError::ImageSize { got, want });
             }
         }
+        // The target rarely changes (once per run): its planes stay in the tensor until it does.
+        if self.loaded_target != target_rgb {
+            self.load_target(target_rgb)?;
+        }
+        self.with_planes(|spec, _, current| preprocess_into(current_rgb, spec, current))
+    }
+
+    /// Loads a new target's planes and, for a `zero_at_target` model, runs the network once on
+    /// (target, target) for the reference every later output is taken relative to.
+    fn load_target(&mut self, target_rgb: &[u8]) -> Result<(), DlbvsError> {
+        let zero = self.spec.zero_at_target;
+        self.loaded_target.clear();
+        self.target_output = [0.0; 2];
+        self.with_planes(|spec, target, current| {
+            preprocess_into(target_rgb, spec, target);
+            if zero {
+                current.copy_from_slice(target);
+            }
+        })?;
+        if zero {
+            // On an error the target stays unloaded, so the next frame tries again.
+            self.target_output = self.run_loaded()?;
+        }
+        self.loaded_target.extend_from_slice(target_rgb);
+        Ok(())
+    }
+
+    /// `f(spec, target planes, current planes)` on the input tensor.
+    fn with_planes(
+        &mut self,
+        f: impl FnOnce(&ModelSpec, &mut [f32], &mut [f32]),
+    ) -> Result<(), DlbvsError> {
         let plane = 3 * self.spec.input_width() * self.spec.input_height();
         // The state holds no reference to the input between runs: the tensor is ours alone.
         let tensor = Arc::get_mut(&mut self.input).ok_or(DlbvsError::InputShared)?;
         let mut view = tensor.try_as_plain_ram_mut().map_err(DlbvsError::Tract)?;
         let data = view.as_slice_mut::<f32>().map_err(DlbvsError::Tract)?;
-        let (t, c) = data.split_at_mut(plane);
-        // The target rarely changes (once per run): its planes stay in the tensor until it does.
-        if self.loaded_target != target_rgb {
-            preprocess_into(target_rgb, &self.spec, t);
-            self.loaded_target.clear();
-            self.loaded_target.extend_from_slice(target_rgb);
-        }
-        preprocess_into(current_rgb, &self.spec, c);
+        let (target, current) = data.split_at_mut(plane);
+        f(&self.spec, target, current);
         Ok(())
     }
 
-    /// Runs the network on the loaded input tensor.
+    /// Runs the network on the loaded input tensor (relative to the target's reference output
+    /// for a `zero_at_target` model).
     pub fn run_loaded(&mut self) -> Result<[f32; 2], DlbvsError> {
         let out = self.run_input()?;
         let view = out.try_as_plain_ram().map_err(DlbvsError::Tract)?;
         let v = view.as_slice::<f32>().map_err(DlbvsError::Tract)?;
-        Ok([v[0], v[1]])
+        Ok([v[0] - self.target_output[0], v[1] - self.target_output[1]])
     }
 
     /// The estimated tendon error q - q* (mm); `None` for a non-finite or out-of-range output.
@@ -236,6 +271,7 @@ mod tests {
             mean: 0.5,
             std: 0.25,
             label_k_per_m: 10.0,
+            zero_at_target: false,
         };
         // 4x2 image: left 2x2 block all 255 in red, right block 0; green/blue 51.
         let mut rgb = vec![0u8; 4 * 2 * 3];

@@ -19,8 +19,11 @@
 //!   switch (the error grew past it: a disturbance, corrected at the full step from then on). A
 //!   hold forgets the last step, so IBVS resumes after a miss uncapped;
 //! - noise band (optional, [`crate::core::noise_band`]): each method's step is scaled down per
-//!   tendon once the error it sees is inside the noise it shows (estimated online).
+//!   tendon once the error it sees is inside the noise it shows (estimated online);
+//! - handover (optional, [`crate::core::handover`]): a DLBVS segment entered from IBVS takes its
+//!   task error relative to the offset between the network and IBVS's last estimate.
 
+use crate::core::handover::{Handover, HandoverConfig};
 use crate::core::kinematics::TendonMm;
 use crate::core::noise_band::{NoiseBand, NoiseBandConfig};
 
@@ -65,6 +68,9 @@ pub struct ArbiterConfig {
     /// Noise-aware step scaling per method (see the module docs); None = off.
     #[serde(default)]
     pub noise_band: Option<NoiseBandConfig>,
+    /// DLBVS re-referenced at the handover from IBVS (see the module docs); None = off.
+    #[serde(default)]
+    pub handover: Option<HandoverConfig>,
 }
 
 /// Why an estimate was applied, or why nothing was.
@@ -161,6 +167,8 @@ pub struct Arbiter {
     ibvs_cap: Option<(f64, f64)>,
     /// The noise band of IBVS and of DLBVS, when on.
     noise: Option<[NoiseBand; 2]>,
+    /// The IBVS -> DLBVS handover, when on (hybrid policy only).
+    handover: Option<Handover>,
 }
 
 impl Arbiter {
@@ -175,6 +183,10 @@ impl Arbiter {
             last_step: None,
             ibvs_cap: None,
             noise: cfg.noise_band.map(|c| [NoiseBand::new(c); 2]),
+            handover: cfg
+                .handover
+                .filter(|_| cfg.policy == Policy::Hybrid)
+                .map(Handover::new),
         }
     }
 
@@ -319,9 +331,17 @@ impl Arbiter {
                 noise_scale: [1.0; 2],
             };
         }
+        // The DLBVS candidate as the handover would apply it (checked as such below).
+        let (dlbvs, offset_mm) = match (&self.handover, dlbvs) {
+            (Some(h), Some(e)) => {
+                let (e, off) = h.rereferenced(*e, q_mm);
+                (Some(e), off)
+            }
+            _ => (dlbvs.copied(), [0.0; 2]),
+        };
         let pick = |m: MethodId| match m {
             MethodId::Ibvs => ibvs,
-            MethodId::Dlbvs => dlbvs,
+            MethodId::Dlbvs => dlbvs.as_ref(),
         };
         let first = self.check(pick(preferred), now_ns, q_mm);
         let (chosen, reason) = match first {
@@ -335,6 +355,9 @@ impl Arbiter {
         let preferred_rejection = first.err();
         match chosen {
             Some(e) => {
+                if let Some(h) = &mut self.handover {
+                    h.applied(&e, q_mm, offset_mm);
+                }
                 let (e, step_scale) = self.bumpless(e);
                 let (e, noise_scale) = self.noise_scaled(e, q_mm);
                 self.last_step = Some((e.method, amax(&e.dq_mm), reason));
@@ -396,6 +419,7 @@ mod tests {
         bumpless_floor_mm: None,
         stop_latch_ns: 0,
         noise_band: None,
+        handover: None,
     };
 
     #[test]

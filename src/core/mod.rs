@@ -12,6 +12,7 @@ pub mod estimators;
 pub mod features;
 pub mod frame_faults;
 pub mod frozen_frame;
+pub mod handover;
 pub mod hybrid;
 pub mod ibvs;
 pub mod kinematics;

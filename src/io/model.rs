@@ -27,6 +27,10 @@ pub struct ModelCard {
     /// Parity references written by the exporter (`NAME-reference/reference.json`).
     #[serde(default)]
     pub reference: Option<String>,
+    /// The estimate is `net(target, current) - net(target, target)` (trained that way): zero
+    /// where the images agree. Absent in older cards: the network's output as it is.
+    #[serde(default)]
+    pub zero_at_target: bool,
 }
 
 impl ModelCard {
@@ -39,6 +43,7 @@ impl ModelCard {
             mean: self.mean,
             std: self.std,
             label_k_per_m: self.label_k_per_m,
+            zero_at_target: self.zero_at_target,
         }
     }
 }

@@ -17,16 +17,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import data
-from .model import DlbvsNet
+from . import ablation, data
+from . import model as networks
 
 OPSET = 17
 REFERENCE_PAIRS = 4
 
 
-def load_trained(train_dir: Path) -> tuple[DlbvsNet, dict]:
+def load_trained(train_dir: Path) -> tuple[torch.nn.Module, dict]:
     ckpt = torch.load(train_dir / "model.pt", map_location="cpu", weights_only=True)
-    model = DlbvsNet(ckpt["height"], ckpt["width"], ckpt["width_mult"], ckpt.get("unshuffle", 4))
+    model = networks.build(ckpt.get("arch", "dense"), ckpt["height"], ckpt["width"],
+                           ckpt["width_mult"], ckpt.get("unshuffle", 4))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     metrics = json.loads((train_dir / "metrics.json").read_text())
@@ -54,9 +55,31 @@ def fmt_block(name: str, r: dict) -> list[str]:
     return lines
 
 
+def architecture(arch: str, parameters: int) -> str:
+    """One sentence on the network (``model.build``'s names)."""
+    if arch == "corr":
+        return (f"Matching network trained from scratch ({parameters} parameters): a shared patch "
+                f"encoder, all-pairs feature correlation with a softmax flow and its spread, a "
+                f"per-cell learnt gain on the flow (see `tools/hvs_tools/model.py`).")
+    return (f"Compact CNN trained from scratch ({parameters} parameters): space-to-depth by 4, "
+            f"coordinate channels (CoordConv), four 3x3 conv + batch-norm + ReLU layers, flattened "
+            f"7x7 map, two linear layers.")
+
+
+def ablation_section(path: Path) -> list[str]:
+    """The card's ablation table from ``NAME-ablation.json`` (``hvs_tools.ablation``), if any."""
+    if not path.is_file():
+        return []
+    rows = json.loads(path.read_text())["rows"]
+    return ["## Ablation (held-out tendon error, mm; every row on the same held-out set)",
+            *ablation.render(rows), ""]
+
+
 def train_command(a: dict) -> str:
     """The exact training command that made the model (its recorded arguments)."""
-    opts = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in a.items() if k not in ("data", "out"))
+    flag = lambda k: f"--{k.replace('_', '-')}"  # noqa: E731
+    opts = " ".join(flag(k) if v is True else f"{flag(k)} {v}" for k, v in a.items()
+                    if k not in ("data", "out") and v is not False)
     return f"python3 -m hvs_tools.train --data DATA --out OUT {opts}"
 
 
@@ -75,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     a = metrics["args"]
     meta = metrics["dataset_meta"]
     factor, mean, std = a["downsample"], a["mean"], a["std"]
+    zero = bool(a.get("zero_at_target", False))
     h, w = meta["height_px"] // factor, meta["width_px"] // factor
     onnx_path = models / f"{args.name}.onnx"
     torch.onnx.export(model, torch.zeros(1, 6, h, w), str(onnx_path), opset_version=OPSET,
@@ -93,9 +117,15 @@ def main(argv: list[str] | None = None) -> int:
     for j, i in enumerate(pick):
         target, current = data.raw_pair(ds, int(i))
         x = data.preprocess_pair(target, current, factor, mean, std)
+        # A zero_at_target model's estimate is relative to its output for (target, target).
+        xt = data.preprocess_pair(target, target, factor, mean, std)
         with torch.no_grad():
             out_torch = model(torch.from_numpy(x)).numpy()[0]
+            if zero:
+                out_torch = out_torch - model(torch.from_numpy(xt)).numpy()[0]
         out_ort = sess.run(None, {"input": x})[0][0]
+        if zero:
+            out_ort = out_ort - sess.run(None, {"input": xt})[0][0]
         if np.max(np.abs(out_ort - out_torch)) > 1e-5:
             raise SystemExit(f"onnxruntime differs from torch by {np.max(np.abs(out_ort - out_torch))}")
         save_png(ref_dir / f"pair-{j}-target.png", target)
@@ -124,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
         "epochs": a["epochs"],
         "train_wall_time_s": metrics["train_wall_time_s"],
         "parameters": metrics["parameters"],
+        "zero_at_target": zero,
         "heldout": metrics["heldout"],
     }
     (models / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
@@ -147,10 +178,12 @@ def main(argv: list[str] | None = None) -> int:
         f"Held out: {cfg['heldout_fraction']:.0%} of the spiral samples and of the targets (whole targets).",
         "",
         "## Training",
-        f"Compact CNN trained from scratch ({metrics['parameters']} parameters): space-to-depth by 4, "
-        f"coordinate channels (CoordConv), four 3x3 conv + batch-norm + ReLU layers, flattened 7x7 map, "
-        f"two linear layers. One network serves every target: the fixed-target case of the paper is "
-        f"the same network given the q* = 0 target image (figures below). "
+        f"{architecture(a.get('arch', 'dense'), metrics['parameters'])} One network serves every "
+        f"target: the fixed-target case of the paper is the same network given the q* = 0 target "
+        f"image (figures below). "
+        + (f"Estimate = net(target, current) - net(target, target), trained so: zero exactly where the "
+           f"current image agrees with the target (the runtime computes net(target, target) once per "
+           f"target; card field `zero_at_target`). " if zero else "") +
         f"Trained with MSE on the mapped labels, "
         f"Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']} (the paper: constant 1e-4 "
         f"when fine-tuning VGG-16), "
@@ -172,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         f"this model, with every argument it recorded: `{train_command(a)}` (DATA: `hvs dataset "
         f"--config rt-config/dataset.toml`).",
         "",
+        *ablation_section(models / f"{args.name}-ablation.json"),
     ]
     (models / f"{args.name}.md").write_text("\n".join(md))
     print(f"wrote {onnx_path}, {models / (args.name + '.json')}, {models / (args.name + '.md')}, {ref_dir}/")

@@ -57,3 +57,91 @@ class DlbvsNet(nn.Module):
             x = nn.functional.pixel_unshuffle(x, self.unshuffle)
         coords = self.coords.expand(x.shape[0], -1, -1, -1)
         return self.head(self.features(torch.cat([x, coords], dim=1))) * OUTPUT_SCALE
+
+
+class CorrNet(nn.Module):
+    """Matching network. One encoder turns the target and the current image into unit-length
+    feature maps; every target cell is matched against every current cell (an all-pairs
+    correlation, one matrix product) and a softmax over the current cells gives each target
+    cell's expected position in the current image: a dense flow field with sub-cell precision,
+    and its spread (the match's variance, a confidence). The flow of the target matched against
+    itself is subtracted, so the flow is exactly zero where the images agree.
+
+    The labels are then ``y = sum over cells of A(cell) dflow(cell)``, with the 2x2 gains A
+    computed per cell by a small convolutional head from the target's features, the cell's
+    coordinates, the flow and its spread: a learnt, target-dependent inverse interaction matrix
+    (ViSP's L+ e with e the flow). y = 0 exactly when the images agree (as IBVS's s - s* = 0), so
+    DLBVS servoes to where the current image matches the target rather than to a network bias;
+    the matching does not depend on the target, which lets the network generalise to targets it
+    has not seen (the idea of the cost volumes of optical-flow networks)."""
+
+    def __init__(self, height: int, width: int, features: int = 24, unshuffle: int = 8,
+                 temperature: float = 20.0, hidden: int = 48):
+        super().__init__()
+        self.unshuffle = unshuffle
+        h, w = height // unshuffle, width // unshuffle
+        ys = torch.linspace(-1.0, 1.0, h).view(h, 1).expand(h, w)
+        xs = torch.linspace(-1.0, 1.0, w).view(1, w).expand(h, w)
+        grid = torch.stack([xs, ys], dim=-1).reshape(h * w, 2)  # (N, 2), row-major cells
+        self.register_buffer("grid_moments", torch.cat([grid, grid * grid], dim=1).contiguous(),
+                             persistent=False)
+        self.register_buffer("coords", grid.t().reshape(1, 2, h, w).contiguous(), persistent=False)
+        self.hw = (h, w)
+        self.encoder = nn.Sequential(
+            # Patchify: one f x f convolution with stride f (= space-to-depth then 1x1, without
+            # the 6-D transpose that took a third of the inference time in onnxruntime).
+            nn.Conv2d(3, 32, unshuffle, stride=unshuffle, bias=False), nn.BatchNorm2d(32),
+            nn.ReLU(inplace=True),
+            conv(32, 32, 1),
+            nn.Conv2d(32, features, 3, padding=1),
+        )
+        self.log_temperature = nn.Parameter(torch.tensor(float(temperature)).log())
+        self.flow_scale = float(max(h, w)) / 2.0  # [-1, 1] grid units -> cells
+        # dflow (2) + spread (2) + target features + coordinates (2) -> the 2x2 gains per cell.
+        self.gains = nn.Sequential(
+            conv(2 + 2 + features + 2, hidden, 1),
+            conv(hidden, hidden, 1),
+            nn.Conv2d(hidden, 4, 1),
+        )
+        self.gain_scale = 1.0 / (h * w)
+
+    def encode(self, rgb: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) -> unit-length features (B, F, h, w)."""
+        f = self.encoder(rgb)
+        return f / torch.sqrt((f * f).sum(dim=1, keepdim=True) + 1e-6)
+
+    def match(self, ft: torch.Tensor, fc: torch.Tensor) -> torch.Tensor:
+        """Expected current position of each target cell and its variance, (B, N, 4) moments."""
+        # Each tensor here has one consumer: with a second consumer of the softmax (e.g. a max for
+        # the confidence) tract 0.23 ran the graph 4-9x slower (measured with hvs bench dlbvs).
+        corr = torch.matmul(ft.flatten(2).transpose(1, 2), fc.flatten(2))  # (B, N, N)
+        p = torch.softmax(corr * self.log_temperature.exp(), dim=-1)
+        return torch.matmul(p, self.grid_moments)  # E[x], E[y], E[x^2], E[y^2]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b = x.shape[0]
+        h, w = self.hw
+        ft, fc = self.encode(x[:, :3]), self.encode(x[:, 3:])
+        m, m0 = self.match(ft, fc), self.match(ft, ft)
+        dflow = (m[..., :2] - m0[..., :2]) * self.flow_scale          # (B, N, 2), cells
+        spread = (m[..., 2:] - m[..., :2] * m[..., :2]) * self.flow_scale
+        dense = torch.cat([dflow, spread], dim=-1).transpose(1, 2).reshape(b, 4, h, w)
+        coords = self.coords.expand(b, -1, -1, -1)
+        a = self.gains(torch.cat([dense, ft, coords], dim=1))          # (B, 4, h, w)
+        d = dense[:, :2]
+        y1 = (a[:, 0:1] * d[:, 0:1] + a[:, 1:2] * d[:, 1:2]).sum(dim=(2, 3))
+        y2 = (a[:, 2:3] * d[:, 0:1] + a[:, 3:4] * d[:, 1:2]).sum(dim=(2, 3))
+        return torch.cat([y1, y2], dim=1) * (OUTPUT_SCALE * self.gain_scale)
+
+
+ARCHS = ("dense", "corr")
+
+
+def build(arch: str, height: int, width: int, width_mult: int = 1, unshuffle: int = 4) -> nn.Module:
+    """The network named ``arch`` for (height, width) input: "dense" (DlbvsNet) or "corr"
+    (CorrNet)."""
+    if arch == "dense":
+        return DlbvsNet(height, width, width_mult, unshuffle)
+    if arch == "corr":
+        return CorrNet(height, width, unshuffle=unshuffle)
+    raise ValueError(f"unknown network architecture {arch!r} (expected one of {ARCHS})")

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from . import data, evaluate
-from .model import DlbvsNet
+from . import model as networks
 
 
 def set_seeds(seed: int, threads: int) -> None:
@@ -38,33 +38,51 @@ def batch_input(ds: data.Dataset, idx: np.ndarray, mean: float, std: float) -> t
     return torch.from_numpy(np.concatenate([t, c], axis=1))
 
 
+def batch_forward(model: torch.nn.Module, ds: data.Dataset, idx: np.ndarray, mean: float,
+                  std: float, zero_at_target: bool) -> torch.Tensor:
+    """The labels the network gives for samples ``idx``. With ``zero_at_target`` the network's
+    answer for (target, target) is subtracted (the runtime computes it once per target, see
+    ``src/core/dlbvs.rs``), so the estimate is exactly zero where the images agree. The
+    (target, target) pairs of the batch's distinct targets run in the same batch, so that
+    batch-norm sees both kinds of input together."""
+    x = batch_input(ds, idx, mean, std)
+    if not zero_at_target:
+        return model(x)
+    tids, inverse = np.unique(ds.target_id[idx], return_inverse=True)
+    t = torch.from_numpy(data.normalise(ds.targets[tids], ds.factor, mean, std))
+    out = model(torch.cat([x, torch.cat([t, t], dim=1)], dim=0))
+    return out[:len(idx)] - out[len(idx):][torch.from_numpy(inverse.reshape(-1))]
+
+
 @torch.no_grad()
 def predict(model: torch.nn.Module, ds: data.Dataset, idx: np.ndarray, mean: float, std: float,
-            batch: int = 128) -> np.ndarray:
+            zero_at_target: bool = False, batch: int = 128) -> np.ndarray:
     model.eval()
-    out = [model(batch_input(ds, idx[s:s + batch], mean, std)).numpy()
+    out = [batch_forward(model, ds, idx[s:s + batch], mean, std, zero_at_target).numpy()
            for s in range(0, len(idx), batch)]
     return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
 
-def heldout_report(model, ds, mean, std) -> dict:
+def heldout_report(model, ds, mean, std, zero_at_target: bool = False) -> dict:
     """Held-out metrics of the torch model (see ``evaluate.heldout_report``)."""
     return evaluate.heldout_report(
         ds,
-        lambda idx: predict(model, ds, idx, mean, std),
-        lambda targets: predict_at_targets(model, ds, targets, mean, std),
+        lambda idx: predict(model, ds, idx, mean, std, zero_at_target),
+        lambda targets: predict_at_targets(model, ds, targets, mean, std, zero_at_target),
     )
 
 
 @torch.no_grad()
 def predict_at_targets(model: torch.nn.Module, ds: data.Dataset, targets: np.ndarray, mean: float,
-                       std: float) -> np.ndarray:
-    """The network's output for (target image, the same image) of each target id."""
+                       std: float, zero_at_target: bool = False) -> np.ndarray:
+    """The estimate for (target image, the same image) of each target id: the network's
+    output, or zero by construction with ``zero_at_target``."""
     model.eval()
     if len(targets) == 0:
         return np.zeros((0, 2), np.float32)
     t = data.normalise(ds.targets[targets], ds.factor, mean, std)
-    return model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
+    out = model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
+    return out - out if zero_at_target else out
 
 
 def plot_curves(history: list[dict], path: Path) -> None:
@@ -99,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--std", type=float, default=0.25)
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--width-mult", type=int, default=1)
+    p.add_argument("--arch", choices=networks.ARCHS, default="dense",
+                   help="network: dense (early fusion) or corr (feature matching, see model.py)")
+    p.add_argument("--unshuffle", type=int, default=4, help="space-to-depth factor of the input")
+    p.add_argument("--zero-at-target", action="store_true",
+                   help="train (and export) net(target, current) - net(target, target)")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -112,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{int(ds.heldout.sum())} held out), input 6x{h}x{w}, loaded in {time.time() - t0:.1f} s",
           flush=True)
 
-    model = DlbvsNet(h, w, args.width_mult)
+    model = networks.build(args.arch, h, w, args.width_mult, args.unshuffle)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     steps = max(1, (len(train_idx) + args.batch - 1) // args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps)
@@ -126,8 +149,9 @@ def main(argv: list[str] | None = None) -> int:
         total, seen = 0.0, 0
         for s in range(0, len(order), args.batch):
             idx = order[s:s + args.batch]
-            x, y = batch_input(ds, idx, args.mean, args.std), labels[idx]
-            loss = torch.nn.functional.mse_loss(model(x), y)
+            y = labels[idx]
+            out = batch_forward(model, ds, idx, args.mean, args.std, args.zero_at_target)
+            loss = torch.nn.functional.mse_loss(out, y)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -137,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
             if sys.stdout.isatty():
                 print(f"\repoch {epoch}/{args.epochs} [{seen}/{len(order)}] loss {total / seen:.3e}",
                       end="", flush=True)
-        rep = heldout_report(model, ds, args.mean, args.std)["all"]
+        rep = heldout_report(model, ds, args.mean, args.std, args.zero_at_target)["all"]
         history.append({"epoch": epoch, "train_mse": total / max(seen, 1),
                         "heldout_mse": rep.get("label_mse", float("nan")),
                         "heldout_rms_mm": rep.get("rms_mm", float("nan")),
@@ -147,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
               f"({history[-1]['elapsed_s']:.0f} s)", flush=True)
 
     torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
-                "width_mult": args.width_mult, "unshuffle": model.unshuffle}, out / "model.pt")
+                "width_mult": args.width_mult, "unshuffle": model.unshuffle,
+                "arch": args.arch, "zero_at_target": args.zero_at_target}, out / "model.pt")
     metrics = {
         "data": str(args.data),
         "dataset_meta": ds.meta,
@@ -155,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         "train_wall_time_s": time.time() - t_train,
         "parameters": sum(p.numel() for p in model.parameters()),
         "history": history,
-        "heldout": heldout_report(model, ds, args.mean, args.std),
+        "heldout": heldout_report(model, ds, args.mean, args.std, args.zero_at_target),
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
     plot_curves(history, out / "curves.png")

@@ -1,0 +1,45 @@
+//! Per-operator time of an ONNX model in tract (one thread), for choosing network layers that
+//! tract runs well. `cargo run --release --example tract_profile -- MODEL.onnx [RUNS]`; input
+//! [1, 6, 112, 112] float32 unless the model's input fact is concrete.
+use std::collections::BTreeMap;
+use std::time::Instant;
+use tract_onnx::prelude::*;
+
+fn main() -> TractResult<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let path = args.get(1).expect("usage: tract_profile MODEL.onnx [RUNS]");
+    let runs: usize = args
+        .get(2)
+        .map_or(300, |s| s.parse().expect("RUNS: a count"));
+    let plan = tract_onnx::onnx()
+        .model_for_path(path)?
+        .with_input_fact(0, f32::fact([1, 6, 112, 112]).into())?
+        .into_optimized()?
+        .into_runnable()?;
+    let mut state = TypedSimpleState::new(&plan)?;
+    let input: TValue = Tensor::zero::<f32>(&[1, 6, 112, 112])?.into();
+    for _ in 0..30 {
+        state.run(tvec!(input.clone()))?;
+    }
+    let mut per_node: BTreeMap<usize, (String, f64)> = BTreeMap::new();
+    let t0 = Instant::now();
+    for _ in 0..runs {
+        state.run_plan_with_eval(tvec!(input.clone()), |ctx, st, node, inputs| {
+            let t = Instant::now();
+            let out = tract_onnx::tract_core::plan::eval(ctx, st, node, inputs);
+            let e = per_node
+                .entry(node.id)
+                .or_insert_with(|| (format!("{} {}", node.op().name(), node.name), 0.0));
+            e.1 += t.elapsed().as_secs_f64();
+            out
+        })?;
+    }
+    let total = t0.elapsed().as_secs_f64() / runs as f64 * 1e6;
+    let mut rows: Vec<_> = per_node.into_values().collect();
+    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("{path}: {total:.0} us per run ({runs} runs)");
+    for (name, s) in rows.iter().take(25) {
+        println!("{:8.1} us  {name}", s / runs as f64 * 1e6);
+    }
+    Ok(())
+}
