@@ -3,8 +3,10 @@
 //! outside the limits, a usable estimate is never passed over, and misses are counted exactly;
 //! with the bumpless switch, an applied step is its estimate's scaled by a factor in (0, 1], and
 //! the first IBVS step after a DLBVS step is no larger than it (or than the floor); with the
-//! noise band, each tendon's step is further scaled by a factor in (0, 1].
+//! noise band, each tendon's step is further scaled by a factor in (0, 1]; with the handover, a
+//! re-referenced DLBVS step is still fresh, unique, finite and within the limits.
 
+use hvs::core::handover::HandoverConfig;
 use hvs::core::hybrid::{Arbiter, ArbiterConfig, Estimate, MethodId, Policy, Reason};
 use hvs::core::kinematics::TendonMm;
 use hvs::core::noise_band::NoiseBandConfig;
@@ -23,6 +25,10 @@ const CFG: ArbiterConfig = ArbiterConfig {
     handover: None,
 };
 const PERIOD_NS: u64 = 33_000_000;
+const HANDOVER: HandoverConfig = HandoverConfig {
+    max_gap_ms: 50.0,
+    max_offset_mm: 0.5,
+};
 const BAND: NoiseBandConfig = NoiseBandConfig {
     noise_weight: 0.2,
     band_sigmas: 5.0,
@@ -70,8 +76,12 @@ proptest! {
         ],
         bumpless_floor_mm in prop::option::of(0.001f64..0.5),
         noise_band in prop::option::of(Just(BAND)),
+        handover in prop::option::of(Just(HANDOVER)),
     ) {
-        let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, noise_band, ..CFG });
+        let mut arbiter = Arbiter::new(ArbiterConfig { policy, bumpless_floor_mm, noise_band, handover, ..CFG });
+        // A re-referenced DLBVS estimate is checked as re-referenced: its step is not the given
+        // one, and the given one's usability says nothing about it.
+        let rereferenced = |m| handover.is_some() && policy == Policy::Hybrid && m == MethodId::Dlbvs;
         let mut last_step: Option<(MethodId, f64, Reason)> = None;
         let mut q = TendonMm::new(q0.0, q0.1);
         let mut last_applied: Option<u64> = None;
@@ -103,7 +113,9 @@ proptest! {
             // Under a single-method policy only that method's estimates count as usable.
             let allowed = |m| policy == Policy::Hybrid || policy == Policy::Only(m);
             let usable = (allowed(MethodId::Ibvs) && arbiter.check(i.as_ref(), now, &q).is_ok())
-                || (allowed(MethodId::Dlbvs) && arbiter.check(d.as_ref(), now, &q).is_ok());
+                || (allowed(MethodId::Dlbvs)
+                    && !rereferenced(MethodId::Dlbvs)
+                    && arbiter.check(d.as_ref(), now, &q).is_ok());
             let decision = arbiter.decide(now, &q, i.as_ref(), d.as_ref());
             match decision.applied {
                 Some(e) => {
@@ -128,8 +140,10 @@ proptest! {
                     if noise_band.is_none() {
                         prop_assert_eq!(n, [1.0; 2]);
                     }
-                    for ((applied, asked), nk) in e.dq_mm.iter().zip(given.dq_mm).zip(n) {
-                        prop_assert_eq!(*applied, asked * s * nk);
+                    if !rereferenced(e.method) {
+                        for ((applied, asked), nk) in e.dq_mm.iter().zip(given.dq_mm).zip(n) {
+                            prop_assert_eq!(*applied, asked * s * nk);
+                        }
                     }
                     let inf = e.dq_mm[0].abs().max(e.dq_mm[1].abs());
                     let capped = (given.dq_mm[0] * s).abs().max((given.dq_mm[1] * s).abs());
