@@ -78,8 +78,8 @@ def ablation_section(path: Path) -> list[str]:
 def train_command(a: dict) -> str:
     """The exact training command that made the model (its recorded arguments)."""
     flag = lambda k: f"--{k.replace('_', '-')}"  # noqa: E731
-    opts = " ".join(flag(k) if v is True else f"{flag(k)} {v}" for k, v in a.items()
-                    if k not in ("data", "out") and v is not False)
+    opts = " ".join(flag(k) if v is True else f"--no-{flag(k)[2:]}" if v is False else f"{flag(k)} {v}"
+                    for k, v in a.items() if k not in ("data", "out"))
     return f"python3 -m hvs_tools.train --data DATA --out OUT {opts}"
 
 

@@ -120,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arch", choices=networks.ARCHS, default="dense",
                    help="network: dense (early fusion) or corr (feature matching, see model.py)")
     p.add_argument("--unshuffle", type=int, default=4, help="space-to-depth factor of the input")
-    p.add_argument("--zero-at-target", action="store_true",
-                   help="train (and export) net(target, current) - net(target, target)")
+    p.add_argument("--zero-at-target", action=argparse.BooleanOptionalAction, default=True,
+                   help="train (and export) net(target, current) - net(target, target): zero "
+                        "exactly where the images agree")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -150,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         for s in range(0, len(order), args.batch):
             idx = order[s:s + args.batch]
             y = labels[idx]
-            out = batch_forward(model, ds, idx, args.mean, args.std, args.zero_at_target)
-            loss = torch.nn.functional.mse_loss(out, y)
+            pred = batch_forward(model, ds, idx, args.mean, args.std, args.zero_at_target)
+            loss = torch.nn.functional.mse_loss(pred, y)
             opt.zero_grad()
             loss.backward()
             opt.step()

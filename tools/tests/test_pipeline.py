@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hvs_tools import data, evaluate, export, train
+from hvs_tools import ablation, data, evaluate, export, train
 
 REPO = Path(__file__).resolve().parents[2]
 HVS = Path(os.environ.get("HVS_BIN", REPO / "target" / "debug" / "hvs"))
@@ -144,6 +144,8 @@ def test_bias_at_the_target_is_the_mean_and_max_of_the_mm_answer() -> None:
 
 
 def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
+    import json
+
     out = tiny / "train"
     assert train.main(["--data", str(tiny / "data"), "--out", str(out), "--epochs", "1",
                        "--threads", "1"]) == 0
@@ -158,6 +160,10 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
     # The exact command that made the model, and the near-target figures.
     assert "python3 -m hvs_tools.train --data DATA --out OUT --epochs 1 --batch 32" in card, card
     assert "--threads 1" in card and "bias at q = q*" in card
+    # The default recipe: zero where the images agree, computed by the runtime once per target
+    # (model-check below compares tract's relative outputs with the exporter's).
+    assert "--zero-at-target" in card
+    assert json.loads((models / "smoke.json").read_text())["zero_at_target"] is True
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
 
@@ -204,3 +210,21 @@ def test_wrong_output_shape_is_refused_at_start_up(tiny: Path) -> None:
                          capture_output=True, text=True, cwd=REPO)
     assert res.returncode != 0
     assert "expected [1, 2]" in res.stderr and "bad.onnx" in res.stderr, res.stderr
+
+
+def test_the_ablation_table_copies_each_report_s_figures(tmp_path: Path) -> None:
+    import json
+
+    report = {"all": {"rms_mm": 0.1},
+              "fixed_target": {"bands": {"0-2 mm": {"rms_mm": 0.02}}},
+              "conditioned": {"bands": {"0-2 mm": {"rms_mm": 0.03}, "0-0.5 mm": {"rms_mm": 0.04}},
+                              "bias_at_target": {"mean_abs_mm": 0.0}}}
+    (tmp_path / "metrics.json").write_text(json.dumps({"heldout": report}))
+    out = tmp_path / "ablation.json"
+    assert ablation.main(["--out", str(out), "--row", f"a|b|c|{tmp_path / 'metrics.json'}"]) == 0
+    row = json.loads(out.read_text())["rows"][0]
+    assert row["figures_mm"] == [0.1, 0.02, 0.03, 0.04, 0.0]
+    lines = ablation.render([row])
+    assert lines[-1].startswith("| **a**: b | 0.100 | 0.020 | 0.030 | 0.040 | 0.000 | `c` |"), lines
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", str(out), "--row", "missing fields"])
