@@ -76,7 +76,8 @@ fn a_cached_target_gives_the_same_output_as_a_fresh_model() {
 #[test]
 fn a_zero_at_target_model_is_exactly_zero_where_the_images_agree() {
     let zero_card = copy_model("zero-at-target", |v| v["zero_at_target"] = true.into());
-    let mut raw = load(&card()).unwrap().model;
+    let raw_card = copy_model("raw-output", |v| v["zero_at_target"] = false.into());
+    let mut raw = load(&raw_card).unwrap().model;
     let mut zero = load(&zero_card).unwrap().model;
     assert!(zero.spec.zero_at_target && !raw.spec.zero_at_target);
     let img = |k: usize| -> Vec<u8> { (0..224 * 224 * 3).map(|i| ((i * k) % 251) as u8).collect() };
