@@ -110,14 +110,18 @@ def main(argv: list[str] | None = None) -> int:
                             data.normalise(current, ds.factor, mean, std)], axis=1)
         return sess.run(None, {"input": x})[0]
 
-    # A zero_at_target model's estimate is taken relative to its output for (target, target).
+    # A zero_at_target model's estimate is taken relative to its output for (target, target),
+    # which is run once per target.
     zero = bool(card.get("zero_at_target", False))
     at_target: dict[int, np.ndarray] = {}
 
-    def reference(t: int) -> np.ndarray:
+    def raw_at_target(t: int) -> np.ndarray:
         if t not in at_target:
             at_target[t] = run(ds.targets[t:t + 1], ds.targets[t:t + 1])
-        return at_target[t] if zero else np.zeros_like(at_target[t])
+        return at_target[t]
+
+    def reference(t: int) -> np.ndarray:
+        return raw_at_target(t) if zero else np.zeros((1, 2), np.float32)
 
     def pairs(idx: np.ndarray) -> np.ndarray:
         out = [run(ds.targets[ds.target_id[i:i + 1]], ds.images[i:i + 1]) - reference(int(ds.target_id[i]))
@@ -125,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
         return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
     def targets(ids: np.ndarray) -> np.ndarray:
-        out = [run(ds.targets[t:t + 1], ds.targets[t:t + 1]) - reference(int(t)) for t in ids]
+        out = [raw_at_target(int(t)) - reference(int(t)) for t in ids]
         return np.concatenate(out) if out else np.zeros((0, 2), np.float32)
 
     report = heldout_report(ds, pairs, targets)

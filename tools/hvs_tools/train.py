@@ -78,11 +78,10 @@ def predict_at_targets(model: torch.nn.Module, ds: data.Dataset, targets: np.nda
     """The estimate for (target image, the same image) of each target id: the network's
     output, or zero by construction with ``zero_at_target``."""
     model.eval()
-    if len(targets) == 0:
-        return np.zeros((0, 2), np.float32)
+    if len(targets) == 0 or zero_at_target:
+        return np.zeros((len(targets), 2), np.float32)
     t = data.normalise(ds.targets[targets], ds.factor, mean, std)
-    out = model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
-    return out - out if zero_at_target else out
+    return model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
 
 
 def plot_curves(history: list[dict], path: Path) -> None:
