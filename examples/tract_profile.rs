@@ -1,6 +1,7 @@
 //! Per-operator time of an ONNX model in tract (one thread), for choosing network layers that
-//! tract runs well. `cargo run --release --example tract_profile -- MODEL.onnx [RUNS]`; input
-//! [1, 6, 112, 112] float32 unless the model's input fact is concrete.
+//! tract runs well. `cargo run --release --example tract_profile -- MODEL.onnx [RUNS] [SHAPE]`;
+//! input SHAPE float32 (comma-separated, default 1,6,112,112; a card's space-to-depth models
+//! take 1,96,28,28).
 use std::collections::BTreeMap;
 use std::time::Instant;
 use tract_onnx::prelude::*;
@@ -11,13 +12,19 @@ fn main() -> TractResult<()> {
     let runs: usize = args
         .get(2)
         .map_or(300, |s| s.parse().expect("RUNS: a count"));
+    let shape: Vec<usize> = args
+        .get(3)
+        .map_or("1,6,112,112", String::as_str)
+        .split(',')
+        .map(|v| v.parse().expect("SHAPE: comma-separated sizes"))
+        .collect();
     let plan = tract_onnx::onnx()
         .model_for_path(path)?
-        .with_input_fact(0, f32::fact([1, 6, 112, 112]).into())?
+        .with_input_fact(0, f32::fact(&shape).into())?
         .into_optimized()?
         .into_runnable()?;
     let mut state = TypedSimpleState::new(&plan)?;
-    let input: TValue = Tensor::zero::<f32>(&[1, 6, 112, 112])?.into();
+    let input: TValue = Tensor::zero::<f32>(&shape)?.into();
     for _ in 0..30 {
         state.run(tvec!(input.clone()))?;
     }

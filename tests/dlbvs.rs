@@ -93,6 +93,31 @@ fn a_zero_at_target_model_is_exactly_zero_where_the_images_agree() {
     assert_eq!(zero.infer(&t2, &t2).unwrap(), [0.0, 0.0]);
 }
 
+/// Setting the target ahead (start-up) computes what the first frame would otherwise compute:
+/// the outputs are those of a model that saw the target only with the frame; a target image of
+/// the wrong size is refused and the loaded target stays in use.
+#[test]
+fn a_target_set_ahead_gives_the_same_outputs() {
+    let zero_card = copy_model("zero-at-target-ahead", |v| {
+        v["zero_at_target"] = true.into()
+    });
+    let img = |k: usize| -> Vec<u8> { (0..224 * 224 * 3).map(|i| ((i * k) % 251) as u8).collect() };
+    let (t1, t2, c1) = (img(7), img(11), img(13));
+    let mut ahead = load(&zero_card).unwrap().model;
+    ahead.set_target(&t1).unwrap();
+    let err = ahead.set_target(&t2[..100]).unwrap_err();
+    assert!(
+        matches!(err, DlbvsError::ImageSize { got: 100, .. }),
+        "{err}"
+    );
+    let lazy = load(&zero_card).unwrap().model.infer(&t1, &c1).unwrap();
+    assert_eq!(ahead.infer(&t1, &c1).unwrap(), lazy);
+    ahead.set_target(&t2).unwrap();
+    let lazy2 = load(&zero_card).unwrap().model.infer(&t2, &c1).unwrap();
+    assert_eq!(ahead.infer(&t2, &c1).unwrap(), lazy2);
+    assert_eq!(ahead.infer(&t2, &t2).unwrap(), [0.0, 0.0]);
+}
+
 /// `hvs bench dlbvs` runs tract and onnxruntime interleaved on the committed model (a few runs:
 /// this checks the two work together, not their speed).
 #[test]

@@ -58,6 +58,10 @@ pub struct ModelSpec {
     /// Subtract the network's output for (target, target) from every estimate, so that the
     /// estimate is zero exactly where the current image agrees with the target.
     pub zero_at_target: bool,
+    /// Space-to-depth factor `s` of the network input, done here rather than in the graph (tract
+    /// runs the graph's 6-D transpose slowly): the input is `[1, 6 s^2, h / s, w / s]`, channel
+    /// `c s^2 + (y mod s) s + (x mod s)` (torch's `pixel_unshuffle` order); 1 for plain NCHW.
+    pub space_to_depth: u32,
 }
 
 impl ModelSpec {
@@ -69,17 +73,30 @@ impl ModelSpec {
     }
     /// NCHW shape of the network input.
     pub fn input_shape(&self) -> [usize; 4] {
-        [1, 6, self.input_height(), self.input_width()]
+        let s = self.space_to_depth as usize;
+        [
+            1,
+            6 * s * s,
+            self.input_height() / s,
+            self.input_width() / s,
+        ]
     }
 }
 
-/// Writes one image's 3 normalised, box-reduced channels into `out` (`3 x h x w`, CHW).
+/// Writes one image's 3 normalised, box-reduced channels into `out` (`3 x h x w` values, CHW, or
+/// the space-to-depth layout of [`ModelSpec::space_to_depth`]).
 pub fn preprocess_into(rgb: &[u8], spec: &ModelSpec, out: &mut [f32]) {
     let (w, h) = (spec.image_width_px as usize, spec.image_height_px as usize);
     let f = spec.downsample as usize;
     let (ow, oh) = (w / f, h / f);
     assert_eq!(rgb.len(), w * h * 3, "image size");
     assert_eq!(out.len(), 3 * ow * oh, "tensor size");
+    let s = spec.space_to_depth as usize;
+    let (sw, sh) = (ow / s, oh / s);
+    // Where value (c, oy, ox) goes: channel c s^2 + (oy mod s) s + (ox mod s), cell (oy/s, ox/s).
+    let at = |c: usize, oy: usize, ox: usize| {
+        ((c * s + oy % s) * s + ox % s) * sw * sh + (oy / s) * sw + ox / s
+    };
     let scale = 1.0 / (255.0 * (f * f) as f32);
     for oy in 0..oh {
         for ox in 0..ow {
@@ -95,7 +112,7 @@ pub fn preprocess_into(rgb: &[u8], spec: &ModelSpec, out: &mut [f32]) {
             }
             for c in 0..3 {
                 let v = acc[c] as f32 * scale;
-                out[c * ow * oh + oy * ow + ox] = (v - spec.mean) / spec.std;
+                out[at(c, oy, ox)] = (v - spec.mean) / spec.std;
             }
         }
     }
@@ -177,22 +194,20 @@ impl DlbvsModel {
 
     /// Pre-processes a target and a current image into the preallocated input tensor.
     pub fn load_input(&mut self, target_rgb: &[u8], current_rgb: &[u8]) -> Result<(), DlbvsError> {
-        let want = self.spec.image_width_px as usize * self.spec.image_height_px as usize * 3;
-        for got in [target_rgb.len(), current_rgb.len()] {
-            if got != want {
-                return Err(DlbvsError::ImageSize { got, want });
-            }
-        }
-        // The target rarely changes (once per run): its planes stay in the tensor until it does.
-        if self.loaded_target != target_rgb {
-            self.load_target(target_rgb)?;
-        }
+        self.check_size(current_rgb)?;
+        self.set_target(target_rgb)?;
         self.with_planes(|spec, _, current| preprocess_into(current_rgb, spec, current))
     }
 
     /// Loads a new target's planes and, for a `zero_at_target` model, runs the network once on
-    /// (target, target) for the reference every later output is taken relative to.
-    fn load_target(&mut self, target_rgb: &[u8]) -> Result<(), DlbvsError> {
+    /// (target, target) for the reference every later output is taken relative to; nothing to do
+    /// for the target already loaded. Called when the target is set, so that the first frame
+    /// costs one run; [`Self::load_input`] calls it too (the target rarely changes: once a run).
+    pub fn set_target(&mut self, target_rgb: &[u8]) -> Result<(), DlbvsError> {
+        if self.loaded_target == target_rgb {
+            return Ok(());
+        }
+        self.check_size(target_rgb)?;
         let zero = self.spec.zero_at_target;
         self.loaded_target.clear();
         self.target_output = [0.0; 2];
@@ -208,6 +223,14 @@ impl DlbvsModel {
         }
         self.loaded_target.extend_from_slice(target_rgb);
         Ok(())
+    }
+
+    fn check_size(&self, rgb: &[u8]) -> Result<(), DlbvsError> {
+        let want = self.spec.image_width_px as usize * self.spec.image_height_px as usize * 3;
+        match rgb.len() {
+            got if got == want => Ok(()),
+            got => Err(DlbvsError::ImageSize { got, want }),
+        }
     }
 
     /// `f(spec, target planes, current planes)` on the input tensor.
@@ -272,6 +295,7 @@ mod tests {
             std: 0.25,
             label_k_per_m: 10.0,
             zero_at_target: false,
+            space_to_depth: 1,
         };
         // 4x2 image: left 2x2 block all 255 in red, right block 0; green/blue 51.
         let mut rgb = vec![0u8; 4 * 2 * 3];
@@ -288,5 +312,39 @@ mod tests {
         assert_eq!(out[0], 2.0); // (1 - 0.5) / 0.25
         assert_eq!(out[1], -2.0);
         assert!((out[2] - (0.2 - 0.5) / 0.25).abs() < 1e-6);
+    }
+
+    /// Space-to-depth by 2 of an 8x4 image: each value moves to channel c*4 + (y%2)*2 + x%2,
+    /// cell (y/2, x/2), as torch's pixel_unshuffle puts it (the exporter's reference input checks
+    /// the same against torch).
+    #[test]
+    fn space_to_depth_moves_each_value_to_its_cell_channel() {
+        let plain = ModelSpec {
+            image_width_px: 8,
+            image_height_px: 4,
+            downsample: 1,
+            mean: 0.0,
+            std: 1.0,
+            label_k_per_m: 10.0,
+            zero_at_target: false,
+            space_to_depth: 1,
+        };
+        let packed = ModelSpec {
+            space_to_depth: 2,
+            ..plain
+        };
+        assert_eq!(packed.input_shape(), [1, 24, 2, 4]);
+        let rgb: Vec<u8> = (0..8 * 4 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        let (mut a, mut b) = (vec![0f32; 96], vec![0f32; 96]);
+        preprocess_into(&rgb, &plain, &mut a);
+        preprocess_into(&rgb, &packed, &mut b);
+        for c in 0..3 {
+            for y in 0..4 {
+                for x in 0..8 {
+                    let ch = c * 4 + (y % 2) * 2 + x % 2;
+                    assert_eq!(b[ch * 8 + (y / 2) * 4 + x / 2], a[c * 32 + y * 8 + x]);
+                }
+            }
+        }
     }
 }

@@ -2,6 +2,8 @@
 //! and where its frame stands among the others ([`FrameKey`]). Plain data, the same in the
 //! lockstep loop and over IPC.
 
+use crate::core::kinematics::TendonMm;
+
 /// Which estimator produced an estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -82,6 +84,15 @@ impl Estimate {
             seq: self.frame_seq,
         }
     }
+}
+
+/// How far a unit-gain step `u_k` taken at setpoint `s_k` disagrees with an earlier one `u_j` taken
+/// at `s_j`, `u_k - u_j + (s_k - s_j)`: zero when both point at the same place (a unit-gain step
+/// points from its setpoint to the target), so two noisy estimates of a still target differ by
+/// their noises (the noise band's innovation, the handover's offset).
+pub fn innovation_mm(u_k: &[f64; 2], s_k: &TendonMm, u_j: &[f64; 2], s_j: &TendonMm) -> [f64; 2] {
+    let moved = s_k - s_j;
+    std::array::from_fn(|i| u_k[i] - u_j[i] + moved[i])
 }
 
 /// The estimate of the newer frame (`a` on a tie).

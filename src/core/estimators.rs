@@ -90,10 +90,16 @@ impl Estimators {
         }
     }
 
-    /// Sets the target view: `fill` writes it in place (e.g. the renderer at q*), then its
-    /// features are detected (IBVS needs them); the reason when the block is not seen.
+    /// Sets the target view: `fill` writes it in place (e.g. the renderer at q*), then the
+    /// network's target reference is computed and its features are detected (IBVS needs them);
+    /// the reason when the block is not seen.
     pub fn set_target(&mut self, fill: impl FnOnce(&mut [u8])) -> Result<(), NotDetected> {
         fill(&mut self.target_rgb);
+        if let Some(model) = self.dlbvs.as_mut() {
+            // A failure leaves the target unloaded: the first frame's estimate tries again and
+            // is invalid with the cause if it fails again.
+            let _ = model.set_target(&self.target_rgb);
+        }
         let detected = self.detector.detect(&self.target_rgb);
         self.target_corners = detected.ok();
         detected.map(|_| ())

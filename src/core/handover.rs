@@ -17,7 +17,7 @@
 //! network's error but a disturbance IBVS did not see (a knock between the frames), and DLBVS
 //! then runs as it is. Pure and deterministic: owned by the arbiter.
 
-use crate::core::estimate::{Estimate, MethodId};
+use crate::core::estimate::{innovation_mm, Estimate, MethodId};
 use crate::core::kinematics::TendonMm;
 
 /// The settings (controller.toml `[hybrid.handover]`).
@@ -64,11 +64,7 @@ impl Handover {
         if e.t_capture_ns < t_ibvs_ns || gap_ms > self.cfg.max_gap_ms {
             return [0.0; 2];
         }
-        let moved = q_mm - s_ibvs;
-        let off = [
-            e.unit_step_mm[0] - (u_ibvs[0] - moved.x),
-            e.unit_step_mm[1] - (u_ibvs[1] - moved.y),
-        ];
+        let off = innovation_mm(&e.unit_step_mm, q_mm, &u_ibvs, &s_ibvs);
         if off
             .iter()
             .all(|v| v.is_finite() && v.abs() <= self.cfg.max_offset_mm)

@@ -18,6 +18,7 @@
 //! at most `(clip_sigmas * sigma_hat)^2` (a knock is not noise either). Pure and deterministic:
 //! the arbiter owns one per method.
 
+use crate::core::estimate::innovation_mm;
 use crate::core::kinematics::TendonMm;
 
 /// The settings (controller.toml `[hybrid.noise_band]`).
@@ -84,11 +85,8 @@ impl NoiseBand {
             return [1.0; 2];
         }
         if let Some((u_last, s_last)) = self.last {
-            let moved = setpoint_mm - s_last;
-            if moved.amax() <= self.cfg.learn_max_step_mm {
-                self.learn(std::array::from_fn(|i| {
-                    unit_step_mm[i] - u_last[i] + moved[i]
-                }));
+            if (setpoint_mm - s_last).amax() <= self.cfg.learn_max_step_mm {
+                self.learn(innovation_mm(unit_step_mm, setpoint_mm, &u_last, &s_last));
             }
         }
         self.last = Some((*unit_step_mm, *setpoint_mm));

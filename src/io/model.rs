@@ -31,6 +31,14 @@ pub struct ModelCard {
     /// where the images agree. Absent in older cards: the network's output as it is.
     #[serde(default)]
     pub zero_at_target: bool,
+    /// Space-to-depth factor of the ONNX input (done by the pre-processing); absent in older
+    /// cards: 1, plain NCHW.
+    #[serde(default = "one")]
+    pub space_to_depth: u32,
+}
+
+fn one() -> u32 {
+    1
 }
 
 impl ModelCard {
@@ -44,6 +52,7 @@ impl ModelCard {
             std: self.std,
             label_k_per_m: self.label_k_per_m,
             zero_at_target: self.zero_at_target,
+            space_to_depth: self.space_to_depth,
         }
     }
 }
@@ -123,6 +132,16 @@ pub fn load_card(card_path: &Path) -> Result<ModelCard, ModelError> {
         return Err(bad(format!(
             "field `downsample` = {} must divide the image size {}x{}",
             card.downsample, card.image_width_px, card.image_height_px
+        )));
+    }
+    let s = card.space_to_depth;
+    let (iw, ih) = (
+        card.image_width_px / card.downsample,
+        card.image_height_px / card.downsample,
+    );
+    if s == 0 || !iw.is_multiple_of(s) || !ih.is_multiple_of(s) {
+        return Err(bad(format!(
+            "field `space_to_depth` = {s} must divide the network's input size {iw}x{ih}"
         )));
     }
     if !(card.std.is_finite() && card.std > 0.0 && card.mean.is_finite()) {

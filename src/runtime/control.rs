@@ -484,7 +484,7 @@ impl ControlLoop {
 
     /// The periodic loop: an absolute wake-up every period (sleep, then spin the last
     /// `spin_ns`), one [`Self::cycle`] each, while `keep_going(cycles_run, now_ns)` and no stop
-    /// request. Missed periods are skipped.
+    /// request. Missed periods are skipped; the cycle after them counts as late by them.
     pub fn run_periodic(
         &mut self,
         spin_ns: u64,
@@ -498,7 +498,9 @@ impl ControlLoop {
         let mut n = 0u64;
         while keep_going(n, now) {
             let woke = rt::wait_until_ns(clock.next_ns(), spin_ns);
-            if !self.cycle(woke, woke.saturating_sub(clock.next_ns()))? {
+            // Late from the slot it was due at: after a stall inside a cycle the skipped
+            // periods count, as the decisions they delayed do.
+            if !self.cycle(woke, woke.saturating_sub(clock.due_ns()))? {
                 break;
             }
             n += 1;

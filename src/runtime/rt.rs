@@ -229,6 +229,8 @@ pub fn sleep_until_ns(t_ns: u64) {
 pub struct Periodic {
     pub period_ns: u64,
     next_ns: u64,
+    /// Periods skipped by the last [`Periodic::advance`].
+    missed: u64,
 }
 
 impl Periodic {
@@ -237,6 +239,7 @@ impl Periodic {
         Self {
             period_ns,
             next_ns: start_ns + period_ns,
+            missed: 0,
         }
     }
 
@@ -251,7 +254,11 @@ impl Periodic {
         } else {
             base + period_ns
         };
-        Self { period_ns, next_ns }
+        Self {
+            period_ns,
+            next_ns,
+            missed: 0,
+        }
     }
 
     /// The next wake-up time.
@@ -259,16 +266,24 @@ impl Periodic {
         self.next_ns
     }
 
+    /// When the next wake-up was due: [`Periodic::next_ns`] less the periods the last advance
+    /// skipped, so that a cycle after an overrun counts its lateness from the slot it missed
+    /// (a stall inside a cycle is not hidden by the skip).
+    pub fn due_ns(&self) -> u64 {
+        self.next_ns - self.missed * self.period_ns
+    }
+
     /// Moves to the following period; if `now_ns` is already past it (an overrun), skips the
     /// missed periods and returns how many were skipped.
     pub fn advance(&mut self, now_ns: u64) -> u64 {
         self.next_ns += self.period_ns;
-        if now_ns < self.next_ns {
-            return 0;
-        }
-        let missed = (now_ns - self.next_ns) / self.period_ns + 1;
-        self.next_ns += missed * self.period_ns;
-        missed
+        self.missed = if now_ns < self.next_ns {
+            0
+        } else {
+            (now_ns - self.next_ns) / self.period_ns + 1
+        };
+        self.next_ns += self.missed * self.period_ns;
+        self.missed
     }
 }
 
@@ -389,6 +404,10 @@ mod tests {
         // Woken at 5.5 periods: 2, 3, 4, 5 were missed... next is 6.
         assert_eq!(p.advance(5_500), 3);
         assert_eq!(p.next_ns(), 6_000);
+        // The slot missed first: a cycle woken at 6_000 is 3_000 late.
+        assert_eq!(p.due_ns(), 3_000);
+        assert_eq!(p.advance(6_100), 0);
+        assert_eq!(p.due_ns(), p.next_ns());
     }
 
     #[test]

@@ -31,12 +31,21 @@ def normalise(sums: np.ndarray, factor: int, mean: float, std: float) -> np.ndar
     return (v - np.float32(mean)) / np.float32(std)
 
 
+def space_to_depth(x: np.ndarray, s: int) -> np.ndarray:
+    """(N, C, H, W) -> (N, C s^2, H/s, W/s) in torch's ``pixel_unshuffle`` order (channel
+    c s^2 + (y mod s) s + (x mod s)); the layout of a card's ``space_to_depth`` input."""
+    n, c, h, w = x.shape
+    blocks = x.reshape(n, c, h // s, s, w // s, s).transpose(0, 1, 3, 5, 2, 4)
+    return np.ascontiguousarray(blocks.reshape(n, c * s * s, h // s, w // s))
+
+
 def preprocess_pair(target_rgb: np.ndarray, current_rgb: np.ndarray, factor: int,
-                    mean: float, std: float) -> np.ndarray:
-    """Two (H, W, 3) uint8 images -> the (1, 6, H/f, W/f) float32 network input."""
+                    mean: float, std: float, s2d: int = 1) -> np.ndarray:
+    """Two (H, W, 3) uint8 images -> the (1, 6, H/f, W/f) float32 network input (space-to-depth
+    by ``s2d`` when the ONNX takes it so)."""
     t = normalise(box_sums(target_rgb[None], factor), factor, mean, std)
     c = normalise(box_sums(current_rgb[None], factor), factor, mean, std)
-    return np.concatenate([t, c], axis=1)
+    return space_to_depth(np.concatenate([t, c], axis=1), s2d)
 
 
 @dataclass
@@ -54,6 +63,7 @@ class Dataset:
     labels: np.ndarray      # (N, 2) float32
     heldout: np.ndarray     # (N,) bool
     spiral: np.ndarray      # (N,) bool
+    occluded: np.ndarray    # (N,) bool: a black rectangle in the current image
 
     @property
     def label_k_per_m(self) -> float:
@@ -107,6 +117,7 @@ def load(root: str | Path, factor: int, chunk: int = 512) -> Dataset:
         labels=np.stack([col("label1"), col("label2")], axis=1).astype(np.float32),
         heldout=np.array([r["split"] == "heldout" for r in rows]),
         spiral=np.array([r["set"] == "spiral" for r in rows]),
+        occluded=col("occluder_w_px", np.int64) > 0,
     )
 
 

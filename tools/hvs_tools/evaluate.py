@@ -105,10 +105,12 @@ def main(argv: list[str] | None = None) -> int:
     sess = ort.InferenceSession(str(card_path.parent / card["onnx"]), providers=["CPUExecutionProvider"])
     mean, std = card["mean"], card["std"]
 
+    s2d = int(card.get("space_to_depth", 1))
+
     def run(target: np.ndarray, current: np.ndarray) -> np.ndarray:
         x = np.concatenate([data.normalise(target, ds.factor, mean, std),
                             data.normalise(current, ds.factor, mean, std)], axis=1)
-        return sess.run(None, {"input": x})[0]
+        return sess.run(None, {"input": data.space_to_depth(x, s2d)})[0]
 
     # A zero_at_target model's estimate is taken relative to its output for (target, target),
     # which is run once per target.

@@ -27,7 +27,8 @@ REFERENCE_PAIRS = 4
 def load_trained(train_dir: Path) -> tuple[torch.nn.Module, dict]:
     ckpt = torch.load(train_dir / "model.pt", map_location="cpu", weights_only=True)
     model = networks.build(ckpt.get("arch", "dense"), ckpt["height"], ckpt["width"],
-                           ckpt["width_mult"], ckpt.get("unshuffle", 4))
+                           ckpt["width_mult"], ckpt.get("unshuffle", 4),
+                           ckpt.get("stem_channels", 64), ckpt.get("stem_kernel", 3))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     metrics = json.loads((train_dir / "metrics.json").read_text())
@@ -55,15 +56,29 @@ def fmt_block(name: str, r: dict) -> list[str]:
     return lines
 
 
-def architecture(arch: str, parameters: int) -> str:
-    """One sentence on the network (``model.build``'s names)."""
-    if arch == "corr":
+def architecture(a: dict, parameters: int) -> str:
+    """One sentence on the network (``model.build``'s names) from the training arguments ``a``."""
+    if a.get("arch", "dense") == "corr":
         return (f"Matching network trained from scratch ({parameters} parameters): a shared patch "
                 f"encoder, all-pairs feature correlation with a softmax flow and its spread, a "
                 f"per-cell learnt gain on the flow (see `tools/hvs_tools/model.py`).")
-    return (f"Compact CNN trained from scratch ({parameters} parameters): space-to-depth by 4, "
-            f"coordinate channels (CoordConv), four 3x3 conv + batch-norm + ReLU layers, flattened "
-            f"7x7 map, two linear layers.")
+    k, c = a.get("stem_kernel", 3), a.get("stem_channels", 64)
+    layers = (f"four 3x3 conv + batch-norm + ReLU layers (the first with {c} outputs)" if k == 3 else
+              f"a {k}x{k} conv with {c} outputs (per cell of the space-to-depth map) and three 3x3 "
+              f"conv layers, each with batch-norm + ReLU")
+    return (f"Compact CNN trained from scratch ({parameters} parameters): space-to-depth by "
+            f"{a.get('unshuffle', 4)}, coordinate channels (CoordConv), {layers}, flattened 7x7 map, "
+            f"two linear layers.")
+
+
+def view_pairs(a: dict) -> str:
+    """The training sentence on ``train.ViewPairs``, if used."""
+    n = a.get("view_pairs", 0)
+    if not n:
+        return ""
+    return (f"Each batch also holds {n} view pairs: a training view without an occluder as the "
+            f"target image of another training view within {a['view_pair_radius_mm']} mm of it, so "
+            f"every training position serves as a target. ")
 
 
 def ablation_section(path: Path) -> list[str]:
@@ -73,6 +88,13 @@ def ablation_section(path: Path) -> list[str]:
     rows = json.loads(path.read_text())["rows"]
     return ["## Ablation (held-out tendon error, mm; every row on the same held-out set)",
             *ablation.render(rows), ""]
+
+
+def notes_section(path: Path) -> list[str]:
+    """Hand-written notes kept beside the card (``NAME-notes.md``), so a re-export keeps them."""
+    if not path.is_file():
+        return []
+    return ["## Notes", "", path.read_text().strip(), ""]
 
 
 def train_command(a: dict) -> str:
@@ -101,7 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     zero = bool(a.get("zero_at_target", False))
     h, w = meta["height_px"] // factor, meta["width_px"] // factor
     onnx_path = models / f"{args.name}.onnx"
-    torch.onnx.export(model, torch.zeros(1, 6, h, w), str(onnx_path), opset_version=OPSET,
+    # The dense network's space-to-depth moves to the runtime's pre-processing (card field
+    # `space_to_depth`): tract runs the graph's 6-D transpose slowly.
+    s2d = model.unshuffle if isinstance(model, networks.DlbvsNet) else 1
+    graph = (networks.Unshuffled(model) if s2d > 1 else model).eval()
+    shape = [1, 6 * s2d * s2d, h // s2d, w // s2d]
+    torch.onnx.export(graph, torch.zeros(*shape), str(onnx_path), opset_version=OPSET,
                       input_names=["input"], output_names=["label"], dynamo=False)
 
     # References: held-out pairs, torch and onnxruntime outputs, one pre-processed tensor.
@@ -123,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             out_torch = model(torch.from_numpy(x)).numpy()[0]
             if zero:
                 out_torch = out_torch - model(torch.from_numpy(xt)).numpy()[0]
+        x, xt = data.space_to_depth(x, s2d), data.space_to_depth(xt, s2d)
         out_ort = sess.run(None, {"input": x})[0][0]
         if zero:
             out_ort = out_ort - sess.run(None, {"input": xt})[0][0]
@@ -136,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                       "target_png": f"pair-{j}-target.png", "current_png": f"pair-{j}-current.png",
                       "torch": out_torch.tolist(), "onnxruntime": out_ort.tolist()})
     (ref_dir / "reference.json").write_text(json.dumps(
-        {"pairs": pairs, "input_f32": "pair-0-input.f32", "input_shape": [1, 6, h, w]}, indent=2) + "\n")
+        {"pairs": pairs, "input_f32": "pair-0-input.f32", "input_shape": shape}, indent=2) + "\n")
 
     card = {
         "onnx": onnx_path.name,
@@ -148,13 +176,15 @@ def main(argv: list[str] | None = None) -> int:
         "std": std,
         "label_k_per_m": meta["config"]["label_k_per_m"],
         "opset": OPSET,
-        "input": "target RGB then current RGB, box-reduced, (v/255 - mean)/std, NCHW [1, 6, h, w]",
+        "input": "target RGB then current RGB, box-reduced, (v/255 - mean)/std, NCHW [1, 6, h, w], "
+                 "then space-to-depth (pixel_unshuffle order) by space_to_depth",
         "output": "tanh(k (q - q*)) per tendon, q in metres",
         "seed": a["seed"],
         "epochs": a["epochs"],
         "train_wall_time_s": metrics["train_wall_time_s"],
         "parameters": metrics["parameters"],
         "zero_at_target": zero,
+        "space_to_depth": s2d,
         "heldout": metrics["heldout"],
     }
     (models / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
@@ -178,12 +208,12 @@ def main(argv: list[str] | None = None) -> int:
         f"Held out: {cfg['heldout_fraction']:.0%} of the spiral samples and of the targets (whole targets).",
         "",
         "## Training",
-        f"{architecture(a.get('arch', 'dense'), metrics['parameters'])} One network serves every "
+        f"{architecture(a, metrics['parameters'])} One network serves every "
         f"target: the fixed-target case of the paper is the same network given the q* = 0 target "
         f"image (figures below). "
         + (f"Estimate = net(target, current) - net(target, target), trained so: zero exactly where the "
            f"current image agrees with the target (the runtime computes net(target, target) once per "
-           f"target; card field `zero_at_target`). " if zero else "") +
+           f"target; card field `zero_at_target`). " if zero else "") + view_pairs(a) +
         f"Trained with MSE on the mapped labels, "
         f"Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']} (the paper: constant 1e-4 "
         f"when fine-tuning VGG-16), "
@@ -192,7 +222,10 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "## Input",
         f"Target then current image, each reduced by an exact {factor}x{factor} box average to "
-        f"{w}x{h}, scaled to [0, 1], normalised (v - {mean}) / {std}; NCHW float32 [1, 6, {h}, {w}]. "
+        f"{w}x{h}, scaled to [0, 1], normalised (v - {mean}) / {std}; NCHW float32 [1, 6, {h}, {w}]"
+        + (f", then space-to-depth by {s2d} (torch's pixel_unshuffle order, done by the "
+           f"pre-processing; card field `space_to_depth`): the ONNX input is {shape}" if s2d > 1 else "")
+        + ". "
         f"ONNX opset {OPSET} (legacy exporter).",
         "",
         "## Held-out error (label units and tendon mm)",
@@ -206,6 +239,7 @@ def main(argv: list[str] | None = None) -> int:
         f"--config rt-config/dataset.toml`).",
         "",
         *ablation_section(models / f"{args.name}-ablation.json"),
+        *notes_section(models / f"{args.name}-notes.md"),
     ]
     (models / f"{args.name}.md").write_text("\n".join(md))
     print(f"wrote {onnx_path}, {models / (args.name + '.json')}, {models / (args.name + '.md')}, {ref_dir}/")

@@ -14,9 +14,9 @@ from torch import nn
 OUTPUT_SCALE = 0.1
 
 
-def conv(cin: int, cout: int, stride: int) -> nn.Sequential:
+def conv(cin: int, cout: int, stride: int, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
         nn.BatchNorm2d(cout),
         nn.ReLU(inplace=True),
     )
@@ -27,17 +27,18 @@ class DlbvsNet(nn.Module):
     run on a small map with many channels, which tract executes efficiently (measured with
     ``hvs bench dlbvs``: 1.5 ms instead of 2.1 ms for a plain strided stem of similar size)."""
 
-    def __init__(self, height: int, width: int, width_mult: int = 1, unshuffle: int = 4):
+    def __init__(self, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
+                 stem_channels: int = 64, stem_kernel: int = 3):
         super().__init__()
         self.unshuffle = unshuffle
         h, w = height // unshuffle, width // unshuffle
         ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(1, 1, h, w)
         xs = torch.linspace(-1.0, 1.0, w).view(1, 1, 1, w).expand(1, 1, h, w)
         self.register_buffer("coords", torch.cat([xs, ys], dim=1).contiguous(), persistent=False)
-        c = [64 * width_mult, 64 * width_mult, 96 * width_mult]
+        c = [stem_channels * width_mult, 64 * width_mult, 96 * width_mult]
         # 112x112x6 -> 28x28x96 (+2 coordinates) -> strides 1, 2, 2, 1 -> a 7x7 map, flattened.
         self.features = nn.Sequential(
-            conv(6 * unshuffle * unshuffle + 2, c[0], 1),
+            conv(6 * unshuffle * unshuffle + 2, c[0], 1, stem_kernel),
             conv(c[0], c[1], 2),
             conv(c[1], c[2], 2),
             conv(c[2], 32, 1),
@@ -55,8 +56,25 @@ class DlbvsNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.unshuffle > 1:
             x = nn.functional.pixel_unshuffle(x, self.unshuffle)
+        return self.forward_unshuffled(x)
+
+    def forward_unshuffled(self, x: torch.Tensor) -> torch.Tensor:
+        """The network on an input already rearranged by space-to-depth (what the exported ONNX
+        takes: the runtime's pre-processing writes that layout, cheaper than the graph's
+        transpose in tract)."""
         coords = self.coords.expand(x.shape[0], -1, -1, -1)
         return self.head(self.features(torch.cat([x, coords], dim=1))) * OUTPUT_SCALE
+
+
+class Unshuffled(nn.Module):
+    """``DlbvsNet`` taking its input after space-to-depth (for the ONNX export)."""
+
+    def __init__(self, net: DlbvsNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net.forward_unshuffled(x)
 
 
 class CorrNet(nn.Module):
@@ -137,11 +155,12 @@ class CorrNet(nn.Module):
 ARCHS = ("dense", "corr")
 
 
-def build(arch: str, height: int, width: int, width_mult: int = 1, unshuffle: int = 4) -> nn.Module:
-    """The network named ``arch`` for (height, width) input: "dense" (DlbvsNet) or "corr"
-    (CorrNet)."""
+def build(arch: str, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
+          stem_channels: int = 64, stem_kernel: int = 3) -> nn.Module:
+    """The network named ``arch`` for (height, width) input: "dense" (DlbvsNet, whose first layer
+    is ``stem_kernel`` x ``stem_kernel`` with ``stem_channels`` outputs) or "corr" (CorrNet)."""
     if arch == "dense":
-        return DlbvsNet(height, width, width_mult, unshuffle)
+        return DlbvsNet(height, width, width_mult, unshuffle, stem_channels, stem_kernel)
     if arch == "corr":
         return CorrNet(height, width, unshuffle=unshuffle)
     raise ValueError(f"unknown network architecture {arch!r} (expected one of {ARCHS})")

@@ -32,26 +32,61 @@ def set_seeds(seed: int, threads: int) -> None:
     torch.use_deterministic_algorithms(True)
 
 
-def batch_input(ds: data.Dataset, idx: np.ndarray, mean: float, std: float) -> torch.Tensor:
-    t = data.normalise(ds.targets[ds.target_id[idx]], ds.factor, mean, std)
-    c = data.normalise(ds.images[idx], ds.factor, mean, std)
-    return torch.from_numpy(np.concatenate([t, c], axis=1))
+def forward_pairs(model: torch.nn.Module, ds: data.Dataset, target_sums: np.ndarray,
+                  current_sums: np.ndarray, target_keys: np.ndarray, mean: float, std: float,
+                  zero_at_target: bool) -> torch.Tensor:
+    """The labels the network gives for (target, current) box sums. With ``zero_at_target`` the
+    network's answer for (target, target) is subtracted (the runtime computes it once per
+    target, see ``src/core/dlbvs.rs``), so the estimate is exactly zero where the images agree.
+    The (target, target) pairs of the batch's distinct targets (``target_keys``) run in the same
+    batch, so that batch-norm sees both kinds of input together."""
+    t = data.normalise(target_sums, ds.factor, mean, std)
+    x = torch.from_numpy(np.concatenate([t, data.normalise(current_sums, ds.factor, mean, std)], axis=1))
+    if not zero_at_target:
+        return model(x)
+    _, first, inverse = np.unique(target_keys, return_index=True, return_inverse=True)
+    tt = torch.from_numpy(t[first])
+    out = model(torch.cat([x, torch.cat([tt, tt], dim=1)], dim=0))
+    return out[:len(x)] - out[len(x):][torch.from_numpy(inverse.reshape(-1))]
 
 
 def batch_forward(model: torch.nn.Module, ds: data.Dataset, idx: np.ndarray, mean: float,
                   std: float, zero_at_target: bool) -> torch.Tensor:
-    """The labels the network gives for samples ``idx``. With ``zero_at_target`` the network's
-    answer for (target, target) is subtracted (the runtime computes it once per target, see
-    ``src/core/dlbvs.rs``), so the estimate is exactly zero where the images agree. The
-    (target, target) pairs of the batch's distinct targets run in the same batch, so that
-    batch-norm sees both kinds of input together."""
-    x = batch_input(ds, idx, mean, std)
-    if not zero_at_target:
-        return model(x)
-    tids, inverse = np.unique(ds.target_id[idx], return_inverse=True)
-    t = torch.from_numpy(data.normalise(ds.targets[tids], ds.factor, mean, std))
-    out = model(torch.cat([x, torch.cat([t, t], dim=1)], dim=0))
-    return out[:len(idx)] - out[len(idx):][torch.from_numpy(inverse.reshape(-1))]
+    """The labels the network gives for samples ``idx`` (their own target images)."""
+    tid = ds.target_id[idx]
+    return forward_pairs(model, ds, ds.targets[tid], ds.images[idx], tid, mean, std, zero_at_target)
+
+
+class ViewPairs:
+    """Extra training pairs made of two training views: a view without an occluder serves as the
+    target image of another view within ``radius_mm`` (|dq|inf) of it, labelled
+    tanh(k (q_current - q_view)). Every training position becomes a target, so the network sees
+    many more targets near which to be precise than the dataset's target images (their lighting
+    is random, as the current image's)."""
+
+    def __init__(self, ds: data.Dataset, train_idx: np.ndarray, radius_mm: float, seed: int):
+        self.ds, self.radius_mm = ds, radius_mm
+        self.rng = np.random.default_rng(seed)
+        self.targets = train_idx[~ds.occluded[train_idx]]
+        order = np.argsort(ds.q_mm[train_idx, 0], kind="stable")
+        self.by_q1 = train_idx[order]
+        self.q1_sorted = ds.q_mm[self.by_q1, 0]
+
+    def draw(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``n`` pairs: target view indices, current view indices, labels."""
+        ds, r = self.ds, self.radius_mm
+        if n == 0:  # no draw: the generator's stream stays as it was
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32)
+        t = self.rng.choice(self.targets, size=n)
+        c = np.empty(n, dtype=np.int64)
+        for k, i in enumerate(t):
+            q = ds.q_mm[i]
+            lo, hi = np.searchsorted(self.q1_sorted, [q[0] - r, q[0] + r], side="left")
+            window = self.by_q1[lo:hi]
+            near = window[np.abs(ds.q_mm[window, 1] - q[1]) <= r]
+            c[k] = near[self.rng.integers(len(near))]
+        dq_m = (ds.q_mm[c] - ds.q_mm[t]) * 1e-3
+        return t, c, np.tanh(ds.label_k_per_m * dq_m).astype(np.float32)
 
 
 @torch.no_grad()
@@ -119,9 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--arch", choices=networks.ARCHS, default="dense",
                    help="network: dense (early fusion) or corr (feature matching, see model.py)")
     p.add_argument("--unshuffle", type=int, default=4, help="space-to-depth factor of the input")
+    p.add_argument("--stem-channels", type=int, default=64, help="dense: outputs of the first layer")
+    p.add_argument("--stem-kernel", type=int, default=1, help="dense: kernel size of the first layer")
     p.add_argument("--zero-at-target", action=argparse.BooleanOptionalAction, default=True,
                    help="train (and export) net(target, current) - net(target, target): zero "
                         "exactly where the images agree")
+    p.add_argument("--view-pairs", type=int, default=16,
+                   help="extra pairs per batch of two training views, one as the target (ViewPairs)")
+    p.add_argument("--view-pair-radius-mm", type=float, default=2.5,
+                   help="the view pairs' largest |q_current - q_target|inf")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -135,12 +176,14 @@ def main(argv: list[str] | None = None) -> int:
           f"{int(ds.heldout.sum())} held out), input 6x{h}x{w}, loaded in {time.time() - t0:.1f} s",
           flush=True)
 
-    model = networks.build(args.arch, h, w, args.width_mult, args.unshuffle)
+    model = networks.build(args.arch, h, w, args.width_mult, args.unshuffle, args.stem_channels,
+                           args.stem_kernel)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     steps = max(1, (len(train_idx) + args.batch - 1) // args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps)
     rng = np.random.default_rng(args.seed)
     labels = torch.from_numpy(ds.labels)
+    pairs = ViewPairs(ds, train_idx, args.view_pair_radius_mm, args.seed + 1)
     history = []
     t_train = time.time()
     for epoch in range(1, args.epochs + 1):
@@ -150,7 +193,14 @@ def main(argv: list[str] | None = None) -> int:
         for s in range(0, len(order), args.batch):
             idx = order[s:s + args.batch]
             y = labels[idx]
-            pred = batch_forward(model, ds, idx, args.mean, args.std, args.zero_at_target)
+            pt, pc, py = pairs.draw(args.view_pairs)
+            tid = ds.target_id[idx]
+            pred = forward_pairs(
+                model, ds, np.concatenate([ds.targets[tid], ds.images[pt]]),
+                np.concatenate([ds.images[idx], ds.images[pc]]),
+                np.concatenate([tid, len(ds.targets) + pt]), args.mean, args.std,
+                args.zero_at_target)
+            y = torch.cat([y, torch.from_numpy(py)])
             loss = torch.nn.functional.mse_loss(pred, y)
             opt.zero_grad()
             loss.backward()
@@ -172,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
                 "width_mult": args.width_mult, "unshuffle": model.unshuffle,
-                "arch": args.arch, "zero_at_target": args.zero_at_target}, out / "model.pt")
+                "arch": args.arch, "zero_at_target": args.zero_at_target,
+                "stem_channels": args.stem_channels, "stem_kernel": args.stem_kernel}, out / "model.pt")
     metrics = {
         "data": str(args.data),
         "dataset_meta": ds.meta,

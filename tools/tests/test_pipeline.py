@@ -156,7 +156,13 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
                         "--name", "smoke"]) == 0
     for f in ("smoke.onnx", "smoke.json", "smoke.md", "smoke-reference/reference.json"):
         assert (models / f).exists()
+    assert "## Notes" not in (models / "smoke.md").read_text()
+    # Hand-written notes beside the card survive a re-export.
+    (models / "smoke-notes.md").write_text("Reproduced by hand on a lab PC.\n")
+    assert export.main(["--train", str(out), "--data", str(tiny / "data"), "--models", str(models),
+                        "--name", "smoke"]) == 0
     card = (models / "smoke.md").read_text()
+    assert "## Notes\n\nReproduced by hand on a lab PC." in card
     # The exact command that made the model, and the near-target figures.
     assert "python3 -m hvs_tools.train --data DATA --out OUT --epochs 1 --batch 32" in card, card
     assert "--threads 1" in card and "bias at q = q*" in card
@@ -228,3 +234,28 @@ def test_the_ablation_table_copies_each_report_s_figures(tmp_path: Path) -> None
     assert lines[-1].startswith("| **a**: b | 0.100 | 0.020 | 0.030 | 0.040 | 0.000 | `c` |"), lines
     with pytest.raises(SystemExit):
         ablation.main(["--out", str(out), "--row", "missing fields"])
+
+
+def test_view_pairs_take_an_unoccluded_training_view_as_the_target(tiny: Path) -> None:
+    ds = data.load(tiny / "data", 2)
+    train_idx = np.where(~ds.heldout)[0]
+    pairs = train.ViewPairs(ds, train_idx, 2.5, seed=0)
+    t, c, y = pairs.draw(200)
+    assert set(t) <= set(train_idx) and set(c) <= set(train_idx)
+    assert not ds.occluded[t].any() and ds.occluded.any()
+    assert (np.abs(ds.q_mm[c] - ds.q_mm[t]) <= 2.5).all()
+    want = np.tanh(ds.label_k_per_m * (ds.q_mm[c] - ds.q_mm[t]) * 1e-3)
+    np.testing.assert_allclose(y, want, rtol=1e-6)
+    # Seeded: the same draws again.
+    t2, c2, _ = train.ViewPairs(ds, train_idx, 2.5, seed=0).draw(200)
+    assert (t2 == t).all() and (c2 == c).all()
+
+
+def test_training_with_view_pairs_runs_and_records_them(tiny: Path) -> None:
+    import json
+
+    out = tiny / "train-pairs"
+    assert train.main(["--data", str(tiny / "data"), "--out", str(out), "--epochs", "1",
+                       "--threads", "1", "--view-pairs", "4", "--stem-kernel", "1"]) == 0
+    args = json.loads((out / "metrics.json").read_text())["args"]
+    assert args["view_pairs"] == 4 and args["stem_kernel"] == 1
