@@ -1,0 +1,128 @@
+"""Control graphs for the tract / onnxruntime inference ratio of ``hvs bench dlbvs``.
+
+    python -m hvs_tools.kernel_control --card ../models/dlbvs.json --out DIR
+
+Writes ONNX graphs that take the committed model's input (its card's shape) and give its (1, 2)
+output, each with a model card beside it so that ``hvs bench dlbvs --card DIR/NAME.json`` times
+it exactly as it times the model (interleaved run by run, one thread each):
+
+- ``stem``: the network's first layer alone (1x1 conv on the space-to-depth map and the two
+  coordinate channels), then a global mean and a 2-output linear layer;
+- ``stem-conv2``: the first two layers (the second a 3x3 stride-2 conv), then the same reduction;
+- ``gemm``: one square 512 x 512 matrix product on the input seen as a 147 x 512 matrix, then the
+  same reduction: both libraries' matrix-product kernels on a shape either should run at its best.
+
+If the ratio on these is the model's ratio, the gap lies in the convolution and matrix-product
+kernels themselves (not in the graph's other operators or its layout), which no change of the
+network removes. Weights are seeded random numbers: timing does not depend on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from torch import nn
+
+OPSET = 17
+GEMM_SIDE = 512
+
+
+class Reduce(nn.Module):
+    """(B, C, h, w) -> (B, 2): global mean and a linear layer (cheap next to the layers timed)."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.fc = nn.Linear(channels, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc(x.mean(dim=(2, 3)))
+
+
+class Layers(nn.Module):
+    """The network's first ``n`` layers (conv + ReLU; batch-norm folds into the conv on export)
+    on the space-to-depth input with its coordinate channels."""
+
+    def __init__(self, channels: int, height: int, width: int, n: int, stem_out: int = 64):
+        super().__init__()
+        ys = torch.linspace(-1.0, 1.0, height).view(1, 1, height, 1).expand(1, 1, height, width)
+        xs = torch.linspace(-1.0, 1.0, width).view(1, 1, 1, width).expand(1, 1, height, width)
+        self.register_buffer("coords", torch.cat([xs, ys], dim=1).contiguous(), persistent=False)
+        layers: list[nn.Module] = [nn.Conv2d(channels + 2, stem_out, 1), nn.ReLU()]
+        if n >= 2:
+            layers += [nn.Conv2d(stem_out, 64, 3, stride=2, padding=1), nn.ReLU()]
+        self.layers = nn.Sequential(*layers)
+        self.reduce = Reduce(64)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.reduce(self.layers(torch.cat([x, self.coords], dim=1)))
+
+
+class Gemm(nn.Module):
+    """One (elements / 512) x 512 x 512 matrix product on the flattened input."""
+
+    def __init__(self, elements: int):
+        super().__init__()
+        if elements % GEMM_SIDE:
+            raise ValueError(f"input of {elements} elements is not a multiple of {GEMM_SIDE}")
+        self.rows = elements // GEMM_SIDE
+        self.weight = nn.Parameter(torch.randn(GEMM_SIDE, GEMM_SIDE) / GEMM_SIDE ** 0.5)
+        self.fc = nn.Linear(GEMM_SIDE, 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        m = torch.matmul(x.reshape(self.rows, GEMM_SIDE), self.weight)
+        return self.fc(m.mean(dim=0, keepdim=True))
+
+
+def input_shape(card: dict) -> tuple[int, int, int, int]:
+    """The ONNX input shape of ``card`` (as ``ModelCard::spec().input_shape()`` computes it)."""
+    s = card.get("space_to_depth", 1)
+    h = card["image_height_px"] // card["downsample"] // s
+    w = card["image_width_px"] // card["downsample"] // s
+    return (1, 6 * s * s, h, w)
+
+
+def graphs(shape: tuple[int, int, int, int]) -> dict[str, nn.Module]:
+    _, c, h, w = shape
+    return {
+        "stem": Layers(c, h, w, 1),
+        "stem-conv2": Layers(c, h, w, 2),
+        "gemm": Gemm(c * h * w),
+    }
+
+
+def write(card_path: Path, out: Path, seed: int = 1) -> list[Path]:
+    """Writes every control graph and its card into ``out``; returns the cards' paths."""
+    card = json.loads(card_path.read_text())
+    shape = input_shape(card)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    cards = []
+    for name, net in graphs(shape).items():
+        net.eval()
+        onnx = out / f"{name}.onnx"
+        torch.onnx.export(net, torch.zeros(shape), str(onnx), opset_version=OPSET,
+                          input_names=["input"], output_names=["labels"], dynamo=False)
+        control = {k: v for k, v in card.items() if k != "reference"}
+        control["onnx"] = onnx.name
+        control["zero_at_target"] = False
+        path = out / f"{name}.json"
+        path.write_text(json.dumps(control, indent=2) + "\n")
+        cards.append(path)
+    return cards
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--card", type=Path, default=Path("../models/dlbvs.json"))
+    p.add_argument("--out", type=Path, required=True)
+    args = p.parse_args(argv)
+    for path in write(args.card, args.out):
+        print(path)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
