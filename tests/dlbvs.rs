@@ -188,6 +188,19 @@ fn wrong_shape_fails_at_start_up() {
     // A nonsense normalisation is refused with the field named.
     let path = copy_model("std", |v| v["std"] = 0.0.into());
     assert!(load(&path).unwrap_err().to_string().contains("std"));
+    // A reduction that does not divide the size it reduces: the field, its value and the size.
+    let path = copy_model("s2d", |v| v["space_to_depth"] = 3.into());
+    let err = load(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("`space_to_depth` = 3") && err.contains("112x112"),
+        "{err}"
+    );
+    let path = copy_model("downsample-zero", |v| v["downsample"] = 0.into());
+    let err = load(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("`downsample` = 0") && err.contains("224x224"),
+        "{err}"
+    );
 }
 
 fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {

@@ -125,24 +125,22 @@ pub fn load_card(card_path: &Path) -> Result<ModelCard, ModelError> {
         path: card_path.to_path_buf(),
         message,
     };
-    if card.downsample == 0
-        || !card.image_width_px.is_multiple_of(card.downsample)
-        || !card.image_height_px.is_multiple_of(card.downsample)
-    {
-        return Err(bad(format!(
-            "field `downsample` = {} must divide the image size {}x{}",
-            card.downsample, card.image_width_px, card.image_height_px
-        )));
-    }
-    let s = card.space_to_depth;
-    let (iw, ih) = (
-        card.image_width_px / card.downsample,
-        card.image_height_px / card.downsample,
-    );
-    if s == 0 || !iw.is_multiple_of(s) || !ih.is_multiple_of(s) {
-        return Err(bad(format!(
-            "field `space_to_depth` = {s} must divide the network's input size {iw}x{ih}"
-        )));
+    // Each reduction (`downsample`, then `space_to_depth`) must divide the size it reduces.
+    let (mut w, mut h) = (card.image_width_px, card.image_height_px);
+    for (field, factor, of) in [
+        ("downsample", card.downsample, "the image size"),
+        (
+            "space_to_depth",
+            card.space_to_depth,
+            "the network's input size",
+        ),
+    ] {
+        if factor == 0 || !w.is_multiple_of(factor) || !h.is_multiple_of(factor) {
+            return Err(bad(format!(
+                "field `{field}` = {factor} must divide {of} {w}x{h}"
+            )));
+        }
+        (w, h) = (w / factor, h / factor);
     }
     if !(card.std.is_finite() && card.std > 0.0 && card.mean.is_finite()) {
         return Err(bad(format!(

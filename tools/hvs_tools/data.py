@@ -39,13 +39,21 @@ def space_to_depth(x: np.ndarray, s: int) -> np.ndarray:
     return np.ascontiguousarray(blocks.reshape(n, c * s * s, h // s, w // s))
 
 
+def network_input(target_sums: np.ndarray, current_sums: np.ndarray, factor: int, mean: float,
+                  std: float, s2d: int = 1) -> np.ndarray:
+    """(N, 3, h, w) box sums of the target and the current images -> the (N, 6, h, w) float32
+    network input, target channels first (space-to-depth by ``s2d`` when the ONNX takes it so).
+    ``network_input(t, t)`` is the (target, target) input of a ``zero_at_target`` reference."""
+    t = normalise(target_sums, factor, mean, std)
+    c = normalise(current_sums, factor, mean, std)
+    return space_to_depth(np.concatenate([t, c], axis=1), s2d)
+
+
 def preprocess_pair(target_rgb: np.ndarray, current_rgb: np.ndarray, factor: int,
                     mean: float, std: float, s2d: int = 1) -> np.ndarray:
-    """Two (H, W, 3) uint8 images -> the (1, 6, H/f, W/f) float32 network input (space-to-depth
-    by ``s2d`` when the ONNX takes it so)."""
-    t = normalise(box_sums(target_rgb[None], factor), factor, mean, std)
-    c = normalise(box_sums(current_rgb[None], factor), factor, mean, std)
-    return space_to_depth(np.concatenate([t, c], axis=1), s2d)
+    """Two (H, W, 3) uint8 images -> the (1, 6, H/f, W/f) float32 network input."""
+    return network_input(box_sums(target_rgb[None], factor), box_sums(current_rgb[None], factor),
+                         factor, mean, std, s2d)
 
 
 @dataclass

@@ -108,9 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     s2d = int(card.get("space_to_depth", 1))
 
     def run(target: np.ndarray, current: np.ndarray) -> np.ndarray:
-        x = np.concatenate([data.normalise(target, ds.factor, mean, std),
-                            data.normalise(current, ds.factor, mean, std)], axis=1)
-        return sess.run(None, {"input": data.space_to_depth(x, s2d)})[0]
+        x = data.network_input(target, current, ds.factor, mean, std, s2d)
+        return sess.run(None, {"input": x})[0]
 
     # A zero_at_target model's estimate is taken relative to its output for (target, target),
     # which is run once per target.

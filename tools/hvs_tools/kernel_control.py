@@ -26,6 +26,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .model import coord_channels
+
 OPSET = 17
 GEMM_SIDE = 512
 
@@ -47,9 +49,7 @@ class Layers(nn.Module):
 
     def __init__(self, channels: int, height: int, width: int, n: int, stem_out: int = 64):
         super().__init__()
-        ys = torch.linspace(-1.0, 1.0, height).view(1, 1, height, 1).expand(1, 1, height, width)
-        xs = torch.linspace(-1.0, 1.0, width).view(1, 1, 1, width).expand(1, 1, height, width)
-        self.register_buffer("coords", torch.cat([xs, ys], dim=1).contiguous(), persistent=False)
+        self.register_buffer("coords", coord_channels(height, width), persistent=False)
         layers: list[nn.Module] = [nn.Conv2d(channels + 2, stem_out, 1), nn.ReLU()]
         if n >= 2:
             layers += [nn.Conv2d(stem_out, 64, 3, stride=2, padding=1), nn.ReLU()]

@@ -14,6 +14,13 @@ from torch import nn
 OUTPUT_SCALE = 0.1
 
 
+def coord_channels(h: int, w: int) -> torch.Tensor:
+    """The two CoordConv channels (1, 2, h, w): x then y, each from -1 to 1 across the map."""
+    ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(1, 1, h, w)
+    xs = torch.linspace(-1.0, 1.0, w).view(1, 1, 1, w).expand(1, 1, h, w)
+    return torch.cat([xs, ys], dim=1).contiguous()
+
+
 def conv(cin: int, cout: int, stride: int, kernel: int = 3) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
@@ -32,9 +39,7 @@ class DlbvsNet(nn.Module):
         super().__init__()
         self.unshuffle = unshuffle
         h, w = height // unshuffle, width // unshuffle
-        ys = torch.linspace(-1.0, 1.0, h).view(1, 1, h, 1).expand(1, 1, h, w)
-        xs = torch.linspace(-1.0, 1.0, w).view(1, 1, 1, w).expand(1, 1, h, w)
-        self.register_buffer("coords", torch.cat([xs, ys], dim=1).contiguous(), persistent=False)
+        self.register_buffer("coords", coord_channels(h, w), persistent=False)
         c = [stem_channels * width_mult, 64 * width_mult, 96 * width_mult]
         # 112x112x6 -> 28x28x96 (+2 coordinates) -> strides 1, 2, 2, 1 -> a 7x7 map, flattened.
         self.features = nn.Sequential(
@@ -98,12 +103,11 @@ class CorrNet(nn.Module):
         super().__init__()
         self.unshuffle = unshuffle
         h, w = height // unshuffle, width // unshuffle
-        ys = torch.linspace(-1.0, 1.0, h).view(h, 1).expand(h, w)
-        xs = torch.linspace(-1.0, 1.0, w).view(1, w).expand(h, w)
-        grid = torch.stack([xs, ys], dim=-1).reshape(h * w, 2)  # (N, 2), row-major cells
+        coords = coord_channels(h, w)
+        grid = coords.reshape(2, h * w).t()  # (N, 2), row-major cells
         self.register_buffer("grid_moments", torch.cat([grid, grid * grid], dim=1).contiguous(),
                              persistent=False)
-        self.register_buffer("coords", grid.t().reshape(1, 2, h, w).contiguous(), persistent=False)
+        self.register_buffer("coords", coords, persistent=False)
         self.hw = (h, w)
         self.encoder = nn.Sequential(
             # Patchify: one f x f convolution with stride f (= space-to-depth then 1x1, without

@@ -40,13 +40,12 @@ def forward_pairs(model: torch.nn.Module, ds: data.Dataset, target_sums: np.ndar
     target, see ``src/core/dlbvs.rs``), so the estimate is exactly zero where the images agree.
     The (target, target) pairs of the batch's distinct targets (``target_keys``) run in the same
     batch, so that batch-norm sees both kinds of input together."""
-    t = data.normalise(target_sums, ds.factor, mean, std)
-    x = torch.from_numpy(np.concatenate([t, data.normalise(current_sums, ds.factor, mean, std)], axis=1))
+    x = torch.from_numpy(data.network_input(target_sums, current_sums, ds.factor, mean, std))
     if not zero_at_target:
         return model(x)
     _, first, inverse = np.unique(target_keys, return_index=True, return_inverse=True)
-    tt = torch.from_numpy(t[first])
-    out = model(torch.cat([x, torch.cat([tt, tt], dim=1)], dim=0))
+    tt = data.network_input(target_sums[first], target_sums[first], ds.factor, mean, std)
+    out = model(torch.cat([x, torch.from_numpy(tt)], dim=0))
     return out[:len(x)] - out[len(x):][torch.from_numpy(inverse.reshape(-1))]
 
 
@@ -115,8 +114,8 @@ def predict_at_targets(model: torch.nn.Module, ds: data.Dataset, targets: np.nda
     model.eval()
     if len(targets) == 0 or zero_at_target:
         return np.zeros((len(targets), 2), np.float32)
-    t = data.normalise(ds.targets[targets], ds.factor, mean, std)
-    return model(torch.from_numpy(np.concatenate([t, t], axis=1))).numpy()
+    t = ds.targets[targets]
+    return model(torch.from_numpy(data.network_input(t, t, ds.factor, mean, std))).numpy()
 
 
 def plot_curves(history: list[dict], path: Path) -> None:
