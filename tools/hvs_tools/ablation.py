@@ -2,11 +2,13 @@
 every row measured on the same held-out set (the one of ``rt-config/dataset.toml``).
 
     python -m hvs_tools.ablation --out ../models/dlbvs-ablation.json \
-        --row "NAME|CHANGE|COMMAND|REPORT.json" [--row ...]
+        --row "NAME|CHANGE|COMMAND|REPORT.json" [--row ...] [--append] [--card ../models/dlbvs.md]
 
 REPORT is a training run's ``metrics.json`` or an ``evaluate --json`` report of an exported
 model. The rows' figures are copied from the reports, never typed in; ``export`` renders the
-file into the model card.
+file into the model card. ``--append`` keeps the file's rows (a row of the same name is
+replaced); ``--card`` also rewrites that card's ablation section in place (without a re-export,
+which needs the committed model's training folder).
 """
 
 from __future__ import annotations
@@ -54,10 +56,42 @@ def render(rows: list[dict]) -> list[str]:
     return lines
 
 
+TITLE = "## Ablation (held-out tendon error, mm; every row on the same held-out set)"
+
+
+def section(rows: list[dict]) -> list[str]:
+    """The model card's ablation section."""
+    return [TITLE, *render(rows), ""]
+
+
+def replace_section(card: str, rows: list[dict]) -> str:
+    """``card`` (markdown) with its ablation section replaced by the table of ``rows``."""
+    lines = card.split("\n")
+    if TITLE not in lines:
+        raise ValueError(f"no line {TITLE!r} in the card")
+    start = lines.index(TITLE)
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("## ")), len(lines))
+    return "\n".join(lines[:start] + section(rows) + lines[end:])
+
+
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """``old`` with each row of ``new`` replacing the row of its name, or appended."""
+    rows = list(old)
+    for r in new:
+        names = [o["name"] for o in rows]
+        if r["name"] in names:
+            rows[names.index(r["name"])] = r
+        else:
+            rows.append(r)
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="the ablation file (JSON)")
     p.add_argument("--row", action="append", required=True, help="NAME|CHANGE|COMMAND|REPORT.json")
+    p.add_argument("--append", action="store_true", help="keep the rows already in --out")
+    p.add_argument("--card", type=Path, help="rewrite this model card's ablation section too")
     args = p.parse_args(argv)
     rows = []
     for spec in args.row:
@@ -68,7 +102,17 @@ def main(argv: list[str] | None = None) -> int:
         rows.append({"name": name, "change": change, "command": command,
                      "columns": [h for h, _, _ in COLUMNS],
                      "figures_mm": figures(load_report(Path(report)))})
-    Path(args.out).write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    out = Path(args.out)
+    if args.append and out.is_file():
+        rows = merge(json.loads(out.read_text())["rows"], rows)
+    if args.card is not None:
+        try:
+            card = replace_section(args.card.read_text(), rows)
+        except (OSError, ValueError) as e:
+            raise SystemExit(f"{args.card}: {e}") from e
+    out.write_text(json.dumps({"rows": rows}, indent=2) + "\n")
+    if args.card is not None:
+        args.card.write_text(card)
     print("\n".join(render(rows)))
     return 0
 

@@ -85,9 +85,7 @@ def ablation_section(path: Path) -> list[str]:
     """The card's ablation table from ``NAME-ablation.json`` (``hvs_tools.ablation``), if any."""
     if not path.is_file():
         return []
-    rows = json.loads(path.read_text())["rows"]
-    return ["## Ablation (held-out tendon error, mm; every row on the same held-out set)",
-            *ablation.render(rows), ""]
+    return ablation.section(json.loads(path.read_text())["rows"])
 
 
 def notes_section(path: Path) -> list[str]:

@@ -234,6 +234,25 @@ def test_the_ablation_table_copies_each_report_s_figures(tmp_path: Path) -> None
     assert lines[-1].startswith("| **a**: b | 0.100 | 0.020 | 0.030 | 0.040 | 0.000 | `c` |"), lines
     with pytest.raises(SystemExit):
         ablation.main(["--out", str(out), "--row", "missing fields"])
+    # --append keeps the rows (the one of the same name replaced); --card rewrites the section.
+    card = tmp_path / "card.md"
+    card.write_text("# Card\n\n" + "\n".join(ablation.section([row])) + "\n## Notes\nkept\n")
+    report["all"]["rms_mm"] = 0.2
+    (tmp_path / "metrics.json").write_text(json.dumps({"heldout": report}))
+    rows = [f"a|b2|c|{tmp_path / 'metrics.json'}", f"d|e|f|{tmp_path / 'metrics.json'}"]
+    argv = ["--out", str(out), "--append", "--card", str(card)]
+    assert ablation.main(argv + [a for r in rows for a in ("--row", r)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["name"], r["change"], r["figures_mm"][0]) for r in rows] == [("a", "b2", 0.2), ("d", "e", 0.2)]
+    text = card.read_text()
+    assert "| **a**: b2 | 0.200" in text and "| **d**: e | 0.200" in text and "| **a**: b |" not in text
+    assert text.startswith("# Card\n") and text.endswith("## Notes\nkept\n"), text
+    # A card without the section is refused before anything is written.
+    card.write_text("# Card\n")
+    before = out.read_text()
+    with pytest.raises(SystemExit, match="card.md"):
+        ablation.main(argv + ["--row", rows[0]["name"] + f"|x|y|{tmp_path / 'metrics.json'}"])
+    assert out.read_text() == before
 
 
 def test_view_pairs_take_an_unoccluded_training_view_as_the_target(tiny: Path) -> None:
