@@ -39,6 +39,12 @@ def space_to_depth(x: np.ndarray, s: int) -> np.ndarray:
     return np.ascontiguousarray(blocks.reshape(n, c * s * s, h // s, w // s))
 
 
+def onnx_input_shape(height_px: int, width_px: int, factor: int, s2d: int = 1) -> list[int]:
+    """The ONNX input shape [1, 6 s^2, H/(f s), W/(f s)] for images of ``width_px`` x ``height_px``
+    (as ``ModelSpec::input_shape`` in src/core/dlbvs.rs computes it)."""
+    return [1, 6 * s2d * s2d, height_px // factor // s2d, width_px // factor // s2d]
+
+
 def network_input(target_sums: np.ndarray, current_sums: np.ndarray, factor: int, mean: float,
                   std: float, s2d: int = 1) -> np.ndarray:
     """(N, 3, h, w) box sums of the target and the current images -> the (N, 6, h, w) float32

@@ -125,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
     # `space_to_depth`): tract runs the graph's 6-D transpose slowly.
     s2d = model.unshuffle if isinstance(model, networks.DlbvsNet) else 1
     graph = (networks.Unshuffled(model) if s2d > 1 else model).eval()
-    shape = [1, 6 * s2d * s2d, h // s2d, w // s2d]
+    shape = data.onnx_input_shape(meta["height_px"], meta["width_px"], factor, s2d)
     torch.onnx.export(graph, torch.zeros(*shape), str(onnx_path), opset_version=OPSET,
                       input_names=["input"], output_names=["label"], dynamo=False)
 

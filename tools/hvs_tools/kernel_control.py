@@ -26,6 +26,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from .data import onnx_input_shape
 from .model import coord_channels
 
 OPSET = 17
@@ -54,7 +55,7 @@ class Layers(nn.Module):
         if n >= 2:
             layers += [nn.Conv2d(stem_out, 64, 3, stride=2, padding=1), nn.ReLU()]
         self.layers = nn.Sequential(*layers)
-        self.reduce = Reduce(64)
+        self.reduce = Reduce(layers[-2].out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.reduce(self.layers(torch.cat([x, self.coords], dim=1)))
@@ -76,15 +77,13 @@ class Gemm(nn.Module):
         return self.fc(m.mean(dim=0, keepdim=True))
 
 
-def input_shape(card: dict) -> tuple[int, int, int, int]:
-    """The ONNX input shape of ``card`` (as ``ModelCard::spec().input_shape()`` computes it)."""
-    s = card.get("space_to_depth", 1)
-    h = card["image_height_px"] // card["downsample"] // s
-    w = card["image_width_px"] // card["downsample"] // s
-    return (1, 6 * s * s, h, w)
+def input_shape(card: dict) -> list[int]:
+    """The ONNX input shape of ``card``."""
+    return onnx_input_shape(card["image_height_px"], card["image_width_px"], card["downsample"],
+                            card.get("space_to_depth", 1))
 
 
-def graphs(shape: tuple[int, int, int, int]) -> dict[str, nn.Module]:
+def graphs(shape: list[int]) -> dict[str, nn.Module]:
     _, c, h, w = shape
     return {
         "stem": Layers(c, h, w, 1),
