@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import data, evaluate
+from . import augment, data, evaluate
 from . import model as networks
 
 
@@ -86,6 +86,16 @@ class ViewPairs:
             c[k] = near[self.rng.integers(len(near))]
         dq_m = (ds.q_mm[c] - ds.q_mm[t]) * 1e-3
         return t, c, np.tanh(ds.label_k_per_m * dq_m).astype(np.float32)
+
+
+def weighted_mse(pred: torch.Tensor, y: torch.Tensor, k_per_m: float, near_mm: float) -> torch.Tensor:
+    """MSE on the mapped labels; with ``near_mm`` > 0 each pair weighs 1 / (1 + |dq|inf / near_mm)
+    (weights normalised to mean 1), dq the label's displacement in mm."""
+    if near_mm <= 0.0:
+        return torch.nn.functional.mse_loss(pred, y)
+    dq_mm = torch.atanh(y.clamp(-0.999999, 0.999999)).abs().amax(dim=1) / k_per_m * 1e3
+    w = 1.0 / (1.0 + dq_mm / near_mm)
+    return ((pred - y) ** 2).mean(dim=1).mul(w).sum() / w.sum()
 
 
 @torch.no_grad()
@@ -162,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra pairs per batch of two training views, one as the target (ViewPairs)")
     p.add_argument("--view-pair-radius-mm", type=float, default=2.5,
                    help="the view pairs' largest |q_current - q_target|inf")
+    p.add_argument("--near-weight-mm", type=float, default=0.0,
+                   help="weight each pair's squared error by 1 / (1 + |dq|inf / this): the loss "
+                        "leans towards small displacements (0: plain MSE)")
+    p.add_argument("--occlude", type=float, default=0.0,
+                   help="probability of a fresh occluder on each clear training current image "
+                        "(augment.Occluders; 0: none drawn)")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -183,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     labels = torch.from_numpy(ds.labels)
     pairs = ViewPairs(ds, train_idx, args.view_pair_radius_mm, args.seed + 1)
+    occluders = augment.Occluders(ds.meta, ds.factor, args.occlude, args.seed + 2)
     history = []
     t_train = time.time()
     for epoch in range(1, args.epochs + 1):
@@ -194,13 +211,14 @@ def main(argv: list[str] | None = None) -> int:
             y = labels[idx]
             pt, pc, py = pairs.draw(args.view_pairs)
             tid = ds.target_id[idx]
+            current = occluders.apply(np.concatenate([ds.images[idx], ds.images[pc]]),
+                                      np.concatenate([ds.occluded[idx], ds.occluded[pc]]))
             pred = forward_pairs(
-                model, ds, np.concatenate([ds.targets[tid], ds.images[pt]]),
-                np.concatenate([ds.images[idx], ds.images[pc]]),
+                model, ds, np.concatenate([ds.targets[tid], ds.images[pt]]), current,
                 np.concatenate([tid, len(ds.targets) + pt]), args.mean, args.std,
                 args.zero_at_target)
             y = torch.cat([y, torch.from_numpy(py)])
-            loss = torch.nn.functional.mse_loss(pred, y)
+            loss = weighted_mse(pred, y, ds.label_k_per_m, args.near_weight_mm)
             opt.zero_grad()
             loss.backward()
             opt.step()

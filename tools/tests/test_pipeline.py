@@ -278,3 +278,41 @@ def test_training_with_view_pairs_runs_and_records_them(tiny: Path) -> None:
                        "--threads", "1", "--view-pairs", "4", "--stem-kernel", "1"]) == 0
     args = json.loads((out / "metrics.json").read_text())["args"]
     assert args["view_pairs"] == 4 and args["stem_kernel"] == 1
+
+
+def test_training_occluders_black_out_one_rectangle_of_the_dataset_s_sizes() -> None:
+    from hvs_tools import augment
+
+    meta = {"config": {"augment": {"occluder_size_px": [16, 40]}}}
+    sums = np.full((50, 3, 56, 56), 7, dtype=np.uint16)
+    occluded = np.arange(50) % 5 == 0
+    occ = augment.Occluders(meta, 2, 1.0, seed=3)
+    out = occ.apply(sums, occluded)
+    assert (sums == 7).all(), "the input is left as it was"
+    for i in range(50):
+        dark = out[i, 0] == 0
+        assert (out[i, 1:] == 0).sum() == 2 * dark.sum() and (out[i][:, ~dark] == 7).all()
+        if occluded[i]:
+            assert not dark.any()
+            continue
+        rows, cols = np.flatnonzero(dark.any(1)), np.flatnonzero(dark.any(0))
+        assert dark.sum() == len(rows) * len(cols), "one rectangle"
+        assert 8 <= len(rows) <= 20 and 8 <= len(cols) <= 20
+    again = augment.Occluders(meta, 2, 1.0, seed=3).apply(sums, occluded)
+    assert (again == out).all()
+    assert augment.Occluders(meta, 2, 0.0, seed=3).apply(sums, occluded) is sums
+    with pytest.raises(ValueError, match="1.5"):
+        augment.Occluders(meta, 2, 1.5, seed=3)
+
+
+def test_the_near_weighted_loss_leans_towards_small_displacements() -> None:
+    import torch
+
+    k = 10.0
+    y = torch.tanh(torch.tensor([[0.0, 0.0], [2e-3, -1e-3]]) * k)  # |dq|inf 0 and 2 mm
+    pred = y + torch.tensor([[1e-3, 0.0], [0.0, 3e-3]])
+    plain = train.weighted_mse(pred, y, k, 0.0)
+    assert torch.isclose(plain, torch.nn.functional.mse_loss(pred, y))
+    # Weights 1 and 1 / (1 + 2 / 2) = 0.5: (1 * 0.5e-6 + 0.5 * 4.5e-6) / 1.5.
+    want = (0.5e-6 + 0.5 * 4.5e-6) / 1.5
+    assert abs(float(train.weighted_mse(pred, y, k, 2.0)) - want) < 1e-9
