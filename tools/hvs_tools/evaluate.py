@@ -21,9 +21,12 @@ import numpy as np
 BANDS_MM = [(0.0, 0.5), (0.0, 2.0), (2.0, 5.0), (5.0, 10.0), (10.0, 20.0)]
 
 
+LABEL_CLIP = 0.999999  # |label| kept inside (-1, 1) before atanh
+
+
 def to_mm(labels: np.ndarray, k_per_m: float) -> np.ndarray:
     """Mapped labels -> tendon error q - q* in mm (atanh, clipped inside (-1, 1))."""
-    return np.arctanh(np.clip(labels.astype(np.float64), -0.999999, 0.999999)) / k_per_m * 1e3
+    return np.arctanh(np.clip(labels.astype(np.float64), -LABEL_CLIP, LABEL_CLIP)) / k_per_m * 1e3
 
 
 def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m: float) -> dict:

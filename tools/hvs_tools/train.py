@@ -93,7 +93,9 @@ def weighted_mse(pred: torch.Tensor, y: torch.Tensor, k_per_m: float, near_mm: f
     (weights normalised to mean 1), dq the label's displacement in mm."""
     if near_mm <= 0.0:
         return torch.nn.functional.mse_loss(pred, y)
-    dq_mm = torch.atanh(y.clamp(-0.999999, 0.999999)).abs().amax(dim=1) / k_per_m * 1e3
+    # evaluate.to_mm on the batch's tensor (float32, so that the weights stay in the graph's dtype)
+    clip = evaluate.LABEL_CLIP
+    dq_mm = torch.atanh(y.clamp(-clip, clip)).abs().amax(dim=1) / k_per_m * 1e3
     w = 1.0 / (1.0 + dq_mm / near_mm)
     return ((pred - y) ** 2).mean(dim=1).mul(w).sum() / w.sum()
 
