@@ -10,4 +10,7 @@ cargo build --release
 ./target/release/hvs dataset --config rt-config/dataset.toml --out "$work/data"
 (cd tools && python3 -m hvs_tools.train --data "$work/data" --out "$work/train" ${TRAIN_ARGS:-})
 (cd tools && python3 -m hvs_tools.export --train "$work/train" --data "$work/data" --models ../models)
+# The committed model's training record beside its card (models/README.md).
+mkdir -p models/dlbvs-training
+cp "$work/train/metrics.json" "$work/train/curves.png" models/dlbvs-training/
 ./target/release/hvs model-check --card models/dlbvs.json

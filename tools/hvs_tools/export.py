@@ -81,6 +81,17 @@ def view_pairs(a: dict) -> str:
             f"every training position serves as a target. ")
 
 
+def loss_sentence(a: dict) -> str:
+    """The training sentence's start: the loss (``train.weighted_mse``) and ``augment.Occluders``."""
+    d, p = a.get("near_weight_mm", 0.0), a.get("occlude", 0.0)
+    loss = (f"Trained with MSE on the mapped labels, each squared error weighted by "
+            f"1 / (1 + abs(dq)inf / {d} mm) (normalised to mean 1: the loss leans towards small "
+            f"displacements), " if d else "Trained with MSE on the mapped labels, ")
+    occ = (f"a fresh dataset-style occluder on {p:.0%} of the clear training images, drawn anew "
+           f"each batch, " if p else "")
+    return loss + occ
+
+
 def ablation_section(path: Path) -> list[str]:
     """The card's ablation table from ``NAME-ablation.json`` (``hvs_tools.ablation``), if any."""
     if not path.is_file():
@@ -211,8 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         f"image (figures below). "
         + (f"Estimate = net(target, current) - net(target, target), trained so: zero exactly where the "
            f"current image agrees with the target (the runtime computes net(target, target) once per "
-           f"target; card field `zero_at_target`). " if zero else "") + view_pairs(a) +
-        f"Trained with MSE on the mapped labels, "
+           f"target; card field `zero_at_target`). " if zero else "") + view_pairs(a) + loss_sentence(a) +
         f"Adam, batch {a['batch']}, one-cycle schedule peaking at {a['lr']} (the paper: constant 1e-4 "
         f"when fine-tuning VGG-16), "
         f"{a['epochs']} epochs, seed {a['seed']}, {a['threads']} CPU threads, wall time "

@@ -1,8 +1,9 @@
 """Train the DLBVS network on an ``hvs dataset`` folder (CPU, fixed seeds).
 
-    python -m hvs_tools.train --data DATA --out OUT [--epochs 20] [--seed 0]
+    python -m hvs_tools.train --data DATA --out OUT [--epochs 30] [--seed 0]
 
-MSE on the mapped labels, Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate
+MSE on the mapped labels (by default weighted towards small displacements, ``weighted_mse``),
+Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate
 schedule (peak ``--lr``) instead of the paper's constant 1e-4, because the network is trained
 from scratch. Writes ``OUT/model.pt``, ``OUT/metrics.json`` (per-epoch history and the final
 held-out figures) and ``OUT/curves.png``.
@@ -153,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="hvs dataset folder")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--epochs", type=int, default=20)
+    p.add_argument("--epochs", type=int, default=30)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate of the one-cycle schedule")
     p.add_argument("--seed", type=int, default=0)
@@ -174,10 +175,10 @@ def main(argv: list[str] | None = None) -> int:
                    help="extra pairs per batch of two training views, one as the target (ViewPairs)")
     p.add_argument("--view-pair-radius-mm", type=float, default=2.5,
                    help="the view pairs' largest |q_current - q_target|inf")
-    p.add_argument("--near-weight-mm", type=float, default=0.0,
+    p.add_argument("--near-weight-mm", type=float, default=1.0,
                    help="weight each pair's squared error by 1 / (1 + |dq|inf / this): the loss "
                         "leans towards small displacements (0: plain MSE)")
-    p.add_argument("--occlude", type=float, default=0.0,
+    p.add_argument("--occlude", type=float, default=0.3,
                    help="probability of a fresh occluder on each clear training current image "
                         "(augment.Occluders; 0: none drawn)")
     args = p.parse_args(argv)

@@ -169,6 +169,9 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
     # The default recipe: zero where the images agree, computed by the runtime once per target
     # (model-check below compares tract's relative outputs with the exporter's).
     assert "--zero-at-target" in card
+    # ... and the default loss and occluders (train.weighted_mse, augment.Occluders), named.
+    assert "--near-weight-mm 1.0" in card and "--occlude 0.3" in card
+    assert "weighted by 1 / (1 + abs(dq)inf / 1.0 mm)" in card and "occluder on 30%" in card
     assert json.loads((models / "smoke.json").read_text())["zero_at_target"] is True
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
