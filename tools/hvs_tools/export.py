@@ -84,12 +84,11 @@ def view_pairs(a: dict) -> str:
 def loss_sentence(a: dict) -> str:
     """The training sentence's start: the loss (``train.weighted_mse``) and ``augment.Occluders``."""
     d, p = a.get("near_weight_mm", 0.0), a.get("occlude", 0.0)
-    loss = (f"Trained with MSE on the mapped labels, each squared error weighted by "
-            f"1 / (1 + abs(dq)inf / {d} mm) (normalised to mean 1: the loss leans towards small "
-            f"displacements), " if d else "Trained with MSE on the mapped labels, ")
+    weight = (f"each squared error weighted by 1 / (1 + abs(dq)inf / {d} mm) (normalised to mean 1: "
+              f"the loss leans towards small displacements), " if d else "")
     occ = (f"a fresh dataset-style occluder on {p:.0%} of the clear training images, drawn anew "
            f"each batch, " if p else "")
-    return loss + occ
+    return "Trained with MSE on the mapped labels, " + weight + occ
 
 
 def ablation_section(path: Path) -> list[str]:

@@ -3,9 +3,8 @@
     python -m hvs_tools.train --data DATA --out OUT [--epochs 30] [--seed 0]
 
 MSE on the mapped labels (by default weighted towards small displacements, ``weighted_mse``),
-Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate
-schedule (peak ``--lr``) instead of the paper's constant 1e-4, because the network is trained
-from scratch. Writes ``OUT/model.pt``, ``OUT/metrics.json`` (per-epoch history and the final
+Adam, batch 32 (paper Sec. 2.2.4); a one-cycle learning-rate schedule (peak ``--lr``) instead of
+the paper's constant 1e-4, because the network is trained from scratch. Writes ``OUT/model.pt``, ``OUT/metrics.json`` (per-epoch history and the final
 held-out figures) and ``OUT/curves.png``.
 """
 
