@@ -28,7 +28,9 @@ def load_trained(train_dir: Path) -> tuple[torch.nn.Module, dict]:
     ckpt = torch.load(train_dir / "model.pt", map_location="cpu", weights_only=True)
     model = networks.build(ckpt.get("arch", "dense"), ckpt["height"], ckpt["width"],
                            ckpt["width_mult"], ckpt.get("unshuffle", 4),
-                           ckpt.get("stem_channels", 64), ckpt.get("stem_kernel", 3))
+                           ckpt.get("stem_channels", 64), ckpt.get("stem_kernel", 3),
+                           deep_channels=ckpt.get("deep_channels", 96),
+                           head_channels=ckpt.get("head_channels", 32))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     metrics = json.loads((train_dir / "metrics.json").read_text())
@@ -66,9 +68,11 @@ def architecture(a: dict, parameters: int) -> str:
     layers = (f"four 3x3 conv + batch-norm + ReLU layers (the first with {c} outputs)" if k == 3 else
               f"a {k}x{k} conv with {c} outputs (per cell of the space-to-depth map) and three 3x3 "
               f"conv layers, each with batch-norm + ReLU")
+    deep, head = a.get("deep_channels", 96), a.get("head_channels", 32)
+    widths = "" if (deep, head) == (96, 32) else f" (third layer {deep} outputs, last map {head} channels)"
     return (f"Compact CNN trained from scratch ({parameters} parameters): space-to-depth by "
-            f"{a.get('unshuffle', 4)}, coordinate channels (CoordConv), {layers}, flattened 7x7 map, "
-            f"two linear layers.")
+            f"{a.get('unshuffle', 4)}, coordinate channels (CoordConv), {layers}{widths}, flattened "
+            f"7x7 map, two linear layers.")
 
 
 def view_pairs(a: dict) -> str:

@@ -35,25 +35,29 @@ class DlbvsNet(nn.Module):
     ``hvs bench dlbvs``: 1.5 ms instead of 2.1 ms for a plain strided stem of similar size)."""
 
     def __init__(self, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
-                 stem_channels: int = 64, stem_kernel: int = 3):
+                 stem_channels: int = 64, stem_kernel: int = 3, dropout: float = 0.0,
+                 deep_channels: int = 96, head_channels: int = 32):
         super().__init__()
         self.unshuffle = unshuffle
+        # Training only: drops elements of the last feature map before the head (no parameters,
+        # so checkpoints and the exported graph do not depend on it).
+        self.dropout = dropout
         h, w = height // unshuffle, width // unshuffle
         self.register_buffer("coords", coord_channels(h, w), persistent=False)
-        c = [stem_channels * width_mult, 64 * width_mult, 96 * width_mult]
+        c = [stem_channels * width_mult, 64 * width_mult, deep_channels * width_mult]
         # 112x112x6 -> 28x28x96 (+2 coordinates) -> strides 1, 2, 2, 1 -> a 7x7 map, flattened.
         self.features = nn.Sequential(
             conv(6 * unshuffle * unshuffle + 2, c[0], 1, stem_kernel),
             conv(c[0], c[1], 2),
             conv(c[1], c[2], 2),
-            conv(c[2], 32, 1),
+            conv(c[2], head_channels, 1),
         )
         fh, fw = h, w
         for _ in range(2):
             fh, fw = (fh + 1) // 2, (fw + 1) // 2
         self.head = nn.Sequential(
             nn.Flatten(),
-            nn.Linear(32 * fh * fw, 256),
+            nn.Linear(head_channels * fh * fw, 256),
             nn.ReLU(inplace=True),
             nn.Linear(256, 2),
         )
@@ -68,7 +72,10 @@ class DlbvsNet(nn.Module):
         takes: the runtime's pre-processing writes that layout, cheaper than the graph's
         transpose in tract)."""
         coords = self.coords.expand(x.shape[0], -1, -1, -1)
-        return self.head(self.features(torch.cat([x, coords], dim=1))) * OUTPUT_SCALE
+        f = self.features(torch.cat([x, coords], dim=1))
+        if self.dropout > 0.0:  # skipped at 0, so that the random stream stays as without it
+            f = nn.functional.dropout(f, self.dropout, training=self.training)
+        return self.head(f) * OUTPUT_SCALE
 
 
 class Unshuffled(nn.Module):
@@ -160,11 +167,15 @@ ARCHS = ("dense", "corr")
 
 
 def build(arch: str, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
-          stem_channels: int = 64, stem_kernel: int = 3) -> nn.Module:
+          stem_channels: int = 64, stem_kernel: int = 3, dropout: float = 0.0,
+          deep_channels: int = 96, head_channels: int = 32) -> nn.Module:
     """The network named ``arch`` for (height, width) input: "dense" (DlbvsNet, whose first layer
-    is ``stem_kernel`` x ``stem_kernel`` with ``stem_channels`` outputs) or "corr" (CorrNet)."""
+    is ``stem_kernel`` x ``stem_kernel`` with ``stem_channels`` outputs, the third layer's
+    ``deep_channels``, the last map's ``head_channels``, ``dropout`` before its head while
+    training) or "corr" (CorrNet)."""
     if arch == "dense":
-        return DlbvsNet(height, width, width_mult, unshuffle, stem_channels, stem_kernel)
+        return DlbvsNet(height, width, width_mult, unshuffle, stem_channels, stem_kernel, dropout,
+                        deep_channels, head_channels)
     if arch == "corr":
         return CorrNet(height, width, unshuffle=unshuffle)
     raise ValueError(f"unknown network architecture {arch!r} (expected one of {ARCHS})")

@@ -180,6 +180,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--occlude", type=float, default=0.3,
                    help="probability of a fresh occluder on each clear training current image "
                         "(augment.Occluders; 0: none drawn)")
+    p.add_argument("--deep-channels", type=int, default=96, help="dense: outputs of the third layer")
+    p.add_argument("--head-channels", type=int, default=32,
+                   help="dense: channels of the last (7x7) map, flattened into the head")
+    p.add_argument("--dropout", type=float, default=0.0,
+                   help="dense: dropout probability on the last feature map while training (0: none)")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -194,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
 
     model = networks.build(args.arch, h, w, args.width_mult, args.unshuffle, args.stem_channels,
-                           args.stem_kernel)
+                           args.stem_kernel, args.dropout, args.deep_channels, args.head_channels)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     steps = max(1, (len(train_idx) + args.batch - 1) // args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps)
@@ -242,7 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
                 "width_mult": args.width_mult, "unshuffle": model.unshuffle,
                 "arch": args.arch, "zero_at_target": args.zero_at_target,
-                "stem_channels": args.stem_channels, "stem_kernel": args.stem_kernel}, out / "model.pt")
+                "stem_channels": args.stem_channels, "stem_kernel": args.stem_kernel,
+                "deep_channels": args.deep_channels, "head_channels": args.head_channels}, out / "model.pt")
     metrics = {
         "data": str(args.data),
         "dataset_meta": ds.meta,
