@@ -29,12 +29,23 @@ def to_mm(labels: np.ndarray, k_per_m: float) -> np.ndarray:
     return np.arctanh(np.clip(labels.astype(np.float64), -LABEL_CLIP, LABEL_CLIP)) / k_per_m * 1e3
 
 
-def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m: float) -> dict:
-    """Metrics of one subset. ``error_mm`` is the true q - q* of each sample."""
+def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m: float,
+            occluded: np.ndarray | None = None) -> dict:
+    """Metrics of one subset. ``error_mm`` is the true q - q* of each sample; with ``occluded``
+    (one flag per sample: the current image has an occluder) each distance band also reports its
+    clear and its occluded samples apart (near the target the occluded ones are the tail)."""
     if len(pred) == 0:
         return {"count": 0}
     err = to_mm(pred, k_per_m) - to_mm(labels, k_per_m)
     dist = np.linalg.norm(error_mm, axis=1)
+
+    def subset(m: np.ndarray) -> dict:
+        return {
+            "count": int(m.sum()),
+            "label_mse": float(np.mean((pred[m].astype(np.float64) - labels[m]) ** 2)),
+            "rms_mm": float(np.sqrt(np.mean(np.sum(err[m] ** 2, axis=1) / 2))),
+        }
+
     out = {
         "count": int(len(pred)),
         "label_mse": float(np.mean((pred.astype(np.float64) - labels) ** 2)),
@@ -48,19 +59,15 @@ def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m:
     for qi, name in enumerate(names):
         m = quadrant == qi
         if m.any():
-            out["quadrants"][name] = {
-                "count": int(m.sum()),
-                "label_mse": float(np.mean((pred[m].astype(np.float64) - labels[m]) ** 2)),
-                "rms_mm": float(np.sqrt(np.mean(np.sum(err[m] ** 2, axis=1) / 2))),
-            }
+            out["quadrants"][name] = subset(m)
     for lo, hi in BANDS_MM:
         m = (dist >= lo) & (dist < hi) if lo > 0 else dist <= hi
         if m.any():
-            out["bands"][f"{lo:g}-{hi:g} mm"] = {
-                "count": int(m.sum()),
-                "label_mse": float(np.mean((pred[m].astype(np.float64) - labels[m]) ** 2)),
-                "rms_mm": float(np.sqrt(np.mean(np.sum(err[m] ** 2, axis=1) / 2))),
-            }
+            band = out["bands"][f"{lo:g}-{hi:g} mm"] = subset(m)
+            if occluded is not None:
+                for key, part in (("clear", m & ~occluded), ("occluded", m & occluded)):
+                    if part.any():
+                        band[key] = subset(part)
     return out
 
 
@@ -87,7 +94,8 @@ def heldout_report(ds, predict_pairs: Callable[[np.ndarray], np.ndarray],
     for name, mask in [("all", ds.heldout), ("fixed_target", ds.heldout & ds.spiral),
                        ("conditioned", ds.heldout & ~ds.spiral)]:
         idx = np.where(mask)[0]
-        report[name] = summary(predict_pairs(idx), ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k)
+        report[name] = summary(predict_pairs(idx), ds.labels[idx], ds.q_mm[idx] - ds.target_q_mm[idx], k,
+                               ds.occluded[idx])
         report[name]["bias_at_target"] = target_bias(predict_targets(np.unique(ds.target_id[idx])), k)
     return report
 

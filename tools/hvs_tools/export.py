@@ -50,7 +50,10 @@ def fmt_block(name: str, r: dict) -> list[str]:
              f"RMS {r['rms_mm']:.3f} mm, max {r['max_mm']:.3f} mm"]
     for key in ("quadrants", "bands"):
         for k, v in r.get(key, {}).items():
-            lines.append(f"  - {k}: {v['count']} samples, MSE {v['label_mse']:.3e}, RMS {v['rms_mm']:.3f} mm")
+            parts = [f"{part} {v[part]['count']}, RMS {v[part]['rms_mm']:.3f} mm"
+                     for part in ("clear", "occluded") if part in v]
+            tail = f" (current image {'; '.join(parts)})" if parts else ""
+            lines.append(f"  - {k}: {v['count']} samples, MSE {v['label_mse']:.3e}, RMS {v['rms_mm']:.3f} mm{tail}")
     b = r.get("bias_at_target", {})
     if b.get("targets"):
         lines.append(f"  - bias at q = q* (current image = target image), {b['targets']} target(s): "

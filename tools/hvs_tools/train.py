@@ -88,6 +88,30 @@ class ViewPairs:
         return t, c, np.tanh(ds.label_k_per_m * dq_m).astype(np.float32)
 
 
+class WeightAverage:
+    """An exponential moving average of the model's weights and batch-norm statistics, updated
+    after every optimiser step (``decay`` per step; the first steps use min(decay, (1 + n) /
+    (10 + n)) so that the average is not anchored to the random initialisation). The averaged
+    weights are a lower-variance estimate of the trained network, at no cost at inference."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        import copy
+        self.decay, self.updates = decay, 0
+        self.model = copy.deepcopy(model).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for avg, cur in zip(self.model.state_dict().values(), model.state_dict().values()):
+            if avg.dtype.is_floating_point:
+                avg.mul_(d).add_(cur.detach(), alpha=1.0 - d)
+            else:
+                avg.copy_(cur)
+
+
 def weighted_mse(pred: torch.Tensor, y: torch.Tensor, k_per_m: float, near_mm: float) -> torch.Tensor:
     """MSE on the mapped labels; with ``near_mm`` > 0 each pair weighs 1 / (1 + |dq|inf / near_mm)
     (weights normalised to mean 1), dq the label's displacement in mm."""
@@ -185,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="dense: channels of the last (7x7) map, flattened into the head")
     p.add_argument("--dropout", type=float, default=0.0,
                    help="dense: dropout probability on the last feature map while training (0: none)")
+    p.add_argument("--weight-average", type=float, default=0.0,
+                   help="decay per step of an exponential moving average of the weights, which is "
+                        "evaluated and saved instead of the last weights (WeightAverage; 0: off)")
     args = p.parse_args(argv)
 
     out = Path(args.out)
@@ -207,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     labels = torch.from_numpy(ds.labels)
     pairs = ViewPairs(ds, train_idx, args.view_pair_radius_mm, args.seed + 1)
     occluders = augment.Occluders(ds.meta, ds.factor, args.occlude, args.seed + 2)
+    average = WeightAverage(model, args.weight_average) if args.weight_average > 0 else None
     history = []
     t_train = time.time()
     for epoch in range(1, args.epochs + 1):
@@ -230,12 +258,15 @@ def main(argv: list[str] | None = None) -> int:
             loss.backward()
             opt.step()
             sched.step()
+            if average is not None:
+                average.update(model)
             total += float(loss) * len(idx)
             seen += len(idx)
             if sys.stdout.isatty():
                 print(f"\repoch {epoch}/{args.epochs} [{seen}/{len(order)}] loss {total / seen:.3e}",
                       end="", flush=True)
-        rep = heldout_report(model, ds, args.mean, args.std, args.zero_at_target)["all"]
+        trained = model if average is None else average.model
+        rep = heldout_report(trained, ds, args.mean, args.std, args.zero_at_target)["all"]
         history.append({"epoch": epoch, "train_mse": total / max(seen, 1),
                         "heldout_mse": rep.get("label_mse", float("nan")),
                         "heldout_rms_mm": rep.get("rms_mm", float("nan")),
@@ -244,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{history[-1]['heldout_mse']:.3e}, RMS {history[-1]['heldout_rms_mm']:.3f} mm "
               f"({history[-1]['elapsed_s']:.0f} s)", flush=True)
 
+    model = model if average is None else average.model
     torch.save({"state_dict": model.state_dict(), "height": h, "width": w,
                 "width_mult": args.width_mult, "unshuffle": model.unshuffle,
                 "arch": args.arch, "zero_at_target": args.zero_at_target,

@@ -133,6 +133,13 @@ def test_mm_metrics() -> None:
     assert abs(s["bands"]["2-5 mm"]["rms_mm"] - 0.1 / np.sqrt(2)) < 1e-4
     near = evaluate.summary(pred, labels, np.array([[0.3, 0.2], [1.5, 0.0]]), 10.0)["bands"]
     assert near["0-0.5 mm"]["count"] == 1 and near["0-2 mm"]["count"] == 2
+    assert "occluded" not in near["0-2 mm"]
+    split = evaluate.summary(pred, labels, np.array([[0.3, 0.2], [1.5, 0.0]]), 10.0,
+                             np.array([False, True]))["bands"]
+    assert "occluded" not in split["0-0.5 mm"], "no occluded sample in that band"
+    assert split["0-0.5 mm"]["clear"]["count"] == 1
+    assert split["0-2 mm"]["occluded"]["count"] == 1 and split["0-2 mm"]["clear"]["count"] == 1
+    assert abs(split["0-2 mm"]["occluded"]["rms_mm"] - 0.1 / np.sqrt(2)) < 1e-4
 
 
 def test_bias_at_the_target_is_the_mean_and_max_of_the_mm_answer() -> None:
@@ -319,3 +326,39 @@ def test_the_near_weighted_loss_leans_towards_small_displacements() -> None:
     # Weights 1 and 1 / (1 + 2 / 2) = 0.5: (1 * 0.5e-6 + 0.5 * 4.5e-6) / 1.5.
     want = (0.5e-6 + 0.5 * 4.5e-6) / 1.5
     assert abs(float(train.weighted_mse(pred, y, k, 2.0)) - want) < 1e-9
+
+
+def test_the_weight_average_follows_each_step_by_its_decay() -> None:
+    import torch
+
+    net = torch.nn.Sequential(torch.nn.Linear(2, 1), torch.nn.BatchNorm1d(1))
+    avg = train.WeightAverage(net, 0.9)
+    w0 = net[0].weight.detach().clone()
+    with torch.no_grad():
+        net[0].weight.add_(1.0)
+        net[1].num_batches_tracked.fill_(5)
+    avg.update(net)  # first step: decay min(0.9, 2 / 11)
+    d = 2 / 11
+    assert torch.allclose(avg.model[0].weight, d * w0 + (1 - d) * (w0 + 1.0))
+    assert int(avg.model[1].num_batches_tracked) == 5, "counters are copied, not averaged"
+    for _ in range(200):
+        avg.update(net)
+    assert torch.allclose(avg.model[0].weight, net[0].weight, atol=1e-6)
+    assert not any(p.requires_grad for p in avg.model.parameters())
+
+
+def test_training_with_a_weight_average_saves_the_averaged_weights(tiny: Path) -> None:
+    import json
+
+    import torch
+
+    out = tiny / "train-average"
+    assert train.main(["--data", str(tiny / "data"), "--out", str(out), "--epochs", "1",
+                       "--threads", "1", "--weight-average", "0.5"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["args"]["weight_average"] == 0.5
+    plain = tiny / "train-plain"
+    assert train.main(["--data", str(tiny / "data"), "--out", str(plain), "--epochs", "1",
+                       "--threads", "1"]) == 0
+    a = torch.load(out / "model.pt")["state_dict"]
+    b = torch.load(plain / "model.pt")["state_dict"]
+    assert any(not torch.equal(a[k], b[k]) for k in a), "the average differs from the last weights"
