@@ -280,6 +280,50 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
 }
 
 #[test]
+fn sim_over_seeds_runs_each_seed_as_the_scenario_with_that_seed() {
+    let dir = common::tmpdir("sim-seeds");
+    let scenario = common::scenario("scenario2-table2.toml");
+    let sim = |out: &std::path::Path, extra: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_hvs"));
+        cmd.args([
+            "sim",
+            "--scenario",
+            scenario.to_str().unwrap(),
+            "--methods",
+            "hvs",
+        ])
+        .args(["--out", out.to_str().unwrap()])
+        .args(extra)
+        .current_dir(common::repo());
+        String::from_utf8(common::succeed(&mut cmd).stdout).unwrap()
+    };
+    let table = sim(&dir.join("seeds"), &["--seeds", "1-2"]);
+    assert!(table.contains("   hvs   mean       2/2"), "{table}");
+    let all: Vec<serde_json::Value> =
+        serde_json::from_slice(&common::read(&dir.join("seeds/seeds-summary.json"))).unwrap();
+    assert_eq!(
+        all.iter()
+            .map(|s| s["seed"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        [1, 2]
+    );
+    // The scenario's own seed is 1: its plain run is the first seed's run, figure for figure
+    // (the measured wall-clock times aside).
+    sim(&dir.join("plain"), &[]);
+    let figures = |mut s: serde_json::Value| {
+        let s_map = s.as_object_mut().unwrap();
+        s_map.remove("mean_iteration_time_s");
+        s_map.remove("mean_control_time_s");
+        s
+    };
+    let read = |path: std::path::PathBuf| serde_json::from_slice(&common::read(&path)).unwrap();
+    let seed1 = figures(read(dir.join("seeds/seed-1/summary.json")));
+    assert_eq!(seed1, figures(read(dir.join("plain/summary.json"))));
+    assert_eq!(seed1, figures(all[0].clone()));
+    assert_ne!(all[0]["tpl"], all[1]["tpl"], "the seeds' noise differs");
+}
+
+#[test]
 fn sweep_reports_completion_per_method() {
     let dir = common::tmpdir("sweep");
     common::succeed(

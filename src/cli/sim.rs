@@ -35,6 +35,34 @@ pub struct Args {
     /// experiment of the noise-robustness scenario.
     #[arg(long)]
     pub no_noise_band: bool,
+    /// Run the scenario once per seed of its camera and actuator noise instead of its own `seed`
+    /// ("1-8" or "1,4,7"); each seed's runs go to <out>/seed-<n>, and a table gives each method's
+    /// convergence, final SAD and TPL per seed and their mean (Table 2's relations over seeds).
+    #[arg(long, value_parser = parse_seeds)]
+    pub seeds: Option<Seeds>,
+}
+
+/// The noise seeds of `--seeds`.
+#[derive(Clone, Debug)]
+pub struct Seeds(Vec<u64>);
+
+fn parse_seeds(text: &str) -> Result<Seeds, String> {
+    let number = |s: &str| {
+        s.trim()
+            .parse::<u64>()
+            .map_err(|e| format!("seed {s:?} in {text:?}: {e}"))
+    };
+    let seeds = match text.split_once('-') {
+        Some((lo, hi)) => {
+            let (lo, hi) = (number(lo)?, number(hi)?);
+            if lo > hi {
+                return Err(format!("empty seed range {text:?} ({lo} > {hi})"));
+            }
+            (lo..=hi).collect()
+        }
+        None => text.split(',').map(number).collect::<Result<Vec<_>, _>>()?,
+    };
+    Ok(Seeds(seeds))
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -45,6 +73,7 @@ pub fn run(args: Args) -> Result<()> {
         jobs,
         controller,
         no_noise_band,
+        seeds,
     } = args;
     let scenario_path = scenario_path.as_path();
     let mut scenario = Scenario::load(scenario_path)?;
@@ -55,24 +84,116 @@ pub fn run(args: Args) -> Result<()> {
         scenario.config.controller.hybrid.noise_band = None;
     }
     let methods = selected_methods(&scenario, only)?;
-    let runs = sim::run_specs(&scenario);
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
+    let Some(Seeds(seeds)) = seeds else {
+        let summaries = run_scenario(&scenario, &methods, jobs, &out)?;
+        print_summary(&scenario, &summaries, &out);
+        return Ok(());
+    };
+    let mut all = Vec::with_capacity(seeds.len() * methods.len());
+    for &seed in &seeds {
+        scenario.spec.seed = seed;
+        all.extend(run_scenario(
+            &scenario,
+            &methods,
+            jobs,
+            &out.join(format!("seed-{seed}")),
+        )?);
+    }
+    report::write_json(&out.join("seeds-summary.json"), &all)?;
+    print_seeds(&scenario, &methods, &all, &out);
+    Ok(())
+}
+
+/// Every run of every method of `scenario`, with their reports under `out`.
+fn run_scenario(
+    scenario: &Scenario,
+    methods: &[Method],
+    jobs: usize,
+    out: &Path,
+) -> Result<Vec<report::Summary>> {
+    let runs = sim::run_specs(scenario);
     let total = u64::from(scenario.spec.iterations) * (runs.len() * methods.len()) as u64;
     let bar = progress_bar(total, &scenario.spec.name);
     let mut summaries = Vec::with_capacity(runs.len() * methods.len());
-    for &method in &methods {
-        let results = sim::run_many(&scenario, method, &runs, jobs, &|| bar.inc(1))?;
+    for &method in methods {
+        let results = sim::run_many(scenario, method, &runs, jobs, &|| bar.inc(1))?;
         for result in &results {
-            let dir = run_dir(&out, method, methods.len(), result.spec.index, runs.len());
-            summaries.push(report::write_run(&dir, &scenario, result)?);
+            let dir = run_dir(out, method, methods.len(), result.spec.index, runs.len());
+            summaries.push(report::write_run(&dir, scenario, result)?);
         }
     }
     bar.finish_and_clear();
     if summaries.len() > 1 {
         report::write_json(&out.join("scenario-summary.json"), &summaries)?;
     }
-    print_summary(&scenario, &summaries, &out);
-    Ok(())
+    Ok(summaries)
+}
+
+/// Per method and seed: convergence iteration, final SAD and TPL (run 0 of each seed, the
+/// scenario's first start), then each method's mean over the seeds.
+fn print_seeds(scenario: &Scenario, methods: &[Method], all: &[report::Summary], out: &Path) {
+    println!(
+        "scenario {} ({}), {} iterations, run 0 per seed",
+        scenario.spec.name,
+        scenario.file.display(),
+        scenario.spec.iterations
+    );
+    println!(
+        "{:>6} {:>6} {:>9} {:>10} {:>9} {:>17}",
+        "method", "seed", "complete", "conv. it.", "final SAD", "TPL (q1, q2)"
+    );
+    for &method in methods {
+        let rows: Vec<_> = all
+            .iter()
+            .filter(|s| s.method == method.name() && s.run == 0)
+            .collect();
+        for s in &rows {
+            println!(
+                "{:>6} {:>6} {:>9} {:>10} {:>9.4} {:>17}",
+                s.method,
+                s.seed,
+                if s.metrics.task_completed {
+                    "yes"
+                } else {
+                    "NO"
+                },
+                fmt_opt(s.metrics.convergence_iteration),
+                s.metrics.final_sad,
+                format!("({:.3}, {:.3})", s.metrics.tpl[0], s.metrics.tpl[1])
+            );
+        }
+        let n = rows.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&report::Summary) -> f64| rows.iter().map(|s| f(s)).sum::<f64>() / n;
+        let converged = rows
+            .iter()
+            .all(|s| s.metrics.convergence_iteration.is_some());
+        println!(
+            "{:>6} {:>6} {:>9} {:>10} {:>9.4} {:>17}",
+            method.name(),
+            "mean",
+            format!(
+                "{}/{}",
+                rows.iter().filter(|s| s.metrics.task_completed).count(),
+                rows.len()
+            ),
+            if converged {
+                format!(
+                    "{:.2}",
+                    mean(&|s| s.metrics.convergence_iteration.unwrap_or(0) as f64)
+                )
+            } else {
+                "never".to_string()
+            },
+            mean(&|s| s.metrics.final_sad),
+            format!(
+                "({:.3}, {:.3})",
+                mean(&|s| s.metrics.tpl[0]),
+                mean(&|s| s.metrics.tpl[1])
+            )
+        );
+    }
+    println!("outputs in {}", out.display());
 }
 
 fn fmt_opt(v: Option<usize>) -> String {
@@ -136,4 +257,18 @@ fn print_summary(scenario: &Scenario, summaries: &[report::Summary], out: &Path)
         scenario.config.controller.metrics.completion_tolerance_mm,
         out.display()
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_seeds;
+
+    #[test]
+    fn seeds_are_a_range_or_a_list_and_a_bad_one_is_named() {
+        assert_eq!(parse_seeds("1-4").unwrap().0, [1, 2, 3, 4]);
+        assert_eq!(parse_seeds("7").unwrap().0, [7]);
+        assert_eq!(parse_seeds("1, 4,7").unwrap().0, [1, 4, 7]);
+        assert!(parse_seeds("4-1").unwrap_err().contains("\"4-1\""));
+        assert!(parse_seeds("1,x").unwrap_err().contains("seed \"x\""));
+    }
 }
