@@ -139,6 +139,10 @@ fn print_seeds(scenario: &Scenario, methods: &[Method], all: &[report::Summary],
         scenario.file.display(),
         scenario.spec.iterations
     );
+    let row = |method: &str, seed: &str, complete: &str, conv: &str, sad: f64, tpl: [f64; 2]| {
+        let tpl = format!("({:.3}, {:.3})", tpl[0], tpl[1]);
+        println!("{method:>6} {seed:>6} {complete:>9} {conv:>10} {sad:>9.4} {tpl:>17}");
+    };
     println!(
         "{:>6} {:>6} {:>9} {:>10} {:>9} {:>17}",
         "method", "seed", "complete", "conv. it.", "final SAD", "TPL (q1, q2)"
@@ -149,48 +153,38 @@ fn print_seeds(scenario: &Scenario, methods: &[Method], all: &[report::Summary],
             .filter(|s| s.method == method.name() && s.run == 0)
             .collect();
         for s in &rows {
-            println!(
-                "{:>6} {:>6} {:>9} {:>10} {:>9.4} {:>17}",
-                s.method,
-                s.seed,
-                if s.metrics.task_completed {
-                    "yes"
-                } else {
-                    "NO"
-                },
-                fmt_opt(s.metrics.convergence_iteration),
-                s.metrics.final_sad,
-                format!("({:.3}, {:.3})", s.metrics.tpl[0], s.metrics.tpl[1])
+            let m = &s.metrics;
+            let complete = if m.task_completed { "yes" } else { "NO" };
+            let conv = fmt_opt(m.convergence_iteration);
+            row(
+                &s.method,
+                &s.seed.to_string(),
+                complete,
+                &conv,
+                m.final_sad,
+                m.tpl,
             );
         }
         let n = rows.len().max(1) as f64;
-        let mean = |f: &dyn Fn(&report::Summary) -> f64| rows.iter().map(|s| f(s)).sum::<f64>() / n;
-        let converged = rows
+        let mean = |f: &dyn Fn(&report::Metrics) -> f64| {
+            rows.iter().map(|s| f(&s.metrics)).sum::<f64>() / n
+        };
+        let completed = rows.iter().filter(|s| s.metrics.task_completed).count();
+        let conv = match rows
             .iter()
-            .all(|s| s.metrics.convergence_iteration.is_some());
-        println!(
-            "{:>6} {:>6} {:>9} {:>10} {:>9.4} {:>17}",
+            .map(|s| s.metrics.convergence_iteration)
+            .sum::<Option<usize>>()
+        {
+            Some(total) => format!("{:.2}", total as f64 / n),
+            None => "never".to_string(),
+        };
+        row(
             method.name(),
             "mean",
-            format!(
-                "{}/{}",
-                rows.iter().filter(|s| s.metrics.task_completed).count(),
-                rows.len()
-            ),
-            if converged {
-                format!(
-                    "{:.2}",
-                    mean(&|s| s.metrics.convergence_iteration.unwrap_or(0) as f64)
-                )
-            } else {
-                "never".to_string()
-            },
-            mean(&|s| s.metrics.final_sad),
-            format!(
-                "({:.3}, {:.3})",
-                mean(&|s| s.metrics.tpl[0]),
-                mean(&|s| s.metrics.tpl[1])
-            )
+            &format!("{completed}/{}", rows.len()),
+            &conv,
+            mean(&|m| m.final_sad),
+            [mean(&|m| m.tpl[0]), mean(&|m| m.tpl[1])],
         );
     }
     println!("outputs in {}", out.display());

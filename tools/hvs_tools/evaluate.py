@@ -47,9 +47,7 @@ def summary(pred: np.ndarray, labels: np.ndarray, error_mm: np.ndarray, k_per_m:
         }
 
     out = {
-        "count": int(len(pred)),
-        "label_mse": float(np.mean((pred.astype(np.float64) - labels) ** 2)),
-        "rms_mm": float(np.sqrt(np.mean(np.sum(err ** 2, axis=1) / 2))),
+        **subset(np.ones(len(pred), dtype=bool)),
         "max_mm": float(np.max(np.abs(err))),
         "quadrants": {},
         "bands": {},
