@@ -66,7 +66,10 @@ fn frozen_camera() {
     let frames: Vec<u64> = rows.iter().map(|r| r.frame_seq).collect();
     let cfg = hvs::config::Config::load_dir(&common::config_dir()).unwrap();
     let bound = 0.2 + cfg.controller.hybrid.max_step_mm;
-    let start = frames.iter().rposition(|&f| (1..5).contains(&f)).unwrap();
+    // The last row before the freeze, whatever frame it applied (on a loaded machine control
+    // may log none of frames 1-4); the setpoint then is where the freeze found the robot.
+    let frozen_from = frames.iter().position(|&f| f >= 5).unwrap();
+    let start = frozen_from.saturating_sub(1);
     let end = frames.iter().position(|&f| f >= 65).unwrap();
     let q0 = rows[start].setpoint_mm;
     let travel = rows[start..end]

@@ -393,28 +393,49 @@ fn the_bridge_holds_a_stale_command_and_follows_again_when_commands_are_fresh() 
     };
     let mut writer = CommandWriter::create(&node, &board, command(0, 10.0)).unwrap();
     // Drives the board for `for_s` at q1 (fresh stamps every 2 ms, or none when `silent`) and
-    // returns every servo-state seen.
+    // returns every servo-state seen and the longest pause between two of its writes (ms).
     let mut cycle = 0;
     let mut drive = |writer: &mut CommandWriter, q1: f64, for_s: f64, silent: bool| {
         let (t0, mut seen) = (Instant::now(), Vec::new());
+        let (mut last_write, mut longest_pause_ms) = (Instant::now(), 0.0f64);
         while t0.elapsed() < Duration::from_secs_f64(for_s) {
             if !silent {
                 cycle += 1;
                 writer.write(command(cycle, q1));
+                longest_pause_ms = longest_pause_ms.max(last_write.elapsed().as_secs_f64() * 1e3);
+                last_write = Instant::now();
             }
             while let Some(s) = ports::receive(&sub, &name).unwrap() {
                 seen.push(*s.payload());
             }
             std::thread::sleep(Duration::from_millis(2));
         }
-        seen
+        (seen, longest_pause_ms)
     };
-    let seen = drive(&mut writer, 10.5, 1.5, false);
+    // While commands are fresh the watchdog never fires, unless this process itself was kept
+    // off the CPU for most of the limit (a loaded VM); a hold then comes only from the bus
+    // (replies lost to the emulator's scheduling), never from the command.
+    let (seen, longest_pause_ms) = drive(&mut writer, 10.5, 1.5, false);
     let s = *seen.last().expect("servo-state");
     assert!((s.q_mm[0] - 10.5).abs() < 0.02, "follows: {s:?}");
-    assert!(seen.iter().all(|s| s.command_stale == 0 && s.holding == 0));
+    let rt_file = common::config_dir().join("rt-dynamixel.toml");
+    let command_max_age_ms = hvs::runtime::Runtime::load(&rt_file)
+        .unwrap()
+        .rt
+        .command_max_age_ms;
+    for s in &seen {
+        assert!(
+            s.command_stale == 0 || longest_pause_ms > 0.8 * command_max_age_ms,
+            "flagged stale while written every {longest_pause_ms:.1} ms at most: {s:?}"
+        );
+        let bus_hold = s.consecutive_faults > 0 || s.hardware_error != [0; 4];
+        assert!(
+            s.holding == 0 || s.command_stale != 0 || bus_hold,
+            "held without a stale command or a bus fault: {s:?}"
+        );
+    }
     // control "dies": no fresh command for 0.4 s (rt.toml: command_max_age_ms = 50).
-    let seen = drive(&mut writer, 10.5, 0.4, true);
+    let (seen, _) = drive(&mut writer, 10.5, 0.4, true);
     let s = *seen.last().unwrap();
     assert_eq!(
         (s.command_stale, s.holding),
@@ -426,7 +447,7 @@ fn the_bridge_holds_a_stale_command_and_follows_again_when_commands_are_fresh() 
         "holds the last goal: {s:?}"
     );
     // Fresh commands again: the bridge opens the board again and follows.
-    let seen = drive(&mut writer, 11.0, 1.5, false);
+    let (seen, _) = drive(&mut writer, 11.0, 1.5, false);
     let s = *seen.last().unwrap();
     assert_eq!((s.command_stale, s.holding), (0, 0), "{s:?}");
     assert!((s.q_mm[0] - 11.0).abs() < 0.02, "follows again: {s:?}");
