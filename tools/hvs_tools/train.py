@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--near-weight-mm", type=float, default=1.0,
                    help="weight each pair's squared error by 1 / (1 + |dq|inf / this): the loss "
                         "leans towards small displacements (0: plain MSE)")
-    p.add_argument("--occlude", type=float, default=0.3,
+    p.add_argument("--occlude", type=float, default=0.9,
                    help="probability of a fresh occluder on each clear training current image "
                         "(augment.Occluders; 0: none drawn)")
     p.add_argument("--deep-channels", type=int, default=96, help="dense: outputs of the third layer")

@@ -177,8 +177,8 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
     # (model-check below compares tract's relative outputs with the exporter's).
     assert "--zero-at-target" in card
     # ... and the default loss and occluders (train.weighted_mse, augment.Occluders), named.
-    assert "--near-weight-mm 1.0" in card and "--occlude 0.3" in card
-    assert "weighted by 1 / (1 + abs(dq)inf / 1.0 mm)" in card and "occluder on 30%" in card
+    assert "--near-weight-mm 1.0" in card and "--occlude 0.9" in card
+    assert "weighted by 1 / (1 + abs(dq)inf / 1.0 mm)" in card and "occluder on 90%" in card
     assert json.loads((models / "smoke.json").read_text())["zero_at_target"] is True
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
