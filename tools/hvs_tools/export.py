@@ -30,7 +30,8 @@ def load_trained(train_dir: Path) -> tuple[torch.nn.Module, dict]:
                            ckpt["width_mult"], ckpt.get("unshuffle", 4),
                            ckpt.get("stem_channels", 64), ckpt.get("stem_kernel", 3),
                            deep_channels=ckpt.get("deep_channels", 96),
-                           head_channels=ckpt.get("head_channels", 32))
+                           head_channels=ckpt.get("head_channels", 32),
+                           patch=ckpt.get("patch", 1))
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     metrics = json.loads((train_dir / "metrics.json").read_text())
@@ -67,8 +68,10 @@ def architecture(a: dict, parameters: int) -> str:
         return (f"Matching network trained from scratch ({parameters} parameters): a shared patch "
                 f"encoder, all-pairs feature correlation with a softmax flow and its spread, a "
                 f"per-cell learnt gain on the flow (see `tools/hvs_tools/model.py`).")
-    k, c = a.get("stem_kernel", 3), a.get("stem_channels", 64)
-    layers = (f"four 3x3 conv + batch-norm + ReLU layers (the first with {c} outputs)" if k == 3 else
+    k, c, patch = a.get("stem_kernel", 3), a.get("stem_channels", 64), a.get("patch", 1)
+    layers = (f"a {patch}x{patch} conv with stride {patch} and {c} outputs (a patch embedding of the "
+              f"space-to-depth map) and two 3x3 conv layers, each with batch-norm + ReLU" if patch > 1 else
+              f"four 3x3 conv + batch-norm + ReLU layers (the first with {c} outputs)" if k == 3 else
               f"a {k}x{k} conv with {c} outputs (per cell of the space-to-depth map) and three 3x3 "
               f"conv layers, each with batch-norm + ReLU")
     deep, head = a.get("deep_channels", 96), a.get("head_channels", 32)

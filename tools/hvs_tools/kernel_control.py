@@ -11,6 +11,8 @@ it exactly as it times the model (interleaved run by run, one thread each):
 - ``stem-conv2``: the first two layers (the second a 3x3 stride-2 conv), then the same reduction;
 - ``gemm``: one square 512 x 512 matrix product on the input seen as a 147 x 512 matrix, then the
   same reduction: both libraries' matrix-product kernels on a shape either should run at its best.
+- ``patch-net``: the training's patch-embedding network (``--patch 4 --stem-channels 96``: a 4x4
+  stride-4 first layer, then two 3x3 layers on the 7x7 map, the same head), whole.
 
 If the ratio on these is the model's ratio, the gap lies in the convolution and matrix-product
 kernels themselves (not in the graph's other operators or its layout), which no change of the
@@ -27,7 +29,7 @@ import torch
 from torch import nn
 
 from .data import onnx_input_shape
-from .model import coord_channels
+from .model import Unshuffled, build, coord_channels
 
 OPSET = 17
 GEMM_SIDE = 512
@@ -83,12 +85,14 @@ def input_shape(card: dict) -> list[int]:
                             card.get("space_to_depth", 1))
 
 
-def graphs(shape: list[int]) -> dict[str, nn.Module]:
+def graphs(shape: list[int], space_to_depth: int) -> dict[str, nn.Module]:
     _, c, h, w = shape
+    s = space_to_depth
     return {
         "stem": Layers(c, h, w, 1),
         "stem-conv2": Layers(c, h, w, 2),
         "gemm": Gemm(c * h * w),
+        "patch-net": Unshuffled(build("dense", h * s, w * s, unshuffle=s, stem_channels=96, patch=4)),
     }
 
 
@@ -99,7 +103,7 @@ def write(card_path: Path, out: Path, seed: int = 1) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     cards = []
-    for name, net in graphs(shape).items():
+    for name, net in graphs(shape, card.get("space_to_depth", 1)).items():
         net.eval()
         onnx = out / f"{name}.onnx"
         torch.onnx.export(net, torch.zeros(shape), str(onnx), opset_version=OPSET,

@@ -21,9 +21,11 @@ def coord_channels(h: int, w: int) -> torch.Tensor:
     return torch.cat([xs, ys], dim=1).contiguous()
 
 
-def conv(cin: int, cout: int, stride: int, kernel: int = 3) -> nn.Sequential:
+def conv(cin: int, cout: int, stride: int, kernel: int = 3, padding: int | None = None) -> nn.Sequential:
+    """Conv (padding ``kernel // 2`` unless given) + batch-norm + ReLU."""
     return nn.Sequential(
-        nn.Conv2d(cin, cout, kernel, stride=stride, padding=kernel // 2, bias=False),
+        nn.Conv2d(cin, cout, kernel, stride=stride,
+                  padding=kernel // 2 if padding is None else padding, bias=False),
         nn.BatchNorm2d(cout),
         nn.ReLU(inplace=True),
     )
@@ -36,7 +38,7 @@ class DlbvsNet(nn.Module):
 
     def __init__(self, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
                  stem_channels: int = 64, stem_kernel: int = 3, dropout: float = 0.0,
-                 deep_channels: int = 96, head_channels: int = 32):
+                 deep_channels: int = 96, head_channels: int = 32, patch: int = 1):
         super().__init__()
         self.unshuffle = unshuffle
         # Training only: drops elements of the last feature map before the head (no parameters,
@@ -45,16 +47,30 @@ class DlbvsNet(nn.Module):
         h, w = height // unshuffle, width // unshuffle
         self.register_buffer("coords", coord_channels(h, w), persistent=False)
         c = [stem_channels * width_mult, 64 * width_mult, deep_channels * width_mult]
-        # 112x112x6 -> 28x28x96 (+2 coordinates) -> strides 1, 2, 2, 1 -> a 7x7 map, flattened.
-        self.features = nn.Sequential(
-            conv(6 * unshuffle * unshuffle + 2, c[0], 1, stem_kernel),
-            conv(c[0], c[1], 2),
-            conv(c[1], c[2], 2),
-            conv(c[2], head_channels, 1),
-        )
-        fh, fw = h, w
-        for _ in range(2):
-            fh, fw = (fh + 1) // 2, (fw + 1) // 2
+        cin = 6 * unshuffle * unshuffle + 2
+        if patch > 1:
+            # Patch embedding: a patch x patch conv with stride patch (non-overlapping blocks of the
+            # space-to-depth map, one matrix product with a long inner dimension, which tract runs
+            # as fast as onnxruntime), then two 3x3 layers at stride 1 on the patch map.
+            if h % patch or w % patch:
+                raise ValueError(f"a {h}x{w} map does not split into {patch}x{patch} patches")
+            self.features = nn.Sequential(
+                conv(cin, c[0], patch, patch, padding=0),
+                conv(c[0], c[2], 1),
+                conv(c[2], head_channels, 1),
+            )
+            fh, fw = h // patch, w // patch
+        else:
+            # 112x112x6 -> 28x28x96 (+2 coordinates) -> strides 1, 2, 2, 1 -> a 7x7 map, flattened.
+            self.features = nn.Sequential(
+                conv(cin, c[0], 1, stem_kernel),
+                conv(c[0], c[1], 2),
+                conv(c[1], c[2], 2),
+                conv(c[2], head_channels, 1),
+            )
+            fh, fw = h, w
+            for _ in range(2):
+                fh, fw = (fh + 1) // 2, (fw + 1) // 2
         self.head = nn.Sequential(
             nn.Flatten(),
             nn.Linear(head_channels * fh * fw, 256),
@@ -168,14 +184,15 @@ ARCHS = ("dense", "corr")
 
 def build(arch: str, height: int, width: int, width_mult: int = 1, unshuffle: int = 4,
           stem_channels: int = 64, stem_kernel: int = 3, dropout: float = 0.0,
-          deep_channels: int = 96, head_channels: int = 32) -> nn.Module:
+          deep_channels: int = 96, head_channels: int = 32, patch: int = 1) -> nn.Module:
     """The network named ``arch`` for (height, width) input: "dense" (DlbvsNet, whose first layer
     is ``stem_kernel`` x ``stem_kernel`` with ``stem_channels`` outputs, the third layer's
     ``deep_channels``, the last map's ``head_channels``, ``dropout`` before its head while
-    training) or "corr" (CorrNet)."""
+    training; ``patch`` > 1: a patch x patch first layer with stride patch instead, then two 3x3
+    layers) or "corr" (CorrNet)."""
     if arch == "dense":
         return DlbvsNet(height, width, width_mult, unshuffle, stem_channels, stem_kernel, dropout,
-                        deep_channels, head_channels)
+                        deep_channels, head_channels, patch)
     if arch == "corr":
         return CorrNet(height, width, unshuffle=unshuffle)
     raise ValueError(f"unknown network architecture {arch!r} (expected one of {ARCHS})")

@@ -191,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--unshuffle", type=int, default=4, help="space-to-depth factor of the input")
     p.add_argument("--stem-channels", type=int, default=64, help="dense: outputs of the first layer")
     p.add_argument("--stem-kernel", type=int, default=1, help="dense: kernel size of the first layer")
+    p.add_argument("--patch", type=int, default=1,
+                   help="dense: > 1 makes the first layer a patch x patch conv with stride patch "
+                        "(a patch embedding) followed by two 3x3 layers (1: the strided network)")
     p.add_argument("--zero-at-target", action=argparse.BooleanOptionalAction, default=True,
                    help="train (and export) net(target, current) - net(target, target): zero "
                         "exactly where the images agree")
@@ -226,7 +229,8 @@ def main(argv: list[str] | None = None) -> int:
           flush=True)
 
     model = networks.build(args.arch, h, w, args.width_mult, args.unshuffle, args.stem_channels,
-                           args.stem_kernel, args.dropout, args.deep_channels, args.head_channels)
+                           args.stem_kernel, args.dropout, args.deep_channels, args.head_channels,
+                           args.patch)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     steps = max(1, (len(train_idx) + args.batch - 1) // args.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=args.lr, total_steps=args.epochs * steps)
@@ -280,7 +284,8 @@ def main(argv: list[str] | None = None) -> int:
                 "width_mult": args.width_mult, "unshuffle": model.unshuffle,
                 "arch": args.arch, "zero_at_target": args.zero_at_target,
                 "stem_channels": args.stem_channels, "stem_kernel": args.stem_kernel,
-                "deep_channels": args.deep_channels, "head_channels": args.head_channels}, out / "model.pt")
+                "deep_channels": args.deep_channels, "head_channels": args.head_channels,
+                "patch": args.patch}, out / "model.pt")
     metrics = {
         "data": str(args.data),
         "dataset_meta": ds.meta,

@@ -362,3 +362,29 @@ def test_training_with_a_weight_average_saves_the_averaged_weights(tiny: Path) -
     a = torch.load(out / "model.pt")["state_dict"]
     b = torch.load(plain / "model.pt")["state_dict"]
     assert any(not torch.equal(a[k], b[k]) for k in a), "the average differs from the last weights"
+
+
+def test_a_patch_embedding_network_trains_exports_and_runs_in_tract(tiny: Path) -> None:
+    import json
+
+    import torch
+
+    from hvs_tools import model
+
+    net = model.build("dense", 112, 112, patch=4, stem_channels=96)
+    first = net.features[0][0]
+    assert first.kernel_size == (4, 4) and first.stride == (4, 4) and first.padding == (0, 0)
+    assert net(torch.zeros(2, 6, 112, 112)).shape == (2, 2)
+    with pytest.raises(ValueError, match="3x3 patches"):
+        model.build("dense", 112, 112, patch=3)
+    out = tiny / "train-patch"
+    assert train.main(["--data", str(tiny / "data"), "--out", str(out), "--epochs", "1",
+                       "--threads", "1", "--patch", "4", "--stem-channels", "96"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["args"]["patch"] == 4
+    models = tiny / "models-patch"
+    assert export.main(["--train", str(out), "--data", str(tiny / "data"), "--models", str(models),
+                        "--name", "patch"]) == 0
+    card = (models / "patch.md").read_text()
+    assert "a 4x4 conv with stride 4 and 96 outputs (a patch embedding" in card
+    assert "--patch 4" in card
+    assert "reference pairs" in hvs("model-check", "--card", str(models / "patch.json"))
