@@ -14,9 +14,10 @@ it exactly as it times the model (interleaved run by run, one thread each):
 - ``patch-net``: the training's patch-embedding network (``--patch 4 --stem-channels 96``: a 4x4
   stride-4 first layer, then two 3x3 layers on the 7x7 map, the same head), whole.
 
-If the ratio on these is the model's ratio, the gap lies in the convolution and matrix-product
-kernels themselves (not in the graph's other operators or its layout), which no change of the
-network removes. Weights are seeded random numbers: timing does not depend on them.
+If the ratio on the layers is the model's ratio while the matrix product runs at parity, the gap
+lies in how the library runs those convolution shapes, not in its matrix-product kernel; the
+patch network shows whether other layer shapes close it (measured: they do). Weights are seeded
+random numbers: timing does not depend on them.
 """
 
 from __future__ import annotations
