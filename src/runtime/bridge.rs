@@ -44,9 +44,11 @@ impl BusTiming {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Recovery {
     Healthy,
-    /// Hardware error first seen at this time (ns).
+    /// Hardware error first seen at this time (ns); `reboot_sent`: a REBOOT went out whose reply
+    /// was lost or garbled (it may have taken effect all the same).
     Faulted {
         since_ns: u64,
+        reboot_sent: bool,
     },
     /// Rebooted: its watchdog, goal and torque are to be set again.
     Rebooted,
@@ -278,12 +280,24 @@ impl Bridge {
         for k in 0..4 {
             let faulted = self.state.hardware_error[k] != 0;
             self.recovery[k] = match (self.recovery[k], faulted, self.reboot_after_ns) {
-                (Recovery::Healthy, true, _) => Recovery::Faulted { since_ns: now_ns },
-                (Recovery::Faulted { since_ns }, true, Some(after))
+                (Recovery::Healthy, true, _) => Recovery::Faulted {
+                    since_ns: now_ns,
+                    reboot_sent: false,
+                },
+                (Recovery::Faulted { since_ns, .. }, true, Some(after))
                     if now_ns.saturating_sub(since_ns) >= after =>
                 {
                     self.reboot(bus, k)
                 }
+                // The error is gone after a REBOOT whose reply was lost: it took effect, so the
+                // servo has its torque off and its watchdog disarmed, as after any reboot.
+                (
+                    Recovery::Faulted {
+                        reboot_sent: true, ..
+                    },
+                    false,
+                    _,
+                ) => self.rearm(bus, k),
                 (Recovery::Faulted { .. }, false, _) => Recovery::Healthy,
                 (Recovery::Rebooted, _, _) => self.rearm(bus, k),
                 (r, _, _) => r,
@@ -330,7 +344,10 @@ impl Bridge {
                 tracing::warn!(
                     "actuate: servo {id}: reboot after hardware error {code:#04x} failed: {e}"
                 );
-                Recovery::Faulted { since_ns: 0 }
+                Recovery::Faulted {
+                    since_ns: 0,
+                    reboot_sent: true,
+                }
             }
         }
     }
