@@ -237,7 +237,8 @@ impl Bus {
     /// Receives the status packet of `id` with `data_len` bytes of data, within its timeout and
     /// the deadline; the bytes after it stay for the next call (the next servo of a SYNC READ).
     /// The reply of a servo in `later` (those that answer after `id`) means that `id`'s was
-    /// lost, and stays for them; any other servo's reply is a late one, skipped.
+    /// lost, and stays for them; any other servo's reply is a late one, skipped, and so is a
+    /// reply of `id` with no error and another data length (see [`Self::is_late`]).
     fn receive(&mut self, id: u8, data_len: usize, later: &[u8]) -> Result<Reply, BusError> {
         let timeout = self.timing.timeout(STATUS_OVERHEAD + data_len);
         let deadline = self.deadline.map_or(Instant::now() + timeout, |d| {
@@ -245,6 +246,10 @@ impl Bus {
         });
         loop {
             match protocol::decode(&self.rx[..self.rx_len], &mut self.params) {
+                Ok(p) if p.id == id && self.is_late(&p, data_len) => {
+                    self.discard(p.end());
+                    continue;
+                }
                 Ok(p) if p.id == id => return self.take(p, id, data_len),
                 Ok(p) if later.contains(&p.id) => {
                     return Err(BusError::Missing {
@@ -283,6 +288,17 @@ impl Bus {
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
                 Err(source) => return Err(self.io("read")(source)),
             }
+        }
+    }
+
+    /// Whether a packet of the servo asked carries no error and a data length other than the one
+    /// asked: the late reply to an earlier request (Protocol 2.0 has no sequence numbers), not
+    /// this request's, so the wait for the answer goes on.
+    /// A packet without even the error byte is no status reply at all, and is skipped too.
+    fn is_late(&self, p: &protocol::Packet, data_len: usize) -> bool {
+        match p.params_len.checked_sub(1) {
+            None => true,
+            Some(got) => StatusError(self.params[0]).code() == 0 && got != data_len,
         }
     }
 
@@ -409,6 +425,55 @@ mod tests {
             ..t
         };
         assert_eq!(fast.timeout(15), Duration::from_micros(150 + 1_000));
+    }
+
+    /// A servo on a pseudo-terminal that answers the first request it reads with `replies`
+    /// (status packets of servo 4: error byte and data), all in one write.
+    fn servo_answering(replies: &'static [&'static [u8]]) -> (Bus, std::thread::JoinHandle<()>) {
+        let line = crate::io::serial_line::SerialLine::pty().unwrap();
+        let timing = ReplyTiming {
+            baud: 1_000_000,
+            return_delay_us: 0,
+            margin_us: 50_000,
+        };
+        let bus = Bus::open(line.path(), timing).unwrap();
+        let peer = std::thread::spawn(move || {
+            let mut request = [0u8; 64];
+            while line.read(&mut request, Duration::from_secs(5)).unwrap() == 0 {}
+            let (mut bytes, mut out) = (Vec::new(), [0u8; 64]);
+            for r in replies {
+                let n = protocol::status(&mut out, 4, r[0], &r[1..]).unwrap();
+                bytes.extend_from_slice(&out[..n]);
+            }
+            line.write_all(&bytes).unwrap();
+            std::thread::sleep(Duration::from_millis(200)); // the line stays open meanwhile
+        });
+        (bus, peer)
+    }
+
+    #[test]
+    fn a_late_reply_of_another_length_is_skipped_for_the_answer_after_it() {
+        // A READ's 4-byte reply that came too late, then the REBOOT's own (no data).
+        let (mut bus, peer) = servo_answering(&[&[0, 1, 2, 3, 4], &[0]]);
+        bus.reboot(4).unwrap();
+        peer.join().unwrap();
+    }
+
+    #[test]
+    fn a_late_reply_alone_is_no_answer() {
+        let (mut bus, peer) = servo_answering(&[&[0, 1, 2, 3, 4]]);
+        let e = bus.reboot(4).unwrap_err();
+        assert!(matches!(e, BusError::Timeout { id: 4, .. }), "{e}");
+        peer.join().unwrap();
+    }
+
+    #[test]
+    fn a_refusal_is_the_answer_whatever_its_length() {
+        // Error byte 0x02 (instruction error) without data, to a READ of 4 bytes.
+        let (mut bus, peer) = servo_answering(&[&[0x02]]);
+        let e = bus.read(4, crate::core::dynamixel::xl430::PRESENT_POSITION);
+        assert!(matches!(e, Err(BusError::Status { id: 4, .. })), "{e:?}");
+        peer.join().unwrap();
     }
 }
 
