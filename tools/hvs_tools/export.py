@@ -62,18 +62,26 @@ def fmt_block(name: str, r: dict) -> list[str]:
     return lines
 
 
+def conv_layers(kernel: int, channels: int, patch: int) -> str:
+    """The card's words for ``model.build``'s convolutions: a patch embedding, a 1x1 (or k x k)
+    stem, or four 3x3 layers."""
+    if patch > 1:
+        return (f"a {patch}x{patch} conv with stride {patch} and {channels} outputs (a patch "
+                f"embedding of the space-to-depth map) and two 3x3 conv layers, each with "
+                f"batch-norm + ReLU")
+    if kernel == 3:
+        return f"four 3x3 conv + batch-norm + ReLU layers (the first with {channels} outputs)"
+    return (f"a {kernel}x{kernel} conv with {channels} outputs (per cell of the space-to-depth map) "
+            f"and three 3x3 conv layers, each with batch-norm + ReLU")
+
+
 def architecture(a: dict, parameters: int) -> str:
     """One sentence on the network (``model.build``'s names) from the training arguments ``a``."""
     if a.get("arch", "dense") == "corr":
         return (f"Matching network trained from scratch ({parameters} parameters): a shared patch "
                 f"encoder, all-pairs feature correlation with a softmax flow and its spread, a "
                 f"per-cell learnt gain on the flow (see `tools/hvs_tools/model.py`).")
-    k, c, patch = a.get("stem_kernel", 3), a.get("stem_channels", 64), a.get("patch", 1)
-    layers = (f"a {patch}x{patch} conv with stride {patch} and {c} outputs (a patch embedding of the "
-              f"space-to-depth map) and two 3x3 conv layers, each with batch-norm + ReLU" if patch > 1 else
-              f"four 3x3 conv + batch-norm + ReLU layers (the first with {c} outputs)" if k == 3 else
-              f"a {k}x{k} conv with {c} outputs (per cell of the space-to-depth map) and three 3x3 "
-              f"conv layers, each with batch-norm + ReLU")
+    layers = conv_layers(a.get("stem_kernel", 3), a.get("stem_channels", 64), a.get("patch", 1))
     deep, head = a.get("deep_channels", 96), a.get("head_channels", 32)
     widths = "" if (deep, head) == (96, 32) else f" (third layer {deep} outputs, last map {head} channels)"
     return (f"Compact CNN trained from scratch ({parameters} parameters): space-to-depth by "
