@@ -127,10 +127,22 @@ fn table2_relations_hold_for_scenario2() {
     // eight seeds, docs/measurements.md): what holds is that HVS ends on that floor too. 5 % above
     // DLBVS's is about 0.005 mm of final error.
     assert!(h.final_sad < 1.05 * d.final_sad, "final SAD {h:?} {d:?}");
-    assert!(
-        h.tpl[0] < d.tpl[0] && h.tpl[1] < d.tpl[1],
-        "TPL {h:?} {d:?}"
-    );
+    // TPL: the paper's DLBVS jitters (its TPL 2.4x HVS's); ours is as smooth as HVS, and which
+    // of the two is lower is decided by noise: over eight camera-noise seeds HVS's is the lower on
+    // both tendons in 2 of 8 with the strided network of 2026-12-21, 0, 0 and 1 of 8 with three
+    // training seeds of the patch network (docs/measurements.md, "Which TPL is lower"). What holds
+    // is that HVS is as smooth: within 2.5 % of DLBVS's (those 32 runs: at most 2.3 % above),
+    // where without the bumpless switch it would be 46 % above.
+    for i in 0..2 {
+        assert!(h.tpl[i] < 1.025 * d.tpl[i], "TPL {h:?} {d:?}");
+    }
+    let mut jumpy = Scenario::load(&common::scenario("scenario2-table2.toml")).unwrap();
+    jumpy.config.controller.hybrid.bumpless_floor_mm = None;
+    let mut lockstep = Lockstep::new(&jumpy, Method::Hvs).unwrap();
+    let spec = &sim::run_specs(&jumpy)[0];
+    let j = sim::run(&mut lockstep, &jumpy, spec, |_| {}).unwrap().metrics;
+    println!("TPL: HVS {:?}, without the bumpless switch {:?}, DLBVS {:?}", h.tpl, j.tpl, d.tpl);
+    assert!((0..2).all(|i| j.tpl[i] > 1.1 * d.tpl[i]), "{j:?} {d:?}");
     // Convergence: HVS before DLBVS here; issue 4's 0.7x bar is checked on the seeds' mean below.
     assert!(
         h.convergence_iteration.unwrap() < d.convergence_iteration.unwrap(),

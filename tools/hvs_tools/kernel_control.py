@@ -6,18 +6,20 @@ Writes ONNX graphs that take the committed model's input (its card's shape) and 
 output, each with a model card beside it so that ``hvs bench dlbvs --card DIR/NAME.json`` times
 it exactly as it times the model (interleaved run by run, one thread each):
 
-- ``stem``: the network's first layer alone (1x1 conv on the space-to-depth map and the two
-  coordinate channels), then a global mean and a 2-output linear layer;
-- ``stem-conv2``: the first two layers (the second a 3x3 stride-2 conv), then the same reduction;
+- ``stem``: the strided network's first layer alone (the committed model until 2026-12-21: a 1x1
+  conv on the 28 x 28 space-to-depth map and the two coordinate channels), then a global mean
+  and a 2-output linear layer;
+- ``stem-conv2``: its first two layers (the second a 3x3 stride-2 conv), then the same reduction;
 - ``gemm``: one square 512 x 512 matrix product on the input seen as a 147 x 512 matrix, then the
   same reduction: both libraries' matrix-product kernels on a shape either should run at its best.
-- ``patch-net``: the training's patch-embedding network (``--patch 4 --stem-channels 96``: a 4x4
-  stride-4 first layer, then two 3x3 layers on the 7x7 map, the same head), whole.
+- ``strided-net``: that strided network whole (``--stem-kernel 1 --stem-channels 64``: layers on
+  the 28 x 28 and 14 x 14 maps), against the committed patch-embedding network (a 4x4 stride-4
+  first layer, then two 3x3 layers on the 7x7 map, the same head).
 
-If the ratio on the layers is the model's ratio while the matrix product runs at parity, the gap
-lies in how the library runs those convolution shapes, not in its matrix-product kernel; the
-patch network shows whether other layer shapes close it (measured: they do). Weights are seeded
-random numbers: timing does not depend on them.
+If the ratio on the layers is the strided network's ratio while the matrix product runs at parity,
+the gap lies in how the library runs those convolution shapes, not in its matrix-product kernel;
+the committed network shows whether other layer shapes close it (measured: they do). Weights are
+seeded random numbers: timing does not depend on them.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ class Reduce(nn.Module):
 
 
 class Layers(nn.Module):
-    """The network's first ``n`` layers (conv + ReLU; batch-norm folds into the conv on export)
+    """The strided network's first ``n`` layers (conv + ReLU; batch-norm folds into the conv on export)
     on the space-to-depth input with its coordinate channels."""
 
     def __init__(self, channels: int, height: int, width: int, n: int, stem_out: int = 64):
@@ -93,7 +95,8 @@ def graphs(shape: list[int], space_to_depth: int) -> dict[str, nn.Module]:
         "stem": Layers(c, h, w, 1),
         "stem-conv2": Layers(c, h, w, 2),
         "gemm": Gemm(c * h * w),
-        "patch-net": Unshuffled(build("dense", h * s, w * s, unshuffle=s, stem_channels=96, patch=4)),
+        "strided-net": Unshuffled(build("dense", h * s, w * s, unshuffle=s, stem_channels=64,
+                                        stem_kernel=1)),
     }
 
 

@@ -17,7 +17,7 @@ def test_controls_take_the_cards_input_and_give_two_outputs(tmp_path):
     card = json.loads(CARD.read_text())
     shape = kernel_control.input_shape(card)
     cards = kernel_control.write(CARD, tmp_path)
-    assert [p.stem for p in cards] == ["stem", "stem-conv2", "gemm", "patch-net"]
+    assert [p.stem for p in cards] == ["stem", "stem-conv2", "gemm", "strided-net"]
     x = np.random.default_rng(0).standard_normal(shape).astype(np.float32)
     for path in cards:
         control = json.loads(path.read_text())
