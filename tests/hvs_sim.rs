@@ -140,8 +140,13 @@ fn table2_relations_hold_for_scenario2() {
     jumpy.config.controller.hybrid.bumpless_floor_mm = None;
     let mut lockstep = Lockstep::new(&jumpy, Method::Hvs).unwrap();
     let spec = &sim::run_specs(&jumpy)[0];
-    let j = sim::run(&mut lockstep, &jumpy, spec, |_| {}).unwrap().metrics;
-    println!("TPL: HVS {:?}, without the bumpless switch {:?}, DLBVS {:?}", h.tpl, j.tpl, d.tpl);
+    let j = sim::run(&mut lockstep, &jumpy, spec, |_| {})
+        .unwrap()
+        .metrics;
+    println!(
+        "TPL: HVS {:?}, without the bumpless switch {:?}, DLBVS {:?}",
+        h.tpl, j.tpl, d.tpl
+    );
     assert!((0..2).all(|i| j.tpl[i] > 1.1 * d.tpl[i]), "{j:?} {d:?}");
     // Convergence: HVS before DLBVS here; issue 4's 0.7x bar is checked on the seeds' mean below.
     assert!(
