@@ -22,6 +22,13 @@ fn run_all(file: &str, method: Method) -> (Scenario, Vec<RunResult>) {
     (scenario, results)
 }
 
+/// The scenario's first run with `method` (a scenario changed in place, e.g. a control run).
+fn run_first(scenario: &Scenario, method: Method) -> RunResult {
+    let mut lockstep = Lockstep::new(scenario, method).unwrap();
+    let spec = &sim::run_specs(scenario)[0];
+    sim::run(&mut lockstep, scenario, spec, |_| {}).unwrap()
+}
+
 fn only(file: &str) -> RunResult {
     run_all(file, Method::Hvs).1.remove(0)
 }
@@ -86,14 +93,11 @@ fn worst_occluded_after_convergence_mm(r: &RunResult, tolerance_mm: f64) -> f64 
 fn simulation_holds_the_converged_pose_through_the_occlusions() {
     let mut scenario = Scenario::load(&common::scenario("simulation.toml")).unwrap();
     let tolerance_mm = scenario.config.controller.metrics.completion_tolerance_mm;
-    let spec = sim::run_specs(&scenario).remove(0);
-    let mut lockstep = Lockstep::new(&scenario, Method::Hvs).unwrap();
-    let with = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
+    let with = run_first(&scenario, Method::Hvs);
     let held = worst_occluded_after_convergence_mm(&with, tolerance_mm);
     assert!(held < 0.05, "|q - q*| reached {held} mm while occluded");
     scenario.config.controller.hybrid.handover = None;
-    let mut lockstep = Lockstep::new(&scenario, Method::Hvs).unwrap();
-    let without = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
+    let without = run_first(&scenario, Method::Hvs);
     let drifted = worst_occluded_after_convergence_mm(&without, tolerance_mm);
     println!("while occluded: {held:.4} mm with the handover, {drifted:.4} mm without");
     assert!(drifted > held, "{drifted} vs {held}");
@@ -138,11 +142,7 @@ fn table2_relations_hold_for_scenario2() {
     }
     let mut jumpy = Scenario::load(&common::scenario("scenario2-table2.toml")).unwrap();
     jumpy.config.controller.hybrid.bumpless_floor_mm = None;
-    let mut lockstep = Lockstep::new(&jumpy, Method::Hvs).unwrap();
-    let spec = &sim::run_specs(&jumpy)[0];
-    let j = sim::run(&mut lockstep, &jumpy, spec, |_| {})
-        .unwrap()
-        .metrics;
+    let j = run_first(&jumpy, Method::Hvs).metrics;
     println!(
         "TPL: HVS {:?}, without the bumpless switch {:?}, DLBVS {:?}",
         h.tpl, j.tpl, d.tpl
@@ -177,9 +177,7 @@ fn table2_relations_hold_for_scenario2() {
 fn hvs_converges_in_at_most_0_7x_dlbvs_iterations_over_eight_seeds() {
     let mut scenario = Scenario::load(&common::scenario("scenario2-table2.toml")).unwrap();
     let convergence = |scenario: &Scenario, method: Method| {
-        let mut lockstep = Lockstep::new(scenario, method).unwrap();
-        let spec = &sim::run_specs(scenario)[0];
-        let r = sim::run(&mut lockstep, scenario, spec, |_| {}).unwrap();
+        let r = run_first(scenario, method);
         r.metrics.convergence_iteration.expect("converges") as f64
     };
     let (mut hvs, mut dlbvs) = (0.0, 0.0);
