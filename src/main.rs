@@ -20,7 +20,7 @@ enum Command {
     /// Render the tip camera's view at a tendon configuration to a PNG.
     Render(cli::render::Args),
     /// Generate (or resume) the DLBVS training set: the paper's spiral plus random-target samples,
-    /// with moving-light shadows and black occlusions (format: see src/dataset.rs).
+    /// with moving-light shadows and black occlusions (format: see src/sim/dataset.rs).
     Dataset(cli::dataset::Args),
     /// Check a DLBVS model: load it through tract, run the exporter's reference pairs, compare
     /// with onnxruntime and torch, and compare the pre-processing. Fails above the tolerance.
@@ -57,7 +57,7 @@ enum Command {
     /// its commands and decisions are byte-identical; --config for a what-if report.
     Replay(cli::replay::Args),
     /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
-    /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
+    /// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/sim/calibrate.rs.
     Calibrate(cli::calibrate::Args),
     /// Fault plans (rt-config/faults/*.toml) through the lockstep simulator, each run checked
     /// against the invariants from its telemetry: `run PLAN` or `matrix` (writes matrix.md).

@@ -1,31 +1,68 @@
 #!/usr/bin/env bash
 # The whole test suite, on a fresh machine: installs what the tests need, then checks format,
-# lints and runs every test. Usage: bash tools/test-all.sh
+# lints every target (clippy -D warnings), builds and runs every test. Usage:
+# bash tools/test-all.sh. Each phase is printed with the seconds since the start.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+t0=$(date +%s)
+phase() { printf '== %5d s  %s\n' "$(($(date +%s) - t0))" "$*"; }
 
 # Debian packages the tests need: a TrueType font for the plots; libclang for the v4l crate's
-# bindgen (feature v4l2).
+# bindgen (feature v4l2); stress-ng for the CPU-load fault plan and the latency bench.
+phase "Debian packages"
 need=()
-dpkg -s fonts-dejavu-core >/dev/null 2>&1 || need+=(fonts-dejavu-core)
-dpkg -s libclang1-14 >/dev/null 2>&1 || need+=(libclang1-14)
-# stress-ng: the CPU-load fault plan and the latency bench's loaded phase.
-dpkg -s stress-ng >/dev/null 2>&1 || need+=(stress-ng)
+for p in fonts-dejavu-core libclang1-14 stress-ng; do
+  dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
+done
 if [ ${#need[@]} -gt 0 ]; then
   sudo_cmd=()
   [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
-  "${sudo_cmd[@]}" apt-get update
-  DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y --no-install-recommends "${need[@]}"
+  "${sudo_cmd[@]}" apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${need[@]}"
 fi
 
-# Python packages of tools/ (training, export, onnxruntime baseline) and their tests.
-python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt
+# The Python packages of tools/ (training, export, onnxruntime baseline, the ROBOTIS SDK) and
+# their tests download and unpack while Rust compiles; the Python tests wait for them.
+phase "Python packages (in the background)"
+mkdir -p target
+python3 -m pip install -q --disable-pip-version-check -r tools/requirements.txt \
+  >target/pip-install.log 2>&1 &
+pip_pid=$!
 
+phase "cargo fmt --check"
 cargo fmt --check
-cargo clippy --all-targets -- -D warnings
-cargo clippy --all-targets --features v4l2 -- -D warnings   # the V4L2 camera source compiles
-cargo bench --no-run          # benchmarks must keep compiling
-cargo test
-cargo test --features v4l2 --lib io::v4l2   # the V4L2 source's tests (no camera needed)
+
+# Clippy is the compiler of this crate's targets in the test build (as `cargo clippy` runs it,
+# with its warnings denied), so the dependencies are compiled once: every target linted and
+# built in one pass, the benches and the example included.
+driver=$(command -v clippy-driver) || {
+  echo "clippy is not installed: rustup component add clippy" >&2
+  exit 1
+}
+export RUSTC_WORKSPACE_WRAPPER=$driver
+export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
+phase "clippy -D warnings and build: every target"
+cargo test --all-targets --no-run
+phase "clippy -D warnings and build: the V4L2 source (--features v4l2)"
+cargo test --features v4l2 --lib --no-run
+
+# cargo-nextest runs each test in its own process, the real-time ones one at a time
+# (.config/nextest.toml); plain cargo test runs the same tests where nextest is missing.
+phase "tests"
+if cargo nextest --version >/dev/null 2>&1; then
+  cargo nextest run
+  cargo nextest run --features v4l2 --lib -E 'test(/^io::v4l2::/)'
+else
+  cargo test
+  cargo test --features v4l2 --lib io::v4l2
+fi
+
+phase "Python packages: waiting for the install"
+if ! wait "$pip_pid"; then
+  cat target/pip-install.log >&2
+  exit 1
+fi
 # The DLBVS pipeline smoke test (tiny dataset, training, export, tract parity) uses target/debug/hvs.
+phase "Python tests"
 (cd tools && python3 -m pytest -q)
+phase "done: every check passed"

@@ -9,7 +9,7 @@ use hvs::config::Scenario;
 use hvs::io::report;
 
 /// Measure the largest SAD at which IBVS alone still converges and propose Algorithm 1's
-/// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/calibrate.rs.
+/// threshold (`[hybrid] sad_threshold` in controller.toml); procedure in src/sim/calibrate.rs.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     #[arg(long, default_value = "rt-config/calibrate.toml")]

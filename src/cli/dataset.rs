@@ -10,7 +10,7 @@ use hvs::core::camera::PinholeCamera;
 use hvs::core::kinematics::Tdcr;
 
 /// Generate (or resume) the DLBVS training set: the paper's spiral plus random-target samples,
-/// with moving-light shadows and black occlusions (format: see src/dataset.rs).
+/// with moving-light shadows and black occlusions (format: see src/sim/dataset.rs).
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Dataset configuration.

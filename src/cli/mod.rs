@@ -14,7 +14,7 @@ pub mod calibrate;
 pub mod dataset;
 pub mod doctor;
 pub mod faults;
-mod faults_rt;
+
 pub mod model_check;
 pub mod monitor;
 pub mod render;

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use hvs::config::ControllerConfig;
 use hvs::core::control_record::{compare, replay, Comparison, TaskSetup, OUTPUTS_FILE};
-use hvs::io::control_record::{self, Record};
+use hvs::io::record_reader::{self, Record};
 use hvs::io::report;
 
 /// Re-execute a recorded control task (`hvs run --record DIR`) from its inputs: its command
@@ -103,7 +103,7 @@ fn replay_identical(r: &Record, out: &Path) -> Result<bool> {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    let dirs = control_record::record_dirs(&args.dir)?;
+    let dirs = record_reader::record_dirs(&args.dir)?;
     let out_root = args.out.unwrap_or_else(|| args.dir.join("replay"));
     let what_if = args
         .config
@@ -112,7 +112,7 @@ pub fn run(args: Args) -> Result<()> {
         .transpose()?;
     let (mut identical, mut rows) = (true, Vec::new());
     for dir in &dirs {
-        let r = control_record::load(dir)?;
+        let r = record_reader::load(dir)?;
         let name = dir
             .file_name()
             .map_or("record".into(), |n| n.to_string_lossy().into_owned());

@@ -21,8 +21,8 @@ pub struct RuntimeArgs {
 }
 
 impl RuntimeArgs {
-    pub fn load(self) -> Result<hvs::runtime::Runtime> {
-        let mut runtime = hvs::runtime::Runtime::load(&self.config)?;
+    pub fn load(self) -> Result<hvs::runtime::RuntimeSetup> {
+        let mut runtime = hvs::runtime::RuntimeSetup::load(&self.config)?;
         if let Some(name) = self.instance {
             if !hvs::config::valid_name(&name) {
                 bail!("--instance {name:?}: use [A-Za-z0-9_-]");

@@ -7,10 +7,10 @@ use serde::Deserialize;
 use super::{Checker, ConfigError, Validate};
 use crate::core::estimators::StepLaw;
 use crate::core::features::FeatureParams;
-use crate::core::handover::HandoverConfig;
+use crate::core::handover::HandoverParams;
 use crate::core::hybrid::{ArbiterConfig, Policy};
 use crate::core::ibvs::{self, AdaptiveGain, IbvsParams};
-use crate::core::noise_band::NoiseBandConfig;
+use crate::core::noise_band::NoiseBandParams;
 
 /// Gains and thresholds of the estimators and of the convergence metrics.
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -37,7 +37,7 @@ pub struct HybridConfig {
     pub max_step_mm: f64,
     /// Misses (deadlines without a usable estimate) in a row before the safe stop.
     pub max_consecutive_misses: u32,
-    /// Bumpless switch DLBVS -> IBVS (`src/hybrid.rs`): IBVS's steps after a switch are no
+    /// Bumpless switch DLBVS -> IBVS (`src/core/hybrid.rs`): IBVS's steps after a switch are no
     /// larger than the last DLBVS step, nor smaller than this floor. Absent = off.
     #[serde(default)]
     pub bumpless_floor_mm: Option<f64>,
@@ -66,8 +66,61 @@ impl HybridConfig {
             max_consecutive_misses: self.max_consecutive_misses,
             bumpless_floor_mm: self.bumpless_floor_mm,
             stop_latch_ns: super::ms_to_ns(self.safe_stop_latch_ms),
-            noise_band: self.noise_band,
-            handover: self.handover,
+            noise_band: self.noise_band.map(NoiseBandParams::from),
+            handover: self.handover.map(HandoverParams::from),
+        }
+    }
+}
+
+/// `[hybrid.noise_band]`: noise-aware servoing (`src/core/noise_band.rs`): each method's step
+/// falls per tendon once its error is inside the noise it shows, estimated online.
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseBandConfig {
+    /// Weight of one innovation in the noise variance estimate, in (0, 1].
+    pub noise_weight: f64,
+    /// The band's half-width in estimated standard deviations.
+    pub band_sigmas: f64,
+    /// The factor at zero error, in (0, 1].
+    pub min_scale: f64,
+    /// After the warm-up, an innovation beyond this many standard deviations counts as this many.
+    pub clip_sigmas: f64,
+    /// Innovations before the clip applies.
+    pub warmup: u32,
+    /// Innovations are learnt only across setpoint moves no larger than this (|dS|inf, mm).
+    pub learn_max_step_mm: f64,
+}
+
+impl From<NoiseBandConfig> for NoiseBandParams {
+    fn from(c: NoiseBandConfig) -> Self {
+        Self {
+            noise_weight: c.noise_weight,
+            band_sigmas: c.band_sigmas,
+            min_scale: c.min_scale,
+            clip_sigmas: c.clip_sigmas,
+            warmup: c.warmup,
+            learn_max_step_mm: c.learn_max_step_mm,
+        }
+    }
+}
+
+/// `[hybrid.handover]`: DLBVS re-referenced to IBVS's last estimate when HVS hands over to it
+/// (`src/core/handover.rs`).
+#[derive(Debug, Clone, Copy, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct HandoverConfig {
+    /// The last IBVS estimate counts if its frame is at most this much older than the first
+    /// DLBVS frame of the segment (ms).
+    pub max_gap_ms: f64,
+    /// The largest offset taken as the network's (|offset|inf, mm).
+    pub max_offset_mm: f64,
+}
+
+impl From<HandoverConfig> for HandoverParams {
+    fn from(c: HandoverConfig) -> Self {
+        Self {
+            max_gap_ms: c.max_gap_ms,
+            max_offset_mm: c.max_offset_mm,
         }
     }
 }

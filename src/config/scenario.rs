@@ -293,6 +293,29 @@ pub struct Scenario {
 }
 
 impl Scenario {
+    /// Frames the scenario's fault plan drops for certain: its `drop` faults with probability
+    /// 1, when nothing else in it can make a frame miss (None otherwise: the count is not known
+    /// in advance). The last frame does not count: its miss would fall due one frame period
+    /// after the run has ended.
+    pub fn scheduled_drops(&self) -> Option<u64> {
+        let faults = &self.spec.frame_faults;
+        let all_scheduled_drops = !faults.is_empty()
+            && faults
+                .iter()
+                .all(|f| f.kind == FrameFaultKind::Drop && f.probability >= 1.0);
+        if !all_scheduled_drops {
+            return None;
+        }
+        let n = self.spec.iterations;
+        let mut hit = vec![false; n as usize + 1];
+        for f in faults {
+            for k in f.from_iteration.max(1)..=f.to_iteration.min(n.saturating_sub(1)) {
+                hit[k as usize] = true;
+            }
+        }
+        Some(hit.iter().filter(|h| **h).count() as u64)
+    }
+
     /// Loads and validates a scenario file and the configuration directory it names.
     pub fn load(file: &Path) -> Result<Self, ConfigError> {
         if super::plan_mode(file)? == super::PlanMode::Rt {

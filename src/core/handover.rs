@@ -20,10 +20,10 @@
 use crate::core::estimate::{innovation_mm, Estimate, MethodId};
 use crate::core::kinematics::TendonMm;
 
-/// The settings (controller.toml `[hybrid.handover]`).
+/// The settings (from controller.toml `[hybrid.handover]`, `config::controller`; a control
+/// record keeps them in its `record.json`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct HandoverConfig {
+pub struct HandoverParams {
     /// The last IBVS estimate counts if its frame is at most this much older than the first
     /// DLBVS frame of the segment (ms).
     pub max_gap_ms: f64,
@@ -34,7 +34,7 @@ pub struct HandoverConfig {
 /// The last applied IBVS estimate and the re-reference of the current DLBVS segment.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Handover {
-    cfg: HandoverConfig,
+    cfg: HandoverParams,
     /// Capture time, unit-gain step and setpoint (before its step) of the last applied IBVS
     /// estimate.
     last_ibvs: Option<(u64, [f64; 2], TendonMm)>,
@@ -43,7 +43,7 @@ pub struct Handover {
 }
 
 impl Handover {
-    pub fn new(cfg: HandoverConfig) -> Self {
+    pub fn new(cfg: HandoverParams) -> Self {
         Self {
             cfg,
             last_ibvs: None,
@@ -114,7 +114,7 @@ impl Handover {
 mod tests {
     use super::*;
 
-    const CFG: HandoverConfig = HandoverConfig {
+    const CFG: HandoverParams = HandoverParams {
         max_gap_ms: 50.0,
         max_offset_mm: 0.3,
     };

@@ -23,9 +23,9 @@
 //! - handover (optional, [`crate::core::handover`]): a DLBVS segment entered from IBVS takes its
 //!   task error relative to the offset between the network and IBVS's last estimate.
 
-use crate::core::handover::{Handover, HandoverConfig};
+use crate::core::handover::{Handover, HandoverParams};
 use crate::core::kinematics::TendonMm;
-use crate::core::noise_band::{NoiseBand, NoiseBandConfig};
+use crate::core::noise_band::{NoiseBand, NoiseBandParams};
 
 pub use crate::core::estimate::{newer, Estimate, FrameKey, MethodId};
 
@@ -67,10 +67,10 @@ pub struct ArbiterConfig {
     pub stop_latch_ns: u64,
     /// Noise-aware step scaling per method (see the module docs); None = off.
     #[serde(default)]
-    pub noise_band: Option<NoiseBandConfig>,
+    pub noise_band: Option<NoiseBandParams>,
     /// DLBVS re-referenced at the handover from IBVS (see the module docs); None = off.
     #[serde(default)]
-    pub handover: Option<HandoverConfig>,
+    pub handover: Option<HandoverParams>,
 }
 
 /// Why an estimate was applied, or why nothing was.

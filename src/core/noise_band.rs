@@ -21,10 +21,10 @@
 use crate::core::estimate::innovation_mm;
 use crate::core::kinematics::TendonMm;
 
-/// The settings (controller.toml `[hybrid.noise_band]`).
+/// The settings (from controller.toml `[hybrid.noise_band]`, `config::controller`; a control
+/// record keeps them in its `record.json`).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct NoiseBandConfig {
+pub struct NoiseBandParams {
     /// Weight of one innovation in the noise variance estimate, in (0, 1].
     pub noise_weight: f64,
     /// The band's half-width in estimated standard deviations.
@@ -42,7 +42,7 @@ pub struct NoiseBandConfig {
 /// One method's noise estimate and the last estimate it was applied at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NoiseBand {
-    cfg: NoiseBandConfig,
+    cfg: NoiseBandParams,
     /// sigma_hat^2 per tendon (mm^2).
     var_mm2: [f64; 2],
     innovations: u32,
@@ -51,7 +51,7 @@ pub struct NoiseBand {
 }
 
 impl NoiseBand {
-    pub fn new(cfg: NoiseBandConfig) -> Self {
+    pub fn new(cfg: NoiseBandParams) -> Self {
         Self {
             cfg,
             var_mm2: [0.0; 2],
@@ -109,7 +109,7 @@ impl NoiseBand {
 mod tests {
     use super::*;
 
-    const CFG: NoiseBandConfig = NoiseBandConfig {
+    const CFG: NoiseBandParams = NoiseBandParams {
         noise_weight: 0.05,
         band_sigmas: 5.0,
         min_scale: 0.02,

@@ -1,11 +1,14 @@
-//! Files and devices: reports, recordings, the V4L2 camera, the host's readiness (`doctor`).
+//! Files and devices: reports, telemetry, recordings, the V4L2 camera, the servo bus, the host's
+//! readiness (`doctor`).
 
-pub mod control_record;
 pub mod doctor;
 pub mod dynamixel;
+pub mod frame_recording;
+pub mod json;
 pub mod model;
 pub mod png;
-pub mod replay;
+pub mod record_reader;
 pub mod report;
 pub mod serial_line;
+pub mod telemetry;
 pub mod v4l2;

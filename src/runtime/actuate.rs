@@ -7,12 +7,13 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use super::bridge::Bridge;
-use super::control::LatencySummary;
-use super::ports::{self, CommandInput, ServoStateMsg};
-use super::rt::{self, Periodic};
-use super::{Runtime, RuntimeError};
+use super::ports::{topic, CommandInput, CommandMsg, ServoStateMsg};
+use super::runner::{self, Flow, Schedule};
+use super::task::{Clock, Monotonic, Task};
+use super::{RuntimeError, RuntimeSetup};
 use crate::config::period_ns;
 use crate::core::dynamixel::xl430 as x;
+use crate::core::histogram::LatencySummary;
 use crate::core::kinematics::{ServoMap, TendonMm};
 use crate::io::dynamixel::{self as dxl, Bus, ReplyTiming, SetupParams};
 
@@ -22,7 +23,7 @@ const COMMAND_BOARD_RETRY_CYCLES: u64 = 10;
 const FACTORY_RETURN_DELAY_US: u64 = 500;
 
 /// A bridge run (`bus-timing.json`): per-cycle durations over every cycle, and the fault counts.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct BusRun {
     pub cycles: u64,
     pub baud: u32,
@@ -48,7 +49,7 @@ fn watchdog_units(ms: u32) -> u8 {
 }
 
 /// Start-up of every servo (see [`dxl::set_up`]); the tendon travel from the spool mapping.
-fn set_up_all(bus: &mut Bus, rt_cfg: &Runtime, map: &ServoMap) -> Result<(), RuntimeError> {
+fn set_up_all(bus: &mut Bus, rt_cfg: &RuntimeSetup, map: &ServoMap) -> Result<(), RuntimeError> {
     let d = &rt_cfg.rt.dynamixel;
     let limit = map.tendon_limit_mm;
     let ends = [TendonMm::new(limit, limit), TendonMm::new(-limit, -limit)]
@@ -100,87 +101,263 @@ fn warn_latency_timer(port: &Path) {
     }
 }
 
+/// The servo bridge as a task: each bus cycle drives the newest command onto the bus and returns
+/// the measured state to publish.
+pub struct ActuateTask {
+    bridge: Bridge,
+    bus: Bus,
+    cycles: u64,
+    overruns: u64,
+    holding_cycles: u64,
+    holds: u64,
+    last: Option<ServoStateMsg>,
+}
+
+/// One bus cycle's input: the newest command (None before control ever wrote one), and when the
+/// next cycle is due (the bus cycle ends before it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BusTick {
+    pub command: Option<CommandMsg>,
+    pub next_ns: u64,
+}
+
+/// What one bus cycle gives: the state to publish, and whether to let go of the command board
+/// (its command went stale: see `ports::CommandInput`; the goals stay).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BusStep {
+    pub state: ServoStateMsg,
+    pub release_board: bool,
+}
+
+impl ActuateTask {
+    /// Opens `port`, sets every servo up and starts from their present positions (no jump).
+    pub fn open(rt_cfg: &RuntimeSetup, port: &Path) -> Result<Self, RuntimeError> {
+        let d = &rt_cfg.rt.dynamixel;
+        let map = ServoMap::from(&rt_cfg.config.robot);
+        warn_latency_timer(port);
+        let mut bus = Bus::open(
+            port,
+            ReplyTiming {
+                baud: d.baud,
+                return_delay_us: FACTORY_RETURN_DELAY_US,
+                margin_us: d.reply_margin_us,
+            },
+        )?;
+        set_up_all(&mut bus, rt_cfg, &map)?;
+        let start = present_ticks(&mut bus, &d.ids)?;
+        tracing::info!(
+            "actuate: {} servos ready on {} at {} baud",
+            d.ids.len(),
+            port.display(),
+            d.baud
+        );
+        let bridge = Bridge::new(
+            d,
+            map,
+            start,
+            watchdog_units(d.bus_watchdog_ms),
+            crate::config::ms_to_ns(rt_cfg.rt.command_max_age_ms),
+        );
+        Ok(Self {
+            bridge,
+            bus,
+            cycles: 0,
+            overruns: 0,
+            holding_cycles: 0,
+            holds: 0,
+            last: None,
+        })
+    }
+
+    /// Ends the run (torque off if configured) and reports it.
+    pub fn finish(mut self, rt_cfg: &RuntimeSetup) -> Result<BusRun, RuntimeError> {
+        let d = &rt_cfg.rt.dynamixel;
+        if d.torque_off_on_exit {
+            for id in d.ids {
+                self.bus.write(id, x::TORQUE_ENABLE, 0)?;
+            }
+        }
+        let s = self.last.unwrap_or_else(|| self.bridge.state());
+        let t = &self.bridge.timing;
+        Ok(BusRun {
+            cycles: self.cycles,
+            baud: d.baud,
+            bus_rate_hz: d.bus_rate_hz,
+            compute_us: LatencySummary::of(&t.compute),
+            write_us: LatencySummary::of(&t.write),
+            read_us: LatencySummary::of(&t.read),
+            cycle_us: LatencySummary::of(&t.cycle),
+            overruns: self.overruns,
+            holding_cycles: self.holding_cycles,
+            holds: self.holds,
+            bus_faults: s.bus_faults,
+            retries: s.retries,
+            recoveries: s.recoveries,
+            refused_commands: s.refused_commands,
+        })
+    }
+}
+
+impl Task for ActuateTask {
+    type Input<'i> = BusTick;
+    type Output = BusStep;
+
+    fn process(&mut self, clock: &impl Clock, tick: BusTick) -> BusStep {
+        let now_ns = clock.now_ns();
+        let budget = Duration::from_nanos(tick.next_ns.saturating_sub(now_ns));
+        let state = self
+            .bridge
+            .cycle(&mut self.bus, tick.command, now_ns, Instant::now() + budget);
+        self.cycles += 1;
+        self.holding_cycles += u64::from(state.holding);
+        self.holds += u64::from(state.holding != 0 && self.last.is_none_or(|l| l.holding == 0));
+        self.overruns += u64::from(clock.now_ns() > tick.next_ns);
+        self.last = Some(state);
+        BusStep {
+            state,
+            release_board: state.command_stale != 0,
+        }
+    }
+}
+
 /// Runs the bridge on `port` for `max_cycles` bus cycles (or until SIGINT/SIGTERM). On exit the
 /// servos keep the last goal with torque on, unless configured off.
 pub fn actuate(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     port: &Path,
     max_cycles: Option<u64>,
 ) -> Result<BusRun, RuntimeError> {
-    let d = &rt_cfg.rt.dynamixel;
-    let map = ServoMap::from(&rt_cfg.config.robot);
-    warn_latency_timer(port);
-    let mut bus = Bus::open(
-        port,
-        ReplyTiming {
-            baud: d.baud,
-            return_delay_us: FACTORY_RETURN_DELAY_US,
-            margin_us: d.reply_margin_us,
-        },
-    )?;
-    set_up_all(&mut bus, rt_cfg, &map)?;
-    let start = present_ticks(&mut bus, &d.ids)?;
-    tracing::info!(
-        "actuate: {} servos ready on {} at {} baud",
-        d.ids.len(),
-        port.display(),
-        d.baud
-    );
-    let mut bridge = Bridge::new(
-        d,
-        map,
-        start,
-        watchdog_units(d.bus_watchdog_ms),
-        crate::config::ms_to_ns(rt_cfg.rt.command_max_age_ms),
-    );
-    let (node, _) = ports::node()?;
-    let state_name = rt_cfg.service("servo-state");
-    let publ = ports::publisher(
-        &ports::latest_only::<ServoStateMsg>(&node, &state_name)?,
-        &state_name,
-    )?;
-    let mut input = CommandInput::new(rt_cfg.service("command"), COMMAND_BOARD_RETRY_CYCLES);
-    let mut clock = Periodic::new(rt::monotonic_ns(), period_ns(d.bus_rate_hz));
-    let (mut cycles, mut overruns, mut holding_cycles, mut holds) = (0u64, 0u64, 0u64, 0u64);
-    let mut last: Option<ServoStateMsg> = None;
-    while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
-        let command = input.poll(&node, cycles);
-        let now_ns = rt::monotonic_ns();
-        let budget = Duration::from_nanos(clock.next_ns().saturating_sub(now_ns));
-        let state = bridge.cycle(&mut bus, command, now_ns, Instant::now() + budget);
-        ports::send(&publ, state, &state_name)?;
-        if state.command_stale != 0 {
-            input.release(); // see `ports::CommandInput`; the goals stay
+    let mut task = ActuateTask::open(rt_cfg, port)?;
+    let (ports, _) = rt_cfg.join()?;
+    let publ = ports.publisher(topic::SERVO_STATE)?;
+    let mut input = CommandInput::new(COMMAND_BOARD_RETRY_CYCLES);
+    let schedule = Schedule::every(period_ns(rt_cfg.rt.dynamixel.bus_rate_hz));
+    runner::periodic(schedule, max_cycles, |tick| {
+        let command = input.poll(&ports, tick.cycle);
+        let step = task.process(
+            &Monotonic,
+            BusTick {
+                command,
+                next_ns: tick.next_ns,
+            },
+        );
+        publ.send(step.state)?;
+        if step.release_board {
+            input.release();
         }
-        cycles += 1;
-        holding_cycles += u64::from(state.holding);
-        holds += u64::from(state.holding != 0 && last.is_none_or(|l| l.holding == 0));
-        overruns += u64::from(rt::monotonic_ns() > clock.next_ns());
-        last = Some(state);
-        rt::sleep_until_ns(clock.next_ns());
-        clock.advance(rt::monotonic_ns());
+        Ok::<_, RuntimeError>(Flow::Continue)
+    })?;
+    task.finish(rt_cfg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::serial_line::SerialLine;
+    use crate::runtime::servo_plant::ServoPlantTask;
+    use crate::runtime::task::SimClock;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    const MS: u64 = 1_000_000;
+
+    fn rt_cfg() -> RuntimeSetup {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config");
+        RuntimeSetup::load(&dir.join("rt-dynamixel.toml")).expect("rt-dynamixel.toml loads")
     }
-    if d.torque_off_on_exit {
-        for id in d.ids {
-            bus.write(id, x::TORQUE_ENABLE, 0)?;
+
+    /// The emulated servos on a real pseudo-terminal, answered on a thread until dropped.
+    struct Servos {
+        path: std::path::PathBuf,
+        stop: Arc<AtomicBool>,
+        thread: Option<std::thread::JoinHandle<()>>,
+    }
+
+    impl Servos {
+        fn start(cfg: &RuntimeSetup) -> Self {
+            let line = SerialLine::pty().unwrap();
+            let path = line.path().to_path_buf();
+            let mut task =
+                ServoPlantTask::new(cfg, Vec::new(), crate::runtime::rt::monotonic_ns()).unwrap();
+            let stop = Arc::new(AtomicBool::new(false));
+            let flag = stop.clone();
+            let thread = std::thread::spawn(move || {
+                let mut chunk = [0u8; 512];
+                let mut got = 0;
+                while !flag.load(Ordering::Relaxed) {
+                    let step = task.process(&Monotonic, &chunk[..got]);
+                    for reply in &step.write {
+                        line.write_all(reply).unwrap();
+                    }
+                    let wait = step
+                        .next_due_ns
+                        .saturating_sub(crate::runtime::rt::monotonic_ns());
+                    got = line
+                        .read(
+                            &mut chunk,
+                            Duration::from_nanos(wait).min(Duration::from_millis(5)),
+                        )
+                        .unwrap();
+                }
+            });
+            Self {
+                path,
+                stop,
+                thread: Some(thread),
+            }
         }
     }
-    let s = last.unwrap_or_else(|| bridge.state());
-    let t = &bridge.timing;
-    Ok(BusRun {
-        cycles,
-        baud: d.baud,
-        bus_rate_hz: d.bus_rate_hz,
-        compute_us: LatencySummary::of(&t.compute),
-        write_us: LatencySummary::of(&t.write),
-        read_us: LatencySummary::of(&t.read),
-        cycle_us: LatencySummary::of(&t.cycle),
-        overruns,
-        holding_cycles,
-        holds,
-        bus_faults: s.bus_faults,
-        retries: s.retries,
-        recoveries: s.recoveries,
-        refused_commands: s.refused_commands,
-    })
+
+    impl Drop for Servos {
+        fn drop(&mut self) {
+            self.stop.store(true, Ordering::Relaxed);
+            if let Some(t) = self.thread.take() {
+                let _ = t.join();
+            }
+        }
+    }
+
+    #[test]
+    fn the_bridge_follows_a_fresh_command_holds_a_stale_one_and_counts_its_overruns() {
+        let cfg = rt_cfg();
+        let servos = Servos::start(&cfg);
+        let mut task = ActuateTask::open(&cfg, &servos.path).unwrap();
+        let clock = SimClock::at(1_000 * MS);
+        let bus_period = period_ns(cfg.rt.dynamixel.bus_rate_hz);
+        let tick = |command, now: u64| BusTick {
+            command,
+            next_ns: now + bus_period,
+        };
+        let fresh = CommandMsg {
+            cycle: 7,
+            t_ns: clock.peek(),
+            q_mm: [9.0, -7.0],
+        };
+        let step = task.process(&clock, tick(Some(fresh), clock.peek()));
+        assert!(!step.release_board);
+        assert_eq!((step.state.holding, step.state.command_stale), (0, 0));
+        assert_eq!(step.state.command_cycle, 7, "its goals went out");
+        // The same command, older than command_max_age_ms: held and flagged, the board let go.
+        clock.advance(crate::config::ms_to_ns(cfg.rt.command_max_age_ms) + MS);
+        let stale = task.process(&clock, tick(Some(fresh), clock.peek()));
+        assert!(stale.release_board);
+        assert_eq!(stale.state.command_stale, 1);
+        assert_eq!(stale.state.bus_faults, 0, "a healthy bus");
+        // A cycle still running when the next one was due (the clock moves 1 ms while it
+        // runs; the next cycle is due 1 ns after it started): an overrun.
+        let clock = SimClock::ticking(clock.peek() + MS, MS);
+        let fresh = CommandMsg {
+            cycle: 8,
+            t_ns: clock.peek(),
+            ..fresh
+        };
+        let late = BusTick {
+            command: Some(fresh),
+            next_ns: clock.peek() + 1,
+        };
+        let step = task.process(&clock, late);
+        assert_eq!(step.state.command_stale, 0, "fresh again");
+        let run = task.finish(&cfg).unwrap();
+        assert_eq!((run.cycles, run.overruns), (3, 1));
+    }
 }

@@ -9,10 +9,10 @@
 use std::time::Instant;
 
 use super::ports::{CommandMsg, ServoStateMsg};
-use super::rt::Histogram;
 use crate::config::DynamixelConfig;
 use crate::core::command_watchdog::{CommandFreshness, CommandWatchdog};
 use crate::core::dynamixel::xl430 as x;
+use crate::core::histogram::Histogram;
 use crate::core::kinematics::{ServoMap, TendonMm};
 use crate::io::dynamixel::{Bus, BusError, Reply};
 

@@ -3,14 +3,13 @@
 //! endless loop) and is to be killed, so that the crash path restarts it. It also counts the
 //! estimates and capture's frames, for the status line.
 
-use super::ports::{self, EstimateMsg, Frame, IpcNode, Opening, Subscriber};
-use super::{Runtime, RuntimeError};
+use super::ports::{topic, EstimateMsg, Frame, Instance, Opening, Sub};
+use super::{RuntimeError, RuntimeSetup};
 use crate::config::Method;
 
 struct Watched {
     child: &'static str,
-    service: String,
-    sub: Subscriber<EstimateMsg>,
+    sub: Sub<EstimateMsg>,
     /// When its newest estimate arrived (0: none yet).
     last_ns: u64,
     /// Estimates since the last [`HangWatch::take_counts`].
@@ -20,8 +19,7 @@ struct Watched {
 /// Capture's frames by their numbers (the latest-only service may skip some between two looks;
 /// the numbers do not): frames published = newest number - the number at the window's start.
 struct FrameCount {
-    service: String,
-    sub: Subscriber<Frame>,
+    sub: Sub<Frame>,
     /// The capture run and the newest number seen, and the number the window started at.
     epoch: u64,
     newest_seq: u64,
@@ -30,7 +28,7 @@ struct FrameCount {
 
 impl FrameCount {
     fn take_new(&mut self) -> Result<(), RuntimeError> {
-        while let Some(f) = ports::receive(&self.sub, &self.service)? {
+        while let Some(f) = self.sub.receive()? {
             let f = f.payload();
             if f.epoch != self.epoch {
                 // A new capture run numbers from 1: its frames count from its first.
@@ -57,7 +55,7 @@ pub struct Counts {
 }
 
 pub struct HangWatch {
-    _node: IpcNode,
+    _instance: Instance,
     watched: Vec<Watched>,
     /// None when attached to a run without capture.
     frames: Option<FrameCount>,
@@ -70,47 +68,39 @@ pub struct HangWatch {
 impl HangWatch {
     /// The watch of `method`'s estimators; as an observer (`Opening::Existing`) it only counts
     /// what the services that exist carry.
-    pub fn new(rt_cfg: &Runtime, method: Method, opening: Opening) -> Result<Self, RuntimeError> {
-        let node = match opening {
-            Opening::OrCreate => ports::node()?.0,
-            Opening::Existing => ports::observer_node()?,
-        };
+    pub fn new(
+        rt_cfg: &RuntimeSetup,
+        method: Method,
+        opening: Opening,
+    ) -> Result<Self, RuntimeError> {
+        let instance = rt_cfg.reach(opening)?;
         let mut watched = Vec::new();
         for (child, topic, used) in [
-            ("infer-ibvs", "estimate-ibvs", method.uses_ibvs()),
-            ("infer-dlbvs", "estimate-dlbvs", method.uses_dlbvs()),
+            ("infer-ibvs", topic::ESTIMATE_IBVS, method.uses_ibvs()),
+            ("infer-dlbvs", topic::ESTIMATE_DLBVS, method.uses_dlbvs()),
         ] {
             if !used {
                 continue;
             }
-            let service = rt_cfg.service(topic);
-            let Some(factory) = ports::latest_only_as::<EstimateMsg>(&node, &service, opening)?
-            else {
+            let Some(sub) = instance.attach(topic)? else {
                 continue;
             };
-            let sub = ports::subscriber(&factory, &service)?;
             watched.push(Watched {
                 child,
-                service,
                 sub,
                 last_ns: 0,
                 count: 0,
             });
         }
-        let frames_name = rt_cfg.service("frames");
-        let frames = match ports::latest_only_as::<Frame>(&node, &frames_name, opening)? {
-            Some(factory) => Some(FrameCount {
-                sub: ports::subscriber(&factory, &frames_name)?,
-                service: frames_name,
-                epoch: 0,
-                newest_seq: 0,
-                window_start_seq: 0,
-            }),
-            None => None,
-        };
+        let frames = instance.attach(topic::FRAMES)?.map(|sub| FrameCount {
+            sub,
+            epoch: 0,
+            newest_seq: 0,
+            window_start_seq: 0,
+        });
         let s = &rt_cfg.rt.supervisor;
         Ok(Self {
-            _node: node,
+            _instance: instance,
             watched,
             frames,
             hang_after_ns: crate::config::ms_to_ns(s.hang_after_ms),
@@ -131,7 +121,7 @@ impl HangWatch {
             f.take_new()?;
         }
         for w in &mut self.watched {
-            while ports::receive(&w.sub, &w.service)?.is_some() {
+            while w.sub.receive()?.is_some() {
                 w.last_ns = now_ns;
                 w.count += 1;
             }

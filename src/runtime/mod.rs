@@ -1,8 +1,10 @@
 //! The processes of the real-time deployment, the imperative shell around the same core the
-//! lockstep simulator calls: one file per process (`capture`, `infer`, `control`, `plant`), the
-//! supervisor (`hvs run`) and its recorder. Each process opens the services of its instance
-//! ([`ports`], the only user of iceoryx2), runs its loop on the monotonic clock ([`rt`]), and
-//! stops cleanly on SIGINT/SIGTERM.
+//! lockstep simulator calls: one file per process (`capture`, `infer`, `control`, `plant`,
+//! `servo_plant`, `actuate`), the supervisor (`hvs run`) and its recorder. Each process's logic
+//! is a [`task::Task`] (the clock and its inputs passed in, its outputs returned), unit-tested
+//! under a simulated clock; a [`runner`] runs it (periodic, on frames, on the serial line) on
+//! the monotonic clock ([`rt`]) with the services of its instance ([`ports`], the only user of
+//! iceoryx2), and stops it cleanly on SIGINT/SIGTERM.
 
 pub mod actuate;
 pub mod bridge;
@@ -12,20 +14,21 @@ pub mod fault_log;
 mod hang_watch;
 pub mod infer;
 pub mod instance_lock;
-pub mod invariants;
+
 pub mod monitor;
 pub mod monitor_view;
 pub mod plant;
 pub mod ports;
 pub mod process_faults;
-pub mod record;
+
 pub mod recorder;
 pub mod restart;
 pub mod rt;
+pub mod runner;
 pub mod servo_plant;
 pub mod status;
 pub mod supervisor;
-mod telemetry;
+pub mod task;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -33,8 +36,8 @@ use std::time::Duration;
 use self::ports::IpcError;
 use crate::config::{self, Checker, Config, ConfigError, RuntimeConfig};
 use crate::core::features::NotDetected;
+use crate::io::frame_recording::ReplayError;
 use crate::io::model::ModelError;
-use crate::io::replay::ReplayError;
 use crate::io::report::ReportError;
 use crate::io::v4l2::V4l2Error;
 
@@ -139,15 +142,17 @@ pub enum RuntimeError {
     },
 }
 
-/// A loaded runtime configuration with the robot/camera/scene/controller files it names.
+/// What a runtime process is set up from: rt.toml (`rt`), loaded and range-checked, with the
+/// robot, camera, scene and controller files of the folder it names (`config`), cross-checked
+/// (start pose and target within the tendon limits, frames that fit the frame service).
 #[derive(Debug, Clone)]
-pub struct Runtime {
+pub struct RuntimeSetup {
     pub file: PathBuf,
     pub rt: RuntimeConfig,
     pub config: Config,
 }
 
-impl Runtime {
+impl RuntimeSetup {
     pub fn load(file: &Path) -> Result<Self, RuntimeError> {
         let rt: RuntimeConfig = config::load_validated(file)?;
         let dir = file.parent().unwrap_or(Path::new(".")).join(&rt.config_dir);
@@ -176,9 +181,15 @@ impl Runtime {
         })
     }
 
-    /// The service `hvs/<instance>/<topic>` of this instance.
-    pub fn service(&self, topic: &str) -> String {
-        ports::service_name(&self.rt.instance, topic)
+    /// This process's node on the instance's services (after removing dead nodes' resources;
+    /// returns how many there were).
+    pub fn join(&self) -> Result<(ports::Instance, usize), ports::IpcError> {
+        ports::Instance::join(&self.rt.instance, self.rt.telemetry_depth)
+    }
+
+    /// The instance's services as `opening` says (an observer creates nothing).
+    pub fn reach(&self, opening: ports::Opening) -> Result<ports::Instance, ports::IpcError> {
+        ports::Instance::reach(&self.rt.instance, self.rt.telemetry_depth, opening)
     }
 }
 

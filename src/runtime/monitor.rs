@@ -14,7 +14,7 @@ use super::ports::Opening;
 use super::recorder::{Recorder, Recording};
 use super::rt;
 use super::status::StatusClock;
-use super::{Runtime, RuntimeError};
+use super::{RuntimeError, RuntimeSetup};
 use crate::config::Method;
 
 /// How often the monitor looks for the run's services while it waits for them.
@@ -47,7 +47,7 @@ fn run_is_live(instance: &str, recorder: &Recorder) -> bool {
 }
 
 /// Waits up to `wait_s` for the instance's telemetry service and attaches to it.
-fn attach(rt_cfg: &Runtime, wait_s: f64) -> Result<Option<Recorder>, RuntimeError> {
+fn attach(rt_cfg: &RuntimeSetup, wait_s: f64) -> Result<Option<Recorder>, RuntimeError> {
     let t0 = rt::monotonic_ns();
     loop {
         if let Some(r) = Recorder::attach(rt_cfg)? {
@@ -68,7 +68,7 @@ fn attach(rt_cfg: &Runtime, wait_s: f64) -> Result<Option<Recorder>, RuntimeErro
 
 /// Follows the run of `rt_cfg`'s instance until it ends (or SIGINT/SIGTERM), writing to `out`.
 pub fn monitor(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     wait_s: f64,
     display: Display,
     out: &mut dyn Write,
@@ -102,7 +102,7 @@ pub fn monitor(
         recorder.drain(&mut rec)?;
         watch.check(rt::monotonic_ns(), |_| None)?;
         for r in &rec.rows[counted..] {
-            view.count_latency_ns(r.wake_latency_ns);
+            view.count_latency_us(r.wake_latency_us);
         }
         counted = rec.rows.len();
         let now = rt::monotonic_ns();

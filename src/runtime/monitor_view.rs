@@ -36,11 +36,10 @@ impl ViewState {
         self.seconds.push_back(s);
     }
 
-    pub fn count_latency_ns(&mut self, wake_latency_ns: u64) {
-        let us = wake_latency_ns / 1_000;
+    pub fn count_latency_us(&mut self, wake_latency_us: f64) {
         let bin = LATENCY_BINS_US
             .iter()
-            .position(|&hi| us < hi)
+            .position(|&hi| wake_latency_us < hi as f64)
             .unwrap_or(LATENCY_BINS_US.len());
         self.latency_bins[bin] += 1;
     }
@@ -149,8 +148,8 @@ mod tests {
     #[test]
     fn latencies_fall_in_their_bins_and_bars_scale_to_the_fullest() {
         let mut v = ViewState::default();
-        for ns in [500, 9_999, 10_000, 2_000_000, 9_000_000] {
-            v.count_latency_ns(ns);
+        for us in [0.5, 9.999, 10.0, 2_000.0, 9_000.0] {
+            v.count_latency_us(us);
         }
         assert_eq!(v.latency_bins, [2, 1, 0, 0, 0, 1, 1]);
         let lines = histogram_lines(&v.latency_bins, 10);

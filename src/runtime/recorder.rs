@@ -4,13 +4,13 @@
 
 use std::path::Path;
 
-use super::ports::{self, PlantStateMsg, TelemetryMsg, ACTUATION_UNKNOWN};
-use super::{Runtime, RuntimeError, WAKEUP_TIMEOUT};
+use super::ports::{self, topic, PlantStateMsg, TelemetryMsg, ACTUATION_UNKNOWN};
+use super::{RuntimeError, RuntimeSetup, WAKEUP_TIMEOUT};
 use crate::config::Method;
 use crate::core::hybrid::{MethodId, Reason};
-use crate::io::report::runtime::{
-    run_telemetry_row, write_run, RunFiles, RunRecord, RunRow, RUN_TELEMETRY_HEADER,
-};
+use crate::core::telemetry::DecisionRow;
+use crate::io::report::runtime::{write_run, RunFiles, RunRecord};
+use crate::io::telemetry::{self as columns, FaultNames};
 
 /// The journal is flushed this often: a SIGKILLed `hvs run` loses at most the decisions of
 /// the last interval (and those still on their way from control).
@@ -39,7 +39,7 @@ impl Journal {
         let mut file = std::io::BufWriter::new(
             std::fs::File::create(&path).map_err(io("create the journal"))?,
         );
-        writeln!(file, "{RUN_TELEMETRY_HEADER}").map_err(io("write the journal"))?;
+        writeln!(file, "{}", columns::header(columns::RUNTIME)).map_err(io("write the journal"))?;
         Ok(Self {
             file,
             path,
@@ -60,12 +60,11 @@ impl Journal {
             op: "write the journal",
             source,
         };
-        let t_first = rec.rows.first().map_or(0, |r| r.t_ns);
+        let mut text = String::new();
         for r in &rec.rows[self.written..] {
-            self.file
-                .write_all(run_telemetry_row(r, t_first).as_bytes())
-                .map_err(io)?;
+            columns::line(columns::RUNTIME, r, FaultNames::default(), &mut text);
         }
+        self.file.write_all(text.as_bytes()).map_err(io)?;
         self.written = rec.rows.len();
         self.file.flush().map_err(io)?;
         self.last_flush_ns = now_ns.unwrap_or(u64::MAX);
@@ -82,10 +81,12 @@ impl Journal {
 /// state when it arrived.
 #[derive(Debug, Clone)]
 pub struct Recording {
-    pub rows: Vec<RunRow>,
+    pub rows: Vec<DecisionRow>,
+    /// The first decision's time (CLOCK_MONOTONIC ns): the rows' `t_s` count from it.
+    pub first_decision_ns: Option<u64>,
     /// The plant's newest rest pose (mm).
     pub plant_q_mm: [f64; 2],
-    /// Samples missing from the sequence.
+    /// Samples missing from the sequence (a sample that does not decode counts as missing).
     pub lost: u64,
     /// Where the newest control process's rows start (a restarted control numbers from 1).
     pub last_control_first_row: usize,
@@ -95,6 +96,7 @@ impl Recording {
     pub fn new(start_q_mm: [f64; 2]) -> Self {
         Self {
             rows: Vec::new(),
+            first_decision_ns: None,
             plant_q_mm: start_q_mm,
             lost: 0,
             last_control_first_row: 0,
@@ -104,6 +106,17 @@ impl Recording {
     /// Appends one decision (counting the ones missing before it).
     pub fn push(&mut self, m: TelemetryMsg) {
         let last = self.rows.last().map(|r| r.seq);
+        let Some(row) = decision_row(
+            &m,
+            *self.first_decision_ns.get_or_insert(m.t_ns),
+            self.plant_q_mm,
+        ) else {
+            tracing::error!(
+                "run: telemetry sample {} has unknown method or reason codes: not recorded",
+                m.seq
+            );
+            return;
+        };
         if last.is_some_and(|s| m.seq <= s) {
             // A new control process (a restart): its numbers start again.
             self.last_control_first_row = self.rows.len();
@@ -115,10 +128,11 @@ impl Recording {
         self.lost += m.seq.saturating_sub(expected);
         // The sample reports its predecessor's command -> actuator time.
         if let Some(prev) = self.rows.last_mut().filter(|r| r.seq + 1 == m.seq) {
-            prev.actuator_ns =
-                (m.prev_actuator_ns != ACTUATION_UNKNOWN).then_some(m.prev_actuator_ns);
+            if m.prev_actuator_ns != ACTUATION_UNKNOWN && prev.applied.is_some() {
+                prev.command_to_actuator_us = m.prev_actuator_ns as f64 * 1e-3;
+            }
         }
-        self.rows.push(run_row(&m, self.plant_q_mm));
+        self.rows.push(row);
     }
 }
 
@@ -143,134 +157,115 @@ fn reason_of(code: u8) -> Option<Reason> {
     .copied()
 }
 
-/// Decodes one telemetry sample.
-fn run_row(m: &TelemetryMsg, plant_q_mm: [f64; 2]) -> RunRow {
-    RunRow {
+/// `b - a` in microseconds, signed: a clock step between processes shows as a negative stage
+/// rather than vanishing.
+fn us_between(a_ns: u64, b_ns: u64) -> f64 {
+    (i128::from(b_ns) - i128::from(a_ns)) as f64 * 1e-3
+}
+
+/// Decodes one telemetry sample into its row, the run's first decision at `t_first_ns`, the
+/// plant at `plant_q_mm` (None: a code that is no method or reason). An applied decision's
+/// latency is split into its stages (capture, hop, estimate, wait, decide): differences of the
+/// same timestamps, so they add up to capture -> command exactly.
+fn decision_row(m: &TelemetryMsg, t_first_ns: u64, plant_q_mm: [f64; 2]) -> Option<DecisionRow> {
+    let applied = match m.applied {
+        0 => None,
+        code => Some(method_of(code)?),
+    };
+    let mut row = DecisionRow {
         seq: m.seq,
-        t_ns: m.t_ns,
+        t_s: m.t_ns.saturating_sub(t_first_ns) as f64 * 1e-9,
         frame_seq: m.frame_seq,
-        t_capture_ns: m.t_capture_ns,
-        t_published_ns: m.t_published_ns,
-        t_received_ns: m.t_received_ns,
-        t_estimate_done_ns: m.t_estimate_done_ns,
-        t_command_ns: m.t_command_ns,
-        actuator_ns: None,
-        overruns: m.overruns,
-        q_target_mm: m.q_target_mm,
+        q_mm: m.q_before_mm,
         dq_mm: m.dq_mm,
+        q_plant_mm: plant_q_mm,
+        q_rest_mm: plant_q_mm,
         sad: m.sad,
         features_found: m.features_found != 0,
-        preferred: method_of(m.preferred),
-        applied: method_of(m.applied),
-        reason: reason_of(m.reason),
+        preferred: method_of(m.preferred)?,
+        applied,
+        reason: reason_of(m.reason)?,
         total_misses: m.total_misses,
-        wake_latency_ns: m.wake_latency_ns,
-        cycle_time_ns: m.cycle_time_ns,
-        plant_q_mm,
+        overruns: m.overruns,
+        wake_latency_us: m.wake_latency_ns as f64 * 1e-3,
+        cycle_time_us: m.cycle_time_ns as f64 * 1e-3,
         q_measured_mm: m.q_measured_mm,
         servo_holding: m.servo_holding != 0,
+        ..DecisionRow::default()
+    };
+    if applied.is_some() {
+        row.capture_to_decision_ms = m.t_ns.saturating_sub(m.t_capture_ns) as f64 * 1e-6;
+        let t = [
+            m.t_capture_ns,
+            m.t_published_ns,
+            m.t_received_ns,
+            m.t_estimate_done_ns,
+            m.t_ns,
+            m.t_command_ns,
+        ];
+        row.stages_us = [0, 1, 2, 3, 4].map(|k| us_between(t[k], t[k + 1]));
+        row.capture_to_command_us = us_between(t[0], t[5]);
     }
+    Some(row)
 }
 
 /// The recorder's ports: telemetry (queued) and plant state (latest-only), and the wake-up.
 pub struct Recorder {
-    _node: ports::IpcNode,
-    telemetry_name: String,
-    plant_name: String,
-    telemetry_service: ports::PubSub<TelemetryMsg>,
-    telemetry: ports::Subscriber<TelemetryMsg>,
+    instance: ports::Instance,
+    telemetry: ports::Sub<TelemetryMsg>,
     /// None when attached to a run whose plant service is not there.
-    plant: Option<ports::Subscriber<PlantStateMsg>>,
+    plant: Option<ports::Sub<PlantStateMsg>>,
     /// None when attached to a run without the wake-up service (then it polls).
-    wakeup: Option<(ports::EventService, ports::Listener)>,
-    event_name: String,
+    wakeup: Option<ports::Listen>,
 }
 
 impl Recorder {
     /// Opens the services of `rt_cfg`'s instance (after cleaning up dead nodes' resources).
-    pub fn open(rt_cfg: &Runtime) -> Result<Self, RuntimeError> {
-        let (node, cleaned) = ports::node()?;
+    pub fn open(rt_cfg: &RuntimeSetup) -> Result<Self, RuntimeError> {
+        let (instance, cleaned) = rt_cfg.join()?;
         if cleaned > 0 {
             tracing::warn!(
                 "run: removed the resources of {cleaned} dead node(s) of an earlier run"
             );
         }
-        let telemetry_name = rt_cfg.service("telemetry");
-        let plant_name = rt_cfg.service("plant");
-        let telemetry_service =
-            ports::queued::<TelemetryMsg>(&node, &telemetry_name, rt_cfg.rt.telemetry_depth)?;
-        let plant = ports::latest_only::<PlantStateMsg>(&node, &plant_name)?;
-        let events = ports::wakeup(&node, &telemetry_name)?;
-        Self::with(node, rt_cfg, telemetry_service, Some(plant), Some(events))
+        Ok(Self {
+            telemetry: instance.subscriber(topic::TELEMETRY)?,
+            plant: Some(instance.subscriber(topic::PLANT)?),
+            wakeup: Some(instance.listener(topic::TELEMETRY)?),
+            instance,
+        })
     }
 
     /// Attaches to a running instance as one more subscriber, creating nothing and cleaning
     /// nothing up (`hvs monitor`); None while its telemetry service does not exist.
-    pub fn attach(rt_cfg: &Runtime) -> Result<Option<Self>, RuntimeError> {
-        let node = ports::observer_node()?;
-        let telemetry_name = rt_cfg.service("telemetry");
-        let Some(telemetry_service) = ports::existing::<TelemetryMsg>(&node, &telemetry_name)?
-        else {
+    pub fn attach(rt_cfg: &RuntimeSetup) -> Result<Option<Self>, RuntimeError> {
+        let instance = rt_cfg.reach(ports::Opening::Existing)?;
+        let Some(telemetry) = instance.attach(topic::TELEMETRY)? else {
             return Ok(None);
         };
-        let plant = ports::existing::<PlantStateMsg>(&node, &rt_cfg.service("plant"))?;
-        let events = ports::existing_wakeup(&node, &telemetry_name)?;
-        Self::with(node, rt_cfg, telemetry_service, plant, events).map(Some)
-    }
-
-    fn with(
-        node: ports::IpcNode,
-        rt_cfg: &Runtime,
-        telemetry_service: ports::PubSub<TelemetryMsg>,
-        plant: Option<ports::PubSub<PlantStateMsg>>,
-        events: Option<ports::EventService>,
-    ) -> Result<Self, RuntimeError> {
-        let telemetry_name = rt_cfg.service("telemetry");
-        let plant_name = rt_cfg.service("plant");
-        let event_name = ports::wakeup_name(&telemetry_name);
-        let telemetry = ports::subscriber(&telemetry_service, &telemetry_name)?;
-        let plant = match plant {
-            Some(p) => Some(ports::subscriber(&p, &plant_name)?),
-            None => None,
-        };
-        let wakeup = match events {
-            Some(e) => {
-                let listener = ports::listener(&e, &event_name)?;
-                Some((e, listener))
-            }
-            None => None,
-        };
-        Ok(Self {
-            _node: node,
-            telemetry_name,
-            plant_name,
-            telemetry_service,
+        Ok(Some(Self {
             telemetry,
-            plant,
-            wakeup,
-            event_name,
-        })
+            plant: instance.attach(topic::PLANT)?,
+            wakeup: instance.attach_listener(topic::TELEMETRY)?,
+            instance,
+        }))
     }
 
     /// Publishers of telemetry connected now (a control process's telemetry thread).
     pub fn telemetry_publishers(&self) -> usize {
-        ports::publishers(&self.telemetry_service)
+        self.telemetry.publishers()
     }
 
     /// Whether no SIGINT/SIGTERM reached the recorder.
     pub fn keep_running(&self) -> bool {
-        ports::keep_running(&self._node)
+        self.instance.keep_running()
     }
 
     /// Blocks until the control loop's telemetry thread announces samples, or a short timeout
     /// (which bounds how late a crashed child or SIGINT is noticed).
     pub fn wait(&self) -> Result<(), RuntimeError> {
         match &self.wakeup {
-            Some((_, listener)) => Ok(ports::wait_for_event(
-                listener,
-                &self.event_name,
-                WAKEUP_TIMEOUT,
-            )?),
+            Some(listener) => Ok(listener.wait(WAKEUP_TIMEOUT)?),
             None => {
                 std::thread::sleep(WAKEUP_TIMEOUT);
                 Ok(())
@@ -281,11 +276,11 @@ impl Recorder {
     /// Takes everything that arrived into `rec`.
     pub fn drain(&self, rec: &mut Recording) -> Result<(), RuntimeError> {
         if let Some(plant) = &self.plant {
-            while let Some(s) = ports::receive(plant, &self.plant_name)? {
+            if let Some(s) = plant.newest()? {
                 rec.plant_q_mm = s.q_rest_mm;
             }
         }
-        while let Some(s) = ports::receive(&self.telemetry, &self.telemetry_name)? {
+        while let Some(s) = self.telemetry.receive()? {
             rec.push(*s.payload());
         }
         Ok(())
@@ -309,7 +304,7 @@ pub struct RunEnd {
 }
 
 pub fn finish(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     method: Method,
     rec: &Recording,
     end: RunEnd,
@@ -322,6 +317,7 @@ pub fn finish(
         target_q_mm: rt_cfg.rt.target_q_mm,
         metrics: &rt_cfg.config.controller.metrics,
         rows: &rec.rows,
+        first_decision_ns: rec.first_decision_ns,
         final_plant_q_mm: rec.plant_q_mm,
         telemetry_lost: rec.lost,
         estimator_restarts: end.estimator_restarts,
@@ -333,7 +329,7 @@ pub fn finish(
             .process_fault_events
             .iter()
             .map(|(a, b, name)| {
-                let first = rec.rows.first().map_or(*a, |r| r.t_ns) as f64;
+                let first = rec.first_decision_ns.unwrap_or(*a) as f64;
                 (
                     (*a as f64 - first) * 1e-9,
                     (*b as f64 - first) * 1e-9,
@@ -346,4 +342,78 @@ pub fn finish(
         control_timing_path,
     };
     Ok(write_run(&files, out)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(t0: u64, applied: u8) -> TelemetryMsg {
+        TelemetryMsg {
+            seq: 1,
+            t_ns: t0 + 20_000_000,
+            frame_seq: 1,
+            t_capture_ns: t0,
+            t_published_ns: t0 + 3_000_000,
+            t_received_ns: t0 + 3_050_000,
+            t_estimate_done_ns: t0 + 9_000_000,
+            t_command_ns: t0 + 20_004_000,
+            prev_actuator_ns: ACTUATION_UNKNOWN,
+            overruns: 0,
+            q_before_mm: [0.5, -0.5],
+            dq_mm: [0.1, 0.0],
+            sad: 0.1,
+            total_misses: 0,
+            wake_latency_ns: 2_000,
+            cycle_time_ns: 4_000,
+            q_measured_mm: [f64::NAN; 2],
+            features_found: 1,
+            preferred: 1,
+            applied,
+            reason: 0,
+            servo_holding: 0,
+            _reserved: [0; 3],
+        }
+    }
+
+    #[test]
+    fn the_stages_of_a_decision_add_up_to_its_capture_to_command_time() {
+        let s = decision_row(&sample(5_000_000_000, 1), 5_000_000_000, [0.0; 2]).unwrap();
+        assert_eq!(s.stages_us, [3000.0, 50.0, 5950.0, 11000.0, 4.0]);
+        assert_eq!(s.stages_us.iter().sum::<f64>(), s.capture_to_command_us);
+        assert_eq!((s.t_s, s.capture_to_decision_ms), (0.02, 20.0));
+        assert_eq!((s.wake_latency_us, s.cycle_time_us), (2.0, 4.0));
+        let hold = decision_row(&sample(0, 0), 0, [0.0; 2]).unwrap();
+        assert!(
+            hold.stages_us.iter().all(|v| v.is_nan()),
+            "a hold has no stages"
+        );
+        let mut bad = sample(0, 1);
+        bad.reason = 9;
+        assert!(
+            decision_row(&bad, 0, [0.0; 2]).is_none(),
+            "an unknown reason code"
+        );
+    }
+
+    #[test]
+    fn the_next_sample_reports_command_to_actuator_and_gaps_count_as_lost() {
+        let mut rec = Recording::new([0.0; 2]);
+        rec.push(sample(0, 1));
+        let mut next = sample(33_000_000, 1);
+        next.seq = 2;
+        next.prev_actuator_ns = 700_000;
+        rec.push(next);
+        assert_eq!(rec.rows[0].command_to_actuator_us, 700.0);
+        assert!(rec.rows[1].command_to_actuator_us.is_nan());
+        assert!((rec.rows[1].t_s - 0.033).abs() < 1e-12);
+        let mut later = sample(66_000_000, 1);
+        later.seq = 5;
+        rec.push(later);
+        assert_eq!(rec.lost, 2);
+        let mut restarted = sample(99_000_000, 1);
+        restarted.seq = 1;
+        rec.push(restarted);
+        assert_eq!((rec.lost, rec.last_control_first_row), (2, 3));
+    }
 }

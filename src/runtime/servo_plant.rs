@@ -12,9 +12,11 @@ use std::time::Duration;
 
 use super::fault_log::FaultLog;
 use super::plant::PlantReport;
-use super::ports::{self, PlantStateMsg};
+use super::ports::{topic, PlantStateMsg};
 use super::rt::{self, Periodic};
-use super::{Runtime, RuntimeError};
+use super::runner::{self, LineWait};
+use super::task::{Clock, Monotonic, Task};
+use super::{RuntimeError, RuntimeSetup};
 use crate::config::period_ns;
 use crate::core::dynamixel::emulator::{Servo, ServoBus};
 use crate::core::dynamixel::faults::{Fault, FaultKind, FaultPlan};
@@ -74,7 +76,7 @@ impl Framer {
 }
 
 /// The servos at the start pose (ticks through the spool mapping).
-fn start_bus(rt_cfg: &Runtime, map: &ServoMap) -> Result<ServoBus, RuntimeError> {
+fn start_bus(rt_cfg: &RuntimeSetup, map: &ServoMap) -> Result<ServoBus, RuntimeError> {
     let start = TendonMm::from(rt_cfg.rt.plant.start_q_mm);
     let ticks = map
         .to_ticks(&start)
@@ -100,132 +102,211 @@ fn tendons_of(bus: &ServoBus, ids: &[u8; 4], map: &ServoMap) -> TendonMm {
     map.from_ticks(&ticks)
 }
 
-/// Runs the emulated bus and the plant for `max_cycles` plant cycles (or until SIGINT/SIGTERM);
-/// returns the cycles run.
-pub fn plant_serial(
-    rt_cfg: &Runtime,
-    device: Option<&Path>,
-    faults: Vec<Fault>,
-    max_cycles: Option<u64>,
-) -> Result<PlantReport, RuntimeError> {
-    let mut plan = FaultPlan::new(
-        rt_cfg
-            .rt
-            .dynamixel
-            .faults()
-            .into_iter()
-            .chain(faults)
-            .collect(),
-    );
-    let cfg = &rt_cfg.config;
-    let robot = Tdcr::from(&cfg.robot);
-    let map = ServoMap::from(&cfg.robot);
-    let d = &rt_cfg.rt.dynamixel;
-    let line = match device {
-        None => SerialLine::pty()?,
-        Some(path) => SerialLine::device(path, d.baud)?,
-    };
-    let mut bus = start_bus(rt_cfg, &map)?;
-    let (node, _) = ports::node()?;
-    let state_name = rt_cfg.service("plant");
-    let publ = ports::publisher(
-        &ports::latest_only::<PlantStateMsg>(&node, &state_name)?,
-        &state_name,
-    )?;
-    // Announced once the servos answer: the servo bridge is started on this line and pings
-    // them at once.
-    println!("serial bus: {}", line.path().display());
-    let _ = std::io::stdout().flush();
-    let pc = &rt_cfg.rt.plant;
-    let mut disturbances = LockstepPlant::new(
-        pc.actuator_noise_sigma_mm,
-        &pc.impacts_by_cycle(),
-        robot.tendon_limit_mm,
-        pc.noise_seed,
-    );
-    let t0 = rt::monotonic_ns();
-    let mut clock = Periodic::new(t0, period_ns(pc.rate_hz));
-    let mut framer = Framer::default();
-    let mut due: VecDeque<(u64, Vec<u8>)> = VecDeque::new();
-    let mut last_fault_ns = None;
-    let mut wire_free_ns = 0u64;
-    let mut chunk = [0u8; 512];
-    let mut out = [0u8; 2048];
-    let mut cycles = 0u64;
-    while ports::keep_running(&node) && max_cycles.is_none_or(|n| cycles < n) {
-        let now = rt::monotonic_ns();
-        while due.front().is_some_and(|(t, _)| *t <= now) {
-            let (_, bytes) = due.pop_front().expect("checked");
-            line.write_all(&bytes)?;
+/// The emulated servos and the simulated TDCR behind them as a task: each activation takes the
+/// bytes that came on the line, answers the packets among them as the servos would (each reply
+/// due after the request's and its own wire time and the servo's Return Delay Time), and every
+/// plant period moves the servos and gives the pose to publish.
+pub struct ServoPlantTask {
+    bus: ServoBus,
+    map: ServoMap,
+    ids: [u8; 4],
+    baud: u32,
+    plan: FaultPlan,
+    disturbances: LockstepPlant,
+    /// The emulator's time origin (its servos' clock) and the plant's schedule.
+    t0_ns: u64,
+    schedule: Periodic,
+    framer: Framer,
+    /// Replies waiting for their time on the wire, in time order.
+    due: VecDeque<(u64, Vec<u8>)>,
+    /// When the half-duplex wire is free again.
+    wire_free_ns: u64,
+    last_fault_ns: Option<u64>,
+    cycles: u64,
+    out: [u8; 2048],
+}
+
+/// What one activation gives: bytes due on the line now, the pose to publish if a plant period
+/// passed, and when the next work is due if no byte comes.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LineStep {
+    pub write: Vec<Vec<u8>>,
+    pub state: Option<PlantStateMsg>,
+    pub next_due_ns: u64,
+}
+
+impl ServoPlantTask {
+    /// The servos at the start pose, rt.toml's emulator faults and `faults` planned; the plant's
+    /// first period ends one period after `t0_ns`.
+    pub fn new(
+        rt_cfg: &RuntimeSetup,
+        faults: Vec<Fault>,
+        t0_ns: u64,
+    ) -> Result<Self, RuntimeError> {
+        let d = &rt_cfg.rt.dynamixel;
+        let plan = FaultPlan::new(d.faults().into_iter().chain(faults).collect());
+        let robot = Tdcr::from(&rt_cfg.config.robot);
+        let map = ServoMap::from(&rt_cfg.config.robot);
+        let pc = &rt_cfg.rt.plant;
+        Ok(Self {
+            bus: start_bus(rt_cfg, &map)?,
+            map,
+            ids: d.ids,
+            baud: d.baud,
+            plan,
+            disturbances: LockstepPlant::new(
+                pc.actuator_noise_sigma_mm,
+                &pc.impacts_by_cycle(),
+                robot.tendon_limit_mm,
+                pc.noise_seed,
+            ),
+            t0_ns,
+            schedule: Periodic::new(t0_ns, period_ns(pc.rate_hz)),
+            framer: Framer::default(),
+            due: VecDeque::new(),
+            wire_free_ns: 0,
+            last_fault_ns: None,
+            cycles: 0,
+            out: [0; 2048],
+        })
+    }
+
+    /// Answers one packet received at `received_ns`: the replies go into the queue at their
+    /// times on the wire, with the plan's faults applied.
+    fn answer(&mut self, packet: &[u8], received_ns: u64) {
+        if self.plan.on_packet() {
+            self.last_fault_ns = Some(received_ns);
+            return; // disconnected: no servo hears it
         }
-        if now >= clock.next_ns() {
-            bus.advance(now - t0);
-            let cycle = u32::try_from(cycles + 1).unwrap_or(u32::MAX);
-            let pose = disturbances.pose(&tendons_of(&bus, &d.ids, &map), cycle);
-            let state = PlantStateMsg {
+        let replies = self
+            .bus
+            .handle(packet, received_ns - self.t0_ns, &mut self.out);
+        // The wire is one half-duplex line: the request's own wire time once it is free (after
+        // earlier requests and replies), then each reply after its servo's delay.
+        let mut t = self.wire_free_ns.max(received_ns) + wire_ns(packet.len(), self.baud);
+        for r in &replies {
+            t += u64::from(r.delay_us) * 1_000 + wire_ns(r.len, self.baud);
+            let mut bytes = self.out[r.start..r.start + r.len].to_vec();
+            let fault = self.plan.on_reply(r.id);
+            if fault.is_some() {
+                self.last_fault_ns = Some(received_ns);
+            }
+            match fault {
+                None => {}
+                // (on_reply never answers Disconnect: a cut bus was handled above)
+                Some(FaultKind::Drop | FaultKind::Disconnect) => continue,
+                Some(FaultKind::Crc) => *bytes.last_mut().expect("a packet") ^= 0xA5,
+                Some(FaultKind::Delay) => {
+                    self.due.push_back((t + FAULT_DELAY_NS, bytes));
+                    continue;
+                }
+                Some(FaultKind::HardwareError) => {
+                    if let Some(s) = self.bus.servo_mut(r.id) {
+                        s.raise_hardware_error(HardwareError::OVERLOAD);
+                    }
+                }
+            }
+            self.due.push_back((t, bytes));
+        }
+        self.wire_free_ns = t;
+        // A delayed reply may now be due after later ones: keep the queue in time order.
+        self.due.make_contiguous().sort_by_key(|(t, _)| *t);
+    }
+
+    /// What the emulated line and servos did.
+    pub fn report(&self) -> PlantReport {
+        if !self.plan.injected.is_empty() {
+            tracing::info!("plant --serial: faults injected {:?}", self.plan.injected);
+        }
+        let mut log = FaultLog::new("plant");
+        log.last_hit_ns = self.last_fault_ns;
+        for (kind, n) in &self.plan.injected {
+            log.injected.insert(format!("serial {kind}"), u64::from(*n));
+        }
+        PlantReport {
+            cycles: self.cycles,
+            log,
+        }
+    }
+}
+
+impl Task for ServoPlantTask {
+    /// The bytes that came on the line since the last activation (maybe none).
+    type Input<'i> = &'i [u8];
+    type Output = LineStep;
+
+    fn process(&mut self, clock: &impl Clock, bytes: &[u8]) -> LineStep {
+        let now = clock.now_ns();
+        self.framer.push(bytes);
+        while let Some(packet) = self.framer.next_packet() {
+            self.answer(&packet, now);
+        }
+        let mut step = LineStep::default();
+        while self.due.front().is_some_and(|(t, _)| *t <= now) {
+            let (_, reply) = self.due.pop_front().expect("checked");
+            step.write.push(reply);
+        }
+        if now >= self.schedule.next_ns() {
+            self.bus.advance(now - self.t0_ns);
+            self.cycles += 1;
+            let cycle = u32::try_from(self.cycles).unwrap_or(u32::MAX);
+            let pose = self
+                .disturbances
+                .pose(&tendons_of(&self.bus, &self.ids, &self.map), cycle);
+            step.state = Some(PlantStateMsg {
                 t_ns: now,
                 q_mm: pose.q_mm.into(),
                 q_rest_mm: pose.q_rest_mm.into(),
                 ..PlantStateMsg::default()
-            };
-            ports::send(&publ, state, &state_name)?;
-            cycles += 1;
-            clock.advance(now);
+            });
+            self.schedule.advance(now);
         }
-        let next = due
-            .front()
-            .map_or(clock.next_ns(), |(t, _)| (*t).min(clock.next_ns()));
-        let wait = Duration::from_nanos(next.saturating_sub(now)).min(IDLE_WAIT);
-        let n = line.read(&mut chunk, wait)?;
-        framer.push(&chunk[..n]);
-        let received = rt::monotonic_ns();
-        while let Some(packet) = framer.next_packet() {
-            if plan.on_packet() {
-                last_fault_ns = Some(received);
-                continue; // disconnected: no servo hears it
+        step.next_due_ns = self.due.front().map_or(self.schedule.next_ns(), |(t, _)| {
+            (*t).min(self.schedule.next_ns())
+        });
+        step
+    }
+}
+
+/// Runs the emulated bus and the plant for `max_cycles` plant cycles (or until SIGINT/SIGTERM);
+/// returns the cycles run.
+pub fn plant_serial(
+    rt_cfg: &RuntimeSetup,
+    device: Option<&Path>,
+    faults: Vec<Fault>,
+    max_cycles: Option<u64>,
+) -> Result<PlantReport, RuntimeError> {
+    let line = match device {
+        None => SerialLine::pty()?,
+        Some(path) => SerialLine::device(path, rt_cfg.rt.dynamixel.baud)?,
+    };
+    let mut task = ServoPlantTask::new(rt_cfg, faults, rt::monotonic_ns())?;
+    let (ports, _) = rt_cfg.join()?;
+    let publ = ports.publisher(topic::PLANT)?;
+    // Announced once the servos answer: the servo bridge is started on this line and pings
+    // them at once.
+    println!("serial bus: {}", line.path().display());
+    let _ = std::io::stdout().flush();
+    runner::on_line(
+        IDLE_WAIT,
+        max_cycles,
+        |buf, wait| Ok::<_, RuntimeError>(line.read(buf, wait)?),
+        |bytes| {
+            let step = task.process(&Monotonic, bytes);
+            for reply in &step.write {
+                line.write_all(reply)?;
             }
-            let replies = bus.handle(&packet, received - t0, &mut out);
-            // The wire is one half-duplex line: the request's own wire time once it is free
-            // (after earlier requests and replies), then each reply after its servo's delay.
-            let mut t = wire_free_ns.max(received) + wire_ns(packet.len(), d.baud);
-            for r in &replies {
-                t += u64::from(r.delay_us) * 1_000 + wire_ns(r.len, d.baud);
-                let mut bytes = out[r.start..r.start + r.len].to_vec();
-                let fault = plan.on_reply(r.id);
-                if fault.is_some() {
-                    last_fault_ns = Some(received);
-                }
-                match fault {
-                    None => {}
-                    // (on_reply never answers Disconnect: a cut bus was handled above)
-                    Some(FaultKind::Drop | FaultKind::Disconnect) => continue,
-                    Some(FaultKind::Crc) => *bytes.last_mut().expect("a packet") ^= 0xA5,
-                    Some(FaultKind::Delay) => {
-                        due.push_back((t + FAULT_DELAY_NS, bytes));
-                        continue;
-                    }
-                    Some(FaultKind::HardwareError) => {
-                        if let Some(s) = bus.servo_mut(r.id) {
-                            s.raise_hardware_error(HardwareError::OVERLOAD);
-                        }
-                    }
-                }
-                due.push_back((t, bytes));
+            let counted = u64::from(step.state.is_some());
+            if let Some(state) = step.state {
+                publ.send(state)?;
             }
-            wire_free_ns = t;
-            // A delayed reply may now be due after later ones: keep the queue in time order.
-            due.make_contiguous().sort_by_key(|(t, _)| *t);
-        }
-    }
-    if !plan.injected.is_empty() {
-        tracing::info!("plant --serial: faults injected {:?}", plan.injected);
-    }
-    let mut log = FaultLog::new("plant");
-    log.last_hit_ns = last_fault_ns;
-    for (kind, n) in &plan.injected {
-        log.injected.insert(format!("serial {kind}"), u64::from(*n));
-    }
-    Ok(PlantReport { cycles, log })
+            Ok(LineWait {
+                counted,
+                next_due_ns: step.next_due_ns,
+            })
+        },
+    )?;
+    Ok(task.report())
 }
 
 #[cfg(test)]
@@ -250,6 +331,77 @@ mod tests {
         f.push(&[0xFF, 0xFF, 0xFD, 0x00, 0x01, 0xFF, 0xFF]);
         f.push(&ping);
         assert_eq!(f.next_packet().as_deref(), Some(&ping[..]));
+    }
+
+    fn rt_cfg() -> RuntimeSetup {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config");
+        RuntimeSetup::load(&dir.join("rt-dynamixel.toml")).expect("rt-dynamixel.toml loads")
+    }
+
+    fn ping(id: u8) -> Vec<u8> {
+        let mut p = [0u8; 10];
+        let n = crate::core::dynamixel::protocol::ping(&mut p, id).unwrap();
+        p[..n].to_vec()
+    }
+
+    #[test]
+    fn a_reply_is_due_after_the_wire_times_and_the_servos_delay_and_a_fault_drops_it() {
+        use crate::core::dynamixel::protocol::decode;
+        use crate::runtime::task::SimClock;
+        let cfg = rt_cfg();
+        let baud = cfg.rt.dynamixel.baud;
+        let drop_second: Fault = "drop@2:0+1".parse().unwrap();
+        let mut task = ServoPlantTask::new(&cfg, vec![drop_second], 0).unwrap();
+        let clock = SimClock::at(100_000);
+        let step = task.process(&clock, &ping(1));
+        assert!(
+            step.write.is_empty(),
+            "nothing is due the moment the ping arrives"
+        );
+        // The ping's wire time, the servo's Return Delay Time (factory 500 us), the reply's.
+        let reply_len = 14;
+        let due = 100_000 + wire_ns(10, baud) + 500_000 + wire_ns(reply_len, baud);
+        assert_eq!(step.next_due_ns, due);
+        clock.set(due - 1);
+        assert!(task.process(&clock, &[]).write.is_empty());
+        clock.set(due);
+        let step = task.process(&clock, &[]);
+        assert_eq!(step.write.len(), 1);
+        let mut params = [0u8; 8];
+        let status = decode(&step.write[0], &mut params).expect("a status packet");
+        assert_eq!((status.id, status.instruction), (1, 0x55));
+        // The error byte (none), then the model number: an XL430-W250.
+        assert_eq!(params[0], 0);
+        assert_eq!(u16::from_le_bytes([params[1], params[2]]), 1060);
+        // Servo 2's first reply is dropped by the plan: nothing ever comes.
+        let asked = clock.peek();
+        task.process(&clock, &ping(2));
+        clock.set(asked + 10_000_000);
+        assert!(task.process(&clock, &[]).write.is_empty());
+        assert_eq!(task.report().log.injected["serial drop"], 1);
+    }
+
+    #[test]
+    fn each_plant_period_publishes_the_pose_the_servos_give() {
+        use crate::runtime::task::SimClock;
+        let cfg = rt_cfg();
+        let period = period_ns(cfg.rt.plant.rate_hz);
+        let mut task = ServoPlantTask::new(&cfg, Vec::new(), 0).unwrap();
+        let clock = SimClock::at(period / 2);
+        let early = task.process(&clock, &[]);
+        assert_eq!((early.state, early.next_due_ns), (None, period));
+        clock.set(period);
+        let state = task
+            .process(&clock, &[])
+            .state
+            .expect("a plant period passed");
+        assert_eq!(state.t_ns, period);
+        let start = cfg.rt.plant.start_q_mm;
+        // Within a tick of the start pose (the servos start there; 4096 ticks a turn).
+        for (q, s) in state.q_rest_mm.iter().zip(start) {
+            assert!((q - s).abs() < 0.02, "{state:?}");
+        }
+        assert_eq!(task.report().cycles, 1);
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use super::hang_watch::Counts;
 use crate::core::hybrid::{MethodId, Reason};
-use crate::io::report::runtime::RunRow;
+use crate::core::telemetry::DecisionRow;
 
 /// What one status line is made of.
 #[derive(Debug, Clone, Copy)]
@@ -11,10 +11,10 @@ pub struct StatusInputs<'a> {
     /// Seconds since the run started.
     pub elapsed_s: f64,
     /// The decisions of the last window.
-    pub window: &'a [RunRow],
+    pub window: &'a [DecisionRow],
     pub window_s: f64,
     /// The newest decision of the run (None: none yet).
-    pub newest: Option<&'a RunRow>,
+    pub newest: Option<&'a DecisionRow>,
     pub target_q_mm: [f64; 2],
     pub plant_q_mm: [f64; 2],
     pub completion_tolerance_mm: f64,
@@ -23,8 +23,8 @@ pub struct StatusInputs<'a> {
 }
 
 /// The controller's state as a word (waiting, servoing, fallback, holding, safe stop, converged).
-pub fn state(newest: Option<&RunRow>, error_mm: f64, tolerance_mm: f64) -> &'static str {
-    match newest.and_then(|r| r.reason) {
+pub fn state(newest: Option<&DecisionRow>, error_mm: f64, tolerance_mm: f64) -> &'static str {
+    match newest.map(|r| r.reason) {
         None => "waiting",
         Some(Reason::Stop) => "safe stop",
         Some(Reason::Hold) => "holding",
@@ -43,9 +43,9 @@ fn method_name(m: Option<MethodId>) -> &'static str {
 }
 
 /// The p-quantile (nearest rank) of sorted values.
-fn quantile(sorted: &[u64], p: f64) -> u64 {
+fn quantile(sorted: &[f64], p: f64) -> f64 {
     if sorted.is_empty() {
-        return 0;
+        return 0.0;
     }
     let rank = ((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
     sorted[rank - 1]
@@ -61,8 +61,8 @@ pub fn error_mm(plant_q_mm: [f64; 2], target_q_mm: [f64; 2]) -> f64 {
 /// One status line.
 pub fn status_line(s: &StatusInputs<'_>) -> String {
     let error_mm = error_mm(s.plant_q_mm, s.target_q_mm);
-    let mut wake_ns: Vec<u64> = s.window.iter().map(|r| r.wake_latency_ns).collect();
-    wake_ns.sort_unstable();
+    let mut wake_us: Vec<f64> = s.window.iter().map(|r| r.wake_latency_us).collect();
+    wake_us.sort_by(f64::total_cmp);
     let mut applied_frames: Vec<u64> = s
         .window
         .iter()
@@ -85,9 +85,9 @@ pub fn status_line(s: &StatusInputs<'_>) -> String {
         method_name(newest.and_then(|r| r.applied)),
         newest.map_or(f64::NAN, |r| r.sad),
         error_mm,
-        quantile(&wake_ns, 0.5) as f64 * 1e-3,
-        quantile(&wake_ns, 0.99) as f64 * 1e-3,
-        wake_ns.last().copied().unwrap_or(0) as f64 * 1e-3,
+        quantile(&wake_us, 0.5),
+        quantile(&wake_us, 0.99),
+        wake_us.last().copied().unwrap_or(0.0),
         newest.map_or(0, |r| r.overruns),
         newest.map_or(0, |r| r.total_misses),
         per_s(s.counts.frames as usize),
@@ -111,7 +111,7 @@ pub struct StatusClock {
 }
 
 impl StatusClock {
-    pub fn new(t0_ns: u64, rt_cfg: &super::Runtime) -> Self {
+    pub fn new(t0_ns: u64, rt_cfg: &super::RuntimeSetup) -> Self {
         let every_ns = (rt_cfg.rt.supervisor.status_every_s * 1e9) as u64;
         Self {
             t0_ns,
@@ -156,36 +156,29 @@ impl StatusClock {
 mod tests {
     use super::*;
 
-    fn row(seq: u64, frame_seq: u64, reason: Reason, wake_ns: u64) -> RunRow {
-        RunRow {
+    fn row(seq: u64, frame_seq: u64, reason: Reason, wake_ns: u64) -> DecisionRow {
+        DecisionRow {
             seq,
-            t_ns: seq * 33_000_000,
+            t_s: seq as f64 * 0.033,
             frame_seq,
-            t_capture_ns: 0,
-            t_published_ns: 0,
-            t_received_ns: 0,
-            t_estimate_done_ns: 0,
-            t_command_ns: 0,
-            actuator_ns: None,
             overruns: 3,
-            q_target_mm: [0.0; 2],
-            dq_mm: [0.0; 2],
+            q_mm: [0.0; 2],
             sad: 0.25,
             features_found: true,
-            preferred: Some(MethodId::Ibvs),
+            preferred: MethodId::Ibvs,
             applied: Some(MethodId::Ibvs),
-            reason: Some(reason),
+            reason,
             total_misses: 2,
-            wake_latency_ns: wake_ns,
-            cycle_time_ns: 0,
-            plant_q_mm: [0.0; 2],
-            q_measured_mm: [f64::NAN; 2],
-            servo_holding: false,
+            wake_latency_us: wake_ns as f64 * 1e-3,
+            cycle_time_us: 0.0,
+            q_plant_mm: [0.0; 2],
+            q_rest_mm: [0.0; 2],
+            ..DecisionRow::default()
         }
     }
 
     fn inputs<'a>(
-        rows: &'a [RunRow],
+        rows: &'a [DecisionRow],
         plant_q_mm: [f64; 2],
         counts: &'a Counts,
     ) -> StatusInputs<'a> {
@@ -215,7 +208,7 @@ mod tests {
     #[test]
     fn a_line_has_the_window_rates_and_wake_up_quantiles() {
         // 30 decisions applying 15 frames (each decided twice) in 1 s; wake-ups 1..=30 us.
-        let rows: Vec<RunRow> = (1..=30)
+        let rows: Vec<DecisionRow> = (1..=30)
             .map(|i| row(i, i.div_ceil(2), Reason::Preferred, i * 1000))
             .collect();
         let counts = Counts {

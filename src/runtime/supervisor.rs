@@ -14,7 +14,7 @@ use super::recorder::{self, Recorder, Recording};
 use super::restart::{Backoff, RestartPolicy, Verdict};
 use super::rt;
 use super::status::StatusClock;
-use super::{Runtime, RuntimeError};
+use super::{RuntimeError, RuntimeSetup};
 use crate::config::{Actuator, Method};
 use crate::io::report::runtime::RunRecord;
 
@@ -190,7 +190,7 @@ fn stop_load(load: &mut Option<Process>) {
 }
 
 /// The arguments of subcommand `sub` of this instance, then `extra`.
-fn base_args(rt_cfg: &Runtime, sub: &str, extra: &[&str]) -> Vec<String> {
+fn base_args(rt_cfg: &RuntimeSetup, sub: &str, extra: &[&str]) -> Vec<String> {
     let mut v = vec![
         sub.to_string(),
         "--config".to_string(),
@@ -205,7 +205,7 @@ fn base_args(rt_cfg: &Runtime, sub: &str, extra: &[&str]) -> Vec<String> {
 /// The command lines of the processes `method` needs besides the actuator side: (name,
 /// arguments, restart when it dies).
 fn process_specs(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     method: Method,
     out: &Path,
     timing_path: &Path,
@@ -303,7 +303,7 @@ fn check_children(
 }
 
 /// rt.toml's `[supervisor]` in nanoseconds.
-fn restart_policy(rt_cfg: &Runtime) -> RestartPolicy {
+fn restart_policy(rt_cfg: &RuntimeSetup) -> RestartPolicy {
     let s = &rt_cfg.rt.supervisor;
     RestartPolicy {
         delay_ns: crate::config::ms_to_ns(s.restart_delay_ms),
@@ -316,7 +316,7 @@ fn restart_policy(rt_cfg: &Runtime) -> RestartPolicy {
 /// The actuator side: the simulated plant, or the servo bus (the emulator behind a pty unless
 /// rt.toml names a port, and `hvs actuate` on it).
 fn start_actuator(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     exe: &Path,
     bus_timing_path: &Path,
     fault_log: &Path,
@@ -396,7 +396,7 @@ fn stop_all(children: &mut [Child]) {
 /// Runs `method` for `duration_s` and writes telemetry.csv, summary.json and plot.png into
 /// `out`.
 pub fn run(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     method: Method,
     duration_s: f64,
     out: &Path,
@@ -407,7 +407,7 @@ pub fn run(
 /// [`run`], with the control process recording its task's inputs and outputs into
 /// `record/control-N` (`hvs run --record`, `hvs replay`).
 pub fn run_recording(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     method: Method,
     duration_s: f64,
     out: &Path,

@@ -11,6 +11,8 @@
 //! when the preferred one is unusable or modelled late, which gives the same decisions as
 //! computing both.
 
+use std::borrow::Cow;
+
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -20,12 +22,13 @@ use crate::core::control::{ControlTask, ControlTiming, Decided};
 use crate::core::estimators::{Computed, Estimators};
 use crate::core::features::NotDetected;
 use crate::core::frame_faults::{FrameFaults, PlannedFault};
-use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId, Policy, Reason, Rejection};
+use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId, Policy, Rejection};
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::plant::{Impact, LockstepPlant};
 use crate::core::render::{
     add_sensor_noise, apply_occluders, light_at, Light, LightSwitch, Occluder, Renderer,
 };
+use crate::core::telemetry::DecisionRow;
 use crate::io::model::{load_estimators, ModelError};
 use crate::sim::runs::{run_seed, RunSpec};
 
@@ -34,55 +37,11 @@ const SIM_EPOCH: u64 = 1;
 /// Mixed into a run's seed for its frame faults' stream.
 const FRAME_FAULT_STREAM: u64 = 0x6661_756c_7473;
 
-/// One telemetry row: everything deterministic about one decision of the control task.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TelemetryRow {
-    /// 1-based iteration (frame) number.
-    pub iteration: u32,
-    /// Simulated capture time of the frame (the decision time when no frame was decided).
-    pub t_s: f64,
-    /// The frame decided (0: a deadline passed without any estimate of a new frame).
-    pub frame_seq: u64,
-    /// Commanded setpoint before the decision.
-    pub q_mm: [f64; 2],
-    /// Where the robot really was (setpoint + impacts + actuator noise): the rendered pose.
-    pub q_plant_mm: [f64; 2],
-    /// The same without the actuator noise (setpoint + impacts): where it rests. Not in
-    /// telemetry.csv (the fault matrix's settling time uses it).
-    pub q_rest_mm: [f64; 2],
-    /// Step applied by the decision (zero when holding).
-    pub dq_mm: [f64; 2],
-    pub sad: f64,
-    pub features_found: bool,
-    /// RMS feature error (px) when IBVS ran on found features, NaN otherwise.
-    pub feature_error_px: f64,
-    /// Point-light intensity of the frame (lighting changes).
-    pub light_intensity: f64,
-    /// Whether an occluder covered part of the frame.
-    pub occluded: bool,
-    /// Algorithm 1's choice (or the only method).
-    pub preferred: MethodId,
-    /// The method whose estimate was applied; None when holding.
-    pub applied: Option<MethodId>,
-    pub reason: Reason,
-    /// Why the preferred estimate was not used (empty when it was).
-    pub detail: &'static str,
-    /// The fault plan's faults that hit the decided frame, or the newest one when none was
-    /// decided (bit k: the plan's fault k).
-    pub faults: u16,
-}
-
 /// A decision of the simulated control task: its telemetry and the setpoint it left.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SimDecision {
-    pub row: TelemetryRow,
+    pub row: DecisionRow,
     pub setpoint_after_mm: TendonMm,
-}
-
-impl TelemetryRow {
-    pub fn applied_name(&self) -> &'static str {
-        self.applied.map_or("none", MethodId::name)
-    }
 }
 
 /// Errors that prevent a simulation from starting.
@@ -484,7 +443,7 @@ impl LockstepRun<'_> {
     }
 
     /// The telemetry of one decision, from the record of the frame it decided.
-    fn row(&mut self, decided: &Decided, now_ns: u64) -> TelemetryRow {
+    fn row(&mut self, decided: &Decided, now_ns: u64) -> DecisionRow {
         let d = &decided.decision;
         // The frame by its capture time (its sequence number may be a faulted one).
         let frame = decided.frame.and_then(|key| {
@@ -511,7 +470,7 @@ impl LockstepRun<'_> {
             Some(Rejection::Invalid) => f.detail[d.preferred.slot()],
             Some(r) => r.name(),
         };
-        TelemetryRow {
+        DecisionRow {
             iteration: f.iteration,
             t_s: f.t_ns as f64 * 1e-9,
             frame_seq: decided.frame_seq.unwrap_or(0),
@@ -527,8 +486,9 @@ impl LockstepRun<'_> {
             preferred: d.preferred,
             applied: d.applied.map(|e| e.method),
             reason: d.reason,
-            detail,
+            detail: Cow::Borrowed(detail),
             faults: f.faults,
+            ..DecisionRow::default()
         }
     }
 }

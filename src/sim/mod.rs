@@ -4,7 +4,7 @@
 pub mod basin;
 pub mod calibrate;
 pub mod dataset;
-pub mod invariants;
+
 pub mod lockstep;
 pub mod runs;
 pub mod sweep;

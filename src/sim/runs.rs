@@ -7,7 +7,8 @@ use crate::config::{Method, Scenario};
 use crate::core::hybrid::MethodId;
 use crate::core::kinematics::TendonMm;
 use crate::core::metrics::{self, IterationSample, RunMetrics};
-use crate::sim::lockstep::{Lockstep, SimError, TelemetryRow};
+use crate::core::telemetry::DecisionRow;
+use crate::sim::lockstep::{Lockstep, SimError};
 
 /// The noise seed of one run: the scenario seed and the run index, the same for every method so
 /// methods are compared under the same disturbances.
@@ -84,7 +85,7 @@ pub fn uniform_disk(rng: &mut impl Rng, radius_mm: f64) -> TendonMm {
 pub struct RunResult {
     pub method: Method,
     pub spec: RunSpec,
-    pub rows: Vec<TelemetryRow>,
+    pub rows: Vec<DecisionRow>,
     /// Wall-clock time of the simulated camera (render) per iteration (not deterministic).
     pub capture_time_s: Vec<f64>,
     /// Wall-clock time of the controller (SAD, features, estimators, arbiter) per iteration.
@@ -193,7 +194,7 @@ pub fn run(
         method,
         spec: *spec,
         metrics: metrics::compute(&samples, m.sad_converged, m.completion_tolerance_mm),
-        rows: decisions.iter().map(|d| d.row).collect(),
+        rows: decisions.into_iter().map(|d| d.row).collect(),
         capture_time_s,
         control_time_s,
         final_setpoint_mm,

@@ -3,7 +3,7 @@
 //! late cycle of the control loop can be told apart as the machine's (cyclictest was late across
 //! the same instant) or its own.
 
-use hvs::runtime::rt::Histogram;
+use hvs::core::histogram::Histogram;
 
 /// What one cyclictest thread printed with `-q -h N -v`.
 #[derive(Debug, Clone, PartialEq)]

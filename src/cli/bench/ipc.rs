@@ -10,7 +10,8 @@ use std::time::Duration;
 use anyhow::{bail, Context, Result};
 
 use hvs::io::report;
-use hvs::runtime::ports::{self, IpcError, ZeroCopySend};
+use hvs::runtime::ports::topic::Delivery;
+use hvs::runtime::ports::{Instance, IpcError, Topic, ZeroCopySend};
 use hvs::runtime::rt::monotonic_ns;
 
 /// Payload sizes measured (1 KB, a 224 x 224 RGB frame's 150 KB, 1 MB).
@@ -44,7 +45,7 @@ pub struct PeerArgs {
     pub size: usize,
     #[arg(long)]
     pub count: usize,
-    /// Service name or socket path.
+    /// Instance of the hop's service, or socket path.
     #[arg(long)]
     pub at: String,
 }
@@ -88,23 +89,23 @@ fn stats(transport: &str, size: usize, mut lat_ns: Vec<u64>) -> HopStats {
     }
 }
 
-fn blob_service<const N: usize>(
-    node: &ports::IpcNode,
-    name: &str,
-) -> Result<ports::PubSub<Blob<N>>, IpcError> {
-    ports::pubsub::<Blob<N>>(node, name, 0, 4)
+/// The hop's topic, in an instance of its own per size (`--at`): queued, a few deep.
+const fn hop_topic<const N: usize>() -> Topic<Blob<N>> {
+    Topic::service("hop", Delivery::Queued)
 }
+/// Slack of the hop's queue.
+const HOP_DEPTH: usize = 4;
 
 /// Sender side over shared memory: `count` payloads, one per `GAP`, written in place (only the
 /// header; the data is the loaned memory as it is).
-fn send_shm<const N: usize>(name: &str, count: usize) -> Result<(), IpcError> {
-    let (node, _) = ports::node()?;
-    let publ = ports::publisher(&blob_service::<N>(&node, name)?, name)?;
+fn send_shm<const N: usize>(instance: &str, count: usize) -> Result<(), IpcError> {
+    let (instance, _) = Instance::join(instance, HOP_DEPTH)?;
+    let publ = instance.publisher(hop_topic::<N>())?;
     for seq in 1..=count as u64 {
         // SAFETY: every field is written: the data (the producer's frame, filled before the
         // send time is taken, as the socket sender's buffer is), then the header.
         unsafe {
-            ports::publish_in_place(&publ, name, |p: *mut Blob<N>| {
+            publ.send_in_place(|p: *mut Blob<N>| {
                 core::ptr::addr_of_mut!((*p).data)
                     .cast::<u8>()
                     .write_bytes(seq as u8, N);
@@ -119,14 +120,14 @@ fn send_shm<const N: usize>(name: &str, count: usize) -> Result<(), IpcError> {
 
 /// Receiver side over shared memory: busy-polls until `WARMUP + count` payloads or the timeout;
 /// returns the latencies of the last `count`.
-fn receive_shm<const N: usize>(name: &str, count: usize) -> Result<Vec<u64>, IpcError> {
+fn receive_shm<const N: usize>(instance: &str, count: usize) -> Result<Vec<u64>, IpcError> {
     let count = count + WARMUP;
-    let (node, _) = ports::node()?;
-    let sub = ports::subscriber(&blob_service::<N>(&node, name)?, name)?;
+    let (instance, _) = Instance::join(instance, HOP_DEPTH)?;
+    let sub = instance.subscriber(hop_topic::<N>())?;
     let mut lat = Vec::with_capacity(count);
     let t0 = std::time::Instant::now();
     while lat.len() < count && t0.elapsed() < RECEIVE_TIMEOUT {
-        if let Some(s) = ports::receive(&sub, name)? {
+        if let Some(s) = sub.receive()? {
             lat.push(monotonic_ns().saturating_sub(s.payload().t_send_ns));
         }
     }
@@ -203,7 +204,7 @@ fn collect(child: std::process::Child) -> Result<HopStats> {
 
 /// One size through shared memory, then through a socket.
 fn hop(size: usize, count: usize) -> Result<(HopStats, HopStats)> {
-    let name = format!("hvs/bench-{}/hop-{size}", std::process::id());
+    let name = format!("bench-{}-{size}", std::process::id());
     let child = spawn_peer("shm", size, count, &name)?;
     std::thread::sleep(CONNECT_WAIT);
     // The receiver counts only the last `count`; the first ones warm up the connection.

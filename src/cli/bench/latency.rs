@@ -11,7 +11,8 @@ use anyhow::{bail, Context, Result};
 use hvs::config::{period_ns, Method, SchedConfig};
 use hvs::io::report;
 use hvs::runtime::control::{ControlLoop, LoopTiming, LATE_CYCLES_KEPT};
-use hvs::runtime::{rt, Runtime};
+use hvs::runtime::runner::Until;
+use hvs::runtime::{rt, RuntimeSetup};
 use serde_json::{json, Value};
 
 use super::cyclictest::{self, Wake};
@@ -57,7 +58,7 @@ pub struct Args {
 
 /// What every phase of the bench shares: the runtime, the CPUs, the samplers' places.
 struct Bench {
-    runtime: Runtime,
+    runtime: RuntimeSetup,
     sched: SchedConfig,
     duration_s: f64,
     aa_control: bool,
@@ -84,7 +85,7 @@ struct Bench {
 
 impl Bench {
     fn new(args: &Args) -> Result<Self> {
-        let mut runtime = Runtime::load(&args.config)?;
+        let mut runtime = RuntimeSetup::load(&args.config)?;
         runtime.rt.instance = format!("bench-latency-{}", std::process::id());
         let sched = runtime.rt.control;
         let period_us = (1e6 / runtime.rt.control_rate_hz).round() as u64;
@@ -372,7 +373,7 @@ fn print_phase(
 }
 
 /// Capture -> command latency per method of a real `hvs run` (HVS) of `duration_s`.
-fn end_to_end(runtime: &Runtime, duration_s: f64) -> Result<Value> {
+fn end_to_end(runtime: &RuntimeSetup, duration_s: f64) -> Result<Value> {
     println!("end-to-end: hvs run (HVS) for {duration_s} s ...");
     let dir = std::env::temp_dir().join(format!("hvs-bench-e2e-{}", std::process::id()));
     let record = hvs::runtime::supervisor::run(runtime, Method::Hvs, duration_s, &dir)?;
@@ -450,7 +451,7 @@ fn end_monitor(mut m: Child) -> Result<()> {
 /// What [`measure_control_latency`] measured.
 struct LatencyRun {
     /// Wake-up latency of every cycle (the figure cyclictest measures).
-    wake: rt::Histogram,
+    wake: hvs::core::histogram::Histogram,
     /// CLOCK_MONOTONIC from the loop's start to its end (ns).
     window_ns: (u64, u64),
     /// The loop's own figures (late cycles, cycle time, RT status), as `hvs control` reports.
@@ -462,7 +463,7 @@ struct LatencyRun {
 /// latency. With `start_at_ns` the loop starts at that CLOCK_MONOTONIC time (after its set-up),
 /// so its window can be lined up with another measurement's.
 fn measure_control_latency(
-    rt_cfg: &Runtime,
+    rt_cfg: &RuntimeSetup,
     duration_s: f64,
     start_at_ns: Option<u64>,
 ) -> Result<LatencyRun> {
@@ -475,12 +476,11 @@ fn measure_control_latency(
         }
         let t_start = rt::monotonic_ns();
         let t_end = t_start + (duration_s * 1e9) as u64;
-        let spin_ns = u64::from(rt_cfg.rt.control.spin_us) * 1_000;
-        lp.run_periodic(spin_ns, |_, now| now < t_end)?;
+        lp.run(Until::Time(t_end))?;
         Ok(LatencyRun {
             window_ns: (t_start, t_end),
             timing: lp.timing(&status),
-            wake: lp.wake,
+            wake: lp.task.wake,
         })
     })
     .join()

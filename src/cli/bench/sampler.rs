@@ -6,7 +6,8 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
-use hvs::runtime::control::{LatencySummary, HISTOGRAM_RANGE_US};
+use hvs::core::histogram::LatencySummary;
+use hvs::runtime::control::HISTOGRAM_RANGE_US;
 
 use super::cyclictest;
 
@@ -190,7 +191,7 @@ pub(super) struct Sampled {
 }
 
 impl Sampled {
-    pub(super) fn of(h: &hvs::runtime::rt::Histogram, late_ns: u64) -> Self {
+    pub(super) fn of(h: &hvs::core::histogram::Histogram, late_ns: u64) -> Self {
         Self {
             latency: LatencySummary::of(h),
             late: h.count_at_or_above_ns(late_ns),

@@ -23,7 +23,7 @@ pub use self::table::{
     find_runs, percentile, read_run, sweep_markdown, sweep_rows, table2_markdown, PaperRow,
     PaperTable, SavedRun, SweepRow,
 };
-pub use self::telemetry::{parse_telemetry, telemetry_csv, TELEMETRY_HEADER};
+pub use self::telemetry::{parse_telemetry, telemetry_csv};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -51,6 +51,8 @@ pub enum ReportError {
     NoFont { path: PathBuf, tried: String },
     #[error("{path}: {message}")]
     Parse { path: PathBuf, message: String },
+    #[error(transparent)]
+    Telemetry(#[from] crate::io::telemetry::TelemetryError),
 }
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> ReportError + '_ {
@@ -200,9 +202,13 @@ pub(crate) fn parse_err(path: &Path, message: impl Into<String>) -> ReportError 
 pub struct Metrics {
     pub iterations: usize,
     pub convergence_iteration: Option<usize>,
+    #[serde(deserialize_with = "crate::io::json::nan")]
     pub final_sad: f64,
+    #[serde(deserialize_with = "crate::io::json::nan_pair")]
     pub dq_std: [f64; 2],
+    #[serde(deserialize_with = "crate::io::json::nan_pair")]
     pub tpl: [f64; 2],
+    #[serde(deserialize_with = "crate::io::json::nan")]
     pub final_q_error_mm: f64,
     pub tolerance_iteration: Option<usize>,
     pub task_completed: bool,

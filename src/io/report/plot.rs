@@ -8,7 +8,7 @@ use plotters::prelude::*;
 
 use super::ReportError;
 use crate::core::hybrid::MethodId;
-use crate::sim::lockstep::TelemetryRow;
+use crate::core::telemetry::DecisionRow;
 use crate::sim::runs::RunResult;
 
 /// Candidate system fonts for plot text (Debian: `fonts-dejavu-core`).
@@ -135,8 +135,9 @@ pub struct PlotRow {
     pub applied: Option<MethodId>,
 }
 
-impl From<&TelemetryRow> for PlotRow {
-    fn from(r: &TelemetryRow) -> Self {
+impl From<&DecisionRow> for PlotRow {
+    /// A lockstep decision: its iteration, the setpoint before it and its step.
+    fn from(r: &DecisionRow) -> Self {
         Self {
             iteration: r.iteration,
             sad: r.sad,

@@ -4,53 +4,55 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::{percentile, plot_runs, write_json, Metrics, PlotRow, PlotRun, ReportError};
 use crate::config::{Method, MetricsConfig};
-use crate::core::hybrid::{MethodId, Reason};
+use crate::core::histogram::LatencySummary;
+use crate::core::hybrid::MethodId;
 use crate::core::kinematics::TendonMm;
 use crate::core::metrics::{self, IterationSample};
+use crate::core::telemetry::DecisionRow;
+use crate::io::telemetry::{self as columns, FaultNames};
 
-/// One decision of the control loop as the recorder received it.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct RunRow {
-    pub seq: u64,
-    pub t_ns: u64,
-    /// Frame of the applied estimate (0 when holding).
-    pub frame_seq: u64,
-    pub t_capture_ns: u64,
-    /// The applied frame published and taken, its estimate done, the command written (ns; 0
-    /// when holding): the latency stages (`stages`).
-    pub t_published_ns: u64,
-    pub t_received_ns: u64,
-    pub t_estimate_done_ns: u64,
-    pub t_command_ns: u64,
-    /// Command -> actuator, where the actuator side reported taking the command.
-    pub actuator_ns: Option<u64>,
-    /// The control loop's overruns so far.
+/// A cycle woken later than one period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LateCycle {
+    /// Its index among the cycles run.
+    pub cycle: u64,
+    /// When it was scheduled (CLOCK_MONOTONIC, ns) and how late it woke.
+    pub target_ns: u64,
+    pub latency_ns: u64,
+}
+
+/// Timing of a control-loop run (`control-timing.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LoopTiming {
+    pub cycles: u64,
+    /// Decisions taken (one telemetry row each): what the recorder reconciles its rows with.
+    pub decisions: u64,
+    pub period_ns: u64,
+    /// Cycles woken later than one period (missed periods were skipped).
     pub overruns: u64,
-    /// The setpoint the decision leads to, and the step applied (0 when holding).
-    pub q_target_mm: [f64; 2],
-    pub dq_mm: [f64; 2],
-    pub sad: f64,
-    pub features_found: bool,
-    pub preferred: Option<MethodId>,
-    pub applied: Option<MethodId>,
-    pub reason: Option<Reason>,
-    pub total_misses: u64,
-    pub wake_latency_ns: u64,
-    pub cycle_time_ns: u64,
-    /// The plant's newest rest pose when the decision arrived.
-    pub plant_q_mm: [f64; 2],
-    /// The tendons as the servo bridge measured them (NaN without a servo bus), and whether it
-    /// held the last command.
-    pub q_measured_mm: [f64; 2],
-    pub servo_holding: bool,
+    /// The first of them (as many as the loop keeps).
+    pub late_cycles_at: Vec<LateCycle>,
+    pub wake_latency_us: LatencySummary,
+    pub cycle_time_us: LatencySummary,
+    pub rt_status: String,
+    pub sched_fifo_priority: Option<i32>,
+    pub bad_estimates: u64,
+    /// Estimates that arrived after their frame's deadline (never applied), and those stamped
+    /// with a capture time in the future (dropped).
+    pub late_estimates: u64,
+    pub future_estimates: u64,
+    /// Decisions the actuator guard turned into a safe stop (tracking error or stale readback).
+    pub guard_stops: u64,
+    /// Telemetry samples the ring to the publisher thread could not take.
+    pub telemetry_dropped: u64,
 }
 
 /// What `hvs run` recorded (`summary.json`).
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct RunRecord {
     pub method: String,
     pub duration_s: f64,
@@ -77,6 +79,7 @@ pub struct RunRecord {
     pub failure: Option<String>,
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
+    #[serde(deserialize_with = "crate::io::json::nan_pair")]
     pub final_plant_q_mm: [f64; 2],
     pub completion_tolerance_mm: f64,
     /// Capture -> decision latency of applied estimates per method (ms): p50, p99.
@@ -90,7 +93,8 @@ pub struct RunRecord {
     /// called the same.
     #[serde(flatten)]
     pub metrics: Metrics,
-    pub control_timing: Option<serde_json::Value>,
+    /// `control-timing.json` of the (last) control process.
+    pub control_timing: Option<LoopTiming>,
 }
 
 /// Everything a run's files are made of.
@@ -100,7 +104,9 @@ pub struct RunFiles<'a> {
     pub start_q_mm: [f64; 2],
     pub target_q_mm: [f64; 2],
     pub metrics: &'a MetricsConfig,
-    pub rows: &'a [RunRow],
+    pub rows: &'a [DecisionRow],
+    /// The first decision's time (CLOCK_MONOTONIC ns): the rows' `t_s` = 0.
+    pub first_decision_ns: Option<u64>,
     pub final_plant_q_mm: [f64; 2],
     pub telemetry_lost: u64,
     pub estimator_restarts: u64,
@@ -115,81 +121,20 @@ pub struct RunFiles<'a> {
     pub control_timing_path: &'a Path,
 }
 
-pub const RUN_TELEMETRY_HEADER: &str = "seq,t_s,frame_seq,capture_to_decision_ms,q1_mm,q2_mm,\
-dq1_mm,dq2_mm,sad,features_found,preferred,applied,reason,total_misses,wake_latency_us,\
-cycle_time_us,q1_plant_mm,q2_plant_mm,q1_measured_mm,q2_measured_mm,servo_holding,\
-capture_us,hop_us,estimate_us,wait_us,decide_us,capture_to_command_us,command_to_actuator_us,\
-overruns";
-
-fn method_name(m: Option<MethodId>) -> &'static str {
-    m.map_or("none", MethodId::name)
-}
-
-/// Capture -> decision latency of a row that applied an estimate (ms).
-fn capture_to_decision_ms(r: &RunRow) -> Option<f64> {
-    r.applied
-        .map(|_| r.t_ns.saturating_sub(r.t_capture_ns) as f64 * 1e-6)
-}
-
-/// The run's telemetry as CSV.
-pub fn run_telemetry_csv(rows: &[RunRow]) -> String {
-    let mut csv = String::from(RUN_TELEMETRY_HEADER);
-    csv.push('\n');
-    let t_first = rows.first().map_or(0, |r| r.t_ns);
-    for r in rows {
-        csv.push_str(&run_telemetry_row(r, t_first));
-    }
-    csv
-}
-
-/// One line of `telemetry.csv` (times relative to `t_first_ns`, the run's first decision).
-pub fn run_telemetry_row(r: &RunRow, t_first_ns: u64) -> String {
-    let stages = super::stages::StageRow::of(r);
-    let stage = |k: usize| stages.map_or(f64::NAN, |s| s.stages_us[k]);
-    format!(
-        "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}\n",
-        r.seq,
-        r.t_ns.saturating_sub(t_first_ns) as f64 * 1e-9,
-        r.frame_seq,
-        capture_to_decision_ms(r).unwrap_or(f64::NAN),
-        r.q_target_mm[0],
-        r.q_target_mm[1],
-        r.dq_mm[0],
-        r.dq_mm[1],
-        r.sad,
-        u8::from(r.features_found),
-        method_name(r.preferred),
-        method_name(r.applied),
-        r.reason.map_or("?", Reason::name),
-        r.total_misses,
-        r.wake_latency_ns as f64 * 1e-3,
-        r.cycle_time_ns as f64 * 1e-3,
-        r.plant_q_mm[0],
-        r.plant_q_mm[1],
-        r.q_measured_mm[0],
-        r.q_measured_mm[1],
-        u8::from(r.servo_holding),
-        stage(0),
-        stage(1),
-        stage(2),
-        stage(3),
-        stage(4),
-        stages.map_or(f64::NAN, |s| s.capture_to_command_us),
-        stages
-            .and_then(|s| s.command_to_actuator_us)
-            .unwrap_or(f64::NAN),
-        r.overruns,
-    )
+/// The run's telemetry as CSV: the runtime's columns of the one telemetry table.
+pub fn run_telemetry_csv(rows: &[DecisionRow]) -> String {
+    columns::csv(columns::RUNTIME, rows, FaultNames::default())
 }
 
 /// p50 and p99 of the capture -> decision latency per method.
-fn latency_per_method(rows: &[RunRow]) -> Vec<(String, f64, f64)> {
+fn latency_per_method(rows: &[DecisionRow]) -> Vec<(String, f64, f64)> {
     let mut out = Vec::new();
     for m in [MethodId::Ibvs, MethodId::Dlbvs] {
         let mut v: Vec<f64> = rows
             .iter()
             .filter(|r| r.applied == Some(m))
-            .filter_map(capture_to_decision_ms)
+            .map(|r| r.capture_to_decision_ms)
+            .filter(|ms| ms.is_finite())
             .collect();
         if !v.is_empty() {
             v.sort_by(f64::total_cmp);
@@ -204,7 +149,7 @@ fn latency_per_method(rows: &[RunRow]) -> Vec<(String, f64, f64)> {
 }
 
 /// Control processes after the first: each starts its telemetry numbers at 1 again.
-pub fn control_restarts(rows: &[RunRow]) -> u64 {
+pub fn control_restarts(rows: &[DecisionRow]) -> u64 {
     rows.windows(2).filter(|w| w[1].seq <= w[0].seq).count() as u64
 }
 
@@ -219,7 +164,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         .map(|r| IterationSample {
             sad: r.sad,
             dq_mm: r.dq_mm,
-            q_error_after_mm: (TendonMm::from(r.plant_q_mm) - target).amax(),
+            q_error_after_mm: (TendonMm::from(r.q_plant_mm) - target).amax(),
         })
         .collect();
     let m = f.metrics;
@@ -229,12 +174,10 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
     // The pose the run ends in, not the one at its last decision (the servos settle after it).
     metrics.final_q_error_mm = final_err;
     metrics.task_completed = final_err < m.completion_tolerance_mm;
-    let control_timing = std::fs::read_to_string(f.control_timing_path)
+    let control_timing: Option<LoopTiming> = std::fs::read_to_string(f.control_timing_path)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok());
-    let decisions_by_control = control_timing
-        .as_ref()
-        .and_then(|t: &serde_json::Value| t["decisions"].as_u64());
+    let decisions_by_control = control_timing.as_ref().map(|t| t.decisions);
     let record = RunRecord {
         decisions_by_control,
         telemetry_reconciled: decisions_by_control
@@ -243,7 +186,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         control_restarts: control_restarts(f.rows),
         process_faults: f.process_faults.clone(),
         process_fault_events: f.process_fault_events.clone(),
-        first_decision_ns: f.rows.first().map(|r| r.t_ns),
+        first_decision_ns: f.first_decision_ns,
         method: f.method.name().to_string(),
         duration_s: f.duration_s,
         decisions: f.rows.len() as u64,
@@ -270,7 +213,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
             .map(|r| PlotRow {
                 iteration: r.seq as u32,
                 sad: r.sad,
-                q_mm: r.plant_q_mm,
+                q_mm: r.q_plant_mm,
                 dq_mm: r.dq_mm,
                 applied: r.applied,
             })

@@ -8,55 +8,18 @@
 use std::collections::BTreeMap;
 
 use plotters::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
-use super::runtime::RunRow;
 use super::{percentile, ReportError};
 use crate::core::hybrid::MethodId;
+use crate::core::telemetry::DecisionRow;
+pub use crate::core::telemetry::STAGES;
 
-/// The stages of capture -> command, in order.
-pub const STAGES: [&str; 5] = ["capture", "hop", "estimate", "wait", "decide"];
 /// The stage after the command, where the actuator side reports it.
 pub const ACTUATOR_STAGE: &str = "command_to_actuator";
 
-/// One applied decision's stages (us), signed: a clock step between processes would show as a
-/// negative stage rather than vanish.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StageRow {
-    pub method: MethodId,
-    pub stages_us: [f64; 5],
-    pub capture_to_command_us: f64,
-    pub command_to_actuator_us: Option<f64>,
-}
-
-fn us_between(a_ns: u64, b_ns: u64) -> f64 {
-    (i128::from(b_ns) - i128::from(a_ns)) as f64 * 1e-3
-}
-
-impl StageRow {
-    /// The stages of a decision that applied an estimate (None when it held or stopped).
-    pub fn of(r: &RunRow) -> Option<Self> {
-        let method = r.applied?;
-        let t = [
-            r.t_capture_ns,
-            r.t_published_ns,
-            r.t_received_ns,
-            r.t_estimate_done_ns,
-            r.t_ns,
-            r.t_command_ns,
-        ];
-        let stages_us = [0, 1, 2, 3, 4].map(|k| us_between(t[k], t[k + 1]));
-        Some(Self {
-            method,
-            stages_us,
-            capture_to_command_us: us_between(t[0], t[5]),
-            command_to_actuator_us: r.actuator_ns.map(|ns| ns as f64 * 1e-3),
-        })
-    }
-}
-
 /// p50 / p99 / max of one stage (us).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct StageSummary {
     pub p50: f64,
     pub p99: f64,
@@ -84,12 +47,11 @@ impl StageSummary {
 /// reported): `summary.json`'s `latency_stages_us`.
 pub type StageTable = BTreeMap<String, BTreeMap<String, StageSummary>>;
 
-/// The stage table of a run's decisions.
-pub fn stage_table(rows: &[RunRow]) -> StageTable {
-    let stage_rows: Vec<StageRow> = rows.iter().filter_map(StageRow::of).collect();
+/// The stage table of a run's decisions (those that applied an estimate).
+pub fn stage_table(rows: &[DecisionRow]) -> StageTable {
     let mut table = StageTable::new();
     for m in [MethodId::Ibvs, MethodId::Dlbvs] {
-        let of_m: Vec<&StageRow> = stage_rows.iter().filter(|s| s.method == m).collect();
+        let of_m: Vec<&DecisionRow> = rows.iter().filter(|r| r.applied == Some(m)).collect();
         if of_m.is_empty() {
             continue;
         }
@@ -97,17 +59,15 @@ pub fn stage_table(rows: &[RunRow]) -> StageTable {
         let columns = STAGES
             .iter()
             .enumerate()
-            .map(|(k, name)| (*name, of_m.iter().map(|s| s.stages_us[k]).collect()))
+            .map(|(k, name)| (*name, of_m.iter().map(|r| r.stages_us[k]).collect()))
             .chain([
                 (
                     "capture_to_command",
-                    of_m.iter().map(|s| s.capture_to_command_us).collect(),
+                    of_m.iter().map(|r| r.capture_to_command_us).collect(),
                 ),
                 (
                     ACTUATOR_STAGE,
-                    of_m.iter()
-                        .filter_map(|s| s.command_to_actuator_us)
-                        .collect(),
+                    of_m.iter().map(|r| r.command_to_actuator_us).collect(),
                 ),
             ]);
         for (name, values) in columns {
@@ -257,56 +217,19 @@ fn draw_bars(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::core::hybrid::Reason;
-
-    fn row(t0: u64, method: Option<MethodId>) -> RunRow {
-        RunRow {
-            seq: 1,
-            t_ns: t0 + 20_000_000,
-            frame_seq: 1,
-            t_capture_ns: t0,
-            t_published_ns: t0 + 3_000_000,
-            t_received_ns: t0 + 3_050_000,
-            t_estimate_done_ns: t0 + 9_000_000,
-            t_command_ns: t0 + 20_004_000,
-            actuator_ns: Some(700_000),
-            overruns: 0,
-            q_target_mm: [0.0; 2],
-            dq_mm: [0.0; 2],
-            sad: 0.1,
-            features_found: true,
-            preferred: Some(MethodId::Ibvs),
-            applied: method,
-            reason: Some(Reason::Preferred),
-            total_misses: 0,
-            wake_latency_ns: 0,
-            cycle_time_ns: 0,
-            plant_q_mm: [0.0; 2],
-            q_measured_mm: [f64::NAN; 2],
-            servo_holding: false,
-        }
-    }
-
-    #[test]
-    fn the_stages_of_a_decision_add_up_to_its_capture_to_command_time() {
-        let s = StageRow::of(&row(5_000_000_000, Some(MethodId::Ibvs))).unwrap();
-        assert_eq!(s.stages_us, [3000.0, 50.0, 5950.0, 11000.0, 4.0]);
-        assert_eq!(s.stages_us.iter().sum::<f64>(), s.capture_to_command_us);
-        assert_eq!(s.command_to_actuator_us, Some(700.0));
-        assert!(
-            StageRow::of(&row(0, None)).is_none(),
-            "a hold has no stages"
-        );
-    }
 
     #[test]
     fn the_table_has_every_stage_per_method_and_prints_in_order() {
-        let rows: Vec<RunRow> = (0..100u64)
-            .map(|k| {
-                let mut r = row(k * 33_000_000, Some(MethodId::Dlbvs));
-                r.t_received_ns += k * 1_000; // hop 50..149 us
-                r
+        let rows: Vec<DecisionRow> = (0..100u64)
+            .map(|k| DecisionRow {
+                applied: Some(MethodId::Dlbvs),
+                // hop 50..149 us
+                stages_us: [3000.0, 50.0 + k as f64, 5950.0, 11000.0, 4.0],
+                capture_to_command_us: 20054.0 + k as f64,
+                command_to_actuator_us: 700.0,
+                ..DecisionRow::default()
             })
+            .chain([DecisionRow::default()]) // a hold has no stages
             .collect();
         let table = stage_table(&rows);
         let d = &table["dlbvs"];

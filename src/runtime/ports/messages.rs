@@ -223,8 +223,9 @@ pub struct TelemetryMsg {
     pub prev_actuator_ns: u64,
     /// Cycles woken later than one period so far.
     pub overruns: u64,
-    /// The setpoint the decision leads to, and the step applied (0 when holding).
-    pub q_target_mm: [f64; 2],
+    /// The setpoint before the decision, and the step it applied (0 when holding): the
+    /// setpoint after is their sum (as in the lockstep's telemetry).
+    pub q_before_mm: [f64; 2],
     pub dq_mm: [f64; 2],
     pub sad: f64,
     pub total_misses: u64,

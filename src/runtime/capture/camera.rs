@@ -1,0 +1,118 @@
+//! The camera side of `hvs capture`: where a frame's pixels come from (the renderer at the
+//! plant's pose, a recording, or a V4L2 camera), written straight into the caller's buffer.
+
+use super::CaptureSource;
+use crate::core::camera::PinholeCamera;
+use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::render::{Light, Renderer};
+use crate::io::frame_recording::FrameReplay;
+use crate::runtime::ports::FrameHeader;
+use crate::runtime::task::Clock;
+use crate::runtime::{RuntimeError, RuntimeSetup};
+
+/// Longest wait for a V4L2 frame before capture reports the camera as stalled.
+#[cfg(feature = "v4l2")]
+const V4L2_TIMEOUT_MS: i32 = 1_000;
+
+/// The camera side of one frame: fills the pixels and completes the header.
+pub(super) enum Camera {
+    Render {
+        renderer: Box<Renderer>,
+        light: Light,
+    },
+    Replay(FrameReplay),
+    #[cfg(feature = "v4l2")]
+    V4l2(crate::io::v4l2::V4l2Camera),
+}
+
+impl Camera {
+    pub(super) fn open(
+        rt_cfg: &RuntimeSetup,
+        source: &CaptureSource,
+    ) -> Result<Self, RuntimeError> {
+        let cfg = &rt_cfg.config;
+        let camera = PinholeCamera::from(&cfg.camera);
+        match source {
+            CaptureSource::Render => Ok(Self::Render {
+                renderer: Box::new(cfg.renderer()),
+                light: cfg.light(),
+            }),
+            CaptureSource::Replay(path) => {
+                let r = FrameReplay::open(path)?;
+                if let Some(cut) = r.cut() {
+                    tracing::warn!(
+                        "capture: {cut}: replaying the {} whole frame(s) before it",
+                        r.frames()
+                    );
+                }
+                if (r.width_px, r.height_px) != (camera.width_px, camera.height_px) {
+                    return Err(RuntimeError::ReplaySize {
+                        path: path.clone(),
+                        got_w: r.width_px,
+                        got_h: r.height_px,
+                        want_w: camera.width_px,
+                        want_h: camera.height_px,
+                    });
+                }
+                Ok(Self::Replay(r))
+            }
+            #[cfg(feature = "v4l2")]
+            CaptureSource::V4l2(device) => Ok(Self::V4l2(crate::io::v4l2::V4l2Camera::open(
+                device,
+                camera.width_px,
+                camera.height_px,
+                4,
+            )?)),
+            #[cfg(not(feature = "v4l2"))]
+            CaptureSource::V4l2(device) => Err(RuntimeError::NoV4l2 {
+                device: device.clone(),
+            }),
+        }
+    }
+
+    /// Whether the source paces itself (a real camera) or needs the camera_fps clock.
+    pub(super) fn self_paced(&self) -> bool {
+        match self {
+            Self::Render { .. } | Self::Replay(_) => false,
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(_) => true,
+        }
+    }
+
+    /// Fills `rgb` (width x height x 3) and the header's pose and time (the renderer's and the
+    /// replay's from `clock`, a camera's from its driver); `Ok(false)` when the source has no
+    /// more frames.
+    pub(super) fn fill(
+        &mut self,
+        clock: &impl Clock,
+        robot: &Tdcr,
+        header: &mut FrameHeader,
+        rgb: &mut [u8],
+    ) -> Result<bool, RuntimeError> {
+        match self {
+            Self::Render { renderer, light } => {
+                // The exposure is the moment the pose was sampled, before the render.
+                header.t_capture_ns = clock.now_ns();
+                let pose = robot.camera_pose(&TendonMm::from(header.q_mm));
+                renderer.render(&pose, light, rgb);
+                Ok(true)
+            }
+            Self::Replay(r) => match r.next_into(rgb)? {
+                Some(f) => {
+                    header.seq = f.seq;
+                    header.q_mm = f.q_mm;
+                    header.t_capture_ns = clock.now_ns();
+                    Ok(true)
+                }
+                None => Ok(false),
+            },
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(cam) => {
+                let f =
+                    cam.capture_into(rgb, header.width_px, header.height_px, V4L2_TIMEOUT_MS)?;
+                header.t_capture_ns = f.t_capture_ns;
+                Ok(true)
+            }
+        }
+    }
+}

@@ -1,0 +1,171 @@
+//! Fault plans with real processes (`mode = "rt"` in `rt-config/faults/`): `hvs faults run PLAN`
+//! starts `hvs run`'s processes with the plan merged into its runtime config, and exits 0 only
+//! when every invariant of `hvs::core::invariants` holds in the telemetry it recorded. Each
+//! plan here is also checked for where its fault was injected and where it was detected. The
+//! plans run one after another in one test: in parallel they would share the two CPUs.
+
+use crate::common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use hvs::core::hybrid::Reason;
+use hvs::core::telemetry::DecisionRow;
+use hvs::io::telemetry::{self, FaultNames};
+use hvs::runtime::fault_log::FaultLog;
+
+/// Runs one plan; its output folder.
+fn run_plan(name: &str) -> PathBuf {
+    let out = common::tmpdir(&format!("rt-plan-{name}"));
+    let plan = common::config_dir().join(format!("faults/{name}.toml"));
+    let r = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["faults", "run"])
+        .arg(&plan)
+        .arg("--out")
+        .arg(&out)
+        .current_dir(common::repo())
+        .output()
+        .unwrap();
+    assert!(
+        r.status.success(),
+        "{name}: {}\n{}",
+        String::from_utf8_lossy(&r.stdout),
+        String::from_utf8_lossy(&r.stderr)
+    );
+    out
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    common::json_without_duplicates(&common::read(&out.join("summary.json"))).unwrap()
+}
+
+/// The fault logs of the run's processes, by process.
+fn logs(out: &Path) -> BTreeMap<String, FaultLog> {
+    ["capture", "infer-ibvs", "infer-dlbvs", "plant"]
+        .iter()
+        .filter_map(|p| {
+            let text = std::fs::read_to_string(out.join(format!("faults-{p}.json"))).ok()?;
+            Some((p.to_string(), serde_json::from_str(&text).unwrap()))
+        })
+        .collect()
+}
+
+fn rows(out: &Path) -> Vec<DecisionRow> {
+    telemetry::read(&out.join("telemetry.csv"), &[], FaultNames::default()).unwrap()
+}
+
+fn frozen_camera() {
+    let out = run_plan("rt-frozen-camera");
+    let logs = logs(&out);
+    assert_eq!(logs["capture"].injected["frozen"], 60, "frames 5-64 frozen");
+    for m in ["infer-ibvs", "infer-dlbvs"] {
+        let n = logs[m].detected.get("frozen_frames").copied().unwrap_or(0);
+        assert!(n >= 50, "{m} refused {n} of the 60 frozen frames");
+    }
+    // The setpoint while the pictures are frozen: from the last frame before the freeze to the
+    // first after it, it moves at most the configured motion plus one step.
+    let rows = rows(&out);
+    let frames: Vec<u64> = rows.iter().map(|r| r.frame_seq).collect();
+    let cfg = hvs::config::Config::load_dir(&common::config_dir()).unwrap();
+    let bound = 0.2 + cfg.controller.hybrid.max_step_mm;
+    // The last row before the freeze, whatever frame it applied (on a loaded machine control
+    // may log none of frames 1-4); the setpoint then is where the freeze found the robot.
+    let frozen_from = frames.iter().position(|&f| f >= 5).unwrap();
+    let start = frozen_from.saturating_sub(1);
+    let end = frames.iter().position(|&f| f >= 65).unwrap();
+    let q0 = rows[start].setpoint_mm();
+    let travel = rows[start..end]
+        .iter()
+        .map(|r| {
+            let q = r.setpoint_mm();
+            (q[0] - q0[0]).abs().max((q[1] - q0[1]).abs())
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        travel <= bound,
+        "setpoint moved {travel} mm while frozen (bound {bound})"
+    );
+    assert!(
+        rows[start..end].iter().any(|r| r.reason == Reason::Stop),
+        "a safe stop while frozen"
+    );
+}
+
+fn estimator_hang() {
+    let s = summary(&run_plan("rt-estimator-hang"));
+    assert!(s["estimator_hangs"].as_u64().unwrap() >= 1, "{s}");
+    assert!(s["estimator_restarts"].as_u64().unwrap() >= 1, "{s}");
+    assert_eq!(s["process_faults"]["stop infer-ibvs"], 1, "{s}");
+}
+
+fn control_crash() {
+    let s = summary(&run_plan("rt-control-crash"));
+    assert_eq!(s["process_faults"]["kill control"], 1, "{s}");
+    assert_eq!(s["control_restarts"], 1, "a second control took over: {s}");
+    // The second control's rows are exactly the decisions it counted.
+    assert_eq!(s["telemetry_reconciled"], true, "{s}");
+}
+
+fn slow_consumer() {
+    let s = summary(&run_plan("rt-slow-consumer"));
+    assert_eq!(s["process_faults"]["slow_consumer"], 3, "{s}");
+    assert_eq!(s["telemetry_lost"], 0, "{s}");
+    assert_eq!(s["telemetry_reconciled"], true, "{s}");
+}
+
+fn bad_estimates_and_sequences() {
+    let out = run_plan("rt-bad-estimates");
+    let bad = logs(&out);
+    for m in ["infer-ibvs", "infer-dlbvs"] {
+        let l = &bad[m];
+        assert!(
+            l.injected["non_finite"] > 0 && l.injected["absurd"] > 0,
+            "{l:?}"
+        );
+    }
+    let out = run_plan("rt-sequence-faults");
+    let capture = &logs(&out)["capture"];
+    assert_eq!(capture.injected["huge_sequence"], 2, "{capture:?}");
+    assert_eq!(capture.injected["capture_restart"], 1, "{capture:?}");
+    // Frames stamped in the future are refused by the estimators, counted, and do not make
+    // the frames after them look old.
+    let all = logs(&out);
+    for m in ["infer-ibvs", "infer-dlbvs"] {
+        let l = &all[m];
+        assert!(l.detected["future_dated_frames"] > 0, "{l:?}");
+        let stale = l.detected.get("stale_frames").copied().unwrap_or(0);
+        assert!(stale < 10, "{m}: {stale} frames refused as old: {l:?}");
+    }
+}
+
+fn dropped_frames() {
+    let out = run_plan("rt-drop-burst-1s");
+    // faults.csv: each dropped frame, and that no decision applied it.
+    let events = std::fs::read_to_string(out.join("faults.csv")).unwrap();
+    let dropped: Vec<&str> = events
+        .lines()
+        .filter(|l| l.contains(",capture,drop,"))
+        .collect();
+    assert_eq!(dropped.len(), 30, "{events}");
+    assert!(
+        dropped.iter().all(|l| l.ends_with("never applied")),
+        "{events}"
+    );
+    let rows = rows(&out);
+    assert!(
+        rows.iter().any(|r| r.reason == Reason::Stop),
+        "the safe stop during the burst"
+    );
+    // Half the frames lost at random: still completes (the plan's exit status says so).
+    run_plan("rt-drop-random-50");
+}
+
+#[test]
+fn real_process_fault_plans_keep_their_invariants_and_each_fault_is_detected() {
+    dropped_frames();
+    frozen_camera();
+    estimator_hang();
+    control_crash();
+    slow_consumer();
+    bad_estimates_and_sequences();
+}
