@@ -38,18 +38,18 @@ enum Command {
     /// (service hvs/<instance>/plant) straight into shared memory and publishes it
     /// (hvs/<instance>/frames) at camera_fps. Stops on SIGINT/SIGTERM, after --frames, or at the
     /// end of a replay.
-    Capture(cli::runtime::CaptureArgs),
+    Capture(cli::capture::Args),
     /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
-    Plant(cli::runtime::PlantArgs),
+    Plant(cli::plant::Args),
     /// Runtime process: the servo bridge between the command blackboard and the DYNAMIXEL bus.
-    Actuate(cli::runtime::ActuateArgs),
+    Actuate(cli::actuate::Args),
     /// Runtime process: one estimator on every new frame (read in place), estimates out.
-    Infer(cli::runtime::InferArgs),
+    Infer(cli::infer::Args),
     /// Runtime process: the real-time control loop (SCHED_FIFO from rt.toml when permitted).
-    Control(cli::runtime::ControlArgs),
+    Control(cli::control::Args),
     /// Launch and supervise plant, capture, the estimators and control as separate processes;
     /// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
-    Run(cli::runtime::RunArgs),
+    Run(cli::run::Args),
     /// Follow a running `hvs run` from another terminal, read-only: its status each second (or
     /// a live terminal view); ends with the run.
     Monitor(cli::monitor::Args),
@@ -89,12 +89,12 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => cli::bench::run(a),
         Command::Report(a) => cli::report::run(a),
         Command::Sweep(a) => cli::sweep::run(a),
-        Command::Capture(a) => cli::runtime::capture(a),
-        Command::Plant(a) => cli::runtime::plant(a),
-        Command::Actuate(a) => cli::runtime::actuate(a),
-        Command::Infer(a) => cli::runtime::infer(a),
-        Command::Control(a) => cli::runtime::control(a),
-        Command::Run(a) => cli::runtime::run(a),
+        Command::Capture(a) => cli::capture::run(a),
+        Command::Plant(a) => cli::plant::run(a),
+        Command::Actuate(a) => cli::actuate::run(a),
+        Command::Infer(a) => cli::infer::run(a),
+        Command::Control(a) => cli::control::run(a),
+        Command::Run(a) => cli::run::run(a),
         Command::Monitor(a) => cli::monitor::run(a),
         Command::Replay(a) => cli::replay::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),

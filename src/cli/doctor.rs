@@ -10,7 +10,7 @@ use hvs::io::doctor::{self, Host, IpcCensus, Needs, Verdict};
 #[derive(clap::Args, Debug)]
 pub struct Args {
     #[command(flatten)]
-    pub rt: super::runtime::RuntimeArgs,
+    pub rt: super::runtime_args::RuntimeArgs,
     /// What the checks ask beyond rt.toml (locked memory, shared memory, latency timer).
     #[arg(long, default_value = "rt-config/doctor.toml")]
     pub doctor_config: PathBuf,

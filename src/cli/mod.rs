@@ -8,19 +8,24 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use hvs::config::{Method, Scenario};
 
+pub mod actuate;
 pub mod basin;
 pub mod bench;
 pub mod calibrate;
+pub mod capture;
+pub mod control;
 pub mod dataset;
 pub mod doctor;
 pub mod faults;
-
+pub mod infer;
 pub mod model_check;
 pub mod monitor;
+pub mod plant;
 pub mod render;
 pub mod replay;
 pub mod report;
-pub mod runtime;
+pub mod run;
+pub mod runtime_args;
 pub mod servo;
 pub mod sim;
 pub mod sweep;

@@ -5,7 +5,7 @@ use std::io::IsTerminal;
 use anyhow::{bail, Result};
 use hvs::runtime::monitor::{self, Display};
 
-use super::runtime::RuntimeArgs;
+use super::runtime_args::RuntimeArgs;
 
 /// Attach read-only to a running instance (as one more subscriber of its telemetry: the
 /// control loop is not touched) and show its state live: `hvs run`'s status line each second,

@@ -81,6 +81,34 @@ pub fn tmpdir(tag: &str) -> PathBuf {
     dir
 }
 
+/// rt-config/rt.toml with `extra` appended, written into `dir` (its config_dir made absolute).
+pub fn rt_config_with(dir: &Path, extra: &str) -> PathBuf {
+    let text = std::fs::read_to_string(config_dir().join("rt.toml")).unwrap();
+    let abs = format!("config_dir = {:?}", config_dir().display().to_string());
+    let text = text.replacen("config_dir = \".\"", &abs, 1);
+    assert!(text.contains(&abs), "rt.toml's config_dir line moved");
+    let path = dir.join("rt.toml");
+    std::fs::write(&path, format!("{text}\n{extra}")).unwrap();
+    path
+}
+
+/// rt-config/scenarios/`file` with its `iterations` cut to `iterations`, written into a folder
+/// of `tag` (its config_dir made absolute, its name kept): a short version of the scenario.
+pub fn short_scenario(tag: &str, file: &str, iterations: u32) -> PathBuf {
+    let text = std::fs::read_to_string(scenario(file)).unwrap();
+    let line = text
+        .lines()
+        .find(|l| l.starts_with("iterations = "))
+        .expect("the scenario has an iterations line")
+        .to_string();
+    let text = text.replacen(&line, &format!("iterations = {iterations}"), 1);
+    assert!(!text.contains("config_dir"), "{file} names its config_dir");
+    let abs = format!("config_dir = {:?}\n", config_dir().display().to_string());
+    let path = tmpdir(tag).join(file);
+    std::fs::write(&path, format!("{abs}{text}")).unwrap();
+    path
+}
+
 pub fn read(path: &Path) -> Vec<u8> {
     std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
 }

@@ -203,8 +203,13 @@ fn wrong_shape_fails_at_start_up() {
     );
 }
 
-fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {
-    let scenario = Scenario::load(&common::scenario(file)).unwrap();
+/// DLBVS alone from every start of `file`, a short version of it (`iterations` of its 300:
+/// DLBVS alone is within the tolerance by iteration 35 from Scenario 1's starts, `hvs sim`
+/// runs the full scenario), ends within `tolerance_mm` and applies nothing but DLBVS.
+fn assert_scenario_reaches(file: &str, iterations: u32, tolerance_mm: f64) {
+    let mut scenario = Scenario::load(&common::scenario(file)).unwrap();
+    assert!(iterations <= scenario.spec.iterations);
+    scenario.spec.iterations = iterations;
     let mut lockstep = Lockstep::new(&scenario, Method::Dlbvs).unwrap();
     for spec in sim::run_specs(&scenario) {
         let result = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
@@ -235,15 +240,16 @@ fn assert_scenario_reaches(file: &str, tolerance_mm: f64) {
 
 #[test]
 fn dlbvs_alone_reaches_the_target_from_the_scenario1_starts() {
-    assert_scenario_reaches("dlbvs-scenario1.toml", 0.5);
+    assert_scenario_reaches("dlbvs-scenario1.toml", 100, 0.5);
 }
 
 #[test]
 fn dlbvs_alone_reaches_the_target_through_the_occlusion() {
-    assert_scenario_reaches("dlbvs-occlusion.toml", 0.5);
+    // The occlusion covers iterations 50-80: 70 iterations after it.
+    assert_scenario_reaches("dlbvs-occlusion.toml", 150, 0.5);
 }
 
 #[test]
 fn dlbvs_alone_reaches_10_random_targets() {
-    assert_scenario_reaches("dlbvs-random-targets.toml", 0.5);
+    assert_scenario_reaches("dlbvs-random-targets.toml", 120, 0.5);
 }

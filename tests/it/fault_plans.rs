@@ -9,6 +9,12 @@ use hvs::config::{Method, Scenario};
 use hvs::core::invariants::{self, Limits};
 use hvs::sim::runs::{self as sim, RunResult};
 
+/// Iterations of a short version of a 300-iteration plan: every scheduled fault of those plans
+/// is over by iteration 40 and HVS has servoed to the target by about 35 (80 with half of
+/// the frames dropped), the random ones hit as often. The paper's disturbances (400
+/// iterations, the last impact at 260) run whole; `hvs faults matrix` runs every plan whole.
+const SHORT_PLAN_ITERATIONS: u32 = 150;
+
 fn plans() -> Vec<Scenario> {
     let mut paths: Vec<_> = std::fs::read_dir(common::config_dir().join("faults"))
         .unwrap()
@@ -18,7 +24,13 @@ fn plans() -> Vec<Scenario> {
     paths
         .iter()
         .filter(|p| hvs::config::plan_mode(p).unwrap() == hvs::config::PlanMode::Sim)
-        .map(|p| Scenario::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())))
+        .map(|p| {
+            let mut plan = Scenario::load(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+            if plan.spec.iterations == 300 {
+                plan.spec.iterations = SHORT_PLAN_ITERATIONS;
+            }
+            plan
+        })
         .collect()
 }
 
@@ -104,7 +116,11 @@ fn hvs_faults_matrix_writes_the_table_and_fails_when_an_invariant_breaks() {
     let plans = dir.join("plans");
     std::fs::create_dir_all(&plans).unwrap();
     let src = common::config_dir().join("faults/drop-burst-1s.toml");
-    let text = std::fs::read_to_string(&src).unwrap();
+    let text = std::fs::read_to_string(&src).unwrap().replacen(
+        "iterations = 300",
+        &format!("iterations = {SHORT_PLAN_ITERATIONS}"),
+        1,
+    );
     let at = format!(
         "config_dir = {:?}\n",
         common::config_dir().display().to_string()

@@ -2,7 +2,10 @@
 //! starts `hvs run`'s processes with the plan merged into its runtime config, and exits 0 only
 //! when every invariant of `hvs::core::invariants` holds in the telemetry it recorded. Each
 //! plan here is also checked for where its fault was injected and where it was detected. The
-//! plans run one after another in one test: in parallel they would share the two CPUs.
+//! plans run one after another in one test: in parallel they would share the two CPUs. Each
+//! runs a short version (`--duration-s`): its faults over and the pose settled (within about
+//! 1 s of the first decision, 2.8 s for the frozen camera) with a second or more to spare; the
+//! fault matrix runs them for their full `duration_s`.
 
 use crate::common;
 
@@ -14,14 +17,14 @@ use hvs::core::telemetry::DecisionRow;
 use hvs::io::telemetry::{self, FaultNames};
 use hvs::runtime::fault_log::FaultLog;
 
-/// Runs one plan; its output folder.
-fn run_plan(name: &str) -> PathBuf {
+/// Runs one plan for `duration_s`; its output folder.
+fn run_plan(name: &str, duration_s: f64) -> PathBuf {
     let out = common::tmpdir(&format!("rt-plan-{name}"));
     let plan = common::config_dir().join(format!("faults/{name}.toml"));
     let r = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
         .args(["faults", "run"])
         .arg(&plan)
-        .arg("--out")
+        .args(["--duration-s", &duration_s.to_string(), "--out"])
         .arg(&out)
         .current_dir(common::repo())
         .output()
@@ -55,7 +58,7 @@ fn rows(out: &Path) -> Vec<DecisionRow> {
 }
 
 fn frozen_camera() {
-    let out = run_plan("rt-frozen-camera");
+    let out = run_plan("rt-frozen-camera", 6.0);
     let logs = logs(&out);
     assert_eq!(logs["capture"].injected["frozen"], 60, "frames 5-64 frozen");
     for m in ["infer-ibvs", "infer-dlbvs"] {
@@ -92,14 +95,14 @@ fn frozen_camera() {
 }
 
 fn estimator_hang() {
-    let s = summary(&run_plan("rt-estimator-hang"));
+    let s = summary(&run_plan("rt-estimator-hang", 9.0));
     assert!(s["estimator_hangs"].as_u64().unwrap() >= 1, "{s}");
     assert!(s["estimator_restarts"].as_u64().unwrap() >= 1, "{s}");
     assert_eq!(s["process_faults"]["stop infer-ibvs"], 1, "{s}");
 }
 
 fn control_crash() {
-    let s = summary(&run_plan("rt-control-crash"));
+    let s = summary(&run_plan("rt-control-crash", 5.0));
     assert_eq!(s["process_faults"]["kill control"], 1, "{s}");
     assert_eq!(s["control_restarts"], 1, "a second control took over: {s}");
     // The second control's rows are exactly the decisions it counted.
@@ -107,14 +110,14 @@ fn control_crash() {
 }
 
 fn slow_consumer() {
-    let s = summary(&run_plan("rt-slow-consumer"));
+    let s = summary(&run_plan("rt-slow-consumer", 8.0));
     assert_eq!(s["process_faults"]["slow_consumer"], 3, "{s}");
     assert_eq!(s["telemetry_lost"], 0, "{s}");
     assert_eq!(s["telemetry_reconciled"], true, "{s}");
 }
 
 fn bad_estimates_and_sequences() {
-    let out = run_plan("rt-bad-estimates");
+    let out = run_plan("rt-bad-estimates", 4.0);
     let bad = logs(&out);
     for m in ["infer-ibvs", "infer-dlbvs"] {
         let l = &bad[m];
@@ -123,7 +126,7 @@ fn bad_estimates_and_sequences() {
             "{l:?}"
         );
     }
-    let out = run_plan("rt-sequence-faults");
+    let out = run_plan("rt-sequence-faults", 4.0);
     let capture = &logs(&out)["capture"];
     assert_eq!(capture.injected["huge_sequence"], 2, "{capture:?}");
     assert_eq!(capture.injected["capture_restart"], 1, "{capture:?}");
@@ -139,7 +142,7 @@ fn bad_estimates_and_sequences() {
 }
 
 fn dropped_frames() {
-    let out = run_plan("rt-drop-burst-1s");
+    let out = run_plan("rt-drop-burst-1s", 5.0);
     // faults.csv: each dropped frame, and that no decision applied it.
     let events = std::fs::read_to_string(out.join("faults.csv")).unwrap();
     let dropped: Vec<&str> = events
@@ -157,7 +160,7 @@ fn dropped_frames() {
         "the safe stop during the burst"
     );
     // Half the frames lost at random: still completes (the plan's exit status says so).
-    run_plan("rt-drop-random-50");
+    run_plan("rt-drop-random-50", 5.0);
 }
 
 #[test]

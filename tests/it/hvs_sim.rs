@@ -33,10 +33,33 @@ fn only(file: &str) -> RunResult {
     run_all(file, Method::Hvs).1.remove(0)
 }
 
+/// The largest |q - q*|inf of the plant while the block is occluded after IBVS first converged
+/// (within the scenario's tolerance).
+fn worst_occluded_after_convergence_mm(r: &RunResult, tolerance_mm: f64) -> f64 {
+    let target = r.spec.target_q_mm;
+    let err = |q: [f64; 2]| (q[0] - target.x).abs().max((q[1] - target.y).abs());
+    let converged = r
+        .rows
+        .iter()
+        .position(|row| row.applied == Some(MethodId::Ibvs) && err(row.q_plant_mm) < tolerance_mm)
+        .expect("IBVS converges before the first occlusion");
+    r.rows[converged..]
+        .iter()
+        .filter(|row| row.occluded)
+        .map(|row| err(row.q_plant_mm))
+        .fold(0.0, f64::max)
+}
+
+/// The paper's simulation (Sec. 3.2): HVS starts in DLBVS, switches to IBVS and falls back to
+/// DLBVS during each occlusion, exactly over it. Issue 15: while the block is occluded after
+/// IBVS has converged, HVS holds the pose within 0.05 mm (the handover re-references DLBVS to
+/// IBVS's last estimate); without it (the control experiment, same run otherwise) the network's
+/// error on the occluded view moves the robot. The same run again is byte-identical.
 #[test]
-fn simulation_starts_in_dlbvs_switches_to_ibvs_and_falls_back_during_each_occlusion() {
-    let (scenario, mut results) = run_all("simulation.toml", Method::Hvs);
-    let result = results.remove(0);
+fn simulation_switches_at_each_occlusion_holds_the_converged_pose_and_repeats_bit_for_bit() {
+    let mut scenario = Scenario::load(&common::scenario("simulation.toml")).unwrap();
+    let result = run_first(&scenario, Method::Hvs);
+
     let segments = result.segments();
     let methods: Vec<Option<MethodId>> = segments.iter().map(|s| s.0).collect();
     let (i, d) = (Some(MethodId::Ibvs), Some(MethodId::Dlbvs));
@@ -67,35 +90,12 @@ fn simulation_starts_in_dlbvs_switches_to_ibvs_and_falls_back_during_each_occlus
         .all(|r| r.reason == Reason::Preferred && r.preferred == r.applied.unwrap()));
     assert!(result.metrics.task_completed, "{:?}", result.metrics);
     assert_eq!(result.segments().last().unwrap().2, 300);
-}
 
-/// The largest |q - q*|inf of the plant while the block is occluded after IBVS first converged
-/// (within the scenario's tolerance).
-fn worst_occluded_after_convergence_mm(r: &RunResult, tolerance_mm: f64) -> f64 {
-    let target = r.spec.target_q_mm;
-    let err = |q: [f64; 2]| (q[0] - target.x).abs().max((q[1] - target.y).abs());
-    let converged = r
-        .rows
-        .iter()
-        .position(|row| row.applied == Some(MethodId::Ibvs) && err(row.q_plant_mm) < tolerance_mm)
-        .expect("IBVS converges before the first occlusion");
-    r.rows[converged..]
-        .iter()
-        .filter(|row| row.occluded)
-        .map(|row| err(row.q_plant_mm))
-        .fold(0.0, f64::max)
-}
-
-/// Issue 15: while the block is occluded after IBVS has converged, HVS holds the pose within
-/// 0.05 mm: the handover re-references DLBVS to IBVS's last estimate. Without it (the control
-/// experiment, same run otherwise) the network's error on the occluded view moves the robot.
-#[test]
-fn simulation_holds_the_converged_pose_through_the_occlusions() {
-    let mut scenario = Scenario::load(&common::scenario("simulation.toml")).unwrap();
     let tolerance_mm = scenario.config.controller.metrics.completion_tolerance_mm;
-    let with = run_first(&scenario, Method::Hvs);
-    let held = worst_occluded_after_convergence_mm(&with, tolerance_mm);
+    let held = worst_occluded_after_convergence_mm(&result, tolerance_mm);
     assert!(held < 0.05, "|q - q*| reached {held} mm while occluded");
+    let again = run_first(&scenario, Method::Hvs);
+    assert_eq!(telemetry_csv(&result.rows), telemetry_csv(&again.rows));
     scenario.config.controller.hybrid.handover = None;
     let without = run_first(&scenario, Method::Hvs);
     let drifted = worst_occluded_after_convergence_mm(&without, tolerance_mm);
@@ -172,10 +172,13 @@ fn table2_relations_hold_for_scenario2() {
 /// Issue 4's bar, HVS needs at most 0.7x DLBVS's convergence iterations in Scenario 2, on the
 /// mean over eight camera-noise seeds: one seed's ratio sits on the iteration grid's edge (17 or
 /// 18 against 25, 0.68x or 0.72x: at iteration 17 the SAD is within 0.001 of the 0.06 threshold;
-/// docs/measurements.md has the per-seed table).
+/// docs/measurements.md has the per-seed table). A short version: 100 of the 300 iterations,
+/// the SAD on the camera-noise floor (0.009, a seventh of the threshold) long before; the full
+/// runs are `hvs sim --scenario rt-config/scenarios/scenario2-table2.toml --seeds 1-8`.
 #[test]
 fn hvs_converges_in_at_most_0_7x_dlbvs_iterations_over_eight_seeds() {
     let mut scenario = Scenario::load(&common::scenario("scenario2-table2.toml")).unwrap();
+    scenario.spec.iterations = 100;
     let convergence = |scenario: &Scenario, method: Method| {
         let r = run_first(scenario, method);
         r.metrics.convergence_iteration.expect("converges") as f64
@@ -190,8 +193,10 @@ fn hvs_converges_in_at_most_0_7x_dlbvs_iterations_over_eight_seeds() {
     assert!(hvs <= 0.7 * dlbvs, "HVS {hvs} vs DLBVS {dlbvs}");
 }
 
+/// Scenario 3's four disturbances each complete with HVS; the noisy one, run again, is
+/// byte-identical (the same seed gives the same noise).
 #[test]
-fn scenario3_each_disturbance_completes_with_hvs() {
+fn scenario3_each_disturbance_completes_with_hvs_and_repeats_bit_for_bit() {
     let occlusion = only("scenario3-occlusion.toml");
     assert!(occlusion.metrics.task_completed, "{:?}", occlusion.metrics);
     // The occlusion over the block during IBVS hands control to DLBVS and back.
@@ -215,6 +220,8 @@ fn scenario3_each_disturbance_completes_with_hvs() {
         .collect();
     let rms = (jitter.iter().map(|v| v * v).sum::<f64>() / jitter.len() as f64).sqrt();
     assert!((rms - 0.03).abs() < 0.006, "actuator noise RMS {rms}");
+    let again = only("scenario3-noise.toml");
+    assert_eq!(telemetry_csv(&noise.rows), telemetry_csv(&again.rows));
 
     let impacts = only("scenario3-impacts.toml");
     assert!(impacts.metrics.task_completed, "{:?}", impacts.metrics);
@@ -226,15 +233,6 @@ fn scenario3_each_disturbance_completes_with_hvs() {
 }
 
 #[test]
-fn scenario_runs_are_byte_identical() {
-    for file in ["simulation.toml", "scenario3-noise.toml"] {
-        let a = telemetry_csv(&only(file).rows);
-        let b = telemetry_csv(&only(file).rows);
-        assert_eq!(a, b, "{file}");
-    }
-}
-
-#[test]
 fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
     let dir = common::tmpdir("report");
     let hvs = |args: &[&str]| {
@@ -243,7 +241,8 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
         cmd
     };
     let runs = dir.join("runs");
-    let scenario = common::scenario("scenario2-table2.toml");
+    // A short version of Scenario 2 (60 of its 300 iterations: both methods have converged).
+    let scenario = common::short_scenario("report-scenario", "scenario2-table2.toml", 60);
     common::succeed(&mut hvs(&[
         "sim",
         "--scenario",
@@ -297,7 +296,9 @@ fn report_builds_table2_and_figures_from_saved_runs_and_names_bad_files() {
 #[test]
 fn sim_over_seeds_runs_each_seed_as_the_scenario_with_that_seed() {
     let dir = common::tmpdir("sim-seeds");
-    let scenario = common::scenario("scenario2-table2.toml");
+    // A short version of Scenario 2 (60 of its 300 iterations, converged by 25): what is
+    // compared is the runs' figures, seed by seed.
+    let scenario = common::short_scenario("sim-seeds-scenario", "scenario2-table2.toml", 60);
     let sim = |out: &std::path::Path, extra: &[&str]| {
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_hvs"));
         cmd.args([
@@ -352,8 +353,10 @@ fn sweep_reports_completion_per_method() {
                 "--methods",
                 "hvs,ibvs",
             ])
+            // A short version of the sweep's runs: 120 of their 300 iterations (HVS is at the
+            // target by about 60 from the farthest starts).
             .arg("--scenario")
-            .arg(common::scenario("sweep.toml"))
+            .arg(common::short_scenario("sweep-scenario", "sweep.toml", 120))
             .arg("--out")
             .arg(&dir),
     );
@@ -380,8 +383,10 @@ fn sweep_reports_completion_per_method() {
 #[test]
 fn committed_threshold_is_below_every_sampled_ibvs_failure() {
     // A coarse version of `hvs calibrate`: every start whose first frame shows the features and
-    // whose SAD is below the committed threshold must converge with IBVS alone.
-    let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    // whose SAD is below the committed threshold must converge with IBVS alone (within 60 of the
+    // scenario's 100 iterations: IBVS converges in 7-12 inside its basin).
+    let mut scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    scenario.spec.iterations = 60;
     let cfg = hvs::config::CalibrationConfig {
         scenario: "unused".into(),
         directions: 6,

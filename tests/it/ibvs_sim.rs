@@ -14,10 +14,12 @@ use hvs::sim::runs::{self as sim, RunSpec};
 
 #[test]
 fn converges_from_20_seeded_starts_inside_the_basin() {
-    let scenario = Scenario::load(&common::scenario("ibvs-basin-multistart.toml")).unwrap();
+    let mut scenario = Scenario::load(&common::scenario("ibvs-basin-multistart.toml")).unwrap();
     let runs = sim::run_specs(&scenario);
     assert_eq!(runs.len(), 20);
     assert!(scenario.spec.iterations <= 100);
+    // A short version: 40 of its 100 iterations (IBVS converges in 7-12 from these starts).
+    scenario.spec.iterations = 40;
     let mut lockstep = Lockstep::new(&scenario, Method::Ibvs).unwrap();
     for spec in &runs {
         let result = sim::run(&mut lockstep, &scenario, spec, |_| {}).unwrap();
@@ -39,8 +41,9 @@ fn converges_from_20_seeded_starts_inside_the_basin() {
 #[test]
 fn basin_is_at_least_3_mm() {
     // Eight directions at 3 mm (`hvs basin` measures 3.25 mm over 16 directions; the issue asks
-    // for at least 2 mm).
-    let scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    // for at least 2 mm), each run 40 of the scenario's 100 iterations.
+    let mut scenario = Scenario::load(&common::scenario("ibvs-basin.toml")).unwrap();
+    scenario.spec.iterations = 40;
     let mut lockstep = Lockstep::new(&scenario, Method::Ibvs).unwrap();
     for d in 0..8 {
         let a = std::f64::consts::TAU * d as f64 / 8.0;

@@ -18,20 +18,6 @@ fn hvs() -> Command {
     Command::new(env!("CARGO_BIN_EXE_hvs"))
 }
 
-/// rt-config/rt.toml with `extra` appended, written into `dir` (its config_dir made absolute).
-fn config_with(dir: &Path, extra: &str) -> PathBuf {
-    let text = std::fs::read_to_string(common::config_dir().join("rt.toml")).unwrap();
-    let abs = format!(
-        "config_dir = {:?}",
-        common::config_dir().display().to_string()
-    );
-    let text = text.replacen("config_dir = \".\"", &abs, 1);
-    assert!(text.contains(&abs), "rt.toml's config_dir line moved");
-    let path = dir.join("rt.toml");
-    std::fs::write(&path, format!("{text}\n{extra}")).unwrap();
-    path
-}
-
 /// A recorded `hvs run` of `config` for `duration_s`: its output folder and record folder.
 fn recorded_run(tag: &str, config: &Path, duration_s: f64) -> (PathBuf, PathBuf) {
     let out = common::tmpdir(tag);
@@ -77,9 +63,10 @@ fn assert_replays_identically(out: &Path, record: &Path) -> usize {
 #[test]
 fn a_recorded_run_replays_byte_identically_and_a_what_if_reports_its_differences() {
     let _serial = serial();
-    let (out, record) = recorded_run("rec-s2", &common::config_dir().join("rt.toml"), 15.0);
+    // A short version of the 15 s run `hvs run --record` is measured with: 5 s at 30 fps.
+    let (out, record) = recorded_run("rec-s2", &common::config_dir().join("rt.toml"), 5.0);
     let decisions = assert_replays_identically(&out, &record);
-    assert!(decisions >= 400, "{decisions} decisions in 15 s");
+    assert!(decisions >= 120, "{decisions} decisions in 5 s");
 
     // What-if: twice the IBVS gain.
     let text = std::fs::read_to_string(common::config_dir().join("controller.toml")).unwrap();
@@ -113,12 +100,12 @@ fn a_recorded_run_replays_byte_identically_and_a_what_if_reports_its_differences
 fn a_run_with_a_fault_plan_replays_byte_identically() {
     let _serial = serial();
     let dir = common::tmpdir("rec-faults-cfg");
-    let config = config_with(
+    let config = common::rt_config_with(
         &dir,
         "[[frame_faults]]\nkind = \"drop\"\nprobability = 0.3\n\n\
          [[frame_faults]]\nkind = \"non_finite\"\nprobability = 0.1\n",
     );
-    let (out, record) = recorded_run("rec-faults", &config, 15.0);
+    let (out, record) = recorded_run("rec-faults", &config, 5.0);
     assert_replays_identically(&out, &record);
     // The faults were there: holds or fallbacks among the recorded decisions.
     let log = String::from_utf8(common::read(&record.join("control-1/outputs.log"))).unwrap();
@@ -126,6 +113,7 @@ fn a_run_with_a_fault_plan_replays_byte_identically() {
         .lines()
         .filter(|l| l.starts_with("d ") && l.split(' ').nth(4) != Some("0"))
         .count();
+    // A third of 120 or more frames dropped, a tenth of the rest non-finite.
     assert!(not_preferred > 10, "{not_preferred} fallbacks / holds");
 
     // A damaged record is refused, naming the file and the line.

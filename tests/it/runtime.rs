@@ -56,7 +56,7 @@ fn run_through_the_servo_bus_completes_scenario2() {
     let _serial = serial();
     let instance = format!("test-run-dxl-{}", std::process::id());
     let out = common::tmpdir("rt-run-dxl");
-    let status = hvs_run_with("rt-dynamixel.toml", &instance, 10.0, &out)
+    let status = hvs_run_with("rt-dynamixel.toml", &instance, 5.0, &out)
         .wait()
         .unwrap();
     assert!(status.success());
@@ -86,10 +86,10 @@ fn run_through_the_servo_bus_completes_scenario2() {
         );
     }
     assert_eq!(last[col("servo_holding")], "0");
-    // The bridge's per-cycle timing over the whole run (10 s at 200 Hz).
+    // The bridge's per-cycle timing over the whole run (5 s at 200 Hz, from its start-up).
     let bus: serde_json::Value =
         serde_json::from_slice(&common::read(&out.join("bus-timing.json"))).unwrap();
-    assert!(bus["cycles"].as_u64().unwrap() > 1_000, "{bus}");
+    assert!(bus["cycles"].as_u64().unwrap() > 500, "{bus}");
     for stage in ["compute_us", "write_us", "read_us", "cycle_us"] {
         assert!(bus[stage]["p50"].as_f64().unwrap() >= 0.0, "{bus}");
     }
@@ -97,7 +97,7 @@ fn run_through_the_servo_bus_completes_scenario2() {
     // Command -> actuator is the bridge's SYNC WRITE of the new goals here: within a bus cycle
     // (5 ms at 200 Hz) plus the write, for most decisions.
     let actuator = &s["latency_stages_us"]["ibvs"]["command_to_actuator"];
-    assert!(actuator["samples"].as_u64().unwrap() >= 100, "{s}");
+    assert!(actuator["samples"].as_u64().unwrap() >= 50, "{s}");
     assert!(actuator["p50"].as_f64().unwrap() < 10_000.0, "{actuator}");
     assert!(
         common::pids_with(&["--instance", &instance]).is_empty(),
@@ -110,7 +110,7 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     let _serial = serial();
     let instance = format!("test-run-{}", std::process::id());
     let out = common::tmpdir("rt-run");
-    let run = hvs_run_command("rt.toml", &instance, 10.0, &out)
+    let run = hvs_run_command("rt.toml", &instance, 5.0, &out)
         .stdout(std::process::Stdio::piped())
         .output()
         .unwrap();
@@ -118,7 +118,7 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     // One status line a second: state, method, SAD, |e|, wake-up, misses, rates.
     let stdout = String::from_utf8_lossy(&run.stdout);
     let lines: Vec<&str> = stdout.lines().filter(|l| l.starts_with("t ")).collect();
-    assert!((9..=11).contains(&lines.len()), "{stdout}");
+    assert!((4..=6).contains(&lines.len()), "{stdout}");
     let states = common::CONTROLLER_STATES;
     assert!(
         lines.iter().all(|l| states.iter().any(|s| l.contains(s))),
@@ -138,11 +138,11 @@ fn run_completes_scenario2_in_real_time_and_loses_no_telemetry() {
     let s = summary(&out);
     assert_eq!(s["task_completed"], true, "{s}");
     assert_eq!(s["telemetry_lost"], 0);
-    // 30 frames per second for 10 s, one decision each (minus start-up).
-    assert!(s["decisions"].as_u64().unwrap() >= 200, "{s}");
+    // 30 frames per second for 5 s, one decision each (minus start-up).
+    assert!(s["decisions"].as_u64().unwrap() >= 100, "{s}");
     let timing = &s["control_timing"];
     assert!(
-        timing["cycles"].as_u64().unwrap() >= 9_000,
+        timing["cycles"].as_u64().unwrap() >= 4_500,
         "1 kHz loop: {timing}"
     );
     if is_root() {
@@ -198,7 +198,8 @@ fn assert_stages_add_up(csv: &str, s: &serde_json::Value, stdout: &str) {
         checked += 1;
         actuated += usize::from(v(actuator).is_finite() && v(actuator) >= 0.0);
     }
-    assert!(checked >= 200, "{checked} applied decisions");
+    // 30 frames a second for 5 s, most applied (148 of them in a run on this VM).
+    assert!(checked >= 100, "{checked} applied decisions");
     assert!(
         actuated * 10 >= checked * 9,
         "actuator reported {actuated} of {checked}"
@@ -234,36 +235,36 @@ fn run_recovers_from_impacts_under_actuator_noise() {
     let _serial = serial();
     let instance = format!("test-s3-{}", std::process::id());
     let out = common::tmpdir("rt-s3");
-    let status = hvs_run_with("rt-scenario3.toml", &instance, 14.0, &out)
+    // The second knock comes at 8 s; recovered within about 1 s.
+    let status = hvs_run_with("rt-scenario3.toml", &instance, 10.5, &out)
         .wait()
         .unwrap();
     assert!(status.success());
     let s = summary(&out);
     assert_eq!(s["task_completed"], true, "{s}");
     assert_eq!(s["telemetry_lost"], 0);
-    let csv = String::from_utf8(common::read(&out.join("telemetry.csv"))).unwrap();
+    let rows =
+        hvs::io::telemetry::read(&out.join("telemetry.csv"), &[], Default::default()).unwrap();
     // The applied method over the run, collapsed into segments: IBVS before the hard knock,
     // DLBVS after it, IBVS again at the end.
-    let mut segments: Vec<String> = Vec::new();
-    let mut jump_mm = 0.0f64;
-    let mut last_q: Option<(f64, f64)> = None;
-    for line in csv.lines().skip(1) {
-        let f: Vec<&str> = line.split(',').collect();
-        let applied = f[11];
-        if applied != "none" && segments.last().is_none_or(|m| m != applied) {
-            segments.push(applied.to_string());
+    let mut segments: Vec<&str> = Vec::new();
+    for r in rows.iter().filter(|r| r.applied.is_some()) {
+        if segments.last() != Some(&r.applied_name()) {
+            segments.push(r.applied_name());
         }
-        let q = (f[16].parse::<f64>().unwrap(), f[17].parse::<f64>().unwrap());
-        if let Some(p) = last_q {
-            jump_mm = jump_mm.max((q.0 - p.0).abs().max((q.1 - p.1).abs()));
-        }
-        last_q = Some(q);
     }
+    let jump_mm = rows
+        .windows(2)
+        .map(|w| {
+            let (p, q) = (w[0].q_plant_mm, w[1].q_plant_mm);
+            (q[0] - p[0]).abs().max((q[1] - p[1]).abs())
+        })
+        .fold(0.0f64, f64::max);
     let ibvs_dlbvs_ibvs = segments
         .windows(3)
         .any(|w| w[0] == "ibvs" && w[1] == "dlbvs" && w[2] == "ibvs");
     assert!(ibvs_dlbvs_ibvs, "segments {segments:?}");
-    assert_eq!(segments.last().map(String::as_str), Some("ibvs"));
+    assert_eq!(segments.last(), Some(&"ibvs"));
     // The hard knock is in the plant's pose: one decision to the next moved it by ~6 mm.
     assert!(jump_mm > 4.0, "largest jump between decisions {jump_mm} mm");
     assert!(hvs::runtime::ports::services_of(&instance)
@@ -276,7 +277,7 @@ fn a_killed_estimator_is_restarted_and_servoing_completes() {
     let _serial = serial();
     let instance = format!("test-kill-{}", std::process::id());
     let out = common::tmpdir("rt-kill");
-    let mut run = hvs_run(&instance, 12.0, &out);
+    let mut run = hvs_run(&instance, 6.0, &out);
     let t0 = Instant::now();
     let words = ["infer", "--instance", instance.as_str(), "dlbvs"];
     let victim = loop {
@@ -358,7 +359,12 @@ fn sigint_stops_every_process_within_a_second_and_leaves_no_services() {
 
 /// Starts `hvs run` of `instance` and waits until its control process is up.
 fn run_until_control_is_up(instance: &str, out: &std::path::Path) -> Child {
-    let run = hvs_run(instance, 120.0, out);
+    run_until_control_is_up_with("rt.toml", instance, out)
+}
+
+/// [`run_until_control_is_up`] of rt-config/`config` (or an absolute path).
+fn run_until_control_is_up_with(config: &str, instance: &str, out: &std::path::Path) -> Child {
+    let run = hvs_run_with(config, instance, 120.0, out);
     let t0 = Instant::now();
     while common::pids_with(&["control", "--instance", instance]).is_empty() {
         assert!(
@@ -498,9 +504,14 @@ fn a_hung_estimator_is_killed_and_restarted() {
     let _serial = serial();
     let instance = format!("test-hang-{}", std::process::id());
     let out = common::tmpdir("rt-hang");
-    let mut run = run_until_control_is_up(&instance, &out);
-    // rt.toml's [supervisor] defaults: watched after a 10 s start-up grace, hung after 1 s.
-    std::thread::sleep(Duration::from_secs(11));
+    // rt.toml's [supervisor] defaults but the start-up grace: watched after 2 s (not 10 s),
+    // hung after 1 s of silence.
+    let config = common::rt_config_with(
+        &common::tmpdir("rt-hang-config"),
+        "[supervisor]\nstartup_grace_s = 2.0\n",
+    );
+    let mut run = run_until_control_is_up_with(config.to_str().unwrap(), &instance, &out);
+    std::thread::sleep(Duration::from_secs(3));
     let infer = [
         "infer",
         "--instance",

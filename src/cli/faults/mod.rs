@@ -5,18 +5,17 @@
 //! hold. The matrix is a table of the typed results ([`Checked`]).
 
 mod checked;
+mod matrix;
 mod rt_plan;
 mod sim_plan;
 
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 
 use self::checked::Checked;
 use super::default_jobs;
 use hvs::config::{PlanMode, RtPlanFile, Scenario};
-use hvs::io::report;
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -39,6 +38,9 @@ enum What {
         /// The runtime config a simulator plan runs on in rt mode.
         #[arg(long, default_value = "rt-config/rt.toml")]
         base: PathBuf,
+        /// Run a real-process plan this long instead of its `duration_s` (a short version).
+        #[arg(long)]
+        duration_s: Option<f64>,
     },
     /// Every plan of a folder: `matrix.md` with each run's faults, misses, late estimates,
     /// completion and invariants.
@@ -50,6 +52,9 @@ enum What {
         /// Plans run at once (each one single-threaded).
         #[arg(long, default_value_t = default_jobs())]
         jobs: usize,
+        /// Also write the matrix as a documentation page (e.g. docs/fault-matrix.md).
+        #[arg(long)]
+        doc: Option<PathBuf>,
     },
 }
 
@@ -66,42 +71,14 @@ pub fn run(args: Args) -> Result<()> {
             out,
             mode,
             base,
-        } => {
-            let plan_mode = hvs::config::plan_mode(&plan)?;
-            match (plan_mode, mode) {
-                (PlanMode::Sim, None | Some(PlanModeArg::Sim)) => {
-                    let scenario = Scenario::load(&plan)?;
-                    let out =
-                        out.unwrap_or_else(|| Path::new("runs/faults").join(&scenario.spec.name));
-                    sim_plan::check(&scenario, &out)?
-                }
-                (PlanMode::Sim, Some(PlanModeArg::Rt)) => {
-                    let rt_plan = rt_plan::from_sim_plan(&plan, &base)?;
-                    let out = out.unwrap_or_else(|| {
-                        Path::new("runs/faults").join(format!("{}-rt", rt_plan.name))
-                    });
-                    // The base is absolute: the plan's folder does not matter.
-                    vec![rt_plan::check(&plan, &rt_plan, &out)?]
-                }
-                (PlanMode::Rt, Some(PlanModeArg::Sim)) => bail!(
-                    "{}: an rt plan (processes, serial line, CPU load) runs with real processes only",
-                    plan.display()
-                ),
-                (PlanMode::Rt, _) => {
-                    let rt_plan = RtPlanFile::load(&plan)?;
-                    let out = out.unwrap_or_else(|| Path::new("runs/faults").join(&rt_plan.name));
-                    vec![rt_plan::check(&plan, &rt_plan, &out)?]
-                }
-            }
-        }
-        What::Matrix { dir, out, jobs } => {
-            let checked = matrix(&dir, &out, jobs)?;
-            let path = out.join("matrix.md");
-            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            report::write_atomic(&path, matrix_md(&checked).as_bytes())?;
-            println!("matrix: {}", path.display());
-            checked
-        }
+            duration_s,
+        } => run_plan(&plan, out, mode, &base, duration_s)?,
+        What::Matrix {
+            dir,
+            out,
+            jobs,
+            doc,
+        } => matrix::write(&dir, &out, jobs, doc.as_deref())?,
     };
     for c in &checked {
         for v in &c.verdicts {
@@ -120,97 +97,50 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Runs every plan of `dir` into `out/<plan name>`: the simulator's `jobs` at a time, then
-/// the real-process ones one after another (each owns the machine's real-time setup).
-fn matrix(dir: &Path, out: &Path, jobs: usize) -> Result<Vec<Checked>> {
-    let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
-        .with_context(|| format!("reading {}", dir.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|e| e == "toml"))
-        .collect();
-    paths.sort();
-    let mut sim_paths = Vec::new();
-    let mut rt_plans = Vec::new();
-    for p in paths {
-        match hvs::config::plan_mode(&p)? {
-            PlanMode::Sim => sim_paths.push(p),
-            PlanMode::Rt => rt_plans.push((RtPlanFile::load(&p)?, p)),
+/// `hvs faults run`: one plan in the mode asked for (default: its own), into `out` (default:
+/// runs/faults/<plan name>).
+fn run_plan(
+    plan: &Path,
+    out: Option<PathBuf>,
+    mode: Option<PlanModeArg>,
+    base: &Path,
+    duration_s: Option<f64>,
+) -> Result<Vec<Checked>> {
+    let default_out = |name: &str| {
+        out.clone()
+            .unwrap_or_else(|| Path::new("runs/faults").join(name))
+    };
+    let rt_run = |mut rt: RtPlanFile, out: PathBuf| -> Result<Vec<Checked>> {
+        if let Some(d) = duration_s {
+            if !(d.is_finite() && d > 0.0) {
+                bail!("--duration-s {d}: a positive number of seconds");
+            }
+            rt.duration_s = d;
+        }
+        Ok(vec![rt_plan::check(plan, &rt, &out)?])
+    };
+    match (hvs::config::plan_mode(plan)?, mode) {
+        (PlanMode::Sim, None | Some(PlanModeArg::Sim)) => {
+            if duration_s.is_some() {
+                bail!("--duration-s: a simulator plan runs its iterations (use --mode rt)");
+            }
+            let scenario = Scenario::load(plan)?;
+            sim_plan::check(&scenario, &default_out(&scenario.spec.name))
+        }
+        (PlanMode::Sim, Some(PlanModeArg::Rt)) => {
+            // The base is absolute: the plan's folder does not matter.
+            let rt = rt_plan::from_sim_plan(plan, base)?;
+            let out = default_out(&format!("{}-rt", rt.name));
+            rt_run(rt, out)
+        }
+        (PlanMode::Rt, Some(PlanModeArg::Sim)) => bail!(
+            "{}: an rt plan (processes, serial line, CPU load) runs with real processes only",
+            plan.display()
+        ),
+        (PlanMode::Rt, _) => {
+            let rt = RtPlanFile::load(plan)?;
+            let out = default_out(&rt.name);
+            rt_run(rt, out)
         }
     }
-    let mut all = sim_matrix(&sim_paths, out, jobs)?;
-    for (plan, path) in &rt_plans {
-        all.push(rt_plan::check(path, plan, &out.join(&plan.name))?);
-    }
-    Ok(all)
-}
-
-/// The simulator's plans, `jobs` at a time.
-fn sim_matrix(paths: &[PathBuf], out: &Path, jobs: usize) -> Result<Vec<Checked>> {
-    let plans = paths
-        .iter()
-        .map(|p| Scenario::load(p).map_err(anyhow::Error::from))
-        .collect::<Result<Vec<_>>>()?;
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let results = std::sync::Mutex::new(Vec::new());
-    std::thread::scope(|s| {
-        for _ in 0..jobs.clamp(1, plans.len().max(1)) {
-            s.spawn(|| loop {
-                let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                let Some(plan) = plans.get(k) else { break };
-                let r = sim_plan::check(plan, &out.join(&plan.spec.name));
-                results
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .push((k, r));
-            });
-        }
-    });
-    let mut results = results.into_inner().unwrap_or_else(|e| e.into_inner());
-    results.sort_by_key(|(k, _)| *k);
-    let mut all = Vec::new();
-    for (_, r) in results {
-        all.extend(r?);
-    }
-    Ok(all)
-}
-
-fn matrix_md(checked: &[Checked]) -> String {
-    let mut md = String::from(
-        "| plan | mode | method | run | faults | injected | misses | late estimates | future-dated dropped | also detected | final \\|q − q*\\|∞ (mm) | servoing completed | time to recover (s) | invariants |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n",
-    );
-    for c in checked {
-        let broken: Vec<&str> = c
-            .verdicts
-            .iter()
-            .filter(|v| !v.holds)
-            .map(|v| v.name)
-            .collect();
-        let verdict = if broken.is_empty() {
-            format!("all {} hold", c.verdicts.len())
-        } else {
-            format!("FAILED: {}", broken.join("; "))
-        };
-        let _ = writeln!(
-            md,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {:.4} | {} | {} | {verdict} |",
-            c.plan,
-            c.mode,
-            c.method,
-            c.run,
-            c.faults,
-            c.injected,
-            c.misses,
-            c.late,
-            c.future,
-            if c.detected.is_empty() {
-                "–"
-            } else {
-                &c.detected
-            },
-            c.final_error_mm,
-            if c.completed() { "yes" } else { "no" },
-            c.time_to_recover()
-        );
-    }
-    md
 }

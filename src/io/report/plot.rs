@@ -38,6 +38,33 @@ fn boxed<E: std::error::Error + Send + Sync + 'static>(e: E) -> PlotCause {
     Box::new(e)
 }
 
+/// The drawing area of a figure in memory (RGB8).
+pub(super) type Canvas<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// Draws a `size_px` figure with `draw` into memory and writes it to `path` as PNG, under a
+/// temporary name renamed into place when complete.
+pub(super) fn draw_png(
+    path: &Path,
+    size_px: (u32, u32),
+    draw: impl FnOnce(&Canvas<'_>) -> Result<(), PlotCause>,
+) -> Result<(), ReportError> {
+    let plot_err = |source: PlotCause| ReportError::Plot {
+        path: path.to_path_buf(),
+        source,
+    };
+    let (w, h) = size_px;
+    let mut rgb = vec![0u8; w as usize * h as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size_px).into_drawing_area();
+        draw(&root).map_err(plot_err)?;
+        root.present().map_err(|e| plot_err(boxed(e)))?;
+    }
+    let tmp = super::temporary_name(path);
+    image::save_buffer(&tmp, &rgb, w, h, image::ExtendedColorType::Rgb8)
+        .map_err(|e| plot_err(boxed(e)))?;
+    std::fs::rename(&tmp, path).map_err(super::io_err(path))
+}
+
 struct Series {
     label: String,
     points: Vec<(f64, f64)>,
@@ -180,10 +207,6 @@ pub fn plot_run(path: &Path, title: &str, result: &RunResult) -> Result<(), Repo
 /// The paper's figure layout for one or more runs overlaid: controller, SAD, q1, q2, dq1, dq2
 /// vs iteration.
 pub fn plot_runs(path: &Path, title: &str, runs: &[PlotRun]) -> Result<(), ReportError> {
-    let plot_err = |source: PlotCause| ReportError::Plot {
-        path: path.to_path_buf(),
-        source,
-    };
     if !ensure_font() {
         return Err(ReportError::NoFont {
             path: path.to_path_buf(),
@@ -205,61 +228,52 @@ pub fn plot_runs(path: &Path, title: &str, runs: &[PlotRun]) -> Result<(), Repor
             })
             .collect()
     };
-    // Drawn under a temporary name and renamed into place when complete.
-    let tmp = super::temporary_name(path);
-    let root = BitMapBackend::new(&tmp, (1400, 1000)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| plot_err(boxed(e)))?;
-    let root = root
-        .titled(title, ("sans-serif", 22))
-        .map_err(|e| plot_err(boxed(e)))?;
-    let panels = root.split_evenly((3, 2));
-    // The target line only when every run shares one target.
-    let target = runs
-        .first()
-        .map(|r| r.target_q_mm)
-        .filter(|t| runs.iter().all(|r| r.target_q_mm == *t));
-    let draw = || -> Result<(), PlotCause> {
-        draw_panel(
-            &panels[0],
-            "controller (0 hold, 1 IBVS, 2 DLBVS)",
-            x_max,
-            &lines(&|r| applied_level(r.applied)),
-            None,
-            Some((-0.2, 2.2)),
-        )?;
-        draw_panel(
-            &panels[1],
-            "SAD",
-            x_max,
-            &lines(&|r| r.sad),
-            Some((0.06, "0.06")),
-            None,
-        )?;
-        for k in 0..2 {
+    draw_png(path, (1400, 1000), |root| {
+        root.fill(&WHITE)?;
+        let root = root.titled(title, ("sans-serif", 22))?;
+        let panels = root.split_evenly((3, 2));
+        // The target line only when every run shares one target.
+        let target = runs
+            .first()
+            .map(|r| r.target_q_mm)
+            .filter(|t| runs.iter().all(|r| r.target_q_mm == *t));
+        let draw = || -> Result<(), PlotCause> {
             draw_panel(
-                &panels[2 + k],
-                &format!("q{} (mm)", k + 1),
+                &panels[0],
+                "controller (0 hold, 1 IBVS, 2 DLBVS)",
                 x_max,
-                &lines(&|r| r.q_mm[k]),
-                target.map(|t| (t[k], if k == 0 { "q1*" } else { "q2*" })),
+                &lines(&|r| applied_level(r.applied)),
                 None,
+                Some((-0.2, 2.2)),
             )?;
             draw_panel(
-                &panels[4 + k],
-                &format!("dq{} (mm)", k + 1),
+                &panels[1],
+                "SAD",
                 x_max,
-                &lines(&|r| r.dq_mm[k]),
-                None,
+                &lines(&|r| r.sad),
+                Some((0.06, "0.06")),
                 None,
             )?;
-        }
-        Ok(())
-    };
-    draw().map_err(plot_err)?;
-    root.present().map_err(|e| plot_err(boxed(e)))?;
-    drop(root);
-    std::fs::rename(&tmp, path).map_err(|source| ReportError::Io {
-        path: path.to_path_buf(),
-        source,
+            for k in 0..2 {
+                draw_panel(
+                    &panels[2 + k],
+                    &format!("q{} (mm)", k + 1),
+                    x_max,
+                    &lines(&|r| r.q_mm[k]),
+                    target.map(|t| (t[k], if k == 0 { "q1*" } else { "q2*" })),
+                    None,
+                )?;
+                draw_panel(
+                    &panels[4 + k],
+                    &format!("dq{} (mm)", k + 1),
+                    x_max,
+                    &lines(&|r| r.dq_mm[k]),
+                    None,
+                    None,
+                )?;
+            }
+            Ok(())
+        };
+        draw()
     })
 }

@@ -144,12 +144,10 @@ pub fn plot_stages(path: &std::path::Path, table: &StageTable) -> Result<(), Rep
             ]
         })
         .collect();
-    let tmp = super::temporary_name(path);
-    draw_bars(&tmp, &names, &bars).map_err(|source| ReportError::Plot {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    std::fs::rename(&tmp, path).map_err(super::io_err(path))
+    let height_px = 160 + 80 * bars.len() as u32;
+    super::plot::draw_png(path, (1000, height_px), |root| {
+        draw_bars(root, &names, &bars)
+    })
 }
 
 /// One stacked bar: its label and its segments in stage order (ms).
@@ -159,7 +157,7 @@ struct Bar {
 }
 
 fn draw_bars(
-    path: &std::path::Path,
+    root: &super::plot::Canvas<'_>,
     names: &[&str],
     bars: &[Bar],
 ) -> Result<(), super::plot::PlotCause> {
@@ -168,10 +166,8 @@ fn draw_bars(
         .map(|b| b.segments_ms.iter().sum::<f64>())
         .fold(1e-3f64, f64::max)
         * 1.45; // room on the right for the legend
-    let height_px = 160 + 80 * bars.len() as u32;
-    let root = BitMapBackend::new(path, (1000, height_px)).into_drawing_area();
     root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(root)
         .caption("capture -> actuator latency by stage", ("sans-serif", 20))
         .margin(12)
         .x_label_area_size(36)
@@ -210,7 +206,6 @@ fn draw_bars(
         .background_style(WHITE.mix(0.8))
         .border_style(BLACK)
         .draw()?;
-    root.present()?;
     Ok(())
 }
 
