@@ -308,106 +308,19 @@ fn default_command_max_age_ms() -> f64 {
 impl Validate for RuntimeConfig {
     fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
         c.name("instance", &self.instance)?;
-        // Lower bounds a lab would not go under: a camera below 1 fps cannot servo, and loops
-        // below 10 Hz are not real-time control.
-        c.range("camera_fps", self.camera_fps, 1.0, 1000.0)?;
-        c.range("control_rate_hz", self.control_rate_hz, 10.0, 20_000.0)?;
-        c.range("plant.rate_hz", self.plant.rate_hz, 10.0, 20_000.0)?;
-        if self.control_rate_hz < self.camera_fps {
-            return Err(c.error(
-                "control_rate_hz",
-                self.control_rate_hz,
-                format!(
-                    "at least camera_fps ({}): one decision per frame",
-                    self.camera_fps
-                ),
-            ));
-        }
-        c.range(
-            "plant.servo_time_constant_ms",
-            self.plant.servo_time_constant_ms,
-            0.0,
-            10_000.0,
-        )?;
-        // The estimates of a frame must be due before the next frame is.
-        let frame_ms = 1e3 / self.camera_fps;
-        c.range_open_min(
-            "estimate_deadline_ms",
-            self.estimate_deadline_ms,
-            0.0,
-            frame_ms,
-        )
-        .map_err(|_| {
-            c.error(
-                "estimate_deadline_ms",
-                self.estimate_deadline_ms,
-                format!(
-                    "more than 0 and at most the frame period ({frame_ms:.1} ms at camera_fps {})",
-                    self.camera_fps
-                ),
-            )
-        })?;
+        check_rates(c, self)?;
+        check_plant(c, self)?;
         c.range_u64(
             "telemetry_depth",
             self.telemetry_depth as u64,
             1,
             TELEMETRY_RING as u64,
         )?;
-        for k in 0..2 {
-            c.range(
-                &format!("plant.start_q_mm[{k}]"),
-                self.plant.start_q_mm[k],
-                -100.0,
-                100.0,
-            )?;
-        }
-        c.range(
-            "plant.actuator_noise_sigma_mm",
-            self.plant.actuator_noise_sigma_mm,
-            0.0,
-            1.0,
-        )?;
-        for (i, imp) in self.plant.impacts.iter().enumerate() {
-            // u32 plant cycles at rate_hz: a day is far inside.
-            c.range(&format!("plant.impacts[{i}].at_s"), imp.at_s, 0.0, 86_400.0)?;
-            for k in 0..2 {
-                c.range(
-                    &format!("plant.impacts[{i}].displacement_mm[{k}]"),
-                    imp.displacement_mm[k],
-                    -100.0,
-                    100.0,
-                )?;
-            }
-        }
         if let Some(e) = self.max_tracking_error_mm {
             c.range_open_min("max_tracking_error_mm", e, 0.0, 100.0)?;
         }
         if let Some(a) = self.max_actuator_state_age_ms {
             c.range_open_min("max_actuator_state_age_ms", a, 0.0, 60_000.0)?;
-        }
-        let period_us = 1e6 / self.control_rate_hz;
-        if !(self.command_max_age_ms * 1e3 > 2.0 * period_us && self.command_max_age_ms <= 10_000.0)
-        {
-            return Err(c.error(
-                "command_max_age_ms",
-                self.command_max_age_ms,
-                format!(
-                    "more than two control periods ({:.3} ms) and at most 10000 ms",
-                    2.0 * period_us / 1e3
-                ),
-            ));
-        }
-        for (field, value) in [
-            ("control.spin_us", Some(self.control.spin_us)),
-            ("control.phase_us", self.control.phase_us),
-        ] {
-            if let Some(v) = value.filter(|&v| f64::from(v) >= period_us) {
-                return Err(c.error(
-                    field,
-                    v,
-                    format!("less than the control period ({period_us:.0} us)"),
-                ));
-            }
         }
         if let Some(m) = self.frozen_frame_motion_mm {
             c.range_open_min("frozen_frame_motion_mm", m, 0.0, 100.0)?;
@@ -420,6 +333,105 @@ impl Validate for RuntimeConfig {
         check_sched(c, "infer", &self.infer)?;
         check_sched(c, "control", &self.control)
     }
+}
+
+/// The camera, loop and plant rates, the estimate deadline and the command's age: each within
+/// what a lab would use and consistent with the others.
+fn check_rates(c: &Checker<'_>, r: &RuntimeConfig) -> Result<(), ConfigError> {
+    // Lower bounds a lab would not go under: a camera below 1 fps cannot servo, and loops
+    // below 10 Hz are not real-time control.
+    c.range("camera_fps", r.camera_fps, 1.0, 1000.0)?;
+    c.range("control_rate_hz", r.control_rate_hz, 10.0, 20_000.0)?;
+    c.range("plant.rate_hz", r.plant.rate_hz, 10.0, 20_000.0)?;
+    if r.control_rate_hz < r.camera_fps {
+        return Err(c.error(
+            "control_rate_hz",
+            r.control_rate_hz,
+            format!(
+                "at least camera_fps ({}): one decision per frame",
+                r.camera_fps
+            ),
+        ));
+    }
+    // The estimates of a frame must be due before the next frame is.
+    let frame_ms = 1e3 / r.camera_fps;
+    c.range_open_min(
+        "estimate_deadline_ms",
+        r.estimate_deadline_ms,
+        0.0,
+        frame_ms,
+    )
+    .map_err(|_| {
+        c.error(
+            "estimate_deadline_ms",
+            r.estimate_deadline_ms,
+            format!(
+                "more than 0 and at most the frame period ({frame_ms:.1} ms at camera_fps {})",
+                r.camera_fps
+            ),
+        )
+    })?;
+    let period_us = 1e6 / r.control_rate_hz;
+    if !(r.command_max_age_ms * 1e3 > 2.0 * period_us && r.command_max_age_ms <= 10_000.0) {
+        return Err(c.error(
+            "command_max_age_ms",
+            r.command_max_age_ms,
+            format!(
+                "more than two control periods ({:.3} ms) and at most 10000 ms",
+                2.0 * period_us / 1e3
+            ),
+        ));
+    }
+    for (field, value) in [
+        ("control.spin_us", Some(r.control.spin_us)),
+        ("control.phase_us", r.control.phase_us),
+    ] {
+        if let Some(v) = value.filter(|&v| f64::from(v) >= period_us) {
+            return Err(c.error(
+                field,
+                v,
+                format!("less than the control period ({period_us:.0} us)"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The simulated plant: its servo lag, start, noise and impacts.
+fn check_plant(c: &Checker<'_>, r: &RuntimeConfig) -> Result<(), ConfigError> {
+    c.range(
+        "plant.servo_time_constant_ms",
+        r.plant.servo_time_constant_ms,
+        0.0,
+        10_000.0,
+    )?;
+    for k in 0..2 {
+        c.range(
+            &format!("plant.start_q_mm[{k}]"),
+            r.plant.start_q_mm[k],
+            -100.0,
+            100.0,
+        )?;
+    }
+    c.range(
+        "plant.actuator_noise_sigma_mm",
+        r.plant.actuator_noise_sigma_mm,
+        0.0,
+        1.0,
+    )?;
+    for (i, imp) in r.plant.impacts.iter().enumerate() {
+        // u32 plant cycles at rate_hz: a day is far inside.
+        c.range(&format!("plant.impacts[{i}].at_s"), imp.at_s, 0.0, 86_400.0)?;
+        for k in 0..2 {
+            c.range(
+                &format!("plant.impacts[{i}].displacement_mm[{k}]"),
+                imp.displacement_mm[k],
+                -100.0,
+                100.0,
+            )?;
+        }
+    }
+    Ok(())
 }
 
 /// How a process asks to be scheduled (one section of rt.toml).

@@ -97,6 +97,59 @@ pub struct FeatureParams {
     pub max_area_mismatch: f64,
 }
 
+/// A total-least-squares line fit, accumulated point by point: sums of x, y, xx, xy, yy.
+#[derive(Debug, Default)]
+struct LineFit {
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+    count: usize,
+}
+
+impl LineFit {
+    fn add(&mut self, p: Point2<f64>) {
+        self.sx += p.x;
+        self.sy += p.y;
+        self.sxx += p.x * p.x;
+        self.sxy += p.x * p.y;
+        self.syy += p.y * p.y;
+        self.count += 1;
+    }
+
+    /// The line through the points and their RMS distance to it (None below three points).
+    fn line(&self) -> Option<(Line, f64)> {
+        if self.count < 3 {
+            return None;
+        }
+        let m = self.count as f64;
+        let (mx, my) = (self.sx / m, self.sy / m);
+        let (cxx, cxy, cyy) = (
+            self.sxx / m - mx * mx,
+            self.sxy / m - mx * my,
+            self.syy / m - my * my,
+        );
+        // Smallest eigenvalue of the 2x2 covariance = mean squared distance to the line;
+        // its eigenvector is the line normal.
+        let tr = cxx + cyy;
+        let det = cxx * cyy - cxy * cxy;
+        let lambda_min = tr / 2.0 - ((tr * tr / 4.0 - det).max(0.0)).sqrt();
+        let normal = if cxy.abs() > 1e-12 {
+            Vector2::new(cxy, lambda_min - cxx).normalize()
+        } else if cxx < cyy {
+            Vector2::new(1.0, 0.0)
+        } else {
+            Vector2::new(0.0, 1.0)
+        };
+        let line = Line {
+            normal,
+            offset: normal.x * mx + normal.y * my,
+        };
+        Some((line, lambda_min.max(0.0).sqrt()))
+    }
+}
+
 /// Line `n . p = c` with unit normal.
 #[derive(Debug, Clone, Copy)]
 struct Line {
@@ -351,9 +404,7 @@ impl FeatureDetector {
             if n.dot(&(center - a)) < 0.0 {
                 n = -n;
             }
-            // Accumulate the TLS line fit on the fly: sums of x, y, xx, xy, yy.
-            let (mut sx, mut sy, mut sxx, mut sxy, mut syy, mut count) =
-                (0.0, 0.0, 0.0, 0.0, 0.0, 0usize);
+            let mut fit = LineFit::default();
             let first = (len * EDGE_END_MARGIN).ceil();
             let last = len * (1.0 - EDGE_END_MARGIN);
             let mut along = first;
@@ -377,37 +428,11 @@ impl FeatureDetector {
                     let weight = if i == 0 || i == steps { 0.5 } else { 1.0 };
                     integral += weight * c * PROFILE_STEP_PX;
                 }
-                let p = base + n * (PROFILE_HALF_PX - integral);
-                sx += p.x;
-                sy += p.y;
-                sxx += p.x * p.x;
-                sxy += p.x * p.y;
-                syy += p.y * p.y;
-                count += 1;
+                fit.add(base + n * (PROFILE_HALF_PX - integral));
             }
-            if count < 3 {
-                return Err(NotDetected::BadShape);
-            }
-            let m = count as f64;
-            let (mx, my) = (sx / m, sy / m);
-            let (cxx, cxy, cyy) = (sxx / m - mx * mx, sxy / m - mx * my, syy / m - my * my);
-            // Smallest eigenvalue of the 2x2 covariance = mean squared distance to the line;
-            // its eigenvector is the line normal.
-            let tr = cxx + cyy;
-            let det = cxx * cyy - cxy * cxy;
-            let lambda_min = tr / 2.0 - ((tr * tr / 4.0 - det).max(0.0)).sqrt();
-            let normal = if cxy.abs() > 1e-12 {
-                Vector2::new(cxy, lambda_min - cxx).normalize()
-            } else if cxx < cyy {
-                Vector2::new(1.0, 0.0)
-            } else {
-                Vector2::new(0.0, 1.0)
-            };
-            worst_rms = worst_rms.max(lambda_min.max(0.0).sqrt());
-            lines[k] = Line {
-                normal,
-                offset: normal.x * mx + normal.y * my,
-            };
+            let (line, rms) = fit.line().ok_or(NotDetected::BadShape)?;
+            worst_rms = worst_rms.max(rms);
+            lines[k] = line;
         }
         let mut out = *corners;
         for k in 0..4 {

@@ -321,15 +321,7 @@ impl Arbiter {
         let preferred = self.preferred(newest);
         if self.stopped && now_ns.saturating_sub(self.stopped_at_ns) < self.cfg.stop_latch_ns {
             // Latched: nothing is applied until the stop has lasted its minimum time.
-            return Decision {
-                applied: None,
-                preferred,
-                reason: Reason::Stop,
-                preferred_rejection: None,
-                q_mm: *q_mm,
-                step_scale: 1.0,
-                noise_scale: [1.0; 2],
-            };
+            return Decision::no_step(preferred, Reason::Stop, None, q_mm);
         }
         // The DLBVS candidate as the handover would apply it (checked as such below).
         let (dlbvs, offset_mm) = match (&self.handover, dlbvs) {
@@ -352,50 +344,79 @@ impl Arbiter {
                 Err(_) => (None, Reason::Hold),
             },
         };
-        let preferred_rejection = first.err();
-        match chosen {
-            Some(e) => {
-                if let Some(h) = &mut self.handover {
-                    h.applied(&e, q_mm, offset_mm);
-                }
-                let (e, step_scale) = self.bumpless(e);
-                let (e, noise_scale) = self.noise_scaled(e, q_mm);
-                self.last_step = Some((e.method, amax(&e.dq_mm), reason));
-                self.last_applied_frame = Some(e.frame());
-                self.consecutive_misses = 0;
-                self.stopped = false;
-                Decision {
-                    applied: Some(e),
-                    preferred,
-                    reason,
-                    preferred_rejection,
-                    q_mm: q_mm + TendonMm::from(e.dq_mm),
-                    step_scale,
-                    noise_scale,
-                }
-            }
-            None => {
-                self.last_step = None;
-                self.consecutive_misses = self.consecutive_misses.saturating_add(1);
-                self.total_misses += 1;
-                if self.consecutive_misses >= self.cfg.max_consecutive_misses && !self.stopped {
-                    self.stopped = true;
-                    self.stopped_at_ns = now_ns;
-                }
-                Decision {
-                    applied: None,
-                    preferred,
-                    reason: if self.stopped {
-                        Reason::Stop
-                    } else {
-                        Reason::Hold
-                    },
-                    preferred_rejection,
-                    q_mm: *q_mm,
-                    step_scale: 1.0,
-                    noise_scale: [1.0; 2],
-                }
-            }
+        let rejection = first.err();
+        let mut decision = match chosen {
+            Some(e) => self.apply(e, reason, q_mm, offset_mm),
+            None => self.miss(now_ns, q_mm),
+        };
+        decision.preferred = preferred;
+        decision.preferred_rejection = rejection;
+        decision
+    }
+
+    /// Applies a checked estimate: the handover follows it, then the bumpless cap and the noise
+    /// band scale its step.
+    fn apply(
+        &mut self,
+        e: Estimate,
+        reason: Reason,
+        q_mm: &TendonMm,
+        offset_mm: [f64; 2],
+    ) -> Decision {
+        if let Some(h) = &mut self.handover {
+            h.applied(&e, q_mm, offset_mm);
+        }
+        let (e, step_scale) = self.bumpless(e);
+        let (e, noise_scale) = self.noise_scaled(e, q_mm);
+        self.last_step = Some((e.method, amax(&e.dq_mm), reason));
+        self.last_applied_frame = Some(e.frame());
+        self.consecutive_misses = 0;
+        self.stopped = false;
+        Decision {
+            applied: Some(e),
+            preferred: e.method,
+            reason,
+            preferred_rejection: None,
+            q_mm: q_mm + TendonMm::from(e.dq_mm),
+            step_scale,
+            noise_scale,
+        }
+    }
+
+    /// No usable estimate: a hold, or a safe stop after too many in a row.
+    fn miss(&mut self, now_ns: u64, q_mm: &TendonMm) -> Decision {
+        self.last_step = None;
+        self.consecutive_misses = self.consecutive_misses.saturating_add(1);
+        self.total_misses += 1;
+        if self.consecutive_misses >= self.cfg.max_consecutive_misses && !self.stopped {
+            self.stopped = true;
+            self.stopped_at_ns = now_ns;
+        }
+        let reason = if self.stopped {
+            Reason::Stop
+        } else {
+            Reason::Hold
+        };
+        Decision::no_step(MethodId::Ibvs, reason, None, q_mm)
+    }
+}
+
+impl Decision {
+    /// A decision that applies nothing: the setpoint stays at `q_mm`.
+    fn no_step(
+        preferred: MethodId,
+        reason: Reason,
+        preferred_rejection: Option<Rejection>,
+        q_mm: &TendonMm,
+    ) -> Self {
+        Decision {
+            applied: None,
+            preferred,
+            reason,
+            preferred_rejection,
+            q_mm: *q_mm,
+            step_scale: 1.0,
+            noise_scale: [1.0; 2],
         }
     }
 }

@@ -66,6 +66,25 @@ fn attach(rt_cfg: &RuntimeSetup, wait_s: f64) -> Result<Option<Recorder>, Runtim
     }
 }
 
+/// One second of the run: its status line, or the terminal view redrawn.
+fn show(
+    out: &mut dyn Write,
+    display: Display,
+    instance: &str,
+    line: &str,
+    view: &ViewState,
+) -> std::io::Result<()> {
+    match display {
+        Display::Lines => writeln!(out, "{line}"),
+        Display::Terminal => write!(
+            out,
+            "\x1b[H\x1b[2J{}",
+            monitor_view::render(instance, line, view)
+        ),
+    }?;
+    out.flush()
+}
+
 /// Follows the run of `rt_cfg`'s instance until it ends (or SIGINT/SIGTERM), writing to `out`.
 pub fn monitor(
     rt_cfg: &RuntimeSetup,
@@ -114,16 +133,7 @@ pub fn monitor(
                 sad: newest.map_or(f64::NAN, |r| r.sad),
                 error_mm: super::status::error_mm(rec.plant_q_mm, target),
             });
-            match display {
-                Display::Lines => writeln!(out, "{line}"),
-                Display::Terminal => write!(
-                    out,
-                    "\x1b[H\x1b[2J{}",
-                    monitor_view::render(instance, &line, &view)
-                ),
-            }
-            .and_then(|()| out.flush())
-            .map_err(io)?;
+            show(out, display, instance, &line, &view).map_err(io)?;
         }
         let live = run_is_live(instance, &recorder);
         seen_live |= live;

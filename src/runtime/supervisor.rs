@@ -424,9 +424,40 @@ pub fn run_recording(
         source,
     })?;
     let _lock = super::instance_lock::acquire(&rt_cfg.rt.instance)?;
-    // Every service this process uses is opened before the first child starts: a stop request
-    // after that point ends the run through the one path below, which stops and records.
-    let (recorder, mut hang_watch) = Recorder::open(rt_cfg)
+    let (recorder, hang_watch) = open_services(rt_cfg, method)?;
+    let mut journal = recorder::Journal::create(out)?;
+    let timing_path = out.join("control-timing.json");
+    let mut tree = start_tree(rt_cfg, method, &exe, out, &timing_path, record)?;
+    let mut watch = Supervision::new(rt_cfg, hang_watch);
+    let mut failure = None;
+    while recorder.keep_running() && watch.elapsed_s() < duration_s {
+        watch.step(&recorder, &mut journal, &mut tree.0)?;
+        failure = check_children(&exe, &mut tree.0, &mut watch.restarts)?;
+        if failure.is_some() {
+            break;
+        }
+    }
+    stop_load(&mut watch.load);
+    stop_all(&mut tree.0);
+    recorder.drain(&mut watch.rec)?;
+    let (rec, end) = watch.end(failure.as_ref());
+    // A failed run still writes what it recorded, with the reason; then it fails.
+    journal.append(&rec, None)?;
+    let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
+    journal.remove();
+    match failure {
+        Some(f) => Err(f),
+        None => Ok(record),
+    }
+}
+
+/// Opens every service the supervisor uses before the first child starts: a stop request after
+/// that point ends the run through the one path of [`run_recording`], which stops and records.
+fn open_services(
+    rt_cfg: &RuntimeSetup,
+    method: Method,
+) -> Result<(Recorder, HangWatch), RuntimeError> {
+    Recorder::open(rt_cfg)
         .and_then(|r| {
             Ok((
                 r,
@@ -438,20 +469,28 @@ pub fn run_recording(
                 source: Box::new(source),
             },
             false => source,
-        })?;
-    let mut journal = recorder::Journal::create(out)?;
-    let timing_path = out.join("control-timing.json");
+        })
+}
+
+/// Starts the actuator (simulated plant or servo bridge), then every other process of the run.
+fn start_tree(
+    rt_cfg: &RuntimeSetup,
+    method: Method,
+    exe: &Path,
+    out: &Path,
+    timing_path: &Path,
+    record: Option<&Path>,
+) -> Result<Tree, RuntimeError> {
     // The servo bridge's timing and fault counts (when the actuator is a servo bus).
-    let bus_timing_path = out.join("bus-timing.json");
     let mut tree = Tree(start_actuator(
         rt_cfg,
-        &exe,
-        &bus_timing_path,
+        exe,
+        &out.join("bus-timing.json"),
         &out.join("faults-plant.json"),
         |sub, extra| base_args(rt_cfg, sub, extra),
     )?);
-    for (name, args, restart) in process_specs(rt_cfg, method, out, &timing_path, record) {
-        let proc = spawn(&exe, &args)?;
+    for (name, args, restart) in process_specs(rt_cfg, method, out, timing_path, record) {
+        let proc = spawn(exe, &args)?;
         tree.0.push(Child {
             name,
             args,
@@ -464,67 +503,92 @@ pub fn run_recording(
             stopped: false,
         });
     }
-    let t0 = rt::monotonic_ns();
-    let mut rec = Recording::new(rt_cfg.rt.plant.start_q_mm);
-    let mut restarts = 0u64;
-    let mut failure = None;
-    let mut faults = ProcessFaults::new(&rt_cfg.rt.process_faults);
-    let mut load = None;
-    let mut paused_until_ns = 0u64;
-    let mut status = StatusClock::new(t0, rt_cfg);
-    while recorder.keep_running() && (rt::monotonic_ns() - t0) as f64 * 1e-9 < duration_s {
-        for action in faults.due(rt::monotonic_ns() - t0) {
-            inject(action, &mut tree.0, &mut load, &mut paused_until_ns)?;
+    Ok(tree)
+}
+
+/// The supervisor's state over a run: the telemetry recorded so far, the fault plan's
+/// process faults, the hang watch, the status line.
+struct Supervision {
+    t0_ns: u64,
+    rec: Recording,
+    restarts: u64,
+    faults: ProcessFaults,
+    hang_watch: HangWatch,
+    load: Option<Process>,
+    paused_until_ns: u64,
+    status: StatusClock,
+}
+
+impl Supervision {
+    fn new(rt_cfg: &RuntimeSetup, hang_watch: HangWatch) -> Self {
+        let t0_ns = rt::monotonic_ns();
+        Self {
+            t0_ns,
+            rec: Recording::new(rt_cfg.rt.plant.start_q_mm),
+            restarts: 0,
+            faults: ProcessFaults::new(&rt_cfg.rt.process_faults),
+            hang_watch,
+            load: None,
+            paused_until_ns: 0,
+            status: StatusClock::new(t0_ns, rt_cfg),
         }
-        if rt::monotonic_ns() < paused_until_ns {
+    }
+
+    fn elapsed_s(&self) -> f64 {
+        (rt::monotonic_ns() - self.t0_ns) as f64 * 1e-9
+    }
+
+    /// One turn of the loop: the process faults that are due, the telemetry that arrived
+    /// (written through to the journal), hung estimators killed, the status line each second.
+    fn step(
+        &mut self,
+        recorder: &Recorder,
+        journal: &mut recorder::Journal,
+        children: &mut [Child],
+    ) -> Result<(), RuntimeError> {
+        for action in self.faults.due(rt::monotonic_ns() - self.t0_ns) {
+            inject(action, children, &mut self.load, &mut self.paused_until_ns)?;
+        }
+        if rt::monotonic_ns() < self.paused_until_ns {
             // A slow telemetry consumer (fault plan): the samples queue up meanwhile.
             std::thread::sleep(Duration::from_millis(5));
         } else {
             recorder.wait()?;
-            recorder.drain(&mut rec)?;
-            journal.append(&rec, Some(rt::monotonic_ns()))?;
+            recorder.drain(&mut self.rec)?;
+            journal.append(&self.rec, Some(rt::monotonic_ns()))?;
         }
         let now = rt::monotonic_ns();
         let running = |name: &str| {
-            (tree.0.iter())
+            (children.iter())
                 .find(|c| c.name == name && c.restart_at_ns.is_none())
                 .map(|c| c.started_ns)
         };
-        for hung in hang_watch.check(now, running)? {
-            if let Some(c) = tree.0.iter_mut().find(|c| c.name == hung) {
+        for hung in self.hang_watch.check(now, running)? {
+            if let Some(c) = children.iter_mut().find(|c| c.name == hung) {
                 let _ = c.proc.kill();
                 let _ = c.proc.wait();
             }
         }
-        if status.due(now) {
-            println!("{}", status.line(now, &rec, &hang_watch.take_counts()));
+        if self.status.due(now) {
+            let counts = self.hang_watch.take_counts();
+            println!("{}", self.status.line(now, &self.rec, &counts));
         }
-        failure = check_children(&exe, &mut tree.0, &mut restarts)?;
-        if failure.is_some() {
-            break;
-        }
+        Ok(())
     }
-    stop_load(&mut load);
-    stop_all(&mut tree.0);
-    recorder.drain(&mut rec)?;
-    let end = recorder::RunEnd {
-        process_faults: faults.injected,
-        process_fault_events: faults
-            .events
-            .into_iter()
-            .map(|(a, b, name)| (t0 + a, t0 + b, name))
-            .collect(),
-        estimator_restarts: restarts,
-        estimator_hangs: hang_watch.hangs,
-        duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,
-        failure: failure.as_ref().map(ToString::to_string),
-    };
-    // A failed run still writes what it recorded, with the reason; then it fails.
-    journal.append(&rec, None)?;
-    let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
-    journal.remove();
-    match failure {
-        Some(f) => Err(f),
-        None => Ok(record),
+
+    /// The recording and how the run ended.
+    fn end(self, failure: Option<&RuntimeError>) -> (Recording, recorder::RunEnd) {
+        let t0 = self.t0_ns;
+        let end = recorder::RunEnd {
+            process_faults: self.faults.injected,
+            process_fault_events: (self.faults.events.into_iter())
+                .map(|(a, b, name)| (t0 + a, t0 + b, name))
+                .collect(),
+            estimator_restarts: self.restarts,
+            estimator_hangs: self.hang_watch.hangs,
+            duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,
+            failure: failure.map(ToString::to_string),
+        };
+        (self.rec, end)
     }
 }
