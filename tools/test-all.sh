@@ -7,8 +7,8 @@ cd "$(dirname "$0")/.."
 t0=$(date +%s)
 phase() { printf '== %5d s  %s\n' "$(($(date +%s) - t0))" "$*"; }
 
-# Debian packages the tests need: a TrueType font for the plots; libclang for the v4l crate's
-# bindgen (feature v4l2); stress-ng for the CPU-load fault plan and the latency bench.
+# Debian packages the tests need: a TrueType font for the plots; libclang for the bindgen of
+# iceoryx2 and the v4l crate; stress-ng for the CPU-load fault plan and the latency bench.
 phase "Debian packages"
 need=()
 for p in fonts-dejavu-core libclang1-14 stress-ng; do
@@ -34,7 +34,8 @@ cargo fmt --check
 
 # Clippy is the compiler of this crate's targets in the test build (as `cargo clippy` runs it,
 # with its warnings denied), so the dependencies are compiled once: every target linted and
-# built in one pass, the benches and the example included.
+# built in one pass, the benches and the example included, with the default features (the V4L2
+# source among them).
 driver=$(command -v clippy-driver) || {
   echo "clippy is not installed: rustup component add clippy" >&2
   exit 1
@@ -43,18 +44,14 @@ export RUSTC_WORKSPACE_WRAPPER=$driver
 export CLIPPY_ARGS="-D__CLIPPY_HACKERY__warnings__CLIPPY_HACKERY__"
 phase "clippy -D warnings and build: every target"
 cargo test --all-targets --no-run
-phase "clippy -D warnings and build: the V4L2 source (--features v4l2)"
-cargo test --features v4l2 --lib --no-run
 
 # cargo-nextest runs each test in its own process, the real-time ones one at a time
 # (.config/nextest.toml); plain cargo test runs the same tests where nextest is missing.
 phase "tests"
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run
-  cargo nextest run --features v4l2 --lib -E 'test(/^io::v4l2::/)'
 else
   cargo test
-  cargo test --features v4l2 --lib io::v4l2
 fi
 
 phase "Python packages: waiting for the install"

@@ -22,7 +22,7 @@ pub struct Args {
     /// Publish a recording made with --record instead of rendering.
     #[arg(long, conflicts_with = "v4l2")]
     pub replay: Option<PathBuf>,
-    /// Capture from this V4L2 device (e.g. /dev/video0); needs a build with --features v4l2.
+    /// Capture from this V4L2 device (e.g. /dev/video0); needs the cargo feature v4l2 (on by default).
     #[arg(long)]
     pub v4l2: Option<PathBuf>,
     /// Also append every published frame to this recording (replay it with --replay).

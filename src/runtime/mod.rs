@@ -90,7 +90,7 @@ pub enum RuntimeError {
         want_h: u32,
     },
     #[error(
-        "{device}: this hvs was built without V4L2 support (cargo build --release --features v4l2)"
+        "{device}: this hvs was built without V4L2 support (it is on by default; rebuild without --no-default-features)"
     )]
     NoV4l2 { device: PathBuf },
     #[error("{path}: cannot {op}")]

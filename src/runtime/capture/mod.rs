@@ -30,7 +30,7 @@ pub enum CaptureSource {
     /// poses; sequence numbers as recorded, capture times from this clock (so the control loop
     /// judges their freshness as live frames). Stops after the last frame.
     Replay(PathBuf),
-    /// A V4L2 camera (`/dev/videoN`; the binary must be built with `--features v4l2`), paced
+    /// A V4L2 camera (`/dev/videoN`; the cargo feature `v4l2`, on by default), paced
     /// by the camera; frames carry the driver's capture time and the newest plant state.
     V4l2(PathBuf),
 }
