@@ -7,19 +7,9 @@ cd "$(dirname "$0")/.."
 t0=$(date +%s)
 phase() { printf '== %5d s  %s\n' "$(($(date +%s) - t0))" "$*"; }
 
-# Debian packages the tests need: a TrueType font for the plots; libclang for the bindgen of
-# iceoryx2 and the v4l crate; stress-ng for the CPU-load fault plan and the latency bench.
+# Debian packages (libclang, a font, stress-ng): tools/setup.sh.
 phase "Debian packages"
-need=()
-for p in fonts-dejavu-core libclang1-14 stress-ng; do
-  dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
-done
-if [ ${#need[@]} -gt 0 ]; then
-  sudo_cmd=()
-  [ "$(id -u)" -eq 0 ] || sudo_cmd=(sudo)
-  "${sudo_cmd[@]}" apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive "${sudo_cmd[@]}" apt-get install -y -qq --no-install-recommends "${need[@]}"
-fi
+bash tools/setup.sh
 
 # The Python packages of tools/ (training, export, onnxruntime baseline, the ROBOTIS SDK) and
 # their tests download and unpack while Rust compiles; the Python tests wait for them.

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 
 use crate::core::hybrid::{MethodId, Policy};
+use crate::core::invariants::Limits;
 use crate::core::plant::Impact;
 use crate::core::render::{LightSwitch, Occluder};
 
@@ -293,6 +294,22 @@ pub struct Scenario {
 }
 
 impl Scenario {
+    /// The invariants a lockstep run of this scenario is held to (`core::invariants`): its
+    /// tendon and step limits and completion tolerance; no deadline or numbering (the simulator
+    /// has neither), and its scheduled drops as the expected misses.
+    pub fn lockstep_limits(&self) -> Limits {
+        let cfg = &self.config;
+        Limits {
+            tendon_limit_mm: cfg.robot.tendon_limit_mm,
+            max_step_mm: cfg.controller.hybrid.max_step_mm,
+            completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
+            target_q_mm: self.spec.target_q_mm,
+            deadline: None,
+            numbered: false,
+            expected_misses: self.scheduled_drops(),
+        }
+    }
+
     /// Frames the scenario's fault plan drops for certain: its `drop` faults with probability
     /// 1, when nothing else in it can make a frame miss (None otherwise: the count is not known
     /// in advance). The last frame does not count: its miss would fall due one frame period

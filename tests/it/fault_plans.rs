@@ -6,7 +6,7 @@
 use crate::common;
 
 use hvs::config::{Method, Scenario};
-use hvs::core::invariants::{self, Limits};
+use hvs::core::invariants;
 use hvs::sim::runs::{self as sim, RunResult};
 
 /// Iterations of a short version of a 300-iteration plan: every scheduled fault of those plans
@@ -45,16 +45,7 @@ fn every_invariant_holds_in_every_fault_plan() {
     assert!(plans.len() >= 12, "{} plans", plans.len());
     let mut failed = Vec::new();
     for plan in &plans {
-        let cfg = &plan.config;
-        let limits = Limits {
-            tendon_limit_mm: cfg.robot.tendon_limit_mm,
-            max_step_mm: cfg.controller.hybrid.max_step_mm,
-            completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
-            target_q_mm: plan.spec.target_q_mm,
-            deadline: None,
-            numbered: false,
-            expected_misses: plan.scheduled_drops(),
-        };
+        let limits = plan.lockstep_limits();
         let r = run(plan);
         // The plans whose faults make the controller refuse a frame's estimates show it as
         // misses: the faults were really injected.

@@ -40,6 +40,24 @@ fn hvs_run_with(config: &str, instance: &str, duration_s: f64, out: &std::path::
         .unwrap()
 }
 
+/// `hvs run` of rt-config/`config` for `duration_s` as instance `instance` into `out`, waited
+/// for: it exits 0 with its task completed and no telemetry lost; its summary.
+fn completed_run(
+    config: &str,
+    instance: &str,
+    duration_s: f64,
+    out: &std::path::Path,
+) -> serde_json::Value {
+    let status = hvs_run_with(config, instance, duration_s, out)
+        .wait()
+        .unwrap();
+    assert!(status.success());
+    let s = summary(out);
+    assert_eq!(s["task_completed"], true, "{s}");
+    assert_eq!(s["telemetry_lost"], 0);
+    s
+}
+
 /// The run's summary.json, with one value per name (a key given twice fails the test).
 fn summary(out: &std::path::Path) -> serde_json::Value {
     common::json_without_duplicates(&common::read(&out.join("summary.json"))).unwrap()
@@ -56,13 +74,7 @@ fn run_through_the_servo_bus_completes_scenario2() {
     let _serial = serial();
     let instance = format!("test-run-dxl-{}", std::process::id());
     let out = common::tmpdir("rt-run-dxl");
-    let status = hvs_run_with("rt-dynamixel.toml", &instance, 5.0, &out)
-        .wait()
-        .unwrap();
-    assert!(status.success());
-    let s = summary(&out);
-    assert_eq!(s["task_completed"], true, "{s}");
-    assert_eq!(s["telemetry_lost"], 0);
+    let s = completed_run("rt-dynamixel.toml", &instance, 5.0, &out);
     assert_eq!(s["failure"], serde_json::Value::Null);
     // One row per decision the control process counted, none missing.
     assert_eq!(s["telemetry_reconciled"], true, "{s}");
@@ -236,13 +248,7 @@ fn run_recovers_from_impacts_under_actuator_noise() {
     let instance = format!("test-s3-{}", std::process::id());
     let out = common::tmpdir("rt-s3");
     // The second knock comes at 8 s; recovered within about 1 s.
-    let status = hvs_run_with("rt-scenario3.toml", &instance, 10.5, &out)
-        .wait()
-        .unwrap();
-    assert!(status.success());
-    let s = summary(&out);
-    assert_eq!(s["task_completed"], true, "{s}");
-    assert_eq!(s["telemetry_lost"], 0);
+    completed_run("rt-scenario3.toml", &instance, 10.5, &out);
     let rows =
         hvs::io::telemetry::read(&out.join("telemetry.csv"), &[], Default::default()).unwrap();
     // The applied method over the run, collapsed into segments: IBVS before the hard knock,

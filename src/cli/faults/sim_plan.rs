@@ -8,22 +8,13 @@ use anyhow::Result;
 use super::Checked;
 use crate::cli::run_dir;
 use hvs::config::Scenario;
-use hvs::core::invariants::{self, Limits};
+use hvs::core::invariants;
 use hvs::io::report;
 use hvs::sim::runs as sim;
 
 /// The runs of one plan, their files and their verdicts.
 pub fn check(plan: &Scenario, out: &Path) -> Result<Vec<Checked>> {
-    let cfg = &plan.config;
-    let limits = Limits {
-        tendon_limit_mm: cfg.robot.tendon_limit_mm,
-        max_step_mm: cfg.controller.hybrid.max_step_mm,
-        completion_tolerance_mm: cfg.controller.metrics.completion_tolerance_mm,
-        target_q_mm: plan.spec.target_q_mm,
-        deadline: None,
-        numbered: false,
-        expected_misses: plan.scheduled_drops(),
-    };
+    let limits = plan.lockstep_limits();
     let faults: Vec<String> = plan
         .spec
         .frame_faults
