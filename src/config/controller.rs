@@ -89,6 +89,10 @@ pub struct NoiseBandConfig {
     pub warmup: u32,
     /// Innovations are learnt only across setpoint moves no larger than this (|dS|inf, mm).
     pub learn_max_step_mm: f64,
+    /// Weight of one frame in the filtered error the factor is taken from (absent: each
+    /// frame's own error).
+    #[serde(default)]
+    pub error_weight: Option<f64>,
 }
 
 impl From<NoiseBandConfig> for NoiseBandParams {
@@ -100,6 +104,7 @@ impl From<NoiseBandConfig> for NoiseBandParams {
             clip_sigmas: c.clip_sigmas,
             warmup: c.warmup,
             learn_max_step_mm: c.learn_max_step_mm,
+            error_weight: c.error_weight.unwrap_or(0.0),
         }
     }
 }
@@ -342,6 +347,9 @@ impl ControllerConfig {
             c.range(&key("clip_sigmas"), b.clip_sigmas, 1.0, 100.0)?;
             c.range_u64(&key("warmup"), b.warmup.into(), 0, 1_000_000)?;
             c.range(&key("learn_max_step_mm"), b.learn_max_step_mm, 0.0, 20.0)?;
+            if let Some(w) = b.error_weight {
+                c.range_open_min(&key("error_weight"), w, 0.0, 1.0)?;
+            }
         }
         if let Some(h) = &self.hybrid.handover {
             c.range("hybrid.handover.max_gap_ms", h.max_gap_ms, 0.0, 10_000.0)?;

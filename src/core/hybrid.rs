@@ -196,7 +196,10 @@ impl Arbiter {
         let Some(bands) = &mut self.noise else {
             return (e, [1.0; 2]);
         };
-        let s = bands[e.method.slot()].apply(&e.unit_step_mm, q_mm);
+        let other = bands[e.method.other().slot()];
+        let band = &mut bands[e.method.slot()];
+        band.seed_from(&other);
+        let s = band.apply(&e.unit_step_mm, q_mm);
         e.dq_mm = [e.dq_mm[0] * s[0], e.dq_mm[1] * s[1]];
         (e, s)
     }
@@ -363,11 +366,19 @@ impl Arbiter {
         q_mm: &TendonMm,
         offset_mm: [f64; 2],
     ) -> Decision {
-        if let Some(h) = &mut self.handover {
-            h.applied(&e, q_mm, offset_mm);
-        }
         let (e, step_scale) = self.bumpless(e);
         let (e, noise_scale) = self.noise_scaled(e, q_mm);
+        if let Some(h) = &mut self.handover {
+            // IBVS's view of the error for the next handover: its filtered error when the band
+            // keeps one (one frame's noise would be carried through the whole DLBVS segment).
+            let mut seen = e;
+            if let (MethodId::Ibvs, Some(bands)) = (e.method, &self.noise) {
+                if let Some(err) = bands[e.method.slot()].error_mm() {
+                    seen.unit_step_mm = err;
+                }
+            }
+            h.applied(&seen, q_mm, offset_mm);
+        }
         self.last_step = Some((e.method, amax(&e.dq_mm), reason));
         self.last_applied_frame = Some(e.frame());
         self.consecutive_misses = 0;

@@ -37,6 +37,11 @@ pub struct NoiseBandParams {
     pub warmup: u32,
     /// Innovations are learnt only across setpoint moves no larger than this (|dS|inf, mm).
     pub learn_max_step_mm: f64,
+    /// Weight of one frame in the filtered error the factor is taken from, in (0, 1]; 0: the
+    /// factor is taken from each frame's own unit step (the band's half-width then in units of
+    /// sigma_hat, else of the filtered error's spread sigma_hat sqrt(w / (2 - w))).
+    #[serde(default)]
+    pub error_weight: f64,
 }
 
 /// One method's noise estimate and the last estimate it was applied at.
@@ -48,6 +53,8 @@ pub struct NoiseBand {
     innovations: u32,
     /// The last applied estimate's unit-gain step and the setpoint it was decided at.
     last: Option<([f64; 2], TendonMm)>,
+    /// The filtered error (mm per tendon, at the last setpoint), when `error_weight` > 0.
+    error_mm: Option<[f64; 2]>,
 }
 
 impl NoiseBand {
@@ -57,7 +64,28 @@ impl NoiseBand {
             var_mm2: [0.0; 2],
             innovations: 0,
             last: None,
+            error_mm: None,
         }
+    }
+
+    /// Whether it has learnt nothing yet.
+    pub fn untrained(&self) -> bool {
+        self.innovations == 0
+    }
+
+    /// Starts an untrained band from another's noise estimate (the actuator noise both methods
+    /// see is the same): its variance and, up to the warm-up, its count of innovations. Only
+    /// with the filtered error on (`error_weight` > 0).
+    pub fn seed_from(&mut self, other: &NoiseBand) {
+        if self.cfg.error_weight > 0.0 && self.untrained() && !other.untrained() {
+            self.var_mm2 = other.var_mm2;
+            self.innovations = other.innovations.min(self.cfg.warmup);
+        }
+    }
+
+    /// The filtered error at the last setpoint (None without `error_weight` or before a frame).
+    pub fn error_mm(&self) -> Option<[f64; 2]> {
+        self.error_mm
     }
 
     /// The estimated noise per tendon (mm).
@@ -68,8 +96,10 @@ impl NoiseBand {
     /// The factor per tendon for the unit-gain step `unit_step_mm` (1 with no noise estimate yet).
     pub fn scale(&self, unit_step_mm: &[f64; 2]) -> [f64; 2] {
         let c = &self.cfg;
+        let w = c.error_weight;
+        let spread = if w > 0.0 { (w / (2.0 - w)).sqrt() } else { 1.0 };
         std::array::from_fn(|i| {
-            let band = c.band_sigmas * self.var_mm2[i].sqrt();
+            let band = c.band_sigmas * self.var_mm2[i].sqrt() * spread;
             if band.is_nan() || band <= 0.0 || !unit_step_mm[i].is_finite() {
                 return 1.0;
             }
@@ -89,8 +119,36 @@ impl NoiseBand {
                 self.learn(innovation_mm(unit_step_mm, setpoint_mm, &u_last, &s_last));
             }
         }
+        if self.cfg.error_weight > 0.0 {
+            self.error_mm = Some(self.filtered(unit_step_mm, setpoint_mm));
+        }
         self.last = Some((*unit_step_mm, *setpoint_mm));
-        self.scale(unit_step_mm)
+        match self.error_mm {
+            Some(e) => self.scale(&e),
+            None => self.scale(unit_step_mm),
+        }
+    }
+
+    /// The filtered error after the unit step `u` at setpoint `s`: the previous one moved with
+    /// the setpoint (it predicts `u` less the noise), then `error_weight` of the way to `u`. It
+    /// starts again at `u` after a long setpoint move or, once warm, a jump beyond
+    /// `clip_sigmas` sigma_hat (a knock is not noise: it is followed at once).
+    fn filtered(&self, u: &[f64; 2], s: &TendonMm) -> [f64; 2] {
+        let c = &self.cfg;
+        let (Some(e), Some((_, s_last))) = (self.error_mm, self.last) else {
+            return *u;
+        };
+        let moved = s - s_last;
+        if moved.amax() > c.learn_max_step_mm {
+            return *u;
+        }
+        let predicted = [e[0] - moved[0], e[1] - moved[1]];
+        let jump = self.innovations >= c.warmup
+            && (0..2).any(|i| (u[i] - predicted[i]).abs() > c.clip_sigmas * self.var_mm2[i].sqrt());
+        if jump {
+            return *u;
+        }
+        std::array::from_fn(|i| predicted[i] + c.error_weight * (u[i] - predicted[i]))
     }
 
     fn learn(&mut self, innovation_mm: [f64; 2]) {
@@ -116,6 +174,7 @@ mod tests {
         clip_sigmas: 4.0,
         warmup: 20,
         learn_max_step_mm: 0.2,
+        error_weight: 0.0,
     };
 
     /// A deterministic stand-in for white noise of unit variance (a 64-bit LCG, Box-Muller).

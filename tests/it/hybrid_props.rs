@@ -36,6 +36,7 @@ const BAND: NoiseBandParams = NoiseBandParams {
     clip_sigmas: 4.0,
     warmup: 3,
     learn_max_step_mm: 0.5,
+    error_weight: 0.0,
 };
 
 fn dq_value() -> impl Strategy<Value = f64> {
