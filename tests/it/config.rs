@@ -50,24 +50,38 @@ fn assert_names(msg: &str, parts: &[&str]) {
     }
 }
 
+/// The .toml files below `dir`, its subfolders included.
+fn toml_files(dir: &std::path::Path, out: &mut Vec<std::path::PathBuf>) {
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.is_dir() {
+            toml_files(&path, out);
+        } else if path.extension().is_some_and(|e| e == "toml") {
+            out.push(path);
+        }
+    }
+}
+
 #[test]
 fn the_shipped_configuration_loads() {
     Config::load_dir(&common::config_dir()).unwrap();
+    let mut files = Vec::new();
     for dir in ["scenarios", "faults"] {
-        for entry in std::fs::read_dir(common::config_dir().join(dir)).unwrap() {
-            let path = entry.unwrap().path();
-            if hvs::config::plan_mode(&path).unwrap() == hvs::config::PlanMode::Rt {
-                // A real-process plan: its merged runtime config must load too.
-                let plan = hvs::config::RtPlanFile::load(&path).unwrap();
-                let (table, _) = plan.merged(&path).unwrap();
-                let merged = common::tmpdir("shipped-rt-plan").join(format!("{}.toml", plan.name));
-                std::fs::write(&merged, toml::to_string(&table).unwrap()).unwrap();
-                hvs::runtime::RuntimeSetup::load(&merged)
-                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-                continue;
-            }
-            Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        toml_files(&common::config_dir().join(dir), &mut files);
+    }
+    assert!(files.len() > 40, "{} files", files.len());
+    for path in files {
+        if hvs::config::plan_mode(&path).unwrap() == hvs::config::PlanMode::Rt {
+            // A real-process plan: its merged runtime config must load too.
+            let plan = hvs::config::RtPlanFile::load(&path).unwrap();
+            let (table, _) = plan.merged(&path).unwrap();
+            let merged = common::tmpdir("shipped-rt-plan").join(format!("{}.toml", plan.name));
+            std::fs::write(&merged, toml::to_string(&table).unwrap()).unwrap();
+            hvs::runtime::RuntimeSetup::load(&merged)
+                .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            continue;
         }
+        Scenario::load(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     }
 }
 
