@@ -119,6 +119,9 @@ pub struct HandoverConfig {
     pub max_gap_ms: f64,
     /// The largest offset taken as the network's (|offset|inf, mm).
     pub max_offset_mm: f64,
+    /// The offset is the mean over this many first DLBVS frames (absent: the first frame's).
+    #[serde(default)]
+    pub offset_frames: Option<u32>,
 }
 
 impl From<HandoverConfig> for HandoverParams {
@@ -126,6 +129,7 @@ impl From<HandoverConfig> for HandoverParams {
         Self {
             max_gap_ms: c.max_gap_ms,
             max_offset_mm: c.max_offset_mm,
+            offset_frames: c.offset_frames.unwrap_or(1),
         }
     }
 }
@@ -354,6 +358,9 @@ impl ControllerConfig {
         if let Some(h) = &self.hybrid.handover {
             c.range("hybrid.handover.max_gap_ms", h.max_gap_ms, 0.0, 10_000.0)?;
             c.range("hybrid.handover.max_offset_mm", h.max_offset_mm, 0.0, 20.0)?;
+            if let Some(n) = h.offset_frames {
+                c.range_u64("hybrid.handover.offset_frames", n.into(), 1, 100_000)?;
+            }
         }
         c.range_u64(
             "hybrid.max_consecutive_misses",

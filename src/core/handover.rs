@@ -29,6 +29,11 @@ pub struct HandoverParams {
     pub max_gap_ms: f64,
     /// The largest offset taken as the network's (|offset|inf, mm).
     pub max_offset_mm: f64,
+    /// The offset is the mean over this many first DLBVS frames of the segment (0 or 1: the
+    /// first frame's); a frame that disagrees with the mean by more than `max_offset_mm` (a
+    /// knock) ends the averaging.
+    #[serde(default)]
+    pub offset_frames: u32,
 }
 
 /// The last applied IBVS estimate and the re-reference of the current DLBVS segment.
@@ -40,6 +45,8 @@ pub struct Handover {
     last_ibvs: Option<(u64, [f64; 2], TendonMm)>,
     /// The current DLBVS segment's offset, once decided (zero when none was taken).
     offset_mm: Option<[f64; 2]>,
+    /// Frames averaged into the offset so far, while the averaging goes on (None once it ended).
+    averaged: Option<u32>,
 }
 
 impl Handover {
@@ -48,6 +55,7 @@ impl Handover {
             cfg,
             last_ibvs: None,
             offset_mm: None,
+            averaged: None,
         }
     }
 
@@ -55,7 +63,22 @@ impl Handover {
     /// segment's, or the one it would start (zero if none applies).
     fn offset_for(&self, e: &Estimate, q_mm: &TendonMm) -> [f64; 2] {
         if let Some(off) = self.offset_mm {
-            return off;
+            return match (self.averaged, self.last_ibvs) {
+                (Some(n), Some((_, u_ibvs, s_ibvs))) => {
+                    let sample = innovation_mm(&e.unit_step_mm, q_mm, &u_ibvs, &s_ibvs);
+                    let agrees = (0..2).all(|i| {
+                        sample[i].is_finite()
+                            && (sample[i] - off[i]).abs() <= self.cfg.max_offset_mm
+                    });
+                    if agrees {
+                        let n = f64::from(n);
+                        std::array::from_fn(|i| (off[i] * n + sample[i]) / (n + 1.0))
+                    } else {
+                        off
+                    }
+                }
+                _ => off,
+            };
         }
         let Some((t_ibvs_ns, u_ibvs, s_ibvs)) = self.last_ibvs else {
             return [0.0; 2];
@@ -100,12 +123,22 @@ impl Handover {
             MethodId::Ibvs => {
                 self.last_ibvs = Some((e.t_capture_ns, e.unit_step_mm, *q_mm));
                 self.offset_mm = None;
+                self.averaged = None;
             }
-            MethodId::Dlbvs => {
-                if self.offset_mm.is_none() {
+            MethodId::Dlbvs => match (self.offset_mm, self.averaged) {
+                (None, _) => {
                     self.offset_mm = Some(offset_mm);
+                    let averaging = offset_mm != [0.0; 2] && self.cfg.offset_frames > 1;
+                    self.averaged = averaging.then_some(1);
                 }
-            }
+                (Some(off), Some(n)) => {
+                    // An unchanged offset: this frame disagreed with the mean, which stays.
+                    let taken = offset_mm != off;
+                    self.offset_mm = Some(offset_mm);
+                    self.averaged = (taken && n + 1 < self.cfg.offset_frames).then_some(n + 1);
+                }
+                (Some(_), None) => {}
+            },
         }
     }
 }
@@ -117,6 +150,7 @@ mod tests {
     const CFG: HandoverParams = HandoverParams {
         max_gap_ms: 50.0,
         max_offset_mm: 0.3,
+        offset_frames: 0,
     };
 
     fn est(method: MethodId, t_ms: u64, unit: [f64; 2], gain: f64) -> Estimate {

@@ -216,6 +216,53 @@ mod tests {
         (rest[n - 200..].to_vec(), band)
     }
 
+    /// DLBVS-like servoing (gain 0.15) under noise of 0.1 mm: 600 frames at the target, then a
+    /// knock of `knock_mm`; the rest errors after the knock.
+    fn after_knock(cfg: NoiseBandParams, knock_mm: f64, n: usize) -> Vec<f64> {
+        let mut band = NoiseBand::new(cfg);
+        let mut noise = Gauss(11);
+        let mut setpoint = TendonMm::zeros();
+        let mut rest = Vec::new();
+        for k in 0..600 + n {
+            // The knock moves the robot, not the setpoint: the error seen jumps by it.
+            let offset = if k >= 600 { knock_mm } else { 0.0 };
+            let x = setpoint[0] + offset;
+            let u = [-x - 0.1 * noise.next(), -setpoint[1] - 0.1 * noise.next()];
+            let s = band.apply(&u, &setpoint);
+            setpoint += TendonMm::new(0.15 * u[0] * s[0], 0.15 * u[1] * s[1]);
+            if k >= 600 {
+                rest.push(setpoint[0] + offset);
+            }
+        }
+        rest
+    }
+
+    #[test]
+    fn with_a_filtered_error_a_residual_inside_the_noise_closes_and_the_noise_is_averaged() {
+        let filtered = NoiseBandParams {
+            error_weight: 0.1,
+            ..CFG
+        };
+        // The mean |rest error| over frames 40-49 after the knock.
+        let tail = |v: Vec<f64>| v[40..50].iter().map(|x| x.abs()).sum::<f64>() / 10.0;
+        // After a 3 mm knock the last tenth of a millimetre lies inside one frame's band
+        // (5 x 0.1 mm) and closes at the averaging rate; the filtered error stands out of its own
+        // smaller spread and closes at the gain's.
+        let single = tail(after_knock(CFG, 3.0, 50));
+        let averaged = tail(after_knock(filtered, 3.0, 50));
+        assert!(single > 0.07, "single-frame factor: {single} mm");
+        assert!(averaged < 0.05, "filtered: {averaged} mm");
+        // At rest the filtered band still averages the noise: far less wander than the gain's
+        // sigma sqrt(lambda / (2 - lambda)).
+        let rest = after_knock(filtered, 0.0, 400);
+        let plain = 0.1 * (0.15f64 / 1.85).sqrt();
+        assert!(
+            std(&rest[200..]) < 0.3 * plain,
+            "{} vs {plain}",
+            std(&rest[200..])
+        );
+    }
+
     fn std(v: &[f64]) -> f64 {
         let m = v.iter().sum::<f64>() / v.len() as f64;
         (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / v.len() as f64).sqrt()
