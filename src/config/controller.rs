@@ -119,9 +119,10 @@ pub struct HandoverConfig {
     pub max_gap_ms: f64,
     /// The largest offset taken as the network's (|offset|inf, mm).
     pub max_offset_mm: f64,
-    /// The offset is the mean over this many first DLBVS frames (absent: the first frame's).
+    /// A tendon's offset within this many standard deviations of the disagreement's noise is
+    /// not taken (absent: every offset up to `max_offset_mm` is).
     #[serde(default)]
-    pub offset_frames: Option<u32>,
+    pub offset_sigmas: Option<f64>,
 }
 
 impl From<HandoverConfig> for HandoverParams {
@@ -129,7 +130,7 @@ impl From<HandoverConfig> for HandoverParams {
         Self {
             max_gap_ms: c.max_gap_ms,
             max_offset_mm: c.max_offset_mm,
-            offset_frames: c.offset_frames.unwrap_or(1),
+            offset_sigmas: c.offset_sigmas.unwrap_or(0.0),
         }
     }
 }
@@ -358,8 +359,8 @@ impl ControllerConfig {
         if let Some(h) = &self.hybrid.handover {
             c.range("hybrid.handover.max_gap_ms", h.max_gap_ms, 0.0, 10_000.0)?;
             c.range("hybrid.handover.max_offset_mm", h.max_offset_mm, 0.0, 20.0)?;
-            if let Some(n) = h.offset_frames {
-                c.range_u64("hybrid.handover.offset_frames", n.into(), 1, 100_000)?;
+            if let Some(k) = h.offset_sigmas {
+                c.range("hybrid.handover.offset_sigmas", k, 0.0, 100.0)?;
             }
         }
         c.range_u64(

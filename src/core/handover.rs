@@ -15,7 +15,10 @@
 //! The offset is taken only when the last applied IBVS estimate is recent (`max_gap_ms` before
 //! the DLBVS frame) and small (`|offset|inf <= max_offset_mm`): a larger disagreement is not the
 //! network's error but a disturbance IBVS did not see (a knock between the frames), and DLBVS
-//! then runs as it is. Pure and deterministic: owned by the arbiter.
+//! then runs as it is. Nor is a disagreement inside the noise both estimates carry: a tendon's
+//! offset within `offset_sigmas` standard deviations of the disagreement (from the noise band's
+//! estimates, `core::noise_band`) is not taken, for under actuator noise that offset would be one
+//! frame's noise held through the whole segment. Pure and deterministic: owned by the arbiter.
 
 use crate::core::estimate::{innovation_mm, Estimate, MethodId};
 use crate::core::kinematics::TendonMm;
@@ -29,11 +32,10 @@ pub struct HandoverParams {
     pub max_gap_ms: f64,
     /// The largest offset taken as the network's (|offset|inf, mm).
     pub max_offset_mm: f64,
-    /// The offset is the mean over this many first DLBVS frames of the segment (0 or 1: the
-    /// first frame's); a frame that disagrees with the mean by more than `max_offset_mm` (a
-    /// knock) ends the averaging.
+    /// A tendon's offset within this many standard deviations of the disagreement's noise is
+    /// not taken (0: every offset up to `max_offset_mm` is).
     #[serde(default)]
-    pub offset_frames: u32,
+    pub offset_sigmas: f64,
 }
 
 /// The last applied IBVS estimate and the re-reference of the current DLBVS segment.
@@ -45,8 +47,6 @@ pub struct Handover {
     last_ibvs: Option<(u64, [f64; 2], TendonMm)>,
     /// The current DLBVS segment's offset, once decided (zero when none was taken).
     offset_mm: Option<[f64; 2]>,
-    /// Frames averaged into the offset so far, while the averaging goes on (None once it ended).
-    averaged: Option<u32>,
 }
 
 impl Handover {
@@ -55,30 +55,15 @@ impl Handover {
             cfg,
             last_ibvs: None,
             offset_mm: None,
-            averaged: None,
         }
     }
 
     /// The offset a DLBVS estimate `e` at setpoint `q_mm` would be taken relative to: the
-    /// segment's, or the one it would start (zero if none applies).
-    fn offset_for(&self, e: &Estimate, q_mm: &TendonMm) -> [f64; 2] {
+    /// segment's, or the one it would start (zero if none applies); `noise_mm` is the standard
+    /// deviation per tendon of the disagreement.
+    fn offset_for(&self, e: &Estimate, q_mm: &TendonMm, noise_mm: &[f64; 2]) -> [f64; 2] {
         if let Some(off) = self.offset_mm {
-            return match (self.averaged, self.last_ibvs) {
-                (Some(n), Some((_, u_ibvs, s_ibvs))) => {
-                    let sample = innovation_mm(&e.unit_step_mm, q_mm, &u_ibvs, &s_ibvs);
-                    let agrees = (0..2).all(|i| {
-                        sample[i].is_finite()
-                            && (sample[i] - off[i]).abs() <= self.cfg.max_offset_mm
-                    });
-                    if agrees {
-                        let n = f64::from(n);
-                        std::array::from_fn(|i| (off[i] * n + sample[i]) / (n + 1.0))
-                    } else {
-                        off
-                    }
-                }
-                _ => off,
-            };
+            return off;
         }
         let Some((t_ibvs_ns, u_ibvs, s_ibvs)) = self.last_ibvs else {
             return [0.0; 2];
@@ -88,23 +73,29 @@ impl Handover {
             return [0.0; 2];
         }
         let off = innovation_mm(&e.unit_step_mm, q_mm, &u_ibvs, &s_ibvs);
-        if off
+        if !off
             .iter()
             .all(|v| v.is_finite() && v.abs() <= self.cfg.max_offset_mm)
         {
-            off
-        } else {
-            [0.0; 2]
+            return [0.0; 2];
         }
+        let noise = |i: usize| self.cfg.offset_sigmas * noise_mm[i];
+        std::array::from_fn(|i| if off[i].abs() > noise(i) { off[i] } else { 0.0 })
     }
 
     /// A DLBVS estimate re-referenced for setpoint `q_mm` (others unchanged), and the offset it
-    /// was taken relative to. Not yet committed: [`Handover::applied`] does that.
-    pub fn rereferenced(&self, mut e: Estimate, q_mm: &TendonMm) -> (Estimate, [f64; 2]) {
+    /// was taken relative to; `noise_mm`: the disagreement's standard deviation per tendon
+    /// (zeros when unknown). Not yet committed: [`Handover::applied`] does that.
+    pub fn rereferenced(
+        &self,
+        mut e: Estimate,
+        q_mm: &TendonMm,
+        noise_mm: &[f64; 2],
+    ) -> (Estimate, [f64; 2]) {
         if e.method != MethodId::Dlbvs || !e.valid {
             return (e, [0.0; 2]);
         }
-        let off = self.offset_for(&e, q_mm);
+        let off = self.offset_for(&e, q_mm, noise_mm);
         let u = e.unit_step_mm;
         let uu = u[0] * u[0] + u[1] * u[1];
         if off == [0.0; 2] || !(uu > 0.0 && uu.is_finite()) {
@@ -123,22 +114,12 @@ impl Handover {
             MethodId::Ibvs => {
                 self.last_ibvs = Some((e.t_capture_ns, e.unit_step_mm, *q_mm));
                 self.offset_mm = None;
-                self.averaged = None;
             }
-            MethodId::Dlbvs => match (self.offset_mm, self.averaged) {
-                (None, _) => {
+            MethodId::Dlbvs => {
+                if self.offset_mm.is_none() {
                     self.offset_mm = Some(offset_mm);
-                    let averaging = offset_mm != [0.0; 2] && self.cfg.offset_frames > 1;
-                    self.averaged = averaging.then_some(1);
                 }
-                (Some(off), Some(n)) => {
-                    // An unchanged offset: this frame disagreed with the mean, which stays.
-                    let taken = offset_mm != off;
-                    self.offset_mm = Some(offset_mm);
-                    self.averaged = (taken && n + 1 < self.cfg.offset_frames).then_some(n + 1);
-                }
-                (Some(_), None) => {}
-            },
+            }
         }
     }
 }
@@ -150,8 +131,9 @@ mod tests {
     const CFG: HandoverParams = HandoverParams {
         max_gap_ms: 50.0,
         max_offset_mm: 0.3,
-        offset_frames: 0,
+        offset_sigmas: 2.0,
     };
+    const QUIET: [f64; 2] = [0.0; 2];
 
     fn est(method: MethodId, t_ms: u64, unit: [f64; 2], gain: f64) -> Estimate {
         Estimate {
@@ -179,7 +161,7 @@ mod tests {
         let q = q + TendonMm::from(ibvs.dq_mm);
         // The occluded view: the network says 0.12 mm where IBVS saw 0.0026 mm left to go.
         let first = est(MethodId::Dlbvs, 33, [0.12, 0.05], 0.15);
-        let (e, off) = h.rereferenced(first, &q);
+        let (e, off) = h.rereferenced(first, &q, &QUIET);
         let left = [0.004 * 0.65, -0.002 * 0.65];
         assert!((e.unit_step_mm[0] - left[0]).abs() < 1e-12, "{e:?}");
         assert!((e.unit_step_mm[1] - left[1]).abs() < 1e-12, "{e:?}");
@@ -187,9 +169,9 @@ mod tests {
         h.applied(&e, &q, off);
         // Later frames of the segment keep the same offset; a new IBVS estimate ends it.
         let later = est(MethodId::Dlbvs, 200, [0.12, 0.05], 0.15);
-        assert_eq!(h.rereferenced(later, &q).1, off);
+        assert_eq!(h.rereferenced(later, &q, &QUIET).1, off);
         h.applied(&est(MethodId::Ibvs, 233, [0.0, 0.0], 0.35), &q, [0.0; 2]);
-        let (e, off) = h.rereferenced(est(MethodId::Dlbvs, 600, [0.12, 0.05], 0.15), &q);
+        let (e, off) = h.rereferenced(est(MethodId::Dlbvs, 600, [0.12, 0.05], 0.15), &q, &QUIET);
         assert_eq!(
             (e.unit_step_mm, off),
             ([0.12, 0.05], [0.0; 2]),
@@ -200,8 +182,9 @@ mod tests {
     #[test]
     fn no_offset_without_a_recent_small_ibvs_disagreement() {
         let q = TendonMm::zeros();
-        let fresh =
-            |h: &Handover, t_ms, unit| h.rereferenced(est(MethodId::Dlbvs, t_ms, unit, 0.15), &q);
+        let fresh = |h: &Handover, t_ms, unit| {
+            h.rereferenced(est(MethodId::Dlbvs, t_ms, unit, 0.15), &q, &QUIET)
+        };
         let mut h = Handover::new(CFG);
         assert_eq!(
             fresh(&h, 33, [0.1, 0.0]).1,
@@ -221,6 +204,23 @@ mod tests {
         assert_eq!(fresh(&h, 66, [0.1, 0.0]).1, [0.0; 2]);
         // IBVS estimates pass unchanged.
         let i = est(MethodId::Ibvs, 70, [0.3, 0.1], 0.35);
-        assert_eq!(h.rereferenced(i, &q), (i, [0.0; 2]));
+        assert_eq!(h.rereferenced(i, &q, &QUIET), (i, [0.0; 2]));
+    }
+
+    #[test]
+    fn a_disagreement_inside_the_noise_is_not_taken_per_tendon() {
+        let q = TendonMm::zeros();
+        let mut h = Handover::new(CFG);
+        h.applied(&est(MethodId::Ibvs, 0, [0.0, 0.0], 0.35), &q, [0.0; 2]);
+        let dl = est(MethodId::Dlbvs, 33, [0.15, 0.25], 0.15);
+        // Noise 0.1 mm per tendon, 2 sigmas: 0.15 mm is noise, 0.25 mm the network's.
+        let (e, off) = h.rereferenced(dl, &q, &[0.1, 0.1]);
+        assert_eq!(off, [0.0, 0.25]);
+        assert!((e.unit_step_mm[0] - 0.15).abs() < 1e-12 && e.unit_step_mm[1].abs() < 1e-12);
+        // Inside the noise on both: DLBVS runs as it is.
+        let (e, off) = h.rereferenced(dl, &q, &[0.2, 0.2]);
+        assert_eq!((e, off), (dl, [0.0; 2]));
+        // Without a noise estimate every small offset is taken, as before.
+        assert_eq!(h.rereferenced(dl, &q, &QUIET).1, [0.15, 0.25]);
     }
 }

@@ -25,7 +25,7 @@
 
 use crate::core::handover::{Handover, HandoverParams};
 use crate::core::kinematics::TendonMm;
-use crate::core::noise_band::{NoiseBand, NoiseBandParams};
+use crate::core::noise_band::{BandView, NoiseBand, NoiseBandParams};
 
 pub use crate::core::estimate::{newer, Estimate, FrameKey, MethodId};
 
@@ -149,6 +149,8 @@ pub struct Decision {
     pub step_scale: f64,
     /// Factors in (0, 1] per tendon of the noise band (after the bumpless one), 1 if off.
     pub noise_scale: [f64; 2],
+    /// Both methods' noise bands after the decision.
+    pub bands: BandView,
 }
 
 /// State of the freshness arbiter.
@@ -324,12 +326,14 @@ impl Arbiter {
         let preferred = self.preferred(newest);
         if self.stopped && now_ns.saturating_sub(self.stopped_at_ns) < self.cfg.stop_latch_ns {
             // Latched: nothing is applied until the stop has lasted its minimum time.
-            return Decision::no_step(preferred, Reason::Stop, None, q_mm);
+            let mut decision = Decision::no_step(preferred, Reason::Stop, None, q_mm);
+            decision.bands = self.band_view();
+            return decision;
         }
         // The DLBVS candidate as the handover would apply it (checked as such below).
         let (dlbvs, offset_mm) = match (&self.handover, dlbvs) {
             (Some(h), Some(e)) => {
-                let (e, off) = h.rereferenced(*e, q_mm);
+                let (e, off) = h.rereferenced(*e, q_mm, &self.disagreement_noise_mm());
                 (Some(e), off)
             }
             _ => (dlbvs.copied(), [0.0; 2]),
@@ -354,7 +358,24 @@ impl Arbiter {
         };
         decision.preferred = preferred;
         decision.preferred_rejection = rejection;
+        decision.bands = self.band_view();
         decision
+    }
+
+    /// The noise bands as they stand.
+    pub fn band_view(&self) -> BandView {
+        self.noise.as_ref().map_or(BandView::OFF, BandView::of)
+    }
+
+    /// The standard deviation per tendon of a handover's disagreement between IBVS's error (as
+    /// the handover keeps it) and one DLBVS frame, from the noise bands (zeros without them).
+    fn disagreement_noise_mm(&self) -> [f64; 2] {
+        let Some([ibvs, dlbvs]) = &self.noise else {
+            return [0.0; 2];
+        };
+        let frame = if dlbvs.untrained() { ibvs } else { dlbvs }.sigma_mm();
+        let error = ibvs.error_sigma_mm();
+        std::array::from_fn(|i| error[i].hypot(frame[i]))
     }
 
     /// Applies a checked estimate: the handover follows it, then the bumpless cap and the noise
@@ -391,6 +412,7 @@ impl Arbiter {
             q_mm: q_mm + TendonMm::from(e.dq_mm),
             step_scale,
             noise_scale,
+            bands: BandView::OFF,
         }
     }
 
@@ -428,6 +450,7 @@ impl Decision {
             q_mm: *q_mm,
             step_scale: 1.0,
             noise_scale: [1.0; 2],
+            bands: BandView::OFF,
         }
     }
 }

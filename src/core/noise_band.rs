@@ -44,6 +44,31 @@ pub struct NoiseBandParams {
     pub error_weight: f64,
 }
 
+/// The noise bands as a decision leaves them, per method (`[ibvs, dlbvs]`, `MethodId::slot`)
+/// and tendon: sigma_hat (mm; NaN with the band off) and the factor the method's step is
+/// scaled by now (1 with the band off or before its first estimate). Telemetry shows it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BandView {
+    pub sigma_mm: [[f64; 2]; 2],
+    pub factor: [[f64; 2]; 2],
+}
+
+impl BandView {
+    /// No band.
+    pub const OFF: BandView = BandView {
+        sigma_mm: [[f64::NAN; 2]; 2],
+        factor: [[1.0; 2]; 2],
+    };
+
+    /// The view of the bands `[ibvs, dlbvs]`.
+    pub fn of(bands: &[NoiseBand; 2]) -> Self {
+        BandView {
+            sigma_mm: bands.map(|b| b.sigma_mm()),
+            factor: bands.map(|b| b.factor()),
+        }
+    }
+}
+
 /// One method's noise estimate and the last estimate it was applied at.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct NoiseBand {
@@ -93,13 +118,30 @@ impl NoiseBand {
         self.var_mm2.map(f64::sqrt)
     }
 
+    /// The standard deviation per tendon of the error it reports ([`NoiseBand::error_mm`] when
+    /// filtered, else one frame's): sigma_hat, times sqrt(w / (2 - w)) when filtered.
+    pub fn error_sigma_mm(&self) -> [f64; 2] {
+        let w = self.cfg.error_weight;
+        let spread = if w > 0.0 { (w / (2.0 - w)).sqrt() } else { 1.0 };
+        self.sigma_mm().map(|s| s * spread)
+    }
+
+    /// The factor per tendon its method's step is scaled by now: of the filtered error, else of
+    /// the last applied estimate's unit step (1 before any).
+    pub fn factor(&self) -> [f64; 2] {
+        match (self.error_mm, self.last) {
+            (Some(e), _) => self.scale(&e),
+            (None, Some((u, _))) => self.scale(&u),
+            (None, None) => [1.0; 2],
+        }
+    }
+
     /// The factor per tendon for the unit-gain step `unit_step_mm` (1 with no noise estimate yet).
     pub fn scale(&self, unit_step_mm: &[f64; 2]) -> [f64; 2] {
         let c = &self.cfg;
-        let w = c.error_weight;
-        let spread = if w > 0.0 { (w / (2.0 - w)).sqrt() } else { 1.0 };
+        let sigma = self.error_sigma_mm();
         std::array::from_fn(|i| {
-            let band = c.band_sigmas * self.var_mm2[i].sqrt() * spread;
+            let band = c.band_sigmas * sigma[i];
             if band.is_nan() || band <= 0.0 || !unit_step_mm[i].is_finite() {
                 return 1.0;
             }

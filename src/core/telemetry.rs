@@ -71,6 +71,11 @@ pub struct DecisionRow {
     pub stages_us: [f64; 5],
     pub capture_to_command_us: f64,
     pub command_to_actuator_us: f64,
+    /// The noise bands after the decision (`core::noise_band::BandView`), per method
+    /// (`[ibvs, dlbvs]`) and tendon: sigma_hat (mm; NaN with the band off) and the factor the
+    /// method's step is scaled by now (1 with the band off).
+    pub noise_sigma_mm: [[f64; 2]; 2],
+    pub band_factor: [[f64; 2]; 2],
 }
 
 /// A row with nothing recorded: a hold preferring IBVS (every file has the `preferred` and
@@ -106,6 +111,8 @@ impl Default for DecisionRow {
             stages_us: [f64::NAN; 5],
             capture_to_command_us: f64::NAN,
             command_to_actuator_us: f64::NAN,
+            noise_sigma_mm: [[f64::NAN; 2]; 2],
+            band_factor: [[f64::NAN; 2]; 2],
         }
     }
 }

@@ -264,11 +264,19 @@ const DECIDE_US: Column = float_column!("decide_us", stages_us[4]);
 const CAPTURE_TO_COMMAND: Column = float_column!("capture_to_command_us", capture_to_command_us);
 const COMMAND_TO_ACTUATOR: Column = float_column!("command_to_actuator_us", command_to_actuator_us);
 const OVERRUNS: Column = int_column!("overruns", overruns);
+const SIGMA_IBVS1: Column = float_column!("sigma_ibvs1_mm", noise_sigma_mm[0][0]);
+const SIGMA_IBVS2: Column = float_column!("sigma_ibvs2_mm", noise_sigma_mm[0][1]);
+const SIGMA_DLBVS1: Column = float_column!("sigma_dlbvs1_mm", noise_sigma_mm[1][0]);
+const SIGMA_DLBVS2: Column = float_column!("sigma_dlbvs2_mm", noise_sigma_mm[1][1]);
+const BAND_IBVS1: Column = float_column!("band_ibvs1", band_factor[0][0]);
+const BAND_IBVS2: Column = float_column!("band_ibvs2", band_factor[0][1]);
+const BAND_DLBVS1: Column = float_column!("band_dlbvs1", band_factor[1][0]);
+const BAND_DLBVS2: Column = float_column!("band_dlbvs2", band_factor[1][1]);
 
 /// The lockstep simulator's columns (DESIGN.md "Metrics and reports"), in file order.
 pub const LOCKSTEP: &[Column] = &LOCKSTEP_COLUMNS;
 
-const LOCKSTEP_COLUMNS: [Column; 18] = [
+const LOCKSTEP_COLUMNS: [Column; 26] = [
     ITERATION,
     T_S,
     FRAME_SEQ,
@@ -287,13 +295,21 @@ const LOCKSTEP_COLUMNS: [Column; 18] = [
     APPLIED,
     REASON,
     DETAIL,
+    SIGMA_IBVS1,
+    SIGMA_IBVS2,
+    SIGMA_DLBVS1,
+    SIGMA_DLBVS2,
+    BAND_IBVS1,
+    BAND_IBVS2,
+    BAND_DLBVS1,
+    BAND_DLBVS2,
 ];
 
 /// The lockstep's columns of a fault plan's run: a last column names the faults of each row.
 pub const LOCKSTEP_WITH_FAULTS: &[Column] = &with_faults(LOCKSTEP_COLUMNS);
 
-const fn with_faults(base: [Column; 18]) -> [Column; 19] {
-    let mut out = [FAULTS; 19];
+const fn with_faults(base: [Column; 26]) -> [Column; 27] {
+    let mut out = [FAULTS; 27];
     let mut k = 0;
     while k < base.len() {
         out[k] = base[k];
@@ -333,6 +349,14 @@ pub const RUNTIME: &[Column] = &[
     CAPTURE_TO_COMMAND,
     COMMAND_TO_ACTUATOR,
     OVERRUNS,
+    SIGMA_IBVS1,
+    SIGMA_IBVS2,
+    SIGMA_DLBVS1,
+    SIGMA_DLBVS2,
+    BAND_IBVS1,
+    BAND_IBVS2,
+    BAND_DLBVS1,
+    BAND_DLBVS2,
 ];
 
 /// Every column any file has, for the reader.

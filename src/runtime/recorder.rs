@@ -191,6 +191,8 @@ fn decision_row(m: &TelemetryMsg, t_first_ns: u64, plant_q_mm: [f64; 2]) -> Opti
         cycle_time_us: m.cycle_time_ns as f64 * 1e-3,
         q_measured_mm: m.q_measured_mm,
         servo_holding: m.servo_holding != 0,
+        noise_sigma_mm: m.noise_sigma_mm,
+        band_factor: m.band_factor,
         ..DecisionRow::default()
     };
     if applied.is_some() {
@@ -367,6 +369,8 @@ mod tests {
             wake_latency_ns: 2_000,
             cycle_time_ns: 4_000,
             q_measured_mm: [f64::NAN; 2],
+            noise_sigma_mm: [[0.1, 0.09], [0.11, 0.12]],
+            band_factor: [[0.5, 1.0], [1.0, 1.0]],
             features_found: 1,
             preferred: 1,
             applied,
@@ -381,6 +385,8 @@ mod tests {
         let s = decision_row(&sample(5_000_000_000, 1), 5_000_000_000, [0.0; 2]).unwrap();
         assert_eq!(s.stages_us, [3000.0, 50.0, 5950.0, 11000.0, 4.0]);
         assert_eq!(s.stages_us.iter().sum::<f64>(), s.capture_to_command_us);
+        assert_eq!(s.noise_sigma_mm, [[0.1, 0.09], [0.11, 0.12]]);
+        assert_eq!(s.band_factor, [[0.5, 1.0], [1.0, 1.0]]);
         assert_eq!((s.t_s, s.capture_to_decision_ms), (0.02, 20.0));
         assert_eq!((s.wake_latency_us, s.cycle_time_us), (2.0, 4.0));
         let hold = decision_row(&sample(0, 0), 0, [0.0; 2]).unwrap();

@@ -58,6 +58,19 @@ pub fn error_mm(plant_q_mm: [f64; 2], target_q_mm: [f64; 2]) -> f64 {
         .max((plant_q_mm[1] - target_q_mm[1]).abs())
 }
 
+/// The noise bands of the newest decision: sigma_hat (mm) and the factor, per method and tendon.
+fn band_text(newest: Option<&DecisionRow>) -> String {
+    let Some(r) = newest.filter(|r| !r.noise_sigma_mm[0][0].is_nan()) else {
+        return "band off".to_string();
+    };
+    let [si, sd] = r.noise_sigma_mm;
+    let [fi, fd] = r.band_factor;
+    format!(
+        "sigma ibvs {:.3}/{:.3} dlbvs {:.3}/{:.3} mm  band ibvs {:.2}/{:.2} dlbvs {:.2}/{:.2}",
+        si[0], si[1], sd[0], sd[1], fi[0], fi[1], fd[0], fd[1]
+    )
+}
+
 /// One status line.
 pub fn status_line(s: &StatusInputs<'_>) -> String {
     let error_mm = error_mm(s.plant_q_mm, s.target_q_mm);
@@ -79,12 +92,13 @@ pub fn status_line(s: &StatusInputs<'_>) -> String {
         .collect();
     let newest = s.newest;
     format!(
-        "t {:>4.0} s  {:<9}  method {:<5}  SAD {:.4}  |q-q*| {:.4} mm  wake p50 {:.1} p99 {:.1} max {:.1} us  overruns {}  misses {}  frames {:.0}/s  decisions {:.0}/s  applied {:.0}/s  estimates {}",
+        "t {:>4.0} s  {:<9}  method {:<5}  SAD {:.4}  |q-q*| {:.4} mm  {}  wake p50 {:.1} p99 {:.1} max {:.1} us  overruns {}  misses {}  frames {:.0}/s  decisions {:.0}/s  applied {:.0}/s  estimates {}",
         s.elapsed_s,
         state(newest, error_mm, s.completion_tolerance_mm),
         method_name(newest.and_then(|r| r.applied)),
         newest.map_or(f64::NAN, |r| r.sad),
         error_mm,
+        band_text(newest),
         quantile(&wake_us, 0.5),
         quantile(&wake_us, 0.99),
         wake_us.last().copied().unwrap_or(0.0),
@@ -208,9 +222,11 @@ mod tests {
     #[test]
     fn a_line_has_the_window_rates_and_wake_up_quantiles() {
         // 30 decisions applying 15 frames (each decided twice) in 1 s; wake-ups 1..=30 us.
-        let rows: Vec<DecisionRow> = (1..=30)
+        let mut rows: Vec<DecisionRow> = (1..=30)
             .map(|i| row(i, i.div_ceil(2), Reason::Preferred, i * 1000))
             .collect();
+        rows[29].noise_sigma_mm = [[0.1, 0.095], [0.0, 0.0]];
+        rows[29].band_factor = [[0.31, 0.457], [1.0, 1.0]];
         let counts = Counts {
             frames: 31,
             estimates: vec![("ibvs", 30), ("dlbvs", 29)],
@@ -221,6 +237,7 @@ mod tests {
             "method ibvs",
             "SAD 0.2500",
             "|q-q*| 0.2000 mm",
+            "sigma ibvs 0.100/0.095 dlbvs 0.000/0.000 mm  band ibvs 0.31/0.46 dlbvs 1.00/1.00",
             "wake p50 15.0 p99 30.0 max 30.0 us",
             "overruns 3",
             "misses 2",
@@ -233,7 +250,9 @@ mod tests {
         }
         let empty = status_line(&inputs(&[], [1.0, 0.0], &Counts::default()));
         assert!(
-            empty.contains("waiting") && empty.contains("estimates -"),
+            empty.contains("waiting")
+                && empty.contains("estimates -")
+                && empty.contains("band off"),
             "{empty}"
         );
     }

@@ -488,6 +488,8 @@ impl LockstepRun<'_> {
             reason: d.reason,
             detail: Cow::Borrowed(detail),
             faults: f.faults,
+            noise_sigma_mm: d.bands.sigma_mm,
+            band_factor: d.bands.factor,
             ..DecisionRow::default()
         }
     }

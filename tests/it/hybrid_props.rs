@@ -28,7 +28,7 @@ const PERIOD_NS: u64 = 33_000_000;
 const HANDOVER: HandoverParams = HandoverParams {
     max_gap_ms: 50.0,
     max_offset_mm: 0.5,
-    offset_frames: 0,
+    offset_sigmas: 0.0,
 };
 const BAND: NoiseBandParams = NoiseBandParams {
     noise_weight: 0.2,

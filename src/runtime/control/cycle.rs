@@ -196,6 +196,8 @@ impl ControlCycle {
             wake_latency_ns: w.late_ns,
             cycle_time_ns: t_command_ns.saturating_sub(w.woke_ns),
             q_measured_mm: self.servo.map_or([f64::NAN; 2], |s| s.q_mm),
+            noise_sigma_mm: d.decision.bands.sigma_mm,
+            band_factor: d.decision.bands.factor,
             features_found: applied.map_or(0, |e| u8::from(e.features_found)),
             preferred: d.decision.preferred as u8,
             applied: applied.map_or(0, |e| e.method as u8),

@@ -234,6 +234,9 @@ pub struct TelemetryMsg {
     pub cycle_time_ns: u64,
     /// The tendons as the servo bridge last measured them (NaN without a servo bus).
     pub q_measured_mm: [f64; 2],
+    /// The noise bands after the decision, `[ibvs, dlbvs]` x tendon (`core::noise_band::BandView`).
+    pub noise_sigma_mm: [[f64; 2]; 2],
+    pub band_factor: [[f64; 2]; 2],
     pub features_found: u8,
     /// 1 IBVS, 2 DLBVS.
     pub preferred: u8,
