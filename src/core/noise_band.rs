@@ -37,6 +37,36 @@ pub struct NoiseBandParams {
     pub warmup: u32,
     /// Innovations are learnt only across setpoint moves no larger than this (|dS|inf, mm).
     pub learn_max_step_mm: f64,
+    /// Weight of one frame in the filtered error the factor is taken from, in (0, 1]; 0: the
+    /// factor is taken from each frame's own unit step (the band's half-width then in units of
+    /// sigma_hat, else of the filtered error's spread sigma_hat sqrt(w / (2 - w))).
+    #[serde(default)]
+    pub error_weight: f64,
+}
+
+/// The noise bands as a decision leaves them, per method (`[ibvs, dlbvs]`, `MethodId::slot`)
+/// and tendon: sigma_hat (mm; NaN with the band off) and the factor the method's step is
+/// scaled by now (1 with the band off or before its first estimate). Telemetry shows it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BandView {
+    pub sigma_mm: [[f64; 2]; 2],
+    pub factor: [[f64; 2]; 2],
+}
+
+impl BandView {
+    /// No band.
+    pub const OFF: BandView = BandView {
+        sigma_mm: [[f64::NAN; 2]; 2],
+        factor: [[1.0; 2]; 2],
+    };
+
+    /// The view of the bands `[ibvs, dlbvs]`.
+    pub fn of(bands: &[NoiseBand; 2]) -> Self {
+        BandView {
+            sigma_mm: bands.map(|b| b.sigma_mm()),
+            factor: bands.map(|b| b.factor()),
+        }
+    }
 }
 
 /// One method's noise estimate and the last estimate it was applied at.
@@ -48,6 +78,8 @@ pub struct NoiseBand {
     innovations: u32,
     /// The last applied estimate's unit-gain step and the setpoint it was decided at.
     last: Option<([f64; 2], TendonMm)>,
+    /// The filtered error (mm per tendon, at the last setpoint), when `error_weight` > 0.
+    error_mm: Option<[f64; 2]>,
 }
 
 impl NoiseBand {
@@ -57,7 +89,28 @@ impl NoiseBand {
             var_mm2: [0.0; 2],
             innovations: 0,
             last: None,
+            error_mm: None,
         }
+    }
+
+    /// Whether it has learnt nothing yet.
+    pub fn untrained(&self) -> bool {
+        self.innovations == 0
+    }
+
+    /// Starts an untrained band from another's noise estimate (the actuator noise both methods
+    /// see is the same): its variance and, up to the warm-up, its count of innovations. Only
+    /// with the filtered error on (`error_weight` > 0).
+    pub fn seed_from(&mut self, other: &NoiseBand) {
+        if self.cfg.error_weight > 0.0 && self.untrained() && !other.untrained() {
+            self.var_mm2 = other.var_mm2;
+            self.innovations = other.innovations.min(self.cfg.warmup);
+        }
+    }
+
+    /// The filtered error at the last setpoint (None without `error_weight` or before a frame).
+    pub fn error_mm(&self) -> Option<[f64; 2]> {
+        self.error_mm
     }
 
     /// The estimated noise per tendon (mm).
@@ -65,11 +118,30 @@ impl NoiseBand {
         self.var_mm2.map(f64::sqrt)
     }
 
+    /// The standard deviation per tendon of the error it reports ([`NoiseBand::error_mm`] when
+    /// filtered, else one frame's): sigma_hat, times sqrt(w / (2 - w)) when filtered.
+    pub fn error_sigma_mm(&self) -> [f64; 2] {
+        let w = self.cfg.error_weight;
+        let spread = if w > 0.0 { (w / (2.0 - w)).sqrt() } else { 1.0 };
+        self.sigma_mm().map(|s| s * spread)
+    }
+
+    /// The factor per tendon its method's step is scaled by now: of the filtered error, else of
+    /// the last applied estimate's unit step (1 before any).
+    pub fn factor(&self) -> [f64; 2] {
+        match (self.error_mm, self.last) {
+            (Some(e), _) => self.scale(&e),
+            (None, Some((u, _))) => self.scale(&u),
+            (None, None) => [1.0; 2],
+        }
+    }
+
     /// The factor per tendon for the unit-gain step `unit_step_mm` (1 with no noise estimate yet).
     pub fn scale(&self, unit_step_mm: &[f64; 2]) -> [f64; 2] {
         let c = &self.cfg;
+        let sigma = self.error_sigma_mm();
         std::array::from_fn(|i| {
-            let band = c.band_sigmas * self.var_mm2[i].sqrt();
+            let band = c.band_sigmas * sigma[i];
             if band.is_nan() || band <= 0.0 || !unit_step_mm[i].is_finite() {
                 return 1.0;
             }
@@ -89,8 +161,36 @@ impl NoiseBand {
                 self.learn(innovation_mm(unit_step_mm, setpoint_mm, &u_last, &s_last));
             }
         }
+        if self.cfg.error_weight > 0.0 {
+            self.error_mm = Some(self.filtered(unit_step_mm, setpoint_mm));
+        }
         self.last = Some((*unit_step_mm, *setpoint_mm));
-        self.scale(unit_step_mm)
+        match self.error_mm {
+            Some(e) => self.scale(&e),
+            None => self.scale(unit_step_mm),
+        }
+    }
+
+    /// The filtered error after the unit step `u` at setpoint `s`: the previous one moved with
+    /// the setpoint (it predicts `u` less the noise), then `error_weight` of the way to `u`. It
+    /// starts again at `u` after a long setpoint move or, once warm, a jump beyond
+    /// `clip_sigmas` sigma_hat (a knock is not noise: it is followed at once).
+    fn filtered(&self, u: &[f64; 2], s: &TendonMm) -> [f64; 2] {
+        let c = &self.cfg;
+        let (Some(e), Some((_, s_last))) = (self.error_mm, self.last) else {
+            return *u;
+        };
+        let moved = s - s_last;
+        if moved.amax() > c.learn_max_step_mm {
+            return *u;
+        }
+        let predicted = [e[0] - moved[0], e[1] - moved[1]];
+        let jump = self.innovations >= c.warmup
+            && (0..2).any(|i| (u[i] - predicted[i]).abs() > c.clip_sigmas * self.var_mm2[i].sqrt());
+        if jump {
+            return *u;
+        }
+        std::array::from_fn(|i| predicted[i] + c.error_weight * (u[i] - predicted[i]))
     }
 
     fn learn(&mut self, innovation_mm: [f64; 2]) {
@@ -116,6 +216,7 @@ mod tests {
         clip_sigmas: 4.0,
         warmup: 20,
         learn_max_step_mm: 0.2,
+        error_weight: 0.0,
     };
 
     /// A deterministic stand-in for white noise of unit variance (a 64-bit LCG, Box-Muller).
@@ -155,6 +256,53 @@ mod tests {
             rest.push(setpoint[0]);
         }
         (rest[n - 200..].to_vec(), band)
+    }
+
+    /// DLBVS-like servoing (gain 0.15) under noise of 0.1 mm: 600 frames at the target, then a
+    /// knock of `knock_mm`; the rest errors after the knock.
+    fn after_knock(cfg: NoiseBandParams, knock_mm: f64, n: usize) -> Vec<f64> {
+        let mut band = NoiseBand::new(cfg);
+        let mut noise = Gauss(11);
+        let mut setpoint = TendonMm::zeros();
+        let mut rest = Vec::new();
+        for k in 0..600 + n {
+            // The knock moves the robot, not the setpoint: the error seen jumps by it.
+            let offset = if k >= 600 { knock_mm } else { 0.0 };
+            let x = setpoint[0] + offset;
+            let u = [-x - 0.1 * noise.next(), -setpoint[1] - 0.1 * noise.next()];
+            let s = band.apply(&u, &setpoint);
+            setpoint += TendonMm::new(0.15 * u[0] * s[0], 0.15 * u[1] * s[1]);
+            if k >= 600 {
+                rest.push(setpoint[0] + offset);
+            }
+        }
+        rest
+    }
+
+    #[test]
+    fn with_a_filtered_error_a_residual_inside_the_noise_closes_and_the_noise_is_averaged() {
+        let filtered = NoiseBandParams {
+            error_weight: 0.1,
+            ..CFG
+        };
+        // The mean |rest error| over frames 40-49 after the knock.
+        let tail = |v: Vec<f64>| v[40..50].iter().map(|x| x.abs()).sum::<f64>() / 10.0;
+        // After a 3 mm knock the last tenth of a millimetre lies inside one frame's band
+        // (5 x 0.1 mm) and closes at the averaging rate; the filtered error stands out of its own
+        // smaller spread and closes at the gain's.
+        let single = tail(after_knock(CFG, 3.0, 50));
+        let averaged = tail(after_knock(filtered, 3.0, 50));
+        assert!(single > 0.07, "single-frame factor: {single} mm");
+        assert!(averaged < 0.05, "filtered: {averaged} mm");
+        // At rest the filtered band still averages the noise: far less wander than the gain's
+        // sigma sqrt(lambda / (2 - lambda)).
+        let rest = after_knock(filtered, 0.0, 400);
+        let plain = 0.1 * (0.15f64 / 1.85).sqrt();
+        assert!(
+            std(&rest[200..]) < 0.3 * plain,
+            "{} vs {plain}",
+            std(&rest[200..])
+        );
     }
 
     fn std(v: &[f64]) -> f64 {

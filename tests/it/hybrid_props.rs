@@ -28,6 +28,7 @@ const PERIOD_NS: u64 = 33_000_000;
 const HANDOVER: HandoverParams = HandoverParams {
     max_gap_ms: 50.0,
     max_offset_mm: 0.5,
+    offset_sigmas: 0.0,
 };
 const BAND: NoiseBandParams = NoiseBandParams {
     noise_weight: 0.2,
@@ -36,6 +37,7 @@ const BAND: NoiseBandParams = NoiseBandParams {
     clip_sigmas: 4.0,
     warmup: 3,
     learn_max_step_mm: 0.5,
+    error_weight: 0.0,
 };
 
 fn dq_value() -> impl Strategy<Value = f64> {
