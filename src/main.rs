@@ -71,6 +71,9 @@ enum Command {
     Servo(cli::servo::Args),
     /// Measure the basin of IBVS alone (largest start distance that still converges).
     Basin(cli::basin::Args),
+    /// A calibrated camera's geometry from its calibration file (ROS camera_info or OpenCV
+    /// YAML): `project` points to pixels, `unproject` pixels to rays (stdin to stdout).
+    Camera(cli::camera::Args),
 }
 
 fn main() -> std::process::ExitCode {
@@ -98,6 +101,7 @@ fn main() -> std::process::ExitCode {
         Command::Monitor(a) => cli::monitor::run(a),
         Command::Replay(a) => cli::replay::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
+        Command::Camera(a) => cli::camera::run(a),
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),
         Command::Faults(a) => cli::faults::run(a),

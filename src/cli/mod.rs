@@ -12,6 +12,7 @@ pub mod actuate;
 pub mod basin;
 pub mod bench;
 pub mod calibrate;
+pub mod camera;
 pub mod capture;
 pub mod control;
 pub mod dataset;

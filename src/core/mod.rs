@@ -18,6 +18,7 @@ pub mod hybrid;
 pub mod ibvs;
 pub mod invariants;
 pub mod kinematics;
+pub mod lens;
 pub mod metrics;
 pub mod noise_band;
 pub mod num;

@@ -1,6 +1,7 @@
 //! Files and devices: reports, telemetry, recordings, the V4L2 camera, the servo bus, the host's
 //! readiness (`doctor`).
 
+pub mod calibration;
 pub mod doctor;
 pub mod dynamixel;
 pub mod frame_recording;

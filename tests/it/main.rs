@@ -14,7 +14,8 @@ mod hybrid_props;
 mod ibvs_sim;
 mod noise_band;
 
-// Configuration, the command line and this PC.
+// Configuration, calibration files, the command line and this PC.
+mod calibration;
 mod config;
 mod deploy;
 mod doctor;
