@@ -273,28 +273,8 @@ const BAND_IBVS2: Column = float_column!("band_ibvs2", band_factor[0][1]);
 const BAND_DLBVS1: Column = float_column!("band_dlbvs1", band_factor[1][0]);
 const BAND_DLBVS2: Column = float_column!("band_dlbvs2", band_factor[1][1]);
 
-/// The lockstep simulator's columns (DESIGN.md "Metrics and reports"), in file order.
-pub const LOCKSTEP: &[Column] = &LOCKSTEP_COLUMNS;
-
-const LOCKSTEP_COLUMNS: [Column; 26] = [
-    ITERATION,
-    T_S,
-    FRAME_SEQ,
-    Q1,
-    Q2,
-    Q1_PLANT,
-    Q2_PLANT,
-    DQ1,
-    DQ2,
-    SAD,
-    FEATURES_FOUND,
-    FEATURE_ERROR,
-    LIGHT,
-    OCCLUDED,
-    PREFERRED,
-    APPLIED,
-    REASON,
-    DETAIL,
+/// The noise bands' columns, last in both files.
+const BANDS: [Column; 8] = [
     SIGMA_IBVS1,
     SIGMA_IBVS2,
     SIGMA_DLBVS1,
@@ -305,59 +285,86 @@ const LOCKSTEP_COLUMNS: [Column; 26] = [
     BAND_DLBVS2,
 ];
 
-/// The lockstep's columns of a fault plan's run: a last column names the faults of each row.
-pub const LOCKSTEP_WITH_FAULTS: &[Column] = &with_faults(LOCKSTEP_COLUMNS);
+/// The lockstep simulator's columns (DESIGN.md "Metrics and reports"), in file order.
+pub const LOCKSTEP: &[Column] = &LOCKSTEP_COLUMNS;
 
-const fn with_faults(base: [Column; 26]) -> [Column; 27] {
-    let mut out = [FAULTS; 27];
+const LOCKSTEP_COLUMNS: [Column; 26] = concat(
+    [
+        ITERATION,
+        T_S,
+        FRAME_SEQ,
+        Q1,
+        Q2,
+        Q1_PLANT,
+        Q2_PLANT,
+        DQ1,
+        DQ2,
+        SAD,
+        FEATURES_FOUND,
+        FEATURE_ERROR,
+        LIGHT,
+        OCCLUDED,
+        PREFERRED,
+        APPLIED,
+        REASON,
+        DETAIL,
+    ],
+    BANDS,
+);
+
+/// The lockstep's columns of a fault plan's run: a last column names the faults of each row.
+pub const LOCKSTEP_WITH_FAULTS: &[Column] = &concat::<26, 1, 27>(LOCKSTEP_COLUMNS, [FAULTS]);
+
+/// `a` then `b` (`N` = A + B, checked when the constant is evaluated).
+const fn concat<const A: usize, const B: usize, const N: usize>(
+    a: [Column; A],
+    b: [Column; B],
+) -> [Column; N] {
+    assert!(A + B == N && A > 0);
+    let mut out = [a[0]; N];
     let mut k = 0;
-    while k < base.len() {
-        out[k] = base[k];
+    while k < N {
+        out[k] = if k < A { a[k] } else { b[k - A] };
         k += 1;
     }
     out
 }
 
 /// The runtime's columns (`hvs run`), in file order.
-pub const RUNTIME: &[Column] = &[
-    SEQ,
-    T_S,
-    FRAME_SEQ,
-    CAPTURE_TO_DECISION,
-    Q1,
-    Q2,
-    DQ1,
-    DQ2,
-    SAD,
-    FEATURES_FOUND,
-    PREFERRED,
-    APPLIED,
-    REASON,
-    TOTAL_MISSES,
-    WAKE_LATENCY,
-    CYCLE_TIME,
-    Q1_PLANT,
-    Q2_PLANT,
-    Q1_MEASURED,
-    Q2_MEASURED,
-    SERVO_HOLDING,
-    CAPTURE_US,
-    HOP_US,
-    ESTIMATE_US,
-    WAIT_US,
-    DECIDE_US,
-    CAPTURE_TO_COMMAND,
-    COMMAND_TO_ACTUATOR,
-    OVERRUNS,
-    SIGMA_IBVS1,
-    SIGMA_IBVS2,
-    SIGMA_DLBVS1,
-    SIGMA_DLBVS2,
-    BAND_IBVS1,
-    BAND_IBVS2,
-    BAND_DLBVS1,
-    BAND_DLBVS2,
-];
+pub const RUNTIME: &[Column] = &concat::<29, 8, 37>(
+    [
+        SEQ,
+        T_S,
+        FRAME_SEQ,
+        CAPTURE_TO_DECISION,
+        Q1,
+        Q2,
+        DQ1,
+        DQ2,
+        SAD,
+        FEATURES_FOUND,
+        PREFERRED,
+        APPLIED,
+        REASON,
+        TOTAL_MISSES,
+        WAKE_LATENCY,
+        CYCLE_TIME,
+        Q1_PLANT,
+        Q2_PLANT,
+        Q1_MEASURED,
+        Q2_MEASURED,
+        SERVO_HOLDING,
+        CAPTURE_US,
+        HOP_US,
+        ESTIMATE_US,
+        WAIT_US,
+        DECIDE_US,
+        CAPTURE_TO_COMMAND,
+        COMMAND_TO_ACTUATOR,
+        OVERRUNS,
+    ],
+    BANDS,
+);
 
 /// Every column any file has, for the reader.
 const ALL: &[&[Column]] = &[LOCKSTEP_WITH_FAULTS, RUNTIME];
