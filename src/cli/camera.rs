@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use nalgebra::{Point2, Point3};
 
-use hvs::core::lens::LensCamera;
+use hvs::core::lens::{LensCamera, OPENCV_TO_HVS_PX};
 use hvs::io::calibration;
 
 #[derive(clap::Args, Debug)]
@@ -74,7 +74,7 @@ fn project_line(cam: &LensCamera, v: &[f64]) -> Result<String> {
         bail!("expected x y z, got {} numbers", v.len());
     };
     Ok(match cam.project(&Point3::new(x, y, z)) {
-        Some(p) => format!("{:?} {:?}", p.x - 0.5, p.y - 0.5),
+        Some(p) => format!("{:?} {:?}", p.x - OPENCV_TO_HVS_PX, p.y - OPENCV_TO_HVS_PX),
         None => "none".to_string(),
     })
 }
@@ -83,8 +83,10 @@ fn unproject_line(cam: &LensCamera, v: &[f64]) -> Result<String> {
     let &[u, v] = v else {
         bail!("expected u v, got {} numbers", v.len());
     };
-    Ok(match cam.unproject(&Point2::new(u + 0.5, v + 0.5)) {
-        Some(n) => format!("{:?} {:?}", n.x, n.y),
-        None => "none".to_string(),
-    })
+    Ok(
+        match cam.unproject(&Point2::new(u + OPENCV_TO_HVS_PX, v + OPENCV_TO_HVS_PX)) {
+            Some(n) => format!("{:?} {:?}", n.x, n.y),
+            None => "none".to_string(),
+        },
+    )
 }

@@ -322,13 +322,24 @@ impl Arbiter {
         ibvs: Option<&Estimate>,
         dlbvs: Option<&Estimate>,
     ) -> Decision {
+        let mut decision = self.decide_step(now_ns, q_mm, ibvs, dlbvs);
+        decision.bands = self.band_view();
+        decision
+    }
+
+    /// [`Arbiter::decide`] before the bands' view is attached.
+    fn decide_step(
+        &mut self,
+        now_ns: u64,
+        q_mm: &TendonMm,
+        ibvs: Option<&Estimate>,
+        dlbvs: Option<&Estimate>,
+    ) -> Decision {
         let newest = newer(ibvs, dlbvs);
         let preferred = self.preferred(newest);
         if self.stopped && now_ns.saturating_sub(self.stopped_at_ns) < self.cfg.stop_latch_ns {
             // Latched: nothing is applied until the stop has lasted its minimum time.
-            let mut decision = Decision::no_step(preferred, Reason::Stop, None, q_mm);
-            decision.bands = self.band_view();
-            return decision;
+            return Decision::no_step(preferred, Reason::Stop, None, q_mm);
         }
         // The DLBVS candidate as the handover would apply it (checked as such below).
         let (dlbvs, offset_mm) = match (&self.handover, dlbvs) {
@@ -358,7 +369,6 @@ impl Arbiter {
         };
         decision.preferred = preferred;
         decision.preferred_rejection = rejection;
-        decision.bands = self.band_view();
         decision
     }
 
@@ -392,12 +402,14 @@ impl Arbiter {
         if let Some(h) = &mut self.handover {
             // IBVS's view of the error for the next handover: its filtered error when the band
             // keeps one (one frame's noise would be carried through the whole DLBVS segment).
-            let mut seen = e;
-            if let (MethodId::Ibvs, Some(bands)) = (e.method, &self.noise) {
-                if let Some(err) = bands[e.method.slot()].error_mm() {
-                    seen.unit_step_mm = err;
-                }
-            }
+            let filtered = match (e.method, &self.noise) {
+                (MethodId::Ibvs, Some(bands)) => bands[e.method.slot()].error_mm(),
+                _ => None,
+            };
+            let seen = Estimate {
+                unit_step_mm: filtered.unwrap_or(e.unit_step_mm),
+                ..e
+            };
             h.applied(&seen, q_mm, offset_mm);
         }
         self.last_step = Some((e.method, amax(&e.dq_mm), reason));
@@ -412,6 +424,7 @@ impl Arbiter {
             q_mm: q_mm + TendonMm::from(e.dq_mm),
             step_scale,
             noise_scale,
+            // Attached by `decide`.
             bands: BandView::OFF,
         }
     }

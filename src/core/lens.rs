@@ -25,6 +25,10 @@ pub const UNDISTORT_TOLERANCE: f64 = 1e-14;
 /// the image of every lens measured; more means a point outside where the model is invertible).
 pub const UNDISTORT_MAX_ITERATIONS: u32 = 50;
 
+/// hvs's pixel coordinates less OpenCV's and ROS's (their top-left pixel's centre is at (0, 0),
+/// hvs's at (0.5, 0.5)).
+pub const OPENCV_TO_HVS_PX: f64 = 0.5;
+
 /// Focal lengths and principal point in pixels, in hvs's pixel convention.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Intrinsics {
@@ -40,14 +44,15 @@ impl Intrinsics {
         Self {
             fx_px: fx,
             fy_px: fy,
-            cx_px: cx + 0.5,
-            cy_px: cy + 0.5,
+            cx_px: cx + OPENCV_TO_HVS_PX,
+            cy_px: cy + OPENCV_TO_HVS_PX,
         }
     }
 
     /// As OpenCV and ROS write them: `[fx, fy, cx, cy]`.
     pub fn to_opencv(&self) -> [f64; 4] {
-        [self.fx_px, self.fy_px, self.cx_px - 0.5, self.cy_px - 0.5]
+        let (cx, cy) = (self.cx_px - OPENCV_TO_HVS_PX, self.cy_px - OPENCV_TO_HVS_PX);
+        [self.fx_px, self.fy_px, cx, cy]
     }
 }
 
