@@ -9,18 +9,18 @@ use std::path::Path;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use hvs::config::Config;
-use hvs::core::camera::PinholeCamera;
 use hvs::core::features::{FeatureDetector, FeatureParams};
 use hvs::core::ibvs::Ibvs;
 use hvs::core::kinematics::{Tdcr, TendonMm};
+use hvs::core::lens::LensCamera;
 use hvs::core::render::{Light, Renderer};
 use hvs::core::sad::sad;
 
-fn setup() -> (Config, Tdcr, PinholeCamera, Renderer, Light) {
+fn setup() -> (Config, Tdcr, LensCamera, Renderer, Light) {
     let cfg = Config::load_dir(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config"))
         .expect("rt-config loads");
     let robot = Tdcr::from(&cfg.robot);
-    let camera = PinholeCamera::from(&cfg.camera);
+    let camera = cfg.camera.lens();
     let renderer = cfg.renderer();
     let light = Light::from(&cfg.scene.light);
     (cfg, robot, camera, renderer, light)
@@ -41,6 +41,19 @@ fn benches(c: &mut Criterion) {
         let pose = robot.camera_pose(&TendonMm::new(-10.0, 9.0));
         let mut bent = vec![0u8; renderer.frame_len()];
         b.iter(|| renderer.render(black_box(&pose), &light, black_box(&mut bent)))
+    });
+
+    // The same view through the calibrated wide-angle lens (rt-config/lenses/): rays from the
+    // lens's table, edges supersampled through its inverse.
+    let mut lens_cfg = cfg.clone();
+    lens_cfg.camera = hvs::config::CameraConfig::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/lenses/camera-wide-110.toml"),
+    )
+    .expect("the lens camera loads");
+    let mut lens_renderer = lens_cfg.renderer();
+    c.bench_function("render_224x224_lens_wide_110", |b| {
+        let pose = robot.camera_pose(&q);
+        b.iter(|| lens_renderer.render(black_box(&pose), &light, black_box(&mut frame)))
     });
 
     renderer.render(&robot.camera_pose(&q), &light, &mut frame);

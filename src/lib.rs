@@ -39,8 +39,8 @@ pub(crate) mod testutil {
         crate::core::kinematics::Tdcr::from(&config().robot)
     }
 
-    pub fn camera() -> crate::core::camera::PinholeCamera {
-        crate::core::camera::PinholeCamera::from(&config().camera)
+    pub fn camera() -> crate::core::lens::LensCamera {
+        config().camera.lens()
     }
 
     pub fn scene() -> crate::core::render::Scene {

@@ -6,7 +6,6 @@ use anyhow::Result;
 
 use super::progress_bar;
 use hvs::config::Config;
-use hvs::core::camera::PinholeCamera;
 use hvs::core::kinematics::Tdcr;
 
 /// Generate (or resume) the DLBVS training set: the paper's spiral plus random-target samples,
@@ -35,7 +34,7 @@ pub fn run(args: Args) -> Result<()> {
     let dir = config_dir.unwrap_or_else(|| config.parent().unwrap_or(Path::new(".")).to_path_buf());
     let cfg = Config::load_dir(&dir)?;
     let robot = Tdcr::from(&cfg.robot);
-    let camera = PinholeCamera::from(&cfg.camera);
+    let camera = cfg.camera.lens();
     let mut renderer = cfg.renderer();
     let plan = hvs::sim::dataset::Plan::new(ds, camera.width_px, camera.height_px);
     let bar = progress_bar(plan.count(), "dataset");

@@ -6,7 +6,6 @@ use anyhow::{bail, Context, Result};
 
 use super::{parse_pair, parse_triple};
 use hvs::config::Config;
-use hvs::core::camera::PinholeCamera;
 use hvs::core::kinematics::{Tdcr, TendonMm};
 
 /// Render the tip camera's view at a tendon configuration to a PNG.
@@ -18,6 +17,9 @@ pub struct Args {
     /// Configuration directory (robot/camera/scene/controller.toml).
     #[arg(long, default_value = "rt-config")]
     pub config_dir: PathBuf,
+    /// Another camera.toml instead of the directory's (e.g. rt-config/lenses/camera-wide-110.toml).
+    #[arg(long)]
+    pub camera: Option<PathBuf>,
     /// Light position x,y,z in mm (base frame); default from scene.toml.
     #[arg(long, value_parser = parse_triple, allow_hyphen_values = true)]
     pub light: Option<(f64, f64, f64)>,
@@ -35,13 +37,17 @@ pub fn run(args: Args) -> Result<()> {
     let Args {
         q,
         config_dir,
+        camera,
         light: light_pos,
         light_intensity: intensity,
         ambient,
         out,
     } = args;
     let (config_dir, out) = (config_dir.as_path(), out.as_path());
-    let cfg = Config::load_dir(config_dir)?;
+    let mut cfg = Config::load_dir(config_dir)?;
+    if let Some(file) = &camera {
+        cfg.camera = hvs::config::CameraConfig::load(file)?;
+    }
     let robot = Tdcr::from(&cfg.robot);
     let q = TendonMm::new(q.0, q.1);
     if !robot.within_limits(&q) {
@@ -66,7 +72,7 @@ pub fn run(args: Args) -> Result<()> {
         }
         light.ambient = a;
     }
-    let camera = PinholeCamera::from(&cfg.camera);
+    let camera = cfg.camera.lens();
     let mut renderer = cfg.renderer();
     let mut rgb = vec![0; renderer.frame_len()];
     renderer.render(&robot.camera_pose(&q), &light, &mut rgb);

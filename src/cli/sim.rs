@@ -35,6 +35,10 @@ pub struct Args {
     /// experiment of the noise-robustness scenario.
     #[arg(long)]
     pub no_noise_band: bool,
+    /// IBVS ignores the camera's distortion (the calibration's intrinsics, the corners as
+    /// detected): what the lens costs when it is not modelled. The frames still come through it.
+    #[arg(long)]
+    pub ibvs_ignores_distortion: bool,
     /// Run the scenario once per seed of its camera and actuator noise instead of its own `seed`
     /// ("1-8" or "1,4,7"); each seed's runs go to <out>/seed-<n>, and a table gives each method's
     /// convergence, final SAD and TPL per seed and their mean (Table 2's relations over seeds).
@@ -73,6 +77,7 @@ pub fn run(args: Args) -> Result<()> {
         jobs,
         controller,
         no_noise_band,
+        ibvs_ignores_distortion,
         seeds,
     } = args;
     let scenario_path = scenario_path.as_path();
@@ -83,6 +88,7 @@ pub fn run(args: Args) -> Result<()> {
     if no_noise_band {
         scenario.config.controller.hybrid.noise_band = None;
     }
+    scenario.config.camera.ibvs_ignores_distortion = ibvs_ignores_distortion;
     let methods = selected_methods(&scenario, only)?;
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
     let Some(Seeds(seeds)) = seeds else {

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use serde::de::DeserializeOwned;
 
-use crate::core::camera::PinholeCamera;
 use crate::core::estimators::EstimatorParams;
 use crate::core::features::FeatureParams;
 use crate::core::hybrid::ArbiterConfig;
@@ -26,7 +25,7 @@ mod scenario;
 mod scene;
 
 pub use self::calibrate::CalibrationConfig;
-pub use self::camera::CameraConfig;
+pub use self::camera::{CameraConfig, CameraModel};
 pub use self::controller::{
     AdaptiveGainConfig, ControllerConfig, DlbvsConfig, FeatureConfig, HybridConfig, IbvsConfig,
     InteractionAt, MetricsConfig,
@@ -62,6 +61,12 @@ pub enum ConfigError {
         file: PathBuf,
         field: String,
         message: String,
+    },
+    #[error("{file}: field `calibration`: the calibration file cannot be used")]
+    Calibration {
+        file: PathBuf,
+        #[source]
+        source: crate::io::calibration::CalibrationError,
     },
     #[error("{file}: field `{field}` = {value} is out of range (allowed: {allowed})")]
     Range {
@@ -213,7 +218,7 @@ impl Config {
         let robot = Tdcr::from(&self.robot);
         Renderer::new(
             Scene::new(&SceneParams::from(&self.scene), robot.length_mm),
-            PinholeCamera::from(&self.camera),
+            self.camera.lens(),
         )
     }
 
@@ -221,7 +226,7 @@ impl Config {
     pub fn estimator_params(&self) -> EstimatorParams {
         EstimatorParams {
             robot: Tdcr::from(&self.robot),
-            camera: PinholeCamera::from(&self.camera),
+            camera: self.camera.ibvs_lens(),
             features: FeatureParams::from(&self.controller.features),
             ibvs: IbvsParams::from(&self.controller.ibvs),
             dlbvs_alpha: self.controller.dlbvs.alpha,
@@ -246,7 +251,7 @@ impl Config {
         Ok(Self {
             dir: dir.to_path_buf(),
             robot: load_validated(&dir.join("robot.toml"))?,
-            camera: load_validated(&dir.join("camera.toml"))?,
+            camera: CameraConfig::load(&dir.join("camera.toml"))?,
             scene: load_validated(&dir.join("scene.toml"))?,
             controller: load_validated(&dir.join("controller.toml"))?,
         })

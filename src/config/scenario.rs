@@ -162,6 +162,10 @@ pub struct ScenarioFile {
     /// Directory of robot/camera/scene/controller.toml, relative to this file.
     #[serde(default = "default_config_dir")]
     pub config_dir: PathBuf,
+    /// Another camera.toml instead of the directory's (relative to this file): the same robot
+    /// and scene seen through another camera, e.g. a calibrated lens.
+    #[serde(default)]
+    pub camera_file: Option<PathBuf>,
     /// Faults on what the controller receives of the frames (a fault plan, `rt-config/faults/`).
     #[serde(default)]
     pub frame_faults: Vec<FrameFaultConfig>,
@@ -343,11 +347,11 @@ impl Scenario {
             });
         }
         let spec: ScenarioFile = load_toml(file)?;
-        let dir = file
-            .parent()
-            .unwrap_or(Path::new("."))
-            .join(&spec.config_dir);
-        let config = Config::load_dir(&dir)?;
+        let here = file.parent().unwrap_or(Path::new("."));
+        let mut config = Config::load_dir(&here.join(&spec.config_dir))?;
+        if let Some(camera) = &spec.camera_file {
+            config.camera = super::CameraConfig::load(&here.join(camera))?;
+        }
         spec.validate_against(&Checker { file }, &config)?;
         Ok(Self {
             file: file.to_path_buf(),

@@ -2,12 +2,12 @@
 //! processes (one data path): SAD and features of the frame against the target view, then the
 //! IBVS step (paper eq. (5)) or the DLBVS step (eq. (7)) as an [`Estimate`].
 
-use crate::core::camera::PinholeCamera;
 use crate::core::dlbvs::{self, DlbvsModel};
 use crate::core::features::{Corners, FeatureDetector, FeatureParams, NotDetected};
 use crate::core::hybrid::{Estimate, MethodId};
-use crate::core::ibvs::{gained_step, Ibvs, IbvsParams};
+use crate::core::ibvs::{gained_step, Ibvs, IbvsError, IbvsParams};
 use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::core::lens::LensCamera;
 use crate::core::sad::sad;
 
 /// How an estimator's unit-gain step becomes the step it proposes: eq. (5)'s lambda (or the
@@ -52,7 +52,7 @@ pub struct Observation {
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimatorParams {
     pub robot: Tdcr,
-    pub camera: PinholeCamera,
+    pub camera: LensCamera,
     pub features: FeatureParams,
     pub ibvs: IbvsParams,
     /// alpha of eq. (7) and DLBVS's step limit (|dq|_inf).
@@ -77,7 +77,7 @@ impl Estimators {
         let camera = params.camera;
         Self {
             robot: params.robot,
-            detector: FeatureDetector::new(params.features, camera.width_px, camera.height_px),
+            detector: FeatureDetector::for_camera(params.features, &camera),
             ibvs: Ibvs::new(params.ibvs, camera),
             dlbvs,
             law: StepLaw {
@@ -148,7 +148,8 @@ impl Estimators {
                             out.estimate.valid = true;
                             out.feature_error_px = step.error_rms_px;
                         }
-                        Err(_) => out.detail = "ibvs-degenerate",
+                        Err(IbvsError::Degenerate) => out.detail = "ibvs-degenerate",
+                        Err(IbvsError::OutsideLens) => out.detail = "ibvs-outside-lens",
                     }
                 }
                 (Err(e), _) => out.detail = e.code(),

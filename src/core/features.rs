@@ -13,6 +13,7 @@
 
 use nalgebra::{Point2, Vector2};
 
+use crate::core::lens::LensCamera;
 use crate::core::num::floor_i64;
 
 /// Pixels darker than this in every channel count as occluder black.
@@ -182,9 +183,21 @@ pub struct FeatureDetector {
     pixels: Vec<u32>,
     points: Vec<Point2<f64>>,
     hull: Vec<Point2<f64>>,
+    /// The camera's lens when it bends straight edges (None for an ideal pinhole): edge points
+    /// are fitted where its ideal pinhole sees them, so the block's edges are straight lines.
+    lens: Option<LensCamera>,
 }
 
 impl FeatureDetector {
+    /// The detector of frames of `camera`: through a lens, each edge's line is fitted to the
+    /// edge points undistorted ([`LensCamera::to_ideal`]) and the corners are mapped back to
+    /// the camera's pixels, so a barrel's curved edges meet at the true corners.
+    pub fn for_camera(params: FeatureParams, camera: &LensCamera) -> Self {
+        let mut detector = Self::new(params, camera.width_px, camera.height_px);
+        detector.lens = (!camera.is_ideal_pinhole()).then_some(*camera);
+        detector
+    }
+
     pub fn new(params: FeatureParams, width_px: u32, height_px: u32) -> Self {
         let n = width_px as usize * height_px as usize;
         Self {
@@ -197,6 +210,7 @@ impl FeatureDetector {
             pixels: Vec::with_capacity(n),
             points: Vec::with_capacity(n),
             hull: Vec::with_capacity(n),
+            lens: None,
         }
     }
 
@@ -428,7 +442,11 @@ impl FeatureDetector {
                     let weight = if i == 0 || i == steps { 0.5 } else { 1.0 };
                     integral += weight * c * PROFILE_STEP_PX;
                 }
-                fit.add(base + n * (PROFILE_HALF_PX - integral));
+                let edge = base + n * (PROFILE_HALF_PX - integral);
+                match &self.lens {
+                    None => fit.add(edge),
+                    Some(lens) => fit.add(lens.to_ideal(&edge).ok_or(NotDetected::BadShape)?),
+                }
             }
             let (line, rms) = fit.line().ok_or(NotDetected::BadShape)?;
             worst_rms = worst_rms.max(rms);
@@ -437,9 +455,13 @@ impl FeatureDetector {
         let mut out = *corners;
         for k in 0..4 {
             // Corner k lies between edge k-1 (ending at k) and edge k (starting at k).
-            out[k] = lines[(k + 3) % 4]
+            let corner = lines[(k + 3) % 4]
                 .intersect(&lines[k])
                 .ok_or(NotDetected::BadShape)?;
+            out[k] = match &self.lens {
+                None => corner,
+                Some(lens) => lens.from_ideal(&corner).ok_or(NotDetected::BadShape)?,
+            };
         }
         Ok((out, worst_rms))
     }

@@ -11,6 +11,7 @@ use nalgebra::{Matrix2x6, Matrix6, Rotation3, SMatrix, SVector, Vector2};
 use crate::core::camera::PinholeCamera;
 use crate::core::features::Corners;
 use crate::core::kinematics::{limit_step, Tdcr, TendonMm};
+use crate::core::lens::LensCamera;
 
 /// Stacked feature vector s = (u1, v1, ..., u4, v4), pixels relative to the principal point.
 pub type FeatureVector = SVector<f64, 8>;
@@ -106,11 +107,25 @@ pub fn feature_vector(corners: &Corners, camera: &PinholeCamera) -> FeatureVecto
     s
 }
 
+/// The corners as the camera's ideal pinhole sees them (undistorted, square pixels of focal
+/// length fx), as ViSP converts pixels to metres through its distortion model before forming
+/// features; the corners themselves for an ideal pinhole. None when one lies outside the lens
+/// model.
+pub fn undistorted(corners: &Corners, camera: &LensCamera) -> Option<Corners> {
+    let mut out = *corners;
+    for p in out.0.iter_mut() {
+        *p = camera.to_ideal(p)?;
+    }
+    Some(out)
+}
+
 /// Why IBVS produced no step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum IbvsError {
     #[error("interaction matrix is degenerate")]
     Degenerate,
+    #[error("a corner lies outside the lens model")]
+    OutsideLens,
 }
 
 /// One IBVS output.
@@ -160,16 +175,24 @@ pub struct IbvsParams {
     pub interaction: InteractionAt,
 }
 
-/// The IBVS estimator: the paper's law plus a step limit.
+/// The IBVS estimator: the paper's law plus a step limit, on the corners undistorted by the
+/// camera's lens model.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ibvs {
     pub params: IbvsParams,
-    pub camera: PinholeCamera,
+    /// The camera whose pixels the corners are in.
+    pub camera: LensCamera,
+    /// Its ideal pinhole, the camera of eq. (1).
+    ideal: PinholeCamera,
 }
 
 impl Ibvs {
-    pub fn new(params: IbvsParams, camera: PinholeCamera) -> Self {
-        Self { params, camera }
+    pub fn new(params: IbvsParams, camera: LensCamera) -> Self {
+        Self {
+            params,
+            ideal: camera.ideal(),
+            camera,
+        }
     }
 
     /// The tendon step that drives `current` towards `desired` from configuration `q_mm`.
@@ -181,9 +204,11 @@ impl Ibvs {
         desired: &Corners,
     ) -> Result<IbvsStep, IbvsError> {
         let current = current.matched_to(desired);
-        let s = feature_vector(&current, &self.camera);
-        let s_star = feature_vector(desired, &self.camera);
-        let f = self.camera.f_px;
+        let current = undistorted(&current, &self.camera).ok_or(IbvsError::OutsideLens)?;
+        let desired = undistorted(desired, &self.camera).ok_or(IbvsError::OutsideLens)?;
+        let s = feature_vector(&current, &self.ideal);
+        let s_star = feature_vector(&desired, &self.ideal);
+        let f = self.ideal.f_px;
         let p = &self.params;
         let depths = [p.depth_mm; 4];
         let j_img = match p.interaction {
@@ -289,7 +314,7 @@ mod tests {
     #[test]
     fn task_jacobian_matches_numerical_derivative_in_the_basin() {
         let robot = crate::testutil::robot();
-        let cam = crate::testutil::camera();
+        let cam = crate::testutil::camera().ideal();
         let scene = crate::testutil::scene();
         let world = scene.block_corners_mm();
         let corners_at = |q: &TendonMm| {

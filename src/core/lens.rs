@@ -18,6 +18,8 @@
 
 use nalgebra::{Matrix2, Point2, Point3, Vector2};
 
+use crate::core::camera::PinholeCamera;
+
 /// Where the inverse of the distortion stops: the distorted point it gives is within this of the
 /// one asked for (in normalised coordinates; 1e-14 is about 1e-11 px at fx = 1000 px).
 pub const UNDISTORT_TOLERANCE: f64 = 1e-14;
@@ -94,16 +96,22 @@ impl Distortion {
     /// distortion, started at `d`); None where it does not converge to
     /// [`UNDISTORT_TOLERANCE`] in [`UNDISTORT_MAX_ITERATIONS`].
     pub fn undistort(&self, d: Vector2<f64>) -> Option<Vector2<f64>> {
+        self.undistort_from(d, d)
+    }
+
+    /// [`Distortion::undistort`] with Newton's method started at `start` (e.g. the inverse of
+    /// a nearby point, which saves most iterations); the same tolerance and fold check.
+    pub fn undistort_from(&self, d: Vector2<f64>, start: Vector2<f64>) -> Option<Vector2<f64>> {
         match *self {
             Distortion::None => Some(d),
-            Distortion::PlumbBob(_) => self.newton(d),
+            Distortion::PlumbBob(_) => self.newton(d, start),
             Distortion::Equidistant(k) => {
                 // Radially symmetric: solve theta_d(theta) = |d| for theta, then r = tan(theta).
                 let rd = d.norm();
                 if rd < 1e-300 {
                     return Some(d);
                 }
-                let mut theta = rd;
+                let mut theta = start.norm().atan();
                 for _ in 0..UNDISTORT_MAX_ITERATIONS {
                     let residual = theta_d(&k, theta) - rd;
                     if residual.abs() <= UNDISTORT_TOLERANCE {
@@ -117,15 +125,15 @@ impl Distortion {
         }
     }
 
-    /// Newton's method on the 2-D distortion with its Jacobian by central differences.
-    fn newton(&self, d: Vector2<f64>) -> Option<Vector2<f64>> {
-        const H: f64 = 1e-7;
-        let mut p = d;
+    /// Newton's method on plumb_bob's 2-D distortion with its Jacobian.
+    fn newton(&self, d: Vector2<f64>, start: Vector2<f64>) -> Option<Vector2<f64>> {
+        let Distortion::PlumbBob(k) = *self else {
+            return Some(d);
+        };
+        let mut p = start;
         for _ in 0..UNDISTORT_MAX_ITERATIONS {
             let residual = self.distort(p) - d;
-            let col =
-                |e: Vector2<f64>| (self.distort(p + e * H) - self.distort(p - e * H)) / (2.0 * H);
-            let jacobian = Matrix2::from_columns(&[col(Vector2::x()), col(Vector2::y())]);
+            let jacobian = plumb_bob_jacobian(&k, p);
             if residual.amax() <= UNDISTORT_TOLERANCE {
                 // Only where the lens maps one way: beyond the fold of a strong barrel the
                 // distortion reaches the same point again from the far side of the axis.
@@ -136,6 +144,25 @@ impl Distortion {
         }
         None
     }
+}
+
+/// d(xd, yd) / d(x, y) of plumb_bob at `p`: with `R = 1 + k1 r^2 + k2 r^4 + k3 r^6` and
+/// `R' = dR / d(r^2) = k1 + 2 k2 r^2 + 3 k3 r^4`,
+/// `dxd/dx = R + 2 x^2 R' + 2 p1 y + 6 p2 x`, `dxd/dy = 2 x y R' + 2 p1 x + 2 p2 y`,
+/// `dyd/dx = 2 x y R' + 2 p1 x + 2 p2 y`, `dyd/dy = R + 2 y^2 R' + 6 p1 y + 2 p2 x`.
+fn plumb_bob_jacobian(k: &[f64; 5], p: Vector2<f64>) -> Matrix2<f64> {
+    let [k1, k2, p1, p2, k3] = *k;
+    let (x, y) = (p.x, p.y);
+    let r2 = x * x + y * y;
+    let radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3));
+    let slope = k1 + r2 * (2.0 * k2 + r2 * 3.0 * k3);
+    let cross = 2.0 * x * y * slope + 2.0 * p1 * x + 2.0 * p2 * y;
+    Matrix2::new(
+        radial + 2.0 * x * x * slope + 2.0 * p1 * y + 6.0 * p2 * x,
+        cross,
+        cross,
+        radial + 2.0 * y * y * slope + 6.0 * p1 * y + 2.0 * p2 * x,
+    )
 }
 
 /// `theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)`.
@@ -160,6 +187,87 @@ pub struct LensCamera {
 }
 
 impl LensCamera {
+    /// The ideal pinhole as a lens camera (no distortion, `fx = fy = f`).
+    pub fn from_pinhole(p: &PinholeCamera) -> Self {
+        Self {
+            width_px: p.width_px,
+            height_px: p.height_px,
+            intrinsics: Intrinsics {
+                fx_px: p.f_px,
+                fy_px: p.f_px,
+                cx_px: p.cx_px,
+                cy_px: p.cy_px,
+            },
+            distortion: Distortion::None,
+        }
+    }
+
+    /// Number of pixels.
+    pub fn pixel_count(&self) -> usize {
+        self.width_px as usize * self.height_px as usize
+    }
+
+    /// True when the pixel `p` lies inside the image with `margin_px` to spare.
+    pub fn contains(&self, p: &Point2<f64>, margin_px: f64) -> bool {
+        self.ideal().contains(p, margin_px)
+    }
+
+    /// True when the camera is its own ideal pinhole: no distortion and square pixels, so
+    /// [`LensCamera::to_ideal`] is the identity.
+    pub fn is_ideal_pinhole(&self) -> bool {
+        self.distortion == Distortion::None && self.intrinsics.fx_px == self.intrinsics.fy_px
+    }
+
+    /// The ideal pinhole of this camera: no distortion, square pixels of focal length `fx`, the
+    /// same principal point and image size. Its pixels are where [`LensCamera::to_ideal`] puts
+    /// the camera's; IBVS's interaction matrix (paper eq. (1)) and the renderer's culling use it.
+    pub fn ideal(&self) -> PinholeCamera {
+        let k = &self.intrinsics;
+        PinholeCamera {
+            width_px: self.width_px,
+            height_px: self.height_px,
+            f_px: k.fx_px,
+            cx_px: k.cx_px,
+            cy_px: k.cy_px,
+        }
+    }
+
+    /// Where the ray through pixel `p` meets the [`LensCamera::ideal`] pinhole's image (`p`
+    /// itself, untouched, for an ideal pinhole); None where the distortion cannot be inverted.
+    pub fn to_ideal(&self, p: &Point2<f64>) -> Option<Point2<f64>> {
+        if self.is_ideal_pinhole() {
+            return Some(*p);
+        }
+        let n = self.unproject(p)?;
+        let k = &self.intrinsics;
+        Some(Point2::new(
+            k.cx_px + k.fx_px * n.x,
+            k.cy_px + k.fx_px * n.y,
+        ))
+    }
+
+    /// The camera's pixel of the [`LensCamera::ideal`] pinhole's pixel `p` (the inverse of
+    /// [`LensCamera::to_ideal`]); None behind the camera.
+    pub fn from_ideal(&self, p: &Point2<f64>) -> Option<Point2<f64>> {
+        if self.is_ideal_pinhole() {
+            return Some(*p);
+        }
+        let k = &self.intrinsics;
+        let n = Point3::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fx_px, 1.0);
+        self.project(&n)
+    }
+
+    /// The working image of `out_w_px x out_h_px` the capture makes of this (sensor) camera:
+    /// [`centre_crop`] then resample, as the V4L2 source converts its frames.
+    pub fn working_image(&self, out_w_px: u32, out_h_px: u32) -> LensCamera {
+        let (x0, y0, w, h) = centre_crop(self.width_px, self.height_px, out_w_px, out_h_px);
+        self.cropped(
+            [f64::from(x0), f64::from(y0)],
+            [f64::from(w), f64::from(h)],
+            [out_w_px, out_h_px],
+        )
+    }
+
     /// The pixel of a point in the camera frame; None behind the camera.
     pub fn project(&self, p_cam: &Point3<f64>) -> Option<Point2<f64>> {
         (p_cam.z > 1e-9).then(|| {
@@ -177,6 +285,14 @@ impl LensCamera {
         let k = &self.intrinsics;
         let d = Vector2::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fy_px);
         self.distortion.undistort(d)
+    }
+
+    /// [`LensCamera::unproject`] with the inverse's iteration started at `near`, the
+    /// undistorted normalised coordinates of a nearby pixel.
+    pub fn unproject_near(&self, p: &Point2<f64>, near: Vector2<f64>) -> Option<Vector2<f64>> {
+        let k = &self.intrinsics;
+        let d = Vector2::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fy_px);
+        self.distortion.undistort_from(d, near)
     }
 
     /// The camera of the working image: the sensor's region from `(x0_px, y0_px)` of
@@ -198,6 +314,27 @@ impl LensCamera {
             },
             distortion: self.distortion,
         }
+    }
+}
+
+/// The centred crop of `src_w x src_h` with the aspect ratio of `dst_w x dst_h`:
+/// `(x_off, y_off, crop_w, crop_h)`, the cropped side rounded to the nearest pixel. The one
+/// place the capture's crop is decided: the V4L2 conversion crops so, and
+/// [`LensCamera::working_image`] gives the working image's intrinsics from it.
+pub fn centre_crop(src_w: u32, src_h: u32, dst_w: u32, dst_h: u32) -> (u32, u32, u32, u32) {
+    let (sw, sh, dw, dh) = (
+        u64::from(src_w),
+        u64::from(src_h),
+        u64::from(dst_w),
+        u64::from(dst_h),
+    );
+    if sw * dh > dw * sh {
+        // Source wider than the destination: keep the full height, crop the width.
+        let cw = ((sh * dw + dh / 2) / dh).clamp(1, sw);
+        (((sw - cw) / 2) as u32, 0, cw as u32, src_h)
+    } else {
+        let ch = ((sw * dh + dw / 2) / dw).clamp(1, sh);
+        (0, ((sh - ch) / 2) as u32, src_w, ch as u32)
     }
 }
 
@@ -233,6 +370,62 @@ mod tests {
                     assert!((back - px).amax() < 1e-9, "{lens:?}: {px} -> {back}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_plumb_bob_jacobian_is_the_distortions_derivative() {
+        let Distortion::PlumbBob(k) = BARREL else {
+            unreachable!()
+        };
+        let h = 1e-6;
+        for p in [
+            Vector2::new(0.3, -0.7),
+            Vector2::new(-1.1, 0.4),
+            Vector2::new(0.0, 0.9),
+        ] {
+            let j = plumb_bob_jacobian(&k, p);
+            for (axis, e) in [Vector2::x(), Vector2::y()].into_iter().enumerate() {
+                let numeric = (BARREL.distort(p + e * h) - BARREL.distort(p - e * h)) / (2.0 * h);
+                assert!(
+                    (j.column(axis) - numeric).amax() < 1e-8,
+                    "{p}: {j} vs {numeric}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_working_image_is_the_captures_centre_crop() {
+        let sensor = wide(BARREL);
+        assert_eq!(centre_crop(2048, 1536, 224, 224), (256, 0, 1536, 1536));
+        assert_eq!(
+            sensor.working_image(224, 224),
+            sensor.cropped([256.0, 0.0], [1536.0, 1536.0], [224, 224])
+        );
+    }
+
+    #[test]
+    fn the_ideal_pinhole_sees_the_ray_through_each_pixel() {
+        let pinhole = PinholeCamera::from_hfov(224, 224, 110.0);
+        let same = LensCamera::from_pinhole(&pinhole);
+        assert!(same.is_ideal_pinhole() && same.ideal() == pinhole);
+        let p = Point2::new(12.3, 200.1);
+        assert_eq!(
+            same.to_ideal(&p),
+            Some(p),
+            "an ideal pinhole's pixels are its own"
+        );
+        let lens = wide(BARREL).working_image(224, 224);
+        assert!(!lens.is_ideal_pinhole());
+        let ideal = lens.ideal();
+        for pt in [Point3::new(0.4, -0.3, 1.0), Point3::new(-1.2, 1.0, 1.0)] {
+            let seen = lens.project(&pt).unwrap();
+            let expect = ideal.project(&pt).unwrap();
+            let got = lens.to_ideal(&seen).unwrap();
+            assert!((got - expect).amax() < 1e-9, "{pt}: {got} vs {expect}");
+            let back = lens.from_ideal(&got).unwrap();
+            assert!((back - seen).amax() < 1e-9, "{pt}: {back} vs {seen}");
         }
     }
 

@@ -2,10 +2,10 @@
 
 use std::path::Path;
 
-use crate::core::camera::PinholeCamera;
+use crate::core::lens::LensCamera;
 
 /// Writes an RGB8 frame of `camera`'s size as PNG.
-pub fn save_png(path: &Path, camera: &PinholeCamera, rgb: &[u8]) -> Result<(), image::ImageError> {
+pub fn save_png(path: &Path, camera: &LensCamera, rgb: &[u8]) -> Result<(), image::ImageError> {
     image::save_buffer(
         path,
         rgb,

@@ -89,6 +89,14 @@ pub enum RuntimeError {
         want_w: u32,
         want_h: u32,
     },
+    #[error("{device}: streams {got_w} x {got_h} px, but camera.toml's calibration is of a {want_w} x {want_h} px sensor (sensor_px)")]
+    SensorSize {
+        device: PathBuf,
+        got_w: u32,
+        got_h: u32,
+        want_w: u32,
+        want_h: u32,
+    },
     #[error(
         "{device}: this hvs was built without V4L2 support (it is on by default; rebuild without --no-default-features)"
     )]

@@ -17,13 +17,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{ms_to_ns, period_ns, Method, OcclusionConfig, Scenario};
-use crate::core::camera::PinholeCamera;
 use crate::core::control::{ControlTask, ControlTiming, Decided};
 use crate::core::estimators::{Computed, Estimators};
 use crate::core::features::NotDetected;
 use crate::core::frame_faults::{FrameFaults, PlannedFault};
 use crate::core::hybrid::{ArbiterConfig, Estimate, MethodId, Policy, Rejection};
 use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::lens::LensCamera;
 use crate::core::plant::{Impact, LockstepPlant};
 use crate::core::render::{
     add_sensor_noise, apply_occluders, light_at, Light, LightSwitch, Occluder, Renderer,
@@ -100,7 +100,7 @@ struct Disturbances {
 /// Everything a lockstep run needs, with its buffers allocated once; reused across runs.
 pub struct Lockstep {
     pub robot: Tdcr,
-    pub camera: PinholeCamera,
+    pub camera: LensCamera,
     renderer: Renderer,
     estimators: Estimators,
     method: Method,
@@ -124,7 +124,7 @@ impl Lockstep {
         let frame = vec![0; renderer.frame_len()];
         Ok(Self {
             robot: Tdcr::from(&cfg.robot),
-            camera: PinholeCamera::from(&cfg.camera),
+            camera: cfg.camera.lens(),
             renderer,
             estimators: load_estimators(cfg, method.uses_dlbvs())?,
             method,

@@ -172,3 +172,52 @@ fn each_kind_of_bad_file_is_refused_naming_the_file_and_the_field() {
         Err(CalibrationError::Read { .. })
     ));
 }
+
+/// camera.toml in `dir` naming the calibration `ros.yaml` beside it, with `extra` lines.
+fn camera_toml(dir: &std::path::Path, extra: &str) -> PathBuf {
+    std::fs::write(dir.join("ros.yaml"), ROS).unwrap();
+    let path = dir.join("camera.toml");
+    let text = format!("width_px = 224\nheight_px = 224\ncalibration = \"ros.yaml\"\n{extra}");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn camera_toml_names_a_calibration_whose_size_is_the_sensors() {
+    use hvs::config::{CameraConfig, ConfigError};
+    let dir = crate::common::tmpdir("camera-calibration");
+    // The working image is the calibrated sensor's centre crop resampled (the capture's).
+    let cfg = CameraConfig::load(&camera_toml(&dir, "sensor_px = [2048, 1536]\n")).unwrap();
+    let sensor = calibration::load(&dir.join("ros.yaml")).unwrap();
+    assert_eq!(cfg.lens(), sensor.working_image(224, 224));
+    assert!((cfg.lens().intrinsics.fx_px - 720.5 * 224.0 / 1536.0).abs() < 1e-12);
+    // A calibration of another size than the sensor's is refused naming the file and field.
+    let err = CameraConfig::load(&camera_toml(&dir, "sensor_px = [1920, 1080]\n")).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, ConfigError::Range { .. }), "{msg}");
+    for part in ["ros.yaml", "image_width", "2048", "1920", "sensor_px"] {
+        assert!(msg.contains(part), "{msg:?} does not name {part:?}");
+    }
+    // Without the sensor's size, or with a pinhole's field of view too, camera.toml is refused.
+    let err = CameraConfig::load(&camera_toml(&dir, "")).unwrap_err();
+    assert!(err.to_string().contains("sensor_px"), "{err}");
+    let both = "sensor_px = [2048, 1536]\nhfov_deg = 110.0\n";
+    let err = CameraConfig::load(&camera_toml(&dir, both)).unwrap_err();
+    assert!(err.to_string().contains("hfov_deg"), "{err}");
+    // A bad calibration file: camera.toml's field, then the file's own field as the cause.
+    let path = camera_toml(&dir, "sensor_px = [2048, 1536]\n");
+    std::fs::write(
+        dir.join("ros.yaml"),
+        ROS.replace("plumb_bob", "rational_polynomial"),
+    )
+    .unwrap();
+    let err = CameraConfig::load(&path).unwrap_err();
+    assert!(err.to_string().contains("camera.toml") && err.to_string().contains("calibration"));
+    let cause = std::error::Error::source(&err)
+        .expect("the calibration's error")
+        .to_string();
+    assert!(
+        cause.contains("ros.yaml") && cause.contains("distortion_model"),
+        "{cause}"
+    );
+}

@@ -4,9 +4,9 @@
 use std::path::{Path, PathBuf};
 
 use hvs::config::Config;
-use hvs::core::camera::PinholeCamera;
 use hvs::core::features::{FeatureDetector, FeatureParams};
 use hvs::core::kinematics::{Tdcr, TendonMm};
+use hvs::core::lens::LensCamera;
 use hvs::core::render::{Light, Renderer};
 use nalgebra::Point2;
 
@@ -25,7 +25,7 @@ pub fn scenario(name: &str) -> PathBuf {
 /// The default world: robot, renderer, detector, light.
 pub struct World {
     pub robot: Tdcr,
-    pub camera: PinholeCamera,
+    pub camera: LensCamera,
     pub renderer: Renderer,
     pub detector: FeatureDetector,
     pub light: Light,
@@ -39,13 +39,10 @@ impl World {
 
     pub fn from_config(cfg: &Config) -> Self {
         let robot = Tdcr::from(&cfg.robot);
-        let camera = PinholeCamera::from(&cfg.camera);
+        let camera = cfg.camera.lens();
         let renderer = cfg.renderer();
-        let detector = FeatureDetector::new(
-            FeatureParams::from(&cfg.controller.features),
-            camera.width_px,
-            camera.height_px,
-        );
+        let detector =
+            FeatureDetector::for_camera(FeatureParams::from(&cfg.controller.features), &camera);
         let rgb = vec![0; renderer.frame_len()];
         Self {
             robot,

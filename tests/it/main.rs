@@ -12,6 +12,7 @@ mod features;
 mod hvs_sim;
 mod hybrid_props;
 mod ibvs_sim;
+mod lens;
 mod noise_band;
 
 // Configuration, calibration files, the command line and this PC.

@@ -7,16 +7,17 @@
 //! re-rendered with an n x n supersampling grid (anti-aliasing where it matters, at edges).
 //! Blue is reserved for the block: every other albedo satisfies `B <= (R + G) / 2`.
 
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::{Isometry3, Point2, Rotation3, Vector2, Vector3};
 
 use crate::core::camera::PinholeCamera;
+use crate::core::lens::LensCamera;
 
 mod scene;
 mod texture;
 
 pub use self::scene::{Prop, Scene, SceneParams};
 
-use self::scene::{FrameCull, Rect};
+use self::scene::{FrameCull, Rect, SHADOW_BIT};
 
 /// The light of one frame (position, diffuse intensity, ambient level).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -68,18 +69,36 @@ pub struct Occluder {
     pub height_px: u32,
 }
 
-/// Renders RGB8 frames of a scene through a camera; owns its scratch buffer, so rendering
+/// Where the ray of each pixel goes.
+#[derive(Debug, Clone)]
+enum Rays {
+    /// An ideal pinhole: rays step linearly across the image.
+    Pinhole,
+    /// A lens: each pixel centre's undistorted normalised ray (None outside the lens's model),
+    /// computed once; other sample points are unprojected as they come.
+    Lens(Vec<Option<Vector2<f64>>>),
+}
+
+/// Surface id of a pixel whose ray the lens model cannot give (rendered black).
+const OUTSIDE_LENS: u16 = SHADOW_BIT - 1;
+
+/// Renders RGB8 frames of a scene through a camera; owns its scratch buffers, so rendering
 /// allocates nothing after construction.
 #[derive(Debug, Clone)]
 pub struct Renderer {
     scene: Scene,
-    camera: PinholeCamera,
+    camera: LensCamera,
+    /// The camera's ideal pinhole: culling works in its image.
+    ideal: PinholeCamera,
+    rays: Rays,
     ids: Vec<u16>,
     cull: FrameCull,
 }
 
 impl Renderer {
-    pub fn new(scene: Scene, camera: PinholeCamera) -> Self {
+    /// The renderer of `scene` through `camera`; each pixel's ray is traced through its lens
+    /// (unproject), an ideal pinhole's by linear steps.
+    pub fn new(scene: Scene, camera: LensCamera) -> Self {
         let ids = vec![0; camera.pixel_count()];
         let n = scene.boxes.len();
         let cull = FrameCull {
@@ -87,9 +106,24 @@ impl Renderer {
             floor_shadow: Vec::with_capacity(n),
             floor_shadow_any: Rect::EMPTY,
         };
+        let rays = if camera.is_ideal_pinhole() {
+            Rays::Pinhole
+        } else {
+            let w = camera.width_px as usize;
+            Rays::Lens(
+                (0..camera.pixel_count())
+                    .map(|i| {
+                        let centre = Point2::new((i % w) as f64 + 0.5, (i / w) as f64 + 0.5);
+                        camera.unproject(&centre)
+                    })
+                    .collect(),
+            )
+        };
         Self {
             scene,
+            ideal: camera.ideal(),
             camera,
+            rays,
             ids,
             cull,
         }
@@ -99,7 +133,7 @@ impl Renderer {
         &self.scene
     }
 
-    pub fn camera(&self) -> &PinholeCamera {
+    pub fn camera(&self) -> &LensCamera {
         &self.camera
     }
 
@@ -119,23 +153,53 @@ impl Renderer {
         let origin = camera_pose.translation.vector;
         let rot = camera_pose.rotation.to_rotation_matrix();
         self.scene
-            .cull(&self.camera, camera_pose, light, &mut self.cull);
-        // Ray directions step linearly across the image: d(x, y) = R [(x - cx)/f, (y - cy)/f, 1].
-        let step_x = rot * Vector3::new(1.0 / self.camera.f_px, 0.0, 0.0);
+            .cull(&self.ideal, camera_pose, light, &mut self.cull);
+        // Through an ideal pinhole ray directions step linearly across the image:
+        // d(x, y) = R [(x - cx)/f, (y - cy)/f, 1].
+        let step_x = rot * Vector3::new(1.0 / self.ideal.f_px, 0.0, 0.0);
         for row in 0..h {
-            let row_start = rot * self.camera.ray_direction(0.5, row as f64 + 0.5);
+            let row_start = rot * self.ideal.ray_direction(0.5, row as f64 + 0.5);
             let row_boxes = self.cull.row_mask(row as f64, row as f64 + 1.0);
             for col in 0..w {
-                let (x, y) = (col as f64 + 0.5, row as f64 + 0.5);
-                let ray = row_start + step_x * col as f64;
+                let i = row * w + col;
+                let (ray, sample, boxes) = match &self.rays {
+                    Rays::Pinhole => (
+                        row_start + step_x * col as f64,
+                        (col as f64 + 0.5, row as f64 + 0.5),
+                        row_boxes,
+                    ),
+                    Rays::Lens(table) => match table[i] {
+                        Some(n) => self.lens_ray(&rot, n),
+                        None => {
+                            self.ids[i] = OUTSIDE_LENS;
+                            write_rgb(&mut rgb[i * 3..], [0.0; 3]);
+                            continue;
+                        }
+                    },
+                };
                 let (id, c) = self
                     .scene
-                    .shade(&origin, &ray, (x, y), row_boxes, light, &self.cull);
-                self.ids[row * w + col] = id;
-                write_rgb(&mut rgb[(row * w + col) * 3..], c);
+                    .shade(&origin, &ray, sample, boxes, light, &self.cull);
+                self.ids[i] = id;
+                write_rgb(&mut rgb[i * 3..], c);
             }
         }
-        // Supersample every pixel whose surface (or shadow state) differs from a 4-neighbour's.
+        self.supersample_edges(&origin, &rot, light, rgb);
+    }
+
+    /// Re-renders every pixel whose surface (or shadow state) differs from a 4-neighbour's with
+    /// an n x n grid of rays.
+    fn supersample_edges(
+        &self,
+        origin: &Vector3<f64>,
+        rot: &Rotation3<f64>,
+        light: &Light,
+        rgb: &mut [u8],
+    ) {
+        let (w, h) = (
+            self.camera.width_px as usize,
+            self.camera.height_px as usize,
+        );
         let n = self.scene.edge_supersampling.max(1) as usize;
         if n == 1 {
             return;
@@ -157,10 +221,29 @@ impl Renderer {
                     for sx in 0..n {
                         let x = col as f64 + (sx as f64 + 0.5) * inv_n;
                         let y = row as f64 + (sy as f64 + 0.5) * inv_n;
-                        let ray = rot * self.camera.ray_direction(x, y);
-                        let (_, c) =
-                            self.scene
-                                .shade(&origin, &ray, (x, y), row_boxes, light, &self.cull);
+                        let traced = match self.rays {
+                            Rays::Pinhole => {
+                                Some((rot * self.ideal.ray_direction(x, y), (x, y), row_boxes))
+                            }
+                            // Started at the pixel centre's ray (outside the lens model:
+                            // at the distorted point itself).
+                            Rays::Lens(ref table) => {
+                                let near = table[row * w + col];
+                                let p = Point2::new(x, y);
+                                match near {
+                                    Some(n) => self.camera.unproject_near(&p, n),
+                                    None => self.camera.unproject(&p),
+                                }
+                                .map(|n| self.lens_ray(rot, n))
+                            }
+                        };
+                        // A sample outside the lens's model adds black.
+                        let Some((ray, sample, boxes)) = traced else {
+                            continue;
+                        };
+                        let (_, c) = self
+                            .scene
+                            .shade(origin, &ray, sample, boxes, light, &self.cull);
                         for k in 0..3 {
                             acc[k] += to_display(c[k]);
                         }
@@ -172,6 +255,15 @@ impl Renderer {
                 }
             }
         }
+    }
+
+    /// The world ray of the undistorted normalised point `n`, where it meets the ideal
+    /// pinhole's image (culling's coordinates) and the boxes whose image holds that row.
+    fn lens_ray(&self, rot: &Rotation3<f64>, n: Vector2<f64>) -> (Vector3<f64>, (f64, f64), u32) {
+        let p = &self.ideal;
+        let sample = (p.cx_px + p.f_px * n.x, p.cy_px + p.f_px * n.y);
+        let boxes = self.cull.row_mask(sample.1, sample.1);
+        (rot * Vector3::new(n.x, n.y, 1.0), sample, boxes)
     }
 }
 
@@ -188,7 +280,7 @@ fn write_rgb(px: &mut [u8], c: [f64; 3]) {
 }
 
 /// Blacks out the occluders (clipped to the image).
-pub fn apply_occluders(camera: &PinholeCamera, rgb: &mut [u8], occluders: &[Occluder]) {
+pub fn apply_occluders(camera: &LensCamera, rgb: &mut [u8], occluders: &[Occluder]) {
     let (w, h) = (camera.width_px, camera.height_px);
     for o in occluders {
         let x1 = o.x_px.saturating_add(o.width_px).min(w);

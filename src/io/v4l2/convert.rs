@@ -2,6 +2,7 @@
 //! caller's RGB8 buffer (see the parent module's documentation).
 
 use super::V4l2Error;
+use crate::core::lens::centre_crop;
 
 /// How the source pixels are packed.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -182,25 +183,6 @@ pub(super) fn convert(
         }
     }
     Ok(())
-}
-
-/// The centred crop of `src_w x src_h` with the aspect ratio of `dst_w x dst_h`:
-/// `(x_off, y_off, crop_w, crop_h)`. The cropped side is rounded to the nearest pixel.
-fn centre_crop(src_w: u32, src_h: u32, dst_w: u32, dst_h: u32) -> (u32, u32, u32, u32) {
-    let (sw, sh, dw, dh) = (
-        u64::from(src_w),
-        u64::from(src_h),
-        u64::from(dst_w),
-        u64::from(dst_h),
-    );
-    if sw * dh > dw * sh {
-        // Source wider than the destination: keep the full height, crop the width.
-        let cw = ((sh * dw + dh / 2) / dh).clamp(1, sw);
-        (((sw - cw) / 2) as u32, 0, cw as u32, src_h)
-    } else {
-        let ch = ((sw * dh + dw / 2) / dw).clamp(1, sh);
-        (0, ((sh - ch) / 2) as u32, src_w, ch as u32)
-    }
 }
 
 /// Bilinear taps along one axis: output index -> (first source index, second, weight of the

@@ -2,7 +2,6 @@
 //! plant's pose, a recording, or a V4L2 camera), written straight into the caller's buffer.
 
 use super::CaptureSource;
-use crate::core::camera::PinholeCamera;
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::render::{Light, Renderer};
 use crate::io::frame_recording::FrameReplay;
@@ -31,7 +30,7 @@ impl Camera {
         source: &CaptureSource,
     ) -> Result<Self, RuntimeError> {
         let cfg = &rt_cfg.config;
-        let camera = PinholeCamera::from(&cfg.camera);
+        let camera = cfg.camera.lens();
         match source {
             CaptureSource::Render => Ok(Self::Render {
                 renderer: Box::new(cfg.renderer()),
@@ -57,12 +56,29 @@ impl Camera {
                 Ok(Self::Replay(r))
             }
             #[cfg(feature = "v4l2")]
-            CaptureSource::V4l2(device) => Ok(Self::V4l2(crate::io::v4l2::V4l2Camera::open(
-                device,
-                camera.width_px,
-                camera.height_px,
-                4,
-            )?)),
+            CaptureSource::V4l2(device) => {
+                // A calibrated camera streams at its sensor's size, which the calibration and the
+                // working image's crop are of; an ideal pinhole at the nearest the driver offers.
+                let sensor = match &cfg.camera.model {
+                    crate::config::CameraModel::Calibrated { sensor, .. } => Some(sensor),
+                    crate::config::CameraModel::Pinhole { .. } => None,
+                };
+                let (want_w, want_h) = sensor.map_or((camera.width_px, camera.height_px), |s| {
+                    (s.width_px, s.height_px)
+                });
+                let v4l2 = crate::io::v4l2::V4l2Camera::open(device, want_w, want_h, 4)?;
+                let got = v4l2.format();
+                if sensor.is_some() && (got.width, got.height) != (want_w, want_h) {
+                    return Err(RuntimeError::SensorSize {
+                        device: device.clone(),
+                        got_w: got.width,
+                        got_h: got.height,
+                        want_w,
+                        want_h,
+                    });
+                }
+                Ok(Self::V4l2(v4l2))
+            }
             #[cfg(not(feature = "v4l2"))]
             CaptureSource::V4l2(device) => Err(RuntimeError::NoV4l2 {
                 device: device.clone(),

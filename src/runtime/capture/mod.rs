@@ -16,9 +16,9 @@ use super::runner::{self, Flow, Schedule};
 use super::task::{Clock, Monotonic, Task};
 use super::{RuntimeError, RuntimeSetup};
 use crate::config::period_ns;
-use crate::core::camera::PinholeCamera;
 use crate::core::frame_faults::CaptureEffects;
 use crate::core::kinematics::{Tdcr, TendonMm};
+use crate::core::lens::LensCamera;
 use crate::io::frame_recording::{FrameRecorder, RecordedFrame};
 
 /// Where `hvs capture` gets its frames.
@@ -63,7 +63,7 @@ pub enum Filled {
 /// filled (with the plan's faults) and recorded.
 pub struct CaptureTask {
     robot: Tdcr,
-    camera: PinholeCamera,
+    camera: LensCamera,
     cam: Camera,
     recorder: Option<FrameRecorder>,
     faults: Injector,
@@ -84,7 +84,7 @@ impl CaptureTask {
         clock: &impl Clock,
     ) -> Result<Self, RuntimeError> {
         let cfg = &rt_cfg.config;
-        let camera = PinholeCamera::from(&cfg.camera);
+        let camera = cfg.camera.lens();
         let cam = Camera::open(rt_cfg, source)?;
         let recorder = record
             .map(|p| FrameRecorder::create(p, camera.width_px, camera.height_px))
