@@ -317,6 +317,83 @@ impl LensCamera {
     }
 }
 
+/// A camera as a dataset and a model card record it: the working image's size, intrinsics
+/// (hvs's pixel convention) and distortion, so a network is known to be for the lens it was
+/// trained through.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct CameraRecord {
+    pub width_px: u32,
+    pub height_px: u32,
+    pub fx_px: f64,
+    pub fy_px: f64,
+    pub cx_px: f64,
+    pub cy_px: f64,
+    /// `none`, `plumb_bob` (k1, k2, p1, p2, k3) or `equidistant` (k1..k4).
+    pub distortion: String,
+    pub coefficients: Vec<f64>,
+}
+
+/// Relative difference below which two recorded numbers are the same camera's (a record that
+/// went through JSON and back, or was computed another way, differs by rounding only).
+const RECORD_TOLERANCE: f64 = 1e-9;
+
+impl CameraRecord {
+    pub fn of(camera: &LensCamera) -> Self {
+        let k = &camera.intrinsics;
+        let (distortion, coefficients) = match camera.distortion {
+            Distortion::None => ("none", Vec::new()),
+            Distortion::PlumbBob(c) => ("plumb_bob", c.to_vec()),
+            Distortion::Equidistant(c) => ("equidistant", c.to_vec()),
+        };
+        Self {
+            width_px: camera.width_px,
+            height_px: camera.height_px,
+            fx_px: k.fx_px,
+            fy_px: k.fy_px,
+            cx_px: k.cx_px,
+            cy_px: k.cy_px,
+            distortion: distortion.to_string(),
+            coefficients,
+        }
+    }
+
+    /// What differs between this record and `other` (each field with both values), or None when
+    /// they are the same camera.
+    pub fn difference(&self, other: &CameraRecord) -> Option<String> {
+        let same = |a: f64, b: f64| (a - b).abs() <= RECORD_TOLERANCE * a.abs().max(b.abs());
+        let mut parts = Vec::new();
+        if (self.width_px, self.height_px) != (other.width_px, other.height_px) {
+            parts.push(format!(
+                "image {} x {} vs {} x {} px",
+                self.width_px, self.height_px, other.width_px, other.height_px
+            ));
+        }
+        for (name, a, b) in [
+            ("fx_px", self.fx_px, other.fx_px),
+            ("fy_px", self.fy_px, other.fy_px),
+            ("cx_px", self.cx_px, other.cx_px),
+            ("cy_px", self.cy_px, other.cy_px),
+        ] {
+            if !same(a, b) {
+                parts.push(format!("{name} {a} vs {b}"));
+            }
+        }
+        let coefficients_same = self.coefficients.len() == other.coefficients.len()
+            && self
+                .coefficients
+                .iter()
+                .zip(&other.coefficients)
+                .all(|(a, b)| same(*a, *b));
+        if self.distortion != other.distortion || !coefficients_same {
+            parts.push(format!(
+                "distortion {} {:?} vs {} {:?}",
+                self.distortion, self.coefficients, other.distortion, other.coefficients
+            ));
+        }
+        (!parts.is_empty()).then(|| parts.join(", "))
+    }
+}
+
 /// The centred crop of `src_w x src_h` with the aspect ratio of `dst_w x dst_h`:
 /// `(x_off, y_off, crop_w, crop_h)`, the cropped side rounded to the nearest pixel. The one
 /// place the capture's crop is decided: the V4L2 conversion crops so, and
@@ -427,6 +504,28 @@ mod tests {
             let back = lens.from_ideal(&got).unwrap();
             assert!((back - seen).amax() < 1e-9, "{pt}: {back} vs {seen}");
         }
+    }
+
+    #[test]
+    fn a_camera_record_names_what_differs() {
+        let pinhole = LensCamera::from_pinhole(&PinholeCamera::from_hfov(224, 224, 110.0));
+        let record = CameraRecord::of(&pinhole);
+        assert_eq!(record.difference(&record.clone()), None);
+        let rounded = CameraRecord {
+            fx_px: record.fx_px * (1.0 + 1e-12),
+            ..record.clone()
+        };
+        assert_eq!(
+            record.difference(&rounded),
+            None,
+            "rounding is the same camera"
+        );
+        let lens = CameraRecord::of(&wide(BARREL).working_image(224, 224));
+        let diff = record.difference(&lens).expect("another camera");
+        for part in ["fx_px", "fy_px", "distortion none", "plumb_bob"] {
+            assert!(diff.contains(part), "{diff}");
+        }
+        assert!(!diff.contains("image"), "{diff}");
     }
 
     #[test]

@@ -10,6 +10,7 @@ use tract_onnx::prelude::*;
 use crate::config::Config;
 use crate::core::dlbvs::{preprocess_into, DlbvsError, DlbvsModel, ModelSpec};
 use crate::core::estimators::Estimators;
+use crate::core::lens::{CameraRecord, LensCamera};
 
 /// A model card (`models/dlbvs.json`, written by `tools/hvs_tools/export.py`).
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -35,6 +36,22 @@ pub struct ModelCard {
     /// cards: 1, plain NCHW.
     #[serde(default = "one")]
     pub space_to_depth: u32,
+    /// The camera the training images came through (from the dataset's meta.json); absent in
+    /// cards made before lenses.
+    #[serde(default)]
+    pub camera: Option<CameraRecord>,
+}
+
+impl ModelCard {
+    /// Why this network may not suit `camera` (another lens, or none recorded), or None.
+    pub fn camera_mismatch(&self, camera: &LensCamera) -> Option<String> {
+        match &self.camera {
+            None => Some("the card records no camera (made before cards recorded one)".into()),
+            Some(trained) => trained
+                .difference(&CameraRecord::of(camera))
+                .map(|d| format!("trained for another camera: {d} (card vs camera.toml)")),
+        }
+    }
 }
 
 fn one() -> u32 {
@@ -217,7 +234,13 @@ pub fn load_estimators(cfg: &Config, with_dlbvs: bool) -> Result<Estimators, Mod
     let params = cfg.estimator_params();
     let dlbvs = if with_dlbvs {
         let card = cfg.dir.join(&cfg.controller.dlbvs.model_card);
-        Some(load(&card, params.camera.width_px, params.camera.height_px)?.model)
+        let loaded = load(&card, params.camera.width_px, params.camera.height_px)?;
+        // A network through another lens still runs (a what-if, or a lens close enough): warned
+        // with the difference, as the held-out error in the card is not this camera's.
+        if let Some(why) = loaded.card.camera_mismatch(&cfg.camera.lens()) {
+            tracing::warn!("{}: {why}", card.display());
+        }
+        Some(loaded.model)
     } else {
         None
     };

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::DatasetConfig;
 use crate::core::dlbvs::label;
 use crate::core::kinematics::TendonMm;
+use crate::core::lens::{CameraRecord, LensCamera};
 use crate::core::render::{apply_occluders, Light, Occluder, Renderer};
 use crate::sim::runs::uniform_disk;
 
@@ -246,13 +247,21 @@ pub struct Meta {
     pub config: DatasetConfig,
     /// The default light of the target images (scene.toml), for the record.
     pub target_light: [f64; 5],
+    /// The camera the images were rendered through (absent in datasets made before lenses).
+    #[serde(default)]
+    pub camera: Option<CameraRecord>,
 }
 
 pub const FORMAT: &str = "hvs-dataset-v1";
 
 /// The dataset's `meta.json`: written (incomplete) for a new folder, checked against the plan
 /// for a folder being resumed.
-fn start_meta(dir: &Path, plan: &Plan, target_light: &Light) -> Result<Meta, DatasetError> {
+fn start_meta(
+    dir: &Path,
+    plan: &Plan,
+    camera: &LensCamera,
+    target_light: &Light,
+) -> Result<Meta, DatasetError> {
     let meta = Meta {
         format: FORMAT.to_string(),
         width_px: plan.width_px,
@@ -269,6 +278,7 @@ fn start_meta(dir: &Path, plan: &Plan, target_light: &Light) -> Result<Meta, Dat
             target_light.intensity,
             target_light.ambient,
         ],
+        camera: Some(CameraRecord::of(camera)),
     };
     let meta_path = dir.join("meta.json");
     if meta_path.exists() {
@@ -362,7 +372,7 @@ pub fn generate(
 ) -> Result<u64, DatasetError> {
     std::fs::create_dir_all(dir).map_err(io(dir))?;
     let frame_len = renderer.frame_len() as u64;
-    let mut meta = start_meta(dir, plan, target_light)?;
+    let mut meta = start_meta(dir, plan, renderer.camera(), target_light)?;
     let mut frame = vec![0u8; frame_len as usize];
     write_targets(dir, plan, renderer, robot, target_light, &mut frame)?;
     let (mut img, mut csv, start) = resume(dir, plan, frame_len)?;

@@ -90,3 +90,23 @@ fn ibvs_and_hvs_through_the_lens_complete_from_scenario1s_starts() {
         assert!(r.metrics.final_q_error_mm < 0.01, "{:?}", r.metrics);
     }
 }
+
+#[test]
+fn the_committed_network_is_for_the_default_camera_and_names_a_lens_it_is_not_for() {
+    let card = hvs::io::model::load_card(&common::repo().join("models/dlbvs.json")).unwrap();
+    let pinhole = Config::load_dir(&common::config_dir())
+        .unwrap()
+        .camera
+        .lens();
+    assert_eq!(card.camera_mismatch(&pinhole), None);
+    let why = card.camera_mismatch(&lens_config().camera.lens()).unwrap();
+    assert!(why.contains("fx_px") && why.contains("plumb_bob"), "{why}");
+    let unrecorded = hvs::io::model::ModelCard {
+        camera: None,
+        ..card
+    };
+    assert!(unrecorded
+        .camera_mismatch(&pinhole)
+        .unwrap()
+        .contains("no camera"));
+}

@@ -75,6 +75,16 @@ def conv_layers(kernel: int, channels: int, patch: int) -> str:
             f"and three 3x3 conv layers, each with batch-norm + ReLU")
 
 
+def camera_sentence(camera):
+    """The camera the training images came through, as the card's `camera` records it."""
+    if camera is None:
+        return "Camera: not recorded (a dataset made before datasets recorded their camera)."
+    return (f"Camera (card field `camera`; hvs warns when another camera loads this network): "
+            f"{camera['width_px']}x{camera['height_px']} px, fx {camera['fx_px']:.4f}, fy {camera['fy_px']:.4f}, "
+            f"cx {camera['cx_px']:.4f}, cy {camera['cy_px']:.4f} px (hvs's convention), distortion "
+            f"{camera['distortion']} {camera['coefficients']}.")
+
+
 def architecture(a: dict, parameters: int) -> str:
     """One sentence on the network (``model.build``'s names) from the training arguments ``a``."""
     if a.get("arch", "dense") == "corr":
@@ -213,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
         "space_to_depth": s2d,
         "heldout": metrics["heldout"],
     }
+    if meta.get("camera") is not None:
+        # The camera the training images came through: hvs warns when another one loads it.
+        card["camera"] = meta["camera"]
     (models / f"{args.name}.json").write_text(json.dumps(card, indent=2) + "\n")
 
     ho = metrics["heldout"]
@@ -232,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{cfg['conditioned']['workspace_radius_mm']} mm); moving light, random black rectangles "
         f"(p = {cfg['augment']['occlusion_probability']}). {meta['width_px']}x{meta['height_px']} RGB. "
         f"Held out: {cfg['heldout_fraction']:.0%} of the spiral samples and of the targets (whole targets).",
+        "",
+        camera_sentence(meta.get("camera")),
         "",
         "## Training",
         f"{architecture(a, metrics['parameters'])} One network serves every "

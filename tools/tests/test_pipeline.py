@@ -180,6 +180,11 @@ def test_smoke_training_export_and_tract_parity(tiny: Path) -> None:
     assert "--near-weight-mm 1.0" in card and "--occlude 0.9" in card
     assert "weighted by 1 / (1 + abs(dq)inf / 1.0 mm)" in card and "occluder on 90%" in card
     assert json.loads((models / "smoke.json").read_text())["zero_at_target"] is True
+    # The card records the camera the dataset was rendered through (hvs warns on another).
+    smoke = json.loads((models / "smoke.json").read_text())
+    assert smoke["camera"] == json.loads((tiny / "data" / "meta.json").read_text())["camera"]
+    assert smoke["camera"]["distortion"] == "none" and smoke["camera"]["width_px"] == 224
+    assert "Camera (card field `camera`" in card
     report = hvs("model-check", "--card", str(models / "smoke.json"))
     assert "reference pairs" in report
 
