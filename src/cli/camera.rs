@@ -1,6 +1,6 @@
 //! `hvs camera`: a calibrated camera's geometry from its calibration file (ROS `camera_info` or
 //! OpenCV YAML): `project` camera-frame points to pixels, `unproject` pixels to normalised ray
-//! coordinates. Pixels in OpenCV's and ROS's convention (the top-left pixel's centre at (0, 0)),
+//! coordinates; `calibrate` one from chessboard views. Pixels in OpenCV's and ROS's convention (the top-left pixel's centre at (0, 0)),
 //! as the file gives them, so the output compares with OpenCV's directly.
 
 use std::io::{BufRead, Write};
@@ -26,6 +26,10 @@ pub enum Command {
     /// Pixels `u v` (one per line on stdin) to undistorted normalised coordinates `x/z y/z` on
     /// stdout (`none` where the lens model cannot be inverted).
     Unproject(Geometry),
+    /// Calibrate a camera from chessboard views (OpenCV through tools/hvs_tools/calibrate.py):
+    /// RMS per view and overall, views above --max-view-rms dropped and named, the parameters'
+    /// standard deviations, a coverage PNG, and ROS camera_info YAML camera.toml can name.
+    Calibrate(super::camera_calibrate::Args),
 }
 
 #[derive(clap::Args, Debug)]
@@ -39,6 +43,7 @@ pub fn run(args: Args) -> Result<()> {
     let (geometry, project) = match &args.command {
         Command::Project(g) => (g, true),
         Command::Unproject(g) => (g, false),
+        Command::Calibrate(a) => return super::camera_calibrate::run(a),
     };
     let cam = calibration::load(&geometry.calibration)?;
     let stdin = std::io::stdin().lock();

@@ -1,4 +1,5 @@
-//! `hvs render`: the tip camera's view at a tendon configuration, as PNG.
+//! `hvs render`: the tip camera's view at a tendon configuration, as PNG; or calibration views
+//! of a chessboard (`--chessboard`, [`super::chessboard`]).
 
 use std::path::PathBuf;
 
@@ -11,9 +12,9 @@ use hvs::core::kinematics::{Tdcr, TendonMm};
 /// Render the tip camera's view at a tendon configuration to a PNG.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Tendon displacements q1,q2 in mm.
+    /// Tendon displacements q1,q2 in mm (the scene's view; not with --chessboard).
     #[arg(long, value_parser = parse_pair, allow_hyphen_values = true)]
-    pub q: (f64, f64),
+    pub q: Option<(f64, f64)>,
     /// Configuration directory (robot/camera/scene/controller.toml).
     #[arg(long, default_value = "rt-config")]
     pub config_dir: PathBuf,
@@ -29,8 +30,11 @@ pub struct Args {
     /// Ambient level; default from scene.toml.
     #[arg(long)]
     pub ambient: Option<f64>,
-    #[arg(long, default_value = "view.png")]
-    pub out: PathBuf,
+    /// The PNG (default view.png), or with --chessboard the folder (default calibration-views).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub board: super::chessboard::BoardArgs,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -42,12 +46,24 @@ pub fn run(args: Args) -> Result<()> {
         light_intensity: intensity,
         ambient,
         out,
+        board,
     } = args;
-    let (config_dir, out) = (config_dir.as_path(), out.as_path());
-    let mut cfg = Config::load_dir(config_dir)?;
+    let mut cfg = Config::load_dir(&config_dir)?;
     if let Some(file) = &camera {
         cfg.camera = hvs::config::CameraConfig::load(file)?;
     }
+    if let Some(size) = board.chessboard {
+        if q.is_some() {
+            bail!("--q renders the scene, --chessboard a board: give one");
+        }
+        let out = out.unwrap_or_else(|| PathBuf::from("calibration-views"));
+        return super::chessboard::run(&board, size, &cfg, &out);
+    }
+    let Some(q) = q else {
+        bail!("--q Q1,Q2 (the tendon displacements to render at) or --chessboard COLSxROWS");
+    };
+    let out = out.unwrap_or_else(|| PathBuf::from("view.png"));
+    let out = out.as_path();
     let robot = Tdcr::from(&cfg.robot);
     let q = TendonMm::new(q.0, q.1);
     if !robot.within_limits(&q) {

@@ -14,3 +14,19 @@ pub fn save_png(path: &Path, camera: &LensCamera, rgb: &[u8]) -> Result<(), imag
         image::ExtendedColorType::Rgb8,
     )
 }
+
+/// Writes a grey frame (one byte per pixel, row-major) as PNG.
+pub fn save_gray_png(
+    path: &Path,
+    width_px: u32,
+    height_px: u32,
+    gray: &[u8],
+) -> Result<(), image::ImageError> {
+    image::save_buffer(
+        path,
+        gray,
+        width_px,
+        height_px,
+        image::ExtendedColorType::L8,
+    )
+}
