@@ -166,6 +166,10 @@ pub struct ScenarioFile {
     /// and scene seen through another camera, e.g. a calibrated lens.
     #[serde(default)]
     pub camera_file: Option<PathBuf>,
+    /// Another DLBVS model card instead of controller.toml's (relative to this file), e.g. a
+    /// network trained through that camera.
+    #[serde(default)]
+    pub model_card: Option<PathBuf>,
     /// Faults on what the controller receives of the frames (a fault plan, `rt-config/faults/`).
     #[serde(default)]
     pub frame_faults: Vec<FrameFaultConfig>,
@@ -351,6 +355,15 @@ impl Scenario {
         let mut config = Config::load_dir(&here.join(&spec.config_dir))?;
         if let Some(camera) = &spec.camera_file {
             config.camera = super::CameraConfig::load(&here.join(camera))?;
+        }
+        if let Some(card) = &spec.model_card {
+            // controller.toml's card is relative to the configuration directory: this one is
+            // made relative to it too.
+            config.controller.dlbvs.model_card =
+                std::path::absolute(here.join(card)).map_err(|source| ConfigError::Io {
+                    file: here.join(card),
+                    source,
+                })?;
         }
         spec.validate_against(&Checker { file }, &config)?;
         Ok(Self {

@@ -101,6 +101,14 @@ fn the_committed_network_is_for_the_default_camera_and_names_a_lens_it_is_not_fo
     assert_eq!(card.camera_mismatch(&pinhole), None);
     let why = card.camera_mismatch(&lens_config().camera.lens()).unwrap();
     assert!(why.contains("fx_px") && why.contains("plumb_bob"), "{why}");
+    // The network trained through the lens is that lens's.
+    let lens_card = hvs::io::model::load_card(&common::repo().join("models/dlbvs-wide-110.json"));
+    assert_eq!(
+        lens_card
+            .unwrap()
+            .camera_mismatch(&lens_config().camera.lens()),
+        None
+    );
     let unrecorded = hvs::io::model::ModelCard {
         camera: None,
         ..card
