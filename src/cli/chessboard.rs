@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use rand::SeedableRng;
 use serde_json::json;
 
-use hvs::config::{CameraModel, Config};
+use hvs::config::Config;
 use hvs::core::lens::{LensCamera, OPENCV_TO_HVS_PX};
 use hvs::core::render::chessboard::{self, Chessboard, ViewSpread};
 
@@ -61,10 +61,10 @@ fn parse_board(s: &str) -> Result<(u32, u32), String> {
 
 /// Renders the views into `out` (created), with `truth.json`.
 pub fn run(args: &BoardArgs, board: (u32, u32), cfg: &Config, out: &Path) -> Result<()> {
-    let camera = match (&args.calibration, &cfg.camera.model) {
+    let camera = match (&args.calibration, cfg.camera.sensor()) {
         (Some(file), _) => hvs::io::calibration::load(file)?,
-        (None, CameraModel::Calibrated { sensor, .. }) => *sensor,
-        (None, CameraModel::Pinhole { .. }) => cfg.camera.lens(),
+        (None, Some(sensor)) => *sensor,
+        (None, None) => cfg.camera.lens(),
     };
     check(args)?;
     let board = Chessboard {

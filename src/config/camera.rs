@@ -107,6 +107,14 @@ impl CameraConfig {
         }
     }
 
+    /// The calibrated sensor behind the working image (None for an ideal pinhole).
+    pub fn sensor(&self) -> Option<&LensCamera> {
+        match &self.model {
+            CameraModel::Calibrated { sensor, .. } => Some(sensor),
+            CameraModel::Pinhole { .. } => None,
+        }
+    }
+
     /// The camera IBVS undistorts the corners with: [`CameraConfig::lens`], or its intrinsics
     /// without the distortion when `ibvs_ignores_distortion`.
     pub fn ibvs_lens(&self) -> LensCamera {

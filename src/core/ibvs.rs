@@ -180,19 +180,13 @@ pub struct IbvsParams {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Ibvs {
     pub params: IbvsParams,
-    /// The camera whose pixels the corners are in.
+    /// The camera whose pixels the corners are in; its ideal pinhole is eq. (1)'s camera.
     pub camera: LensCamera,
-    /// Its ideal pinhole, the camera of eq. (1).
-    ideal: PinholeCamera,
 }
 
 impl Ibvs {
     pub fn new(params: IbvsParams, camera: LensCamera) -> Self {
-        Self {
-            params,
-            ideal: camera.ideal(),
-            camera,
-        }
+        Self { params, camera }
     }
 
     /// The tendon step that drives `current` towards `desired` from configuration `q_mm`.
@@ -206,9 +200,10 @@ impl Ibvs {
         let current = current.matched_to(desired);
         let current = undistorted(&current, &self.camera).ok_or(IbvsError::OutsideLens)?;
         let desired = undistorted(desired, &self.camera).ok_or(IbvsError::OutsideLens)?;
-        let s = feature_vector(&current, &self.ideal);
-        let s_star = feature_vector(&desired, &self.ideal);
-        let f = self.ideal.f_px;
+        let ideal = self.camera.ideal();
+        let s = feature_vector(&current, &ideal);
+        let s_star = feature_vector(&desired, &ideal);
+        let f = ideal.f_px;
         let p = &self.params;
         let depths = [p.depth_mm; 4];
         let j_img = match p.interaction {

@@ -282,17 +282,20 @@ impl LensCamera {
     /// The undistorted normalised coordinates `(x / z, y / z)` of the ray through pixel `p`;
     /// None where the distortion cannot be inverted.
     pub fn unproject(&self, p: &Point2<f64>) -> Option<Vector2<f64>> {
-        let k = &self.intrinsics;
-        let d = Vector2::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fy_px);
-        self.distortion.undistort(d)
+        self.distortion.undistort(self.distorted_normalised(p))
     }
 
     /// [`LensCamera::unproject`] with the inverse's iteration started at `near`, the
     /// undistorted normalised coordinates of a nearby pixel.
     pub fn unproject_near(&self, p: &Point2<f64>, near: Vector2<f64>) -> Option<Vector2<f64>> {
+        self.distortion
+            .undistort_from(self.distorted_normalised(p), near)
+    }
+
+    /// The distorted normalised coordinates of pixel `p` (the intrinsics undone).
+    fn distorted_normalised(&self, p: &Point2<f64>) -> Vector2<f64> {
         let k = &self.intrinsics;
-        let d = Vector2::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fy_px);
-        self.distortion.undistort_from(d, near)
+        Vector2::new((p.x - k.cx_px) / k.fx_px, (p.y - k.cy_px) / k.fy_px)
     }
 
     /// The camera of the working image: the sensor's region from `(x0_px, y0_px)` of

@@ -59,10 +59,7 @@ impl Camera {
             CaptureSource::V4l2(device) => {
                 // A calibrated camera streams at its sensor's size, which the calibration and the
                 // working image's crop are of; an ideal pinhole at the nearest the driver offers.
-                let sensor = match &cfg.camera.model {
-                    crate::config::CameraModel::Calibrated { sensor, .. } => Some(sensor),
-                    crate::config::CameraModel::Pinhole { .. } => None,
-                };
+                let sensor = cfg.camera.sensor();
                 let (want_w, want_h) = sensor.map_or((camera.width_px, camera.height_px), |s| {
                     (s.width_px, s.height_px)
                 });
