@@ -88,29 +88,33 @@ pub fn load_toml<T: DeserializeOwned>(file: &Path) -> Result<T, ConfigError> {
 
 /// Deserialises TOML text that came from `file` (used for error messages only).
 pub fn parse_toml<T: DeserializeOwned>(file: &Path, text: &str) -> Result<T, ConfigError> {
-    let de = toml::Deserializer::new(text);
+    let de = toml::Deserializer::parse(text).map_err(|e| parse_error(file, text, ".".into(), e))?;
     serde_path_to_error::deserialize(de).map_err(|err| {
         let path = err.path().to_string();
-        let inner = err.into_inner();
-        let line = inner
-            .span()
-            .map(|span| text[..span.start.min(text.len())].lines().count().max(1));
-        let mut message = inner.message().to_string();
-        // serde reports an unknown key at its parent; name the key itself as the field.
-        let field = match unknown_field_name(&message) {
-            Some(key) if path == "." => key,
-            Some(key) if !path.ends_with(&key) => format!("{path}.{key}"),
-            _ => path,
-        };
-        if let Some(line) = line {
-            message.push_str(&format!(" (line {line})"));
-        }
-        ConfigError::Parse {
-            file: file.to_path_buf(),
-            field,
-            message,
-        }
+        parse_error(file, text, path, err.into_inner())
     })
+}
+
+/// A TOML syntax or type error at `path`, with the field named and the line of its span.
+fn parse_error(file: &Path, text: &str, path: String, inner: toml::de::Error) -> ConfigError {
+    let line = inner
+        .span()
+        .map(|span| text[..span.start.min(text.len())].lines().count().max(1));
+    let mut message = inner.message().to_string();
+    // serde reports an unknown key at its parent; name the key itself as the field.
+    let field = match unknown_field_name(&message) {
+        Some(key) if path == "." => key,
+        Some(key) if !path.ends_with(&key) => format!("{path}.{key}"),
+        _ => path,
+    };
+    if let Some(line) = line {
+        message.push_str(&format!(" (line {line})"));
+    }
+    ConfigError::Parse {
+        file: file.to_path_buf(),
+        field,
+        message,
+    }
 }
 
 fn unknown_field_name(message: &str) -> Option<String> {

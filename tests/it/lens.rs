@@ -61,9 +61,11 @@ fn the_renderer_draws_the_block_where_the_lens_projects_it() {
 fn ibvs_and_hvs_through_the_lens_complete_from_scenario1s_starts() {
     let scenario = Scenario::load(&common::scenario("lens-scenario1.toml")).unwrap();
     assert!(!scenario.config.camera.lens().is_ideal_pinhole());
+    // Two opposite quadrants here and two basin starts below; all four quadrants and the 20
+    // basin starts are `hvs sim --scenario rt-config/scenarios/lens-*.toml` (docs/measurements.md).
     let mut lockstep = Lockstep::new(&scenario, Method::Hvs).unwrap();
-    for spec in sim::run_specs(&scenario) {
-        let r = sim::run(&mut lockstep, &scenario, &spec, |_| {}).unwrap();
+    for spec in sim::run_specs(&scenario).iter().step_by(2) {
+        let r = sim::run(&mut lockstep, &scenario, spec, |_| {}).unwrap();
         assert!(
             r.metrics.task_completed,
             "{:?}: {:?}",
@@ -80,7 +82,7 @@ fn ibvs_and_hvs_through_the_lens_complete_from_scenario1s_starts() {
     // IBVS alone from inside its basin, with the lens model, to 0.01 mm.
     let basin = Scenario::load(&common::scenario("lens-ibvs-basin.toml")).unwrap();
     let mut ibvs = Lockstep::new(&basin, Method::Ibvs).unwrap();
-    for spec in sim::run_specs(&basin).iter().take(4) {
+    for spec in sim::run_specs(&basin).iter().take(2) {
         let r = sim::run(&mut ibvs, &basin, spec, |_| {}).unwrap();
         assert!(
             r.metrics.task_completed,
