@@ -29,7 +29,7 @@ pub enum Command {
     /// Calibrate a camera from chessboard views (OpenCV through tools/hvs_tools/calibrate.py):
     /// RMS per view and overall, views above --max-view-rms dropped and named, the parameters'
     /// standard deviations, a coverage PNG, and ROS camera_info YAML camera.toml can name.
-    Calibrate(super::camera_calibrate::Args),
+    Calibrate(Box<super::camera_calibrate::Args>),
 }
 
 #[derive(clap::Args, Debug)]

@@ -1,6 +1,7 @@
 //! `hvs camera calibrate`: OpenCV's chessboard detection and calibration, run through
 //! `tools/hvs_tools/calibrate.py` (opencv-python-headless, pinned in tools/requirements.txt: a
 //! wheel, no build), then the file it wrote read back through hvs's own calibration reader.
+//! With `--v4l2 DEV` the views are grabbed live first (`camera_grab`).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -9,9 +10,20 @@ use anyhow::{bail, Context, Result};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// The folder of chessboard views (PNG, JPEG, ...; one camera, one resolution).
+    /// The folder of chessboard views (PNG, JPEG, ...; one camera, one resolution). With
+    /// --v4l2, where the grabbed views are written (a new or empty folder).
     #[arg(long)]
     pub images: PathBuf,
+    /// Grab the views live from this V4L2 camera first, one per prompt on the terminal.
+    #[arg(long, requires = "size")]
+    pub v4l2: Option<PathBuf>,
+    /// With --v4l2: how many views to prompt for (q at a prompt stops early).
+    #[arg(long, default_value_t = 15)]
+    pub views: usize,
+    /// With --v4l2: the size the camera streams and is calibrated at, WIDTHxHEIGHT (camera.toml's
+    /// sensor_px), e.g. 2048x1536.
+    #[arg(long, value_parser = super::camera_grab::parse_size_px)]
+    pub size: Option<(u32, u32)>,
     /// Inner corners COLSxROWS.
     #[arg(long)]
     pub board: String,
@@ -43,6 +55,9 @@ pub struct Args {
 }
 
 pub fn run(a: &Args) -> Result<()> {
+    if let Some(device) = &a.v4l2 {
+        grab_live(device, a)?;
+    }
     let coverage = a
         .coverage
         .clone()
@@ -83,6 +98,35 @@ pub fn run(a: &Args) -> Result<()> {
         lens.height_px
     );
     Ok(())
+}
+
+/// Grabs `--views` views from `device` into `--images`, prompting on stderr.
+#[cfg(feature = "v4l2")]
+fn grab_live(device: &Path, a: &Args) -> Result<()> {
+    let size_px = a.size.context("--v4l2 needs --size WIDTHxHEIGHT")?;
+    let mut source = super::camera_grab::V4l2Views::open(device, size_px)?;
+    let taken = super::camera_grab::grab_views(
+        &mut source,
+        a.views,
+        &a.images,
+        &mut std::io::stdin().lock(),
+        &mut std::io::stderr(),
+    )?;
+    if taken == 0 {
+        bail!(
+            "no view was taken from {}; nothing to calibrate",
+            device.display()
+        );
+    }
+    Ok(())
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn grab_live(device: &Path, _: &Args) -> Result<()> {
+    bail!(
+        "{}: this hvs was built without the `v4l2` feature",
+        device.display()
+    )
 }
 
 /// `cam.yaml` -> `cam-coverage.png` beside it.

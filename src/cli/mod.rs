@@ -14,6 +14,7 @@ pub mod bench;
 pub mod calibrate;
 pub mod camera;
 pub mod camera_calibrate;
+pub mod camera_grab;
 pub mod capture;
 pub mod chessboard;
 pub mod control;
