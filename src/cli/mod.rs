@@ -32,6 +32,7 @@ pub mod run;
 pub mod runtime_args;
 pub mod servo;
 pub mod sim;
+pub mod sim_mcap;
 pub mod sweep;
 
 pub fn default_jobs() -> usize {

@@ -6,6 +6,7 @@ use anyhow::Result;
 
 use super::{progress_bar, run_dir, selected_methods};
 use hvs::config::{Method, Scenario};
+use hvs::io::mcap::FrameSelection;
 use hvs::io::report;
 use hvs::sim::runs as sim;
 
@@ -44,6 +45,13 @@ pub struct Args {
     /// convergence, final SAD and TPL per seed and their mean (Table 2's relations over seeds).
     #[arg(long, value_parser = parse_seeds)]
     pub seeds: Option<Seeds>,
+    /// Record each run's frames and decisions as it goes into run.mcap beside its telemetry.csv
+    /// (MCAP: Foxglove opens it; docs/foxglove.md).
+    #[arg(long)]
+    pub mcap: bool,
+    /// With --mcap: which frames to keep, `every`, `none` or every Nth (e.g. 10).
+    #[arg(long, default_value = "every", value_parser = FrameSelection::parse)]
+    pub mcap_frames: FrameSelection,
 }
 
 /// The noise seeds of `--seeds`.
@@ -79,7 +87,10 @@ pub fn run(args: Args) -> Result<()> {
         no_noise_band,
         ibvs_ignores_distortion,
         seeds,
+        mcap,
+        mcap_frames,
     } = args;
+    let mcap = mcap.then_some(mcap_frames);
     let scenario_path = scenario_path.as_path();
     let mut scenario = Scenario::load(scenario_path)?;
     if let Some(file) = &controller {
@@ -92,7 +103,7 @@ pub fn run(args: Args) -> Result<()> {
     let methods = selected_methods(&scenario, only)?;
     let out = out.unwrap_or_else(|| PathBuf::from("runs").join(&scenario.spec.name));
     let Some(Seeds(seeds)) = seeds else {
-        let summaries = run_scenario(&scenario, &methods, jobs, &out)?;
+        let summaries = run_scenario(&scenario, &methods, jobs, mcap, &out)?;
         print_summary(&scenario, &summaries, &out);
         return Ok(());
     };
@@ -103,6 +114,7 @@ pub fn run(args: Args) -> Result<()> {
             &scenario,
             &methods,
             jobs,
+            mcap,
             &out.join(format!("seed-{seed}")),
         )?);
     }
@@ -111,11 +123,13 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
-/// Every run of every method of `scenario`, with their reports under `out`.
+/// Every run of every method of `scenario`, with their reports (and recordings, with `mcap`)
+/// under `out`.
 fn run_scenario(
     scenario: &Scenario,
     methods: &[Method],
     jobs: usize,
+    mcap: Option<FrameSelection>,
     out: &Path,
 ) -> Result<Vec<report::Summary>> {
     let runs = sim::run_specs(scenario);
@@ -123,7 +137,14 @@ fn run_scenario(
     let bar = progress_bar(total, &scenario.spec.name);
     let mut summaries = Vec::with_capacity(runs.len() * methods.len());
     for &method in methods {
-        let results = sim::run_many(scenario, method, &runs, jobs, &|| bar.inc(1))?;
+        let results = match mcap {
+            None => sim::run_many(scenario, method, &runs, jobs, &|| bar.inc(1))?,
+            Some(frames) => {
+                let dir_of =
+                    |s: &sim::RunSpec| run_dir(out, method, methods.len(), s.index, runs.len());
+                super::sim_mcap::run_many(scenario, method, &runs, jobs, frames, &dir_of, &bar)?
+            }
+        };
         for result in &results {
             let dir = run_dir(out, method, methods.len(), result.spec.index, runs.len());
             summaries.push(report::write_run(&dir, scenario, result)?);

@@ -6,6 +6,7 @@ pub mod doctor;
 pub mod dynamixel;
 pub mod frame_recording;
 pub mod json;
+pub mod mcap;
 pub mod model;
 pub mod png;
 pub mod record_reader;

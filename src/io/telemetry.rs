@@ -47,13 +47,23 @@ pub enum TelemetryError {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct FaultNames<'a>(pub &'a [&'a str]);
 
-/// One column: its name, how a row writes it, how a value is read into a row (`Err` names what
-/// it should have been).
+/// One column: its name, the kind of its values, how a row writes it, how a value is read into
+/// a row (`Err` names what it should have been).
 #[derive(Clone, Copy)]
 pub struct Column {
     pub name: &'static str,
+    pub kind: Kind,
     write: fn(&DecisionRow, FaultNames<'_>, &mut String),
     read: fn(&mut DecisionRow, FaultNames<'_>, &str) -> Result<(), &'static str>,
+}
+
+/// What a column's values are, for a reader that types them (JSON, the MCAP decision channel).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kind {
+    /// A float, an integer or a flag (0 or 1); a float may be NaN.
+    Number,
+    /// A name or a free text.
+    Text,
 }
 
 fn num(out: &mut String, v: f64) {
@@ -115,6 +125,7 @@ macro_rules! float_column {
     ($name:literal, $($field:tt)+) => {
         Column {
             name: $name,
+            kind: Kind::Number,
             write: |r, _, out| num(out, r.$($field)+),
             read: |r, _, v| {
                 r.$($field)+ = parse_num(v)?;
@@ -129,6 +140,7 @@ macro_rules! int_column {
     ($name:literal, $field:ident) => {
         Column {
             name: $name,
+            kind: Kind::Number,
             write: |r, _, out| int(out, u64::from(r.$field)),
             read: |r, _, v| {
                 r.$field = parse_int(v)?;
@@ -143,6 +155,7 @@ macro_rules! flag_column {
     ($name:literal, $field:ident) => {
         Column {
             name: $name,
+            kind: Kind::Number,
             write: |r, _, out| flag(out, r.$field),
             read: |r, _, v| {
                 r.$field = parse_flag(v)?;
@@ -163,6 +176,7 @@ const DQ2: Column = float_column!("dq2_mm", dq_mm[1]);
 /// The runtime's plant pose is its rest pose: it is read into both.
 const Q1_PLANT: Column = Column {
     name: "q1_plant_mm",
+    kind: Kind::Number,
     write: |r, _, out| num(out, r.q_plant_mm[0]),
     read: |r, _, v| {
         r.q_plant_mm[0] = parse_num(v)?;
@@ -172,6 +186,7 @@ const Q1_PLANT: Column = Column {
 };
 const Q2_PLANT: Column = Column {
     name: "q2_plant_mm",
+    kind: Kind::Number,
     write: |r, _, out| num(out, r.q_plant_mm[1]),
     read: |r, _, v| {
         r.q_plant_mm[1] = parse_num(v)?;
@@ -186,6 +201,7 @@ const LIGHT: Column = float_column!("light_intensity", light_intensity);
 const OCCLUDED: Column = flag_column!("occluded", occluded);
 const PREFERRED: Column = Column {
     name: "preferred",
+    kind: Kind::Text,
     write: |r, _, out| out.push_str(r.preferred.name()),
     read: |r, _, v| {
         r.preferred = parse_method(v)?.ok_or("ibvs or dlbvs")?;
@@ -194,6 +210,7 @@ const PREFERRED: Column = Column {
 };
 const APPLIED: Column = Column {
     name: "applied",
+    kind: Kind::Text,
     write: |r, _, out| method(out, r.applied),
     read: |r, _, v| {
         r.applied = parse_method(v)?;
@@ -202,6 +219,7 @@ const APPLIED: Column = Column {
 };
 const REASON: Column = Column {
     name: "reason",
+    kind: Kind::Text,
     write: |r, _, out| out.push_str(r.reason.name()),
     read: |r, _, v| {
         r.reason = parse_reason(v)?;
@@ -210,6 +228,7 @@ const REASON: Column = Column {
 };
 const DETAIL: Column = Column {
     name: "detail",
+    kind: Kind::Text,
     write: |r, _, out| out.push_str(&r.detail),
     read: |r, _, v| {
         r.detail = Cow::Owned(v.to_string());
@@ -219,6 +238,7 @@ const DETAIL: Column = Column {
 /// The plan's faults that hit the row's frame, by name, joined by `+`.
 const FAULTS: Column = Column {
     name: "faults",
+    kind: Kind::Text,
     write: |r, names, out| {
         let hit = names
             .0
@@ -383,6 +403,69 @@ pub fn line(columns: &[Column], row: &DecisionRow, faults: FaultNames<'_>, out: 
         (c.write)(row, faults, out);
     }
     out.push('\n');
+}
+
+/// One row of `columns` as a JSON object, appended to `out`: the values of its CSV line, numbers
+/// as written there (NaN and infinities as `null`), names and texts as strings.
+pub fn json_object(
+    columns: &[Column],
+    row: &DecisionRow,
+    faults: FaultNames<'_>,
+    out: &mut String,
+) {
+    let mut cell = String::with_capacity(32);
+    out.push('{');
+    for (i, c) in columns.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        json_string(c.name, out);
+        out.push(':');
+        cell.clear();
+        (c.write)(row, faults, &mut cell);
+        match c.kind {
+            Kind::Number if matches!(cell.as_str(), "NaN" | "inf" | "-inf") => out.push_str("null"),
+            Kind::Number => out.push_str(&cell),
+            Kind::Text => json_string(&cell, out),
+        }
+    }
+    out.push('}');
+}
+
+/// The JSON Schema of [`json_object`]'s objects for `columns` (MCAP's `jsonschema` encoding).
+pub fn json_schema(columns: &[Column], title: &str) -> serde_json::Value {
+    let properties: serde_json::Map<String, serde_json::Value> = columns
+        .iter()
+        .map(|c| {
+            let ty = match c.kind {
+                Kind::Number => serde_json::json!(["number", "null"]),
+                Kind::Text => serde_json::json!("string"),
+            };
+            (c.name.to_string(), serde_json::json!({ "type": ty }))
+        })
+        .collect();
+    serde_json::json!({
+        "title": title,
+        "type": "object",
+        "properties": properties,
+        "required": columns.iter().map(|c| c.name).collect::<Vec<_>>(),
+    })
+}
+
+/// `s` as a JSON string, quoted and escaped.
+fn json_string(s: &str, out: &mut String) {
+    out.push('"');
+    for ch in s.chars() {
+        match ch {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            c if (c as u32) < 0x20 => {
+                let _ = write!(out, "\\u{:04x}", c as u32);
+            }
+            c => out.push(c),
+        }
+    }
+    out.push('"');
 }
 
 /// A whole file of `columns`: the header, then one line per row.

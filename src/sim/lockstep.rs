@@ -42,6 +42,8 @@ const FRAME_FAULT_STREAM: u64 = 0x6661_756c_7473;
 pub struct SimDecision {
     pub row: DecisionRow,
     pub setpoint_after_mm: TendonMm,
+    /// The control cycle that took it (simulated time).
+    pub t_decision_ns: u64,
 }
 
 /// Errors that prevent a simulation from starting.
@@ -284,6 +286,12 @@ impl LockstepRun<'_> {
         self.frame_seq
     }
 
+    /// The newest frame as the camera took it (RGB8 of the camera's size) and its simulated
+    /// capture time.
+    pub fn newest_frame(&self) -> (u64, &[u8]) {
+        (self.newest_frame.t_ns, &self.sim.frame)
+    }
+
     /// The simulated camera takes the next frame at its capture time: the robot's pose at the
     /// task's command under this iteration's disturbances, rendered, noised and occluded.
     pub fn capture(&mut self) {
@@ -435,6 +443,7 @@ impl LockstepRun<'_> {
                 rows.push(SimDecision {
                     row: self.row(&decided, now),
                     setpoint_after_mm: decided.decision.q_mm,
+                    t_decision_ns: now,
                 });
             }
             self.next_tick_ns = now + self.sim.timing.control_period_ns;

@@ -8,7 +8,7 @@ use crate::core::hybrid::MethodId;
 use crate::core::kinematics::TendonMm;
 use crate::core::metrics::{self, IterationSample, RunMetrics};
 use crate::core::telemetry::DecisionRow;
-use crate::sim::lockstep::{Lockstep, SimError};
+use crate::sim::lockstep::{Lockstep, SimDecision, SimError};
 
 /// The noise seed of one run: the scenario seed and the run index, the same for every method so
 /// methods are compared under the same disturbances.
@@ -78,6 +78,33 @@ pub fn uniform_disk(rng: &mut impl Rng, radius_mm: f64) -> TendonMm {
     let radius = radius_mm * rng.gen::<f64>().sqrt();
     let angle = rng.gen_range(0.0..std::f64::consts::TAU);
     TendonMm::new(radius * angle.cos(), radius * angle.sin())
+}
+
+/// A frame as the simulated camera took it.
+#[derive(Debug, Clone, Copy)]
+pub struct CameraFrame<'a> {
+    pub t_capture_ns: u64,
+    pub width_px: u32,
+    pub height_px: u32,
+    /// RGB8, row-major.
+    pub rgb: &'a [u8],
+}
+
+/// What watches a run as it goes, on the run's thread (a recorder, a progress bar): each frame
+/// as taken (before the controller sees it), each decision as taken, the end of each iteration.
+pub trait Observer {
+    fn frame(&mut self, _frame: &CameraFrame<'_>) {}
+    fn decision(&mut self, _decision: &SimDecision) {}
+    fn iteration(&mut self, _iteration: u32) {}
+}
+
+/// An observer that only counts the iterations.
+struct Progress<F: FnMut(u32)>(F);
+
+impl<F: FnMut(u32)> Observer for Progress<F> {
+    fn iteration(&mut self, iteration: u32) {
+        (self.0)(iteration);
+    }
 }
 
 /// A finished run: deterministic telemetry, measured compute times, metrics.
@@ -156,9 +183,21 @@ pub fn run(
     sim: &mut Lockstep,
     scenario: &Scenario,
     spec: &RunSpec,
-    mut progress: impl FnMut(u32),
+    progress: impl FnMut(u32),
+) -> Result<RunResult, SimError> {
+    run_observed(sim, scenario, spec, &mut Progress(progress))
+}
+
+/// [`run`], shown to `observer` as it goes.
+pub fn run_observed(
+    sim: &mut Lockstep,
+    scenario: &Scenario,
+    spec: &RunSpec,
+    observer: &mut dyn Observer,
 ) -> Result<RunResult, SimError> {
     let method = sim.method();
+    let width_px = sim.camera.width_px;
+    let height_px = sim.camera.height_px;
     let mut run = sim.start(spec)?;
     let n = scenario.spec.iterations;
     let mut decisions = Vec::with_capacity(n as usize);
@@ -168,12 +207,23 @@ pub fn run(
         let t0 = std::time::Instant::now();
         run.capture();
         let t1 = std::time::Instant::now();
-        decisions.extend(run.control());
+        let (t_capture_ns, rgb) = run.newest_frame();
+        observer.frame(&CameraFrame {
+            t_capture_ns,
+            width_px,
+            height_px,
+            rgb,
+        });
+        let decided = run.control();
         control_time_s.push(t1.elapsed().as_secs_f64());
         capture_time_s.push((t1 - t0).as_secs_f64());
-        progress(iteration);
+        decided.iter().for_each(|d| observer.decision(d));
+        decisions.extend(decided);
+        observer.iteration(iteration);
     }
-    decisions.extend(run.finish());
+    let last = run.finish();
+    last.iter().for_each(|d| observer.decision(d));
+    decisions.extend(last);
     let samples: Vec<IterationSample> = decisions
         .iter()
         .map(|d| IterationSample {
@@ -218,6 +268,19 @@ pub fn run_many(
     workers: usize,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<RunResult>, SimError> {
+    run_many_observed(scenario, method, specs, workers, &|_| {
+        Box::new(Progress(|_| progress()))
+    })
+}
+
+/// [`run_many`], each run shown to the observer `observer_for` makes for it.
+pub fn run_many_observed<'o>(
+    scenario: &Scenario,
+    method: Method,
+    specs: &[RunSpec],
+    workers: usize,
+    observer_for: &(dyn Fn(&RunSpec) -> Box<dyn Observer + 'o> + Sync),
+) -> Result<Vec<RunResult>, SimError> {
     let next = std::sync::atomic::AtomicUsize::new(0);
     let workers = workers.clamp(1, specs.len().max(1));
     let results = std::thread::scope(|s| {
@@ -231,7 +294,8 @@ pub fn run_many(
                         let Some(spec) = specs.get(k) else {
                             return Ok(out);
                         };
-                        out.push(run(&mut sim, scenario, spec, |_| progress())?);
+                        let mut observer = observer_for(spec);
+                        out.push(run_observed(&mut sim, scenario, spec, observer.as_mut())?);
                     }
                 })
             })
