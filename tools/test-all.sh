@@ -26,6 +26,9 @@ cargo fmt --check
 # with its warnings denied), so the dependencies are compiled once: every target linted and
 # built in one pass, the benches and the example included, with the default features (the V4L2
 # source among them).
+# A fresh build gains nothing from the incremental cache and pays for writing it: this crate's
+# targets compiled in 90 s instead of 112 s without it (docs/measurements.md).
+export CARGO_INCREMENTAL=0
 driver=$(command -v clippy-driver) || {
   echo "clippy is not installed: rustup component add clippy" >&2
   exit 1

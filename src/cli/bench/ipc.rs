@@ -118,17 +118,22 @@ fn send_shm<const N: usize>(instance: &str, count: usize) -> Result<(), IpcError
     Ok(())
 }
 
-/// Receiver side over shared memory: busy-polls until `WARMUP + count` payloads or the timeout;
-/// returns the latencies of the last `count`.
+/// Receiver side over shared memory: busy-polls until the sender's last payload (`WARMUP +
+/// count`; the queue overflows by dropping its oldest, so the newest always arrives) or the
+/// timeout; returns the latencies of those after the first `WARMUP` received (fewer than `count`
+/// when a loaded machine let the queue overflow).
 fn receive_shm<const N: usize>(instance: &str, count: usize) -> Result<Vec<u64>, IpcError> {
-    let count = count + WARMUP;
+    let last = (count + WARMUP) as u64;
     let (instance, _) = Instance::join(instance, HOP_DEPTH)?;
     let sub = instance.subscriber(hop_topic::<N>())?;
-    let mut lat = Vec::with_capacity(count);
+    let mut lat = Vec::with_capacity(count + WARMUP);
     let t0 = std::time::Instant::now();
-    while lat.len() < count && t0.elapsed() < RECEIVE_TIMEOUT {
+    while t0.elapsed() < RECEIVE_TIMEOUT {
         if let Some(s) = sub.receive()? {
             lat.push(monotonic_ns().saturating_sub(s.payload().t_send_ns));
+            if s.payload().seq >= last {
+                break;
+            }
         }
     }
     Ok(lat.split_off(WARMUP.min(lat.len())))
