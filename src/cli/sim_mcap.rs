@@ -41,7 +41,7 @@ pub fn run_many(
         let slot = specs
             .iter()
             .position(|s| s.index == spec.index)
-            .unwrap_or(0);
+            .expect("run_many_observed runs the specs it was given");
         let taken = recordings[slot].lock().expect("a recorder panicked").take();
         Box::new(Recorder {
             target_q_mm: taken.as_ref().map_or([f64::NAN; 2], |t| t.1),
