@@ -21,6 +21,10 @@ use tract_onnx::prelude::*;
 
 use crate::core::kinematics::TendonMm;
 
+mod preprocess;
+
+pub use preprocess::{reference_into as preprocess_reference_into, Preprocess};
+
 /// Mapped label of the tendon error: `tanh(k (q - q*))`, q in metres (paper eq. (11)).
 pub fn label(q_mm: &TendonMm, target_q_mm: &TendonMm, k_per_m: f64) -> [f64; 2] {
     let e = (q_mm - target_q_mm) * 1e-3;
@@ -84,38 +88,10 @@ impl ModelSpec {
 }
 
 /// Writes one image's 3 normalised, box-reduced channels into `out` (`3 x h x w` values, CHW, or
-/// the space-to-depth layout of [`ModelSpec::space_to_depth`]).
+/// the space-to-depth layout of [`ModelSpec::space_to_depth`]); builds its table each call
+/// ([`DlbvsModel`] keeps one [`Preprocess`]).
 pub fn preprocess_into(rgb: &[u8], spec: &ModelSpec, out: &mut [f32]) {
-    let (w, h) = (spec.image_width_px as usize, spec.image_height_px as usize);
-    let f = spec.downsample as usize;
-    let (ow, oh) = (w / f, h / f);
-    assert_eq!(rgb.len(), w * h * 3, "image size");
-    assert_eq!(out.len(), 3 * ow * oh, "tensor size");
-    let s = spec.space_to_depth as usize;
-    let (sw, sh) = (ow / s, oh / s);
-    // Where value (c, oy, ox) goes: channel c s^2 + (oy mod s) s + (ox mod s), cell (oy/s, ox/s).
-    let at = |c: usize, oy: usize, ox: usize| {
-        ((c * s + oy % s) * s + ox % s) * sw * sh + (oy / s) * sw + ox / s
-    };
-    let scale = 1.0 / (255.0 * (f * f) as f32);
-    for oy in 0..oh {
-        for ox in 0..ow {
-            let mut acc = [0u32; 3];
-            for dy in 0..f {
-                let row = (oy * f + dy) * w;
-                for dx in 0..f {
-                    let p = (row + ox * f + dx) * 3;
-                    for c in 0..3 {
-                        acc[c] += u32::from(rgb[p + c]);
-                    }
-                }
-            }
-            for c in 0..3 {
-                let v = acc[c] as f32 * scale;
-                out[at(c, oy, ox)] = (v - spec.mean) / spec.std;
-            }
-        }
-    }
+    Preprocess::new(spec).run(rgb, out);
 }
 
 /// Why the network could not run.
@@ -137,6 +113,7 @@ pub type Plan = Arc<TypedRunnableModel>;
 /// The DLBVS network, ready to run.
 pub struct DlbvsModel {
     pub spec: ModelSpec,
+    preprocess: Preprocess,
     /// One reused execution state (tract: spawn once, run many).
     state: TypedSimpleState,
     input: Arc<Tensor>,
@@ -162,6 +139,7 @@ impl DlbvsModel {
         let state = plan.spawn().map_err(DlbvsError::Tract)?;
         let input = Arc::new(Tensor::zero::<f32>(&spec.input_shape()).map_err(DlbvsError::Tract)?);
         let mut model = Self {
+            preprocess: Preprocess::new(&spec),
             spec,
             state,
             input,
@@ -196,7 +174,7 @@ impl DlbvsModel {
     pub fn load_input(&mut self, target_rgb: &[u8], current_rgb: &[u8]) -> Result<(), DlbvsError> {
         self.check_size(current_rgb)?;
         self.set_target(target_rgb)?;
-        self.with_planes(|spec, _, current| preprocess_into(current_rgb, spec, current))
+        self.with_planes(|pre, _, current| pre.run(current_rgb, current))
     }
 
     /// Loads a new target's planes and, for a `zero_at_target` model, runs the network once on
@@ -211,8 +189,8 @@ impl DlbvsModel {
         let zero = self.spec.zero_at_target;
         self.loaded_target.clear();
         self.target_output = [0.0; 2];
-        self.with_planes(|spec, target, current| {
-            preprocess_into(target_rgb, spec, target);
+        self.with_planes(|pre, target, current| {
+            pre.run(target_rgb, target);
             if zero {
                 current.copy_from_slice(target);
             }
@@ -233,10 +211,10 @@ impl DlbvsModel {
         }
     }
 
-    /// `f(spec, target planes, current planes)` on the input tensor.
+    /// `f(pre-processing, target planes, current planes)` on the input tensor.
     fn with_planes(
         &mut self,
-        f: impl FnOnce(&ModelSpec, &mut [f32], &mut [f32]),
+        f: impl FnOnce(&mut Preprocess, &mut [f32], &mut [f32]),
     ) -> Result<(), DlbvsError> {
         let plane = 3 * self.spec.input_width() * self.spec.input_height();
         // The state holds no reference to the input between runs: the tensor is ours alone.
@@ -244,7 +222,7 @@ impl DlbvsModel {
         let mut view = tensor.try_as_plain_ram_mut().map_err(DlbvsError::Tract)?;
         let data = view.as_slice_mut::<f32>().map_err(DlbvsError::Tract)?;
         let (target, current) = data.split_at_mut(plane);
-        f(&self.spec, target, current);
+        f(&mut self.preprocess, target, current);
         Ok(())
     }
 

@@ -9,6 +9,7 @@ use std::process::{Child, ChildStdin, ChildStdout, Stdio};
 
 use anyhow::{bail, Context, Result};
 
+use hvs::core::dlbvs::{preprocess_reference_into, ModelSpec, Preprocess};
 use hvs::io::model;
 use hvs::io::report::percentile;
 
@@ -131,6 +132,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let runtime = ort.runtime.clone();
     ort.finish()?;
+    let (one_pass_us, reference_us) = preprocessing_us(&card.spec(), &b, runs)?;
     let (pre_us, t_us, o_us) = (sorted(pre_us), sorted(t_us), sorted(o_us));
     let (p50, p99) = (percentile(&t_us, 50.0), percentile(&t_us, 99.0));
     let (o50, o99) = (percentile(&o_us, 50.0), percentile(&o_us, 99.0));
@@ -152,5 +154,44 @@ pub fn run(args: Args) -> Result<()> {
         p50 / o50,
         p99 / o99
     );
+    let (r50, c50) = (
+        percentile(&reference_us, 50.0),
+        percentile(&one_pass_us, 50.0),
+    );
+    println!(
+        "pre-processing alone, {runs} runs interleaved: one pass p50 {c50:.0} us, p99 {:.0} us; the first-written per-value pass p50 {r50:.0} us, p99 {:.0} us ({:.2}x); tensors identical to the bit",
+        percentile(&one_pass_us, 99.0),
+        percentile(&reference_us, 99.0),
+        c50 / r50
+    );
     Ok(())
+}
+
+/// One image's pre-processing, the one pass ([`Preprocess`]) against the first-written
+/// per-value pass in the same run, alternating which goes first; checks they agree to the bit.
+fn preprocessing_us(spec: &ModelSpec, rgb: &[u8], runs: usize) -> Result<(Vec<f64>, Vec<f64>)> {
+    let mut pre = Preprocess::new(spec);
+    let len = spec.input_shape().iter().product::<usize>() / 2;
+    let (mut a, mut b) = (vec![0f32; len], vec![0f32; len]);
+    let (mut one, mut reference) = (Vec::with_capacity(runs), Vec::with_capacity(runs));
+    let time = |f: &mut dyn FnMut()| {
+        let t = std::time::Instant::now();
+        f();
+        t.elapsed().as_secs_f64() * 1e6
+    };
+    for k in 0..runs {
+        let mut new = || pre.run(std::hint::black_box(rgb), &mut a);
+        let mut old = || preprocess_reference_into(std::hint::black_box(rgb), spec, &mut b);
+        if k % 2 == 0 {
+            one.push(time(&mut new));
+            reference.push(time(&mut old));
+        } else {
+            reference.push(time(&mut old));
+            one.push(time(&mut new));
+        }
+    }
+    if a.iter().zip(&b).any(|(x, y)| x.to_bits() != y.to_bits()) {
+        bail!("the one-pass pre-processing differs from the reference");
+    }
+    Ok((sorted(one), sorted(reference)))
 }
