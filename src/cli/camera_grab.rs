@@ -107,17 +107,7 @@ fn prepare_dir(dir: &Path) -> Result<()> {
 
 /// `WxH` in pixels, each side in 2..=32768.
 pub fn parse_size_px(s: &str) -> Result<(u32, u32), String> {
-    let (w, h) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("`{s}`: expected WIDTHxHEIGHT, e.g. 2048x1536"))?;
-    let n = |t: &str| {
-        t.trim()
-            .parse::<u32>()
-            .ok()
-            .filter(|v| (2..=1 << 15).contains(v))
-            .ok_or_else(|| format!("`{s}`: {t:?} is not a side in 2..=32768 px"))
-    };
-    Ok((n(w)?, n(h)?))
+    super::parse_by(s, 2..=1 << 15, "WIDTHxHEIGHT, e.g. 2048x1536", "side (px)")
 }
 
 /// A V4L2 camera streaming at the calibration's size.

@@ -46,17 +46,7 @@ pub struct BoardArgs {
 }
 
 fn parse_board(s: &str) -> Result<(u32, u32), String> {
-    let (c, r) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("`{s}`: expected COLSxROWS, e.g. 9x6"))?;
-    let n = |t: &str| {
-        t.trim()
-            .parse::<u32>()
-            .ok()
-            .filter(|v| (2..=64).contains(v))
-            .ok_or_else(|| format!("`{s}`: {t:?} is not a corner count in 2..=64"))
-    };
-    Ok((n(c)?, n(r)?))
+    super::parse_by(s, 2..=64, "COLSxROWS, e.g. 9x6", "corner count")
 }
 
 /// Renders the views into `out` (created), with `truth.json`.

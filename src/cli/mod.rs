@@ -39,6 +39,27 @@ pub fn default_jobs() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
+/// `AxB` (or `AXB`), each in `range`: `form` shows the expected text (e.g. `COLSxROWS, e.g. 9x6`),
+/// `side` names a bad value (e.g. `corner count`).
+pub fn parse_by(
+    s: &str,
+    range: std::ops::RangeInclusive<u32>,
+    form: &str,
+    side: &str,
+) -> Result<(u32, u32), String> {
+    let (a, b) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("`{s}`: expected {form}"))?;
+    let n = |t: &str| {
+        t.trim()
+            .parse::<u32>()
+            .ok()
+            .filter(|v| range.contains(v))
+            .ok_or_else(|| format!("`{s}`: {t:?} is not a {side} in {range:?}"))
+    };
+    Ok((n(a)?, n(b)?))
+}
+
 pub fn parse_pair(s: &str) -> Result<(f64, f64), String> {
     let v = parse_list(s, 2)?;
     Ok((v[0], v[1]))
