@@ -214,8 +214,10 @@ pub fn run_observed(
             height_px,
             rgb,
         });
+        // The observer's time (a recorder's writes) is neither the camera's nor the controller's.
+        let t2 = std::time::Instant::now();
         let decided = run.control();
-        control_time_s.push(t1.elapsed().as_secs_f64());
+        control_time_s.push(t2.elapsed().as_secs_f64());
         capture_time_s.push((t1 - t0).as_secs_f64());
         decided.iter().for_each(|d| observer.decision(d));
         decisions.extend(decided);
