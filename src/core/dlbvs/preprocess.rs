@@ -1,36 +1,33 @@
-//! DLBVS's pre-processing in one pass (module documentation of `core::dlbvs`): each
-//! `factor x factor` box of the RGB8 image is summed per channel and written, normalised, straight
-//! into its place in the network's input layout (CHW, or space-to-depth). A box's value depends
-//! only on its integer sum, so every possible sum's value is tabulated once with the reference
-//! expression: the tensor is the reference's to the last bit (tested against it).
+//! DLBVS's pre-processing row by row of the output (module documentation of `core::dlbvs`):
+//! the `f` image rows of an output row are summed down their columns, the columns across each
+//! `f x f` box into the box's destination row, and each destination row normalised straight into
+//! its place in the network's input layout (CHW, or space-to-depth) with the reference's own
+//! expression, in the same order of operations: the tensor is the reference's to the last bit
+//! (tested against it), and each step is a loop over contiguous memory the compiler vectorises.
 
 use super::ModelSpec;
 
-/// The pre-processing of one model's images, its table and its row of box sums allocated once.
+/// The pre-processing of one model's images, its buffers allocated once.
 #[derive(Debug, Clone)]
 pub struct Preprocess {
     spec: ModelSpec,
-    /// `lut[sum]`: the normalised value of a box whose channel values add up to `sum`.
-    lut: Vec<f32>,
-    /// One output row's box sums, channel-interleaved (`sums[ox * 3 + c]`), and the column sums
-    /// of its image rows (`columns[x * 3 + c]`).
-    sums: Vec<u32>,
+    /// `1 / (255 f^2)`, as the reference scales a box's sum.
+    scale: f32,
+    /// Column sums of an output row's image rows (`columns[x * 3 + c]`).
     columns: Vec<u32>,
+    /// An output row's box sums by destination row: `rows[(c s + rx) sw + cx]` is channel `c` of
+    /// box `cx s + rx` (`s` the space-to-depth factor, `sw` the cells per row).
+    rows: Vec<u32>,
 }
 
 impl Preprocess {
     pub fn new(spec: &ModelSpec) -> Self {
         let f = spec.downsample as usize;
-        let scale = 1.0 / (255.0 * (f * f) as f32);
-        let lut = (0..=255 * f * f)
-            .map(|sum| (sum as f32 * scale - spec.mean) / spec.std)
-            .collect();
-        let sums = vec![0; 3 * (spec.image_width_px / spec.downsample) as usize];
         Self {
             spec: *spec,
-            lut,
-            sums,
+            scale: 1.0 / (255.0 * (f * f) as f32),
             columns: vec![0; 3 * spec.image_width_px as usize],
+            rows: vec![0; 3 * (spec.image_width_px / spec.downsample) as usize],
         }
     }
 
@@ -51,8 +48,6 @@ impl Preprocess {
         }
     }
 
-    /// Row by row of the output: the row's box sums from its `f` image rows, then each of its
-    /// `3 s` destination rows filled from the table.
     #[inline(always)]
     fn run_rows(&mut self, rgb: &[u8], out: &mut [f32], f: usize, s: usize) {
         let spec = &self.spec;
@@ -63,35 +58,38 @@ impl Preprocess {
         let (sw, sh) = (ow / s, oh / s);
         let plane = sw * sh;
         let row_bytes = w * 3;
-        let sums = &mut self.sums[..3 * ow];
-
+        let (scale, mean, std) = (self.scale, spec.mean, spec.std);
         let columns = &mut self.columns[..row_bytes];
+        let rows = &mut self.rows[..3 * ow];
         for oy in 0..oh {
-            // Down the box's rows first (byte by byte, which vectorises), then across.
+            // Down the box's image rows.
             columns.fill(0);
             for row in rgb[oy * f * row_bytes..][..f * row_bytes].chunks_exact(row_bytes) {
                 for (col, &v) in columns.iter_mut().zip(row) {
                     *col += u32::from(v);
                 }
             }
-            sums.fill(0);
-            for (sum, cols) in sums.chunks_exact_mut(3).zip(columns.chunks_exact(3 * f)) {
+            // Across each box, into its destination row.
+            for (ox, cols) in columns.chunks_exact(3 * f).enumerate() {
+                let (cx, rx) = (ox / s, ox % s);
+                let mut acc = [0u32; 3];
                 for px in cols.chunks_exact(3) {
-                    sum[0] += px[0];
-                    sum[1] += px[1];
-                    sum[2] += px[2];
+                    acc[0] += px[0];
+                    acc[1] += px[1];
+                    acc[2] += px[2];
+                }
+                for (c, sum) in acc.into_iter().enumerate() {
+                    rows[(c * s + rx) * sw + cx] = sum;
                 }
             }
             // Value (c, oy, ox) goes to channel c s^2 + (oy mod s) s + (ox mod s), cell
             // (oy / s, ox / s): torch's pixel_unshuffle order.
             let (cy, ry) = (oy / s, oy % s);
-            for c in 0..3 {
-                for rx in 0..s {
-                    let start = ((c * s + ry) * s + rx) * plane + cy * sw;
-                    let boxes = sums[rx * 3 + c..].iter().step_by(3 * s);
-                    for (v, &sum) in out[start..][..sw].iter_mut().zip(boxes) {
-                        *v = self.lut[sum as usize];
-                    }
+            for (k, sums) in rows.chunks_exact(sw).enumerate() {
+                let (c, rx) = (k / s, k % s);
+                let start = ((c * s + ry) * s + rx) * plane + cy * sw;
+                for (v, &sum) in out[start..][..sw].iter_mut().zip(sums) {
+                    *v = (sum as f32 * scale - mean) / std;
                 }
             }
         }
