@@ -32,8 +32,9 @@ pub fn run_many(
     for spec in specs {
         let dir = dir_of(spec);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let recording = create(scenario, method, spec, frames, &dir)?;
-        recordings.push(Mutex::new(Some((recording, spec.target_q_mm.into()))));
+        recordings.push(Mutex::new(Some(create(
+            scenario, method, spec, frames, &dir,
+        )?)));
     }
     let finished: Vec<Mutex<Option<Result<(), McapError>>>> =
         specs.iter().map(|_| Mutex::new(None)).collect();
@@ -42,10 +43,9 @@ pub fn run_many(
             .iter()
             .position(|s| s.index == spec.index)
             .expect("run_many_observed runs the specs it was given");
-        let taken = recordings[slot].lock().expect("a recorder panicked").take();
         Box::new(Recorder {
-            target_q_mm: taken.as_ref().map_or([f64::NAN; 2], |t| t.1),
-            recording: taken.map(|t| t.0),
+            recording: recordings[slot].lock().expect("a recorder panicked").take(),
+            target_q_mm: spec.target_q_mm.into(),
             error: None,
             finished: &finished[slot],
             bar,

@@ -405,16 +405,16 @@ pub fn line(columns: &[Column], row: &DecisionRow, faults: FaultNames<'_>, out: 
     out.push('\n');
 }
 
-/// One row of `columns` as a JSON object, appended to `out`: the values of its CSV line, numbers
-/// as written there (NaN and infinities as `null`), names and texts as strings.
-pub fn json_object(
+/// One row of `columns` as the fields of a JSON object (`"name":value,...`, no braces),
+/// appended to `out`: the values of its CSV line, numbers as written there (NaN and infinities
+/// as `null`), names and texts as strings.
+pub fn json_fields(
     columns: &[Column],
     row: &DecisionRow,
     faults: FaultNames<'_>,
     out: &mut String,
 ) {
     let mut cell = String::with_capacity(32);
-    out.push('{');
     for (i, c) in columns.iter().enumerate() {
         if i > 0 {
             out.push(',');
@@ -429,10 +429,18 @@ pub fn json_object(
             Kind::Text => json_string(&cell, out),
         }
     }
-    out.push('}');
 }
 
-/// The JSON Schema of [`json_object`]'s objects for `columns` (MCAP's `jsonschema` encoding).
+/// A float as a JSON number (shortest round-trip form; NaN and infinities as `null`).
+pub fn json_number(v: f64, out: &mut String) {
+    if v.is_finite() {
+        let _ = write!(out, "{v}");
+    } else {
+        out.push_str("null");
+    }
+}
+
+/// The JSON Schema of [`json_fields`]' objects for `columns` (MCAP's `jsonschema` encoding).
 pub fn json_schema(columns: &[Column], title: &str) -> serde_json::Value {
     let properties: serde_json::Map<String, serde_json::Value> = columns
         .iter()

@@ -222,20 +222,15 @@ impl Recording {
             rgb,
             &mut self.image,
         );
-        let header = ::mcap::records::MessageHeader {
-            channel_id: self.camera,
-            sequence: self.camera_seq,
-            log_time: t_capture_ns,
-            publish_time: t_capture_ns,
-        };
-        self.camera_seq += 1;
-        self.writer
-            .write_to_known_channel(&header, &self.image)
-            .map_err(|source| McapError::Write {
-                path: self.path.clone(),
-                what: "frame",
-                source,
-            })
+        let channel = (self.camera, &mut self.camera_seq);
+        write_message(
+            &mut self.writer,
+            &self.path,
+            channel,
+            t_capture_ns,
+            &self.image,
+            "frame",
+        )
     }
 
     /// A decision, with its stamps.
@@ -249,29 +244,27 @@ impl Recording {
             t_capture_ns,
             target_q_mm: [t1, t2],
         } = *stamps;
-        self.text.clear();
+        let text = &mut self.text;
+        text.clear();
         let _ = write!(
-            self.text,
-            "{{\"t_decision_ns\":{t_decision_ns},\"t_capture_ns\":{t_capture_ns},\"q1_target_mm\":{t1},\"q2_target_mm\":{t2},"
+            text,
+            "{{\"t_decision_ns\":{t_decision_ns},\"t_capture_ns\":{t_capture_ns},\"q1_target_mm\":"
         );
-        let start = self.text.len();
-        telemetry::json_object(self.columns, row, FaultNames(&self.faults), &mut self.text);
-        // The row's object without its opening brace, after the stamps.
-        self.text.remove(start);
-        let header = ::mcap::records::MessageHeader {
-            channel_id: self.decision,
-            sequence: self.decision_seq,
-            log_time: t_decision_ns,
-            publish_time: t_decision_ns,
-        };
-        self.decision_seq += 1;
-        self.writer
-            .write_to_known_channel(&header, self.text.as_bytes())
-            .map_err(|source| McapError::Write {
-                path: self.path.clone(),
-                what: "decision",
-                source,
-            })
+        telemetry::json_number(t1, text);
+        text.push_str(",\"q2_target_mm\":");
+        telemetry::json_number(t2, text);
+        text.push(',');
+        telemetry::json_fields(self.columns, row, FaultNames(&self.faults), text);
+        text.push('}');
+        let channel = (self.decision, &mut self.decision_seq);
+        write_message(
+            &mut self.writer,
+            &self.path,
+            channel,
+            t_decision_ns,
+            self.text.as_bytes(),
+            "decision",
+        )
     }
 
     /// Writes the summary, the indexes and the footer.
@@ -285,6 +278,31 @@ impl Recording {
                 source,
             })
     }
+}
+
+/// One message on `channel` (its id, and its next sequence number, counted up), logged at `t_ns`.
+fn write_message(
+    writer: &mut ::mcap::Writer<BufWriter<File>>,
+    path: &Path,
+    (channel_id, sequence): (u16, &mut u32),
+    t_ns: u64,
+    data: &[u8],
+    what: &'static str,
+) -> Result<(), McapError> {
+    let header = ::mcap::records::MessageHeader {
+        channel_id,
+        sequence: *sequence,
+        log_time: t_ns,
+        publish_time: t_ns,
+    };
+    *sequence += 1;
+    writer
+        .write_to_known_channel(&header, data)
+        .map_err(|source| McapError::Write {
+            path: path.to_path_buf(),
+            what,
+            source,
+        })
 }
 
 /// The decisions' JSON Schema: the stamps, then the telemetry columns.
