@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use anyhow::Result;
 
 use super::runtime_args::RuntimeArgs;
-use hvs::io::report;
 use hvs::runtime::capture::CaptureSource;
 
 /// Runtime process: the camera. By default renders the view at the newest plant state
@@ -48,10 +47,13 @@ pub fn run(args: Args) -> Result<()> {
         (None, Some(device)) => CaptureSource::V4l2(device),
         (None, None) => CaptureSource::Render,
     };
-    let r = hvs::runtime::capture::capture(&runtime, &source, record.as_deref(), frames)?;
+    let r = hvs::runtime::capture::capture(
+        &runtime,
+        &source,
+        record.as_deref(),
+        frames,
+        fault_log.as_deref(),
+    )?;
     tracing::info!("capture: published {} frames", r.published);
-    if let Some(path) = fault_log {
-        report::write_json(&path, &r.log)?;
-    }
     Ok(())
 }

@@ -7,7 +7,6 @@ use anyhow::{bail, Result};
 use super::runtime_args::RuntimeArgs;
 use hvs::config::Method;
 use hvs::core::hybrid::MethodId;
-use hvs::io::report;
 
 /// Runtime process: one estimator on every new frame (read in place), estimates out.
 #[derive(clap::Args, Debug)]
@@ -29,9 +28,6 @@ pub fn run(args: Args) -> Result<()> {
         Method::Dlbvs => MethodId::Dlbvs,
         Method::Hvs => bail!("--method: infer runs one estimator (ibvs or dlbvs)"),
     };
-    let r = hvs::runtime::infer::infer(&runtime, id, None)?;
-    if let Some(path) = args.fault_log {
-        report::write_json(&path, &r.log)?;
-    }
+    hvs::runtime::infer::infer(&runtime, id, None, args.fault_log.as_deref())?;
     Ok(())
 }

@@ -5,7 +5,6 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 
 use super::runtime_args::RuntimeArgs;
-use hvs::io::report;
 
 /// Runtime process: the simulated TDCR (servo lag), commands in, plant state out.
 #[derive(clap::Args, Debug)]
@@ -39,14 +38,16 @@ pub fn run(args: Args) -> Result<()> {
         }
         runtime.rt.dynamixel.baud = baud;
     }
-    let r = match args.serial {
-        None => hvs::runtime::plant::plant(&runtime, None)?,
-        Some(device) => {
-            hvs::runtime::servo_plant::plant_serial(&runtime, device.as_deref(), args.faults, None)?
-        }
+    let log = args.fault_log.as_deref();
+    match args.serial {
+        None => hvs::runtime::plant::plant(&runtime, None, log)?,
+        Some(device) => hvs::runtime::servo_plant::plant_serial(
+            &runtime,
+            device.as_deref(),
+            args.faults,
+            None,
+            log,
+        )?,
     };
-    if let Some(path) = args.fault_log {
-        report::write_json(&path, &r.log)?;
-    }
     Ok(())
 }

@@ -1,8 +1,10 @@
 //! What a process of a fault run injected and detected (`faults-<process>.json`, written by
-//! `hvs capture` / `hvs infer --fault-log FILE` when they stop), so that the fault matrix counts
-//! each fault where it happened.
+//! `hvs capture` / `hvs infer` / `hvs plant --fault-log FILE` through the run, each time a
+//! count changes, and once more when they stop), so that the fault matrix counts each fault
+//! where it happened, and a process killed by SIGKILL leaves its log up to its last fault.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -67,6 +69,69 @@ impl FaultLog {
     }
 }
 
+/// A process's fault log on disk, written through: rewritten whole (under a temporary name,
+/// then renamed) each time the process's count of faults and refusals changes, so that the
+/// file always holds the log up to the last fault, whenever the process dies.
+#[derive(Debug)]
+pub struct FaultLogFile {
+    path: PathBuf,
+    /// The count the file was last written at.
+    written: Option<u64>,
+}
+
+impl FaultLogFile {
+    pub fn new(path: &Path) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            written: None,
+        }
+    }
+
+    /// Opens the file of `path` (None: the process keeps no log).
+    pub fn at(path: Option<&Path>) -> Option<Self> {
+        path.map(Self::new)
+    }
+
+    /// Writes `log()` when `count` (the process's faults and refusals so far, never falling)
+    /// differs from the count last written; the first call always writes.
+    pub fn update(
+        &mut self,
+        count: u64,
+        log: impl FnOnce() -> FaultLog,
+    ) -> Result<(), crate::io::report::ReportError> {
+        if self.written == Some(count) {
+            return Ok(());
+        }
+        self.write(&log())?;
+        self.written = Some(count);
+        Ok(())
+    }
+
+    /// Writes `log` now (the final log, when the process stops).
+    pub fn write(&mut self, log: &FaultLog) -> Result<(), crate::io::report::ReportError> {
+        let mut text = serde_json::to_vec_pretty(log).map_err(|source| {
+            crate::io::report::ReportError::Json {
+                path: self.path.clone(),
+                source,
+            }
+        })?;
+        text.push(b'\n');
+        crate::io::report::write_replacing(&self.path, &text)
+    }
+}
+
+/// Updates `file` (if any) from a task's count and log: the call of a process's loop.
+pub fn write_through(
+    file: &mut Option<FaultLogFile>,
+    count: u64,
+    log: impl FnOnce() -> FaultLog,
+) -> Result<(), crate::io::report::ReportError> {
+    match file {
+        Some(f) => f.update(count, log),
+        None => Ok(()),
+    }
+}
+
 /// The frame faults of rt.toml that `hvs capture` (`in_capture`) or an estimator injects, with
 /// their kinds' names; None when there are none.
 pub fn planned_faults(
@@ -83,4 +148,36 @@ pub fn planned_faults(
     // Capture and estimators draw from streams of their own.
     let seed = rt.fault_seed ^ u64::from(in_capture);
     (!plan.is_empty()).then(|| (FrameFaults::new(&plan, seed), names))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_file_is_rewritten_only_when_the_count_changes() {
+        let dir = std::env::temp_dir().join(format!("hvs-fault-log-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("faults-capture.json");
+        let mut file = FaultLogFile::new(&path);
+        let mut log = FaultLog::new("capture");
+        file.update(0, || log.clone()).unwrap();
+        let read = |p: &Path| -> FaultLog {
+            serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+        };
+        assert_eq!(read(&path), log, "the first call writes");
+        log.injected.insert("drop".into(), 1);
+        let mut called = false;
+        file.update(0, || {
+            called = true;
+            log.clone()
+        })
+        .unwrap();
+        assert!(!called, "the same count: no rewrite");
+        file.update(1, || log.clone()).unwrap();
+        assert_eq!(read(&path).injected["drop"], 1);
+        let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert_eq!(leftovers.len(), 1, "no temporary file left: {leftovers:?}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -2,7 +2,9 @@
 //! from shared memory, the method's estimate (with the frame's SAD and feature flag for
 //! Algorithm 1) is published on `estimate-<method>`.
 
-use super::fault_log::{planned_faults, FaultLog};
+use std::path::Path;
+
+use super::fault_log::{planned_faults, write_through, FaultLog, FaultLogFile};
 use super::ports::{topic, EstimateMsg, Frame};
 use super::rt;
 use super::runner;
@@ -115,9 +117,17 @@ impl InferTask {
         }
     }
 
-    /// What the estimator did.
-    pub fn report(mut self) -> InferReport {
-        let log = &mut self.log;
+    /// The estimates refused and the faults injected so far (what the fault log's file is
+    /// rewritten on).
+    pub fn fault_count(&self) -> u64 {
+        let r = &self.refused;
+        let injected: u64 = (self.faults.iter()).flat_map(|(f, _)| f.injected()).sum();
+        injected + r.stale + r.wrong_size + r.implausible + r.frozen + r.future
+    }
+
+    /// The log so far: what was injected, what was refused.
+    pub fn fault_log(&self) -> FaultLog {
+        let mut log = self.log.clone();
         if let Some((f, names)) = &self.faults {
             log.add_injected(f, names);
         }
@@ -127,16 +137,21 @@ impl InferTask {
         log.detect("implausible_frames", r.implausible);
         log.detect("frozen_frames", r.frozen);
         log.detect("future_dated_frames", r.future);
-        if r.frozen > 0 {
+        log
+    }
+
+    /// What the estimator did.
+    pub fn report(self) -> InferReport {
+        if self.refused.frozen > 0 {
             tracing::warn!(
                 "infer {}: refused {} frozen frame(s)",
                 self.method.name(),
-                r.frozen
+                self.refused.frozen
             );
         }
         InferReport {
             estimates: self.estimates,
-            log: self.log,
+            log: self.fault_log(),
         }
     }
 }
@@ -185,12 +200,15 @@ impl Task for InferTask {
     }
 }
 
-/// Runs the estimator for `max_estimates` (or until SIGINT/SIGTERM), woken by each frame.
+/// Runs the estimator for `max_estimates` (or until SIGINT/SIGTERM), woken by each frame; its
+/// faults and refusals written through to `fault_log` (if given).
 pub fn infer(
     rt_cfg: &RuntimeSetup,
     method: MethodId,
     max_estimates: Option<u64>,
+    fault_log: Option<&Path>,
 ) -> Result<InferReport, RuntimeError> {
+    let mut log_file = FaultLogFile::at(fault_log);
     let mut task = InferTask::new(rt_cfg, method)?;
     let status = rt::setup(&rt_cfg.rt.infer);
     super::log_rt_status(&format!("infer {}", method.name()), &status);
@@ -199,13 +217,19 @@ pub fn infer(
     let publ = ports.publisher(topic::estimate(method))?;
     let wakeup = ports.listener(topic::FRAMES)?;
     runner::on_samples(&frames, &wakeup, WAKEUP_TIMEOUT, max_estimates, |sample| {
-        let Some(e) = task.process(&Monotonic, sample.payload()) else {
+        let estimate = task.process(&Monotonic, sample.payload());
+        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
+        let Some(e) = estimate else {
             return Ok(false);
         };
         publ.send(e)?;
         Ok::<_, RuntimeError>(true)
     })?;
-    Ok(task.report())
+    let report = task.report();
+    if let Some(f) = log_file.as_mut() {
+        f.write(&report.log)?;
+    }
+    Ok(report)
 }
 
 #[cfg(test)]

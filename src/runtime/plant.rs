@@ -5,7 +5,9 @@
 //! servos keep their last setpoint), and so is a command older than `command_max_age_ms` (the
 //! plant holds and flags it in its state until a fresh one comes, e.g. from a new `control`).
 
-use super::fault_log::FaultLog;
+use std::path::Path;
+
+use super::fault_log::{write_through, FaultLog, FaultLogFile};
 use super::ports::{topic, CommandInput, CommandMsg, PlantStateMsg};
 use super::runner::{self, Flow, Schedule};
 use super::task::{Clock, Monotonic, Task};
@@ -101,20 +103,37 @@ impl PlantTask {
                 "plant: the command went stale {stale} time(s) (older than {command_max_age_ms} ms): held",
             );
         }
+        PlantReport {
+            cycles: self.cycles,
+            log: self.fault_log(),
+        }
+    }
+
+    /// The impacts applied so far.
+    fn impacts_applied(&self) -> u64 {
+        let cycles = self.cycles;
+        (self.impacts.iter())
+            .filter(|i| u64::from(i.iteration) <= cycles)
+            .count() as u64
+    }
+
+    /// The impacts applied, stale commands held and commands refused so far (what the fault
+    /// log's file is rewritten on).
+    pub fn fault_count(&self) -> u64 {
+        self.impacts_applied() + self.watchdog.stale_events + self.refused
+    }
+
+    /// The log so far.
+    pub fn fault_log(&self) -> FaultLog {
         let mut log = FaultLog::new("plant");
         log.last_hit_ns = self.last_impact_ns;
-        let cycles = self.cycles;
-        let impacts = self
-            .impacts
-            .iter()
-            .filter(|i| u64::from(i.iteration) <= cycles)
-            .count() as u64;
+        let impacts = self.impacts_applied();
         if impacts > 0 {
             log.injected.insert("impact".into(), impacts);
         }
-        log.detect("stale_commands_held", stale);
+        log.detect("stale_commands_held", self.watchdog.stale_events);
         log.detect("commands_refused", self.refused);
-        PlantReport { cycles, log }
+        log
     }
 }
 
@@ -153,8 +172,13 @@ impl Task for PlantTask {
 }
 
 /// Runs the plant for `max_cycles` (or until SIGINT/SIGTERM); returns the cycles run and what
-/// it injected and saw.
-pub fn plant(rt_cfg: &RuntimeSetup, max_cycles: Option<u64>) -> Result<PlantReport, RuntimeError> {
+/// it injected and saw (written through to `fault_log`, if given).
+pub fn plant(
+    rt_cfg: &RuntimeSetup,
+    max_cycles: Option<u64>,
+    fault_log: Option<&Path>,
+) -> Result<PlantReport, RuntimeError> {
+    let mut log_file = FaultLogFile::at(fault_log);
     let (ports, _) = rt_cfg.join()?;
     let publ = ports.publisher(topic::PLANT)?;
     // The command blackboard appears when the control process starts; until then (and if it
@@ -168,9 +192,14 @@ pub fn plant(rt_cfg: &RuntimeSetup, max_cycles: Option<u64>) -> Result<PlantRepo
             input.release();
         }
         publ.send(step.state)?;
+        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
         Ok::<_, RuntimeError>(Flow::Continue)
     })?;
-    Ok(task.report(rt_cfg.rt.command_max_age_ms))
+    let report = task.report(rt_cfg.rt.command_max_age_ms);
+    if let Some(f) = log_file.as_mut() {
+        f.write(&report.log)?;
+    }
+    Ok(report)
 }
 
 /// What a plant process did: cycles run, disturbances applied, bad commands seen.

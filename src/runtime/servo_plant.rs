@@ -10,7 +10,7 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 
-use super::fault_log::FaultLog;
+use super::fault_log::{write_through, FaultLog, FaultLogFile};
 use super::plant::PlantReport;
 use super::ports::{topic, PlantStateMsg};
 use super::rt::{self, Periodic};
@@ -218,15 +218,25 @@ impl ServoPlantTask {
         if !self.plan.injected.is_empty() {
             tracing::info!("plant --serial: faults injected {:?}", self.plan.injected);
         }
+        PlantReport {
+            cycles: self.cycles,
+            log: self.fault_log(),
+        }
+    }
+
+    /// The serial faults injected so far (what the fault log's file is rewritten on).
+    pub fn fault_count(&self) -> u64 {
+        self.plan.injected.values().map(|n| u64::from(*n)).sum()
+    }
+
+    /// The log so far.
+    pub fn fault_log(&self) -> FaultLog {
         let mut log = FaultLog::new("plant");
         log.last_hit_ns = self.last_fault_ns;
         for (kind, n) in &self.plan.injected {
             log.injected.insert(format!("serial {kind}"), u64::from(*n));
         }
-        PlantReport {
-            cycles: self.cycles,
-            log,
-        }
+        log
     }
 }
 
@@ -275,7 +285,9 @@ pub fn plant_serial(
     device: Option<&Path>,
     faults: Vec<Fault>,
     max_cycles: Option<u64>,
+    fault_log: Option<&Path>,
 ) -> Result<PlantReport, RuntimeError> {
+    let mut log_file = FaultLogFile::at(fault_log);
     let line = match device {
         None => SerialLine::pty()?,
         Some(path) => SerialLine::device(path, rt_cfg.rt.dynamixel.baud)?,
@@ -300,13 +312,18 @@ pub fn plant_serial(
             if let Some(state) = step.state {
                 publ.send(state)?;
             }
+            write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
             Ok(LineWait {
                 counted,
                 next_due_ns: step.next_due_ns,
             })
         },
     )?;
-    Ok(task.report())
+    let report = task.report();
+    if let Some(f) = log_file.as_mut() {
+        f.write(&report.log)?;
+    }
+    Ok(report)
 }
 
 #[cfg(test)]

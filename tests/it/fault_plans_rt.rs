@@ -172,3 +172,47 @@ fn real_process_fault_plans_keep_their_invariants_and_each_fault_is_detected() {
     slow_consumer();
     bad_estimates_and_sequences();
 }
+
+/// A process killed by SIGKILL keeps its fault log up to its last fault: `hvs capture` with
+/// every frame dropped writes `faults-capture.json` through, so the file read after the kill
+/// lists at least the frames it listed before the kill, and its count matches its list.
+#[test]
+fn a_sigkilled_capture_keeps_its_fault_log_up_to_its_last_fault() {
+    let dir = common::tmpdir("fault-log-kill");
+    let config = common::rt_config_with(
+        &dir,
+        "[[frame_faults]]\nkind = \"drop\"\nprobability = 1.0\n",
+    );
+    let log_path = dir.join("faults-capture.json");
+    let mut capture = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["capture", "--instance", "fault-log-kill", "--config"])
+        .arg(&config)
+        .arg("--fault-log")
+        .arg(&log_path)
+        .spawn()
+        .unwrap();
+    let read = || -> Option<FaultLog> {
+        serde_json::from_str(&std::fs::read_to_string(&log_path).ok()?).ok()
+    };
+    let listed = |log: &FaultLog| log.frames.get("drop").map_or(0, Vec::len);
+    let t0 = std::time::Instant::now();
+    let before = loop {
+        match read() {
+            Some(log) if listed(&log) >= 5 => break log,
+            _ if t0.elapsed().as_secs() > 30 => panic!("no fault log with 5 drops in 30 s"),
+            _ => std::thread::sleep(std::time::Duration::from_millis(20)),
+        }
+    };
+    capture.kill().unwrap();
+    capture.wait().unwrap();
+    let after = read().expect("the fault log is whole after the kill");
+    assert!(listed(&after) >= listed(&before), "{before:?} -> {after:?}");
+    assert_eq!(after.injected["drop"], listed(&after) as u64);
+    let frames = &after.frames["drop"];
+    assert!(
+        frames.windows(2).all(|w| w[1] == w[0] + 1) && frames[0] == 1,
+        "every frame from the first was dropped: {frames:?}"
+    );
+    assert!(after.last_hit_ns.is_some());
+    let _ = std::fs::remove_dir_all(&dir);
+}

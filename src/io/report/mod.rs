@@ -174,10 +174,23 @@ pub fn temporary_name(path: &Path) -> std::path::PathBuf {
 /// Writes `path` whole or not at all: a reader (or a run killed in the middle) never sees a
 /// half-written file; the bytes go to a temporary name, are synced, then renamed over `path`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
+    write_renamed(path, bytes, true)
+}
+
+/// [`write_atomic`] without the sync: for a file rewritten often while its process runs (a
+/// fault log written through), which must survive the process's death (the kernel holds the
+/// bytes once written), not a power cut.
+pub fn write_replacing(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
+    write_renamed(path, bytes, false)
+}
+
+fn write_renamed(path: &Path, bytes: &[u8], sync: bool) -> Result<(), ReportError> {
     let tmp = temporary_name(path);
     let mut f = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
     f.write_all(bytes).map_err(io_err(&tmp))?;
-    f.sync_all().map_err(io_err(&tmp))?;
+    if sync {
+        f.sync_all().map_err(io_err(&tmp))?;
+    }
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 

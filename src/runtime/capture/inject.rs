@@ -88,6 +88,22 @@ impl Injector {
         f.capture_effects()
     }
 
+    /// The faults injected so far (what the fault log's file is rewritten on).
+    pub(super) fn count(&self) -> u64 {
+        self.plan
+            .as_ref()
+            .map_or(0, |(f, _)| f.injected().iter().sum())
+    }
+
+    /// The log so far: the frames each fault hit and the counts injected.
+    pub(super) fn fault_log(&self) -> FaultLog {
+        let mut log = self.log.clone();
+        if let Some((f, names)) = &self.plan {
+            log.add_injected(f, names);
+        }
+        log
+    }
+
     pub(super) fn keep(&mut self, rgb: &[u8]) {
         if self.last_rgb.len() == rgb.len() {
             self.last_rgb.copy_from_slice(rgb);

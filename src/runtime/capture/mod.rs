@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 
 use self::camera::Camera;
 use self::inject::{garble, Injector, Numbering};
-use super::fault_log::FaultLog;
+use super::fault_log::{write_through, FaultLog, FaultLogFile};
 use super::ports::{topic, FrameHeader, PlantStateMsg};
 use super::rt;
 use super::runner::{self, Flow, Schedule};
@@ -175,13 +175,9 @@ impl CaptureTask {
             let n = r.finish()?;
             tracing::info!("capture: recorded {n} frames");
         }
-        let mut log = self.faults.log;
-        if let Some((f, names)) = &self.faults.plan {
-            log.add_injected(f, names);
-        }
         Ok(CaptureReport {
             published: self.published,
-            log,
+            log: self.faults.fault_log(),
         })
     }
 }
@@ -222,13 +218,16 @@ impl Task for CaptureTask {
 
 /// `hvs capture`: publishes frames of `source` until `max_frames`, the end of a replay, or
 /// SIGINT/SIGTERM; optionally every published frame is also appended to a recording (`record`).
-/// rt.toml's capture faults (fault plans) hit the frames it takes.
+/// rt.toml's capture faults (fault plans) hit the frames it takes; what they hit is written
+/// through to `fault_log` (if given).
 pub fn capture(
     rt_cfg: &RuntimeSetup,
     source: &CaptureSource,
     record: Option<&Path>,
     max_frames: Option<u64>,
+    fault_log: Option<&Path>,
 ) -> Result<CaptureReport, RuntimeError> {
+    let mut log_file = FaultLogFile::at(fault_log);
     let mut task = CaptureTask::open(rt_cfg, source, record, &Monotonic)?;
     let status = rt::setup(&rt_cfg.rt.capture);
     super::log_rt_status("capture", &status);
@@ -276,6 +275,9 @@ pub fn capture(
             header = sent;
             notifier.notify()?;
         }
+        write_through(&mut log_file, task.faults.count(), || {
+            task.faults.fault_log()
+        })?;
         Ok(Flow::Continue)
     };
     if self_paced {
@@ -284,7 +286,11 @@ pub fn capture(
         let schedule = Schedule::every(period_ns(rt_cfg.rt.camera_fps));
         runner::periodic(schedule, None, |_| step())?;
     }
-    task.finish()
+    let report = task.finish()?;
+    if let Some(f) = log_file.as_mut() {
+        f.write(&report.log)?;
+    }
+    Ok(report)
 }
 
 /// What `hvs capture` did: frames published, faults injected.
