@@ -62,6 +62,10 @@ enum Command {
     /// Fault plans (rt-config/faults/*.toml) through the lockstep simulator, each run checked
     /// against the invariants from its telemetry: `run PLAN` or `matrix` (writes matrix.md).
     Faults(cli::faults::Args),
+    /// Back-to-back `hvs run`s of real-process fault plans drawn at random (seeded), measuring
+    /// every process (RSS, fds, threads) and the iceoryx2 resources left after each run; fails
+    /// when anything grows without bound, a decision is lost or an invariant breaks.
+    Soak(cli::soak::Args),
     /// Check this PC for real-time readiness (PREEMPT_RT, SCHED_FIFO, memory locking, isolated
     /// CPUs, governor, devices, ...): PASS / WARN / FAIL per check with the fix; exit status 0
     /// when nothing FAILs. docs/deploy.md walks through the fixes.
@@ -105,6 +109,7 @@ fn main() -> std::process::ExitCode {
         Command::Basin(a) => cli::basin::run(a),
         Command::Servo(a) => cli::servo::run(a),
         Command::Faults(a) => cli::faults::run(a),
+        Command::Soak(a) => cli::soak::run(a),
         Command::Doctor(a) => cli::doctor::run(a),
     };
     match result {

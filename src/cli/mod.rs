@@ -33,6 +33,7 @@ pub mod runtime_args;
 pub mod servo;
 pub mod sim;
 pub mod sim_mcap;
+pub mod soak;
 pub mod sweep;
 
 pub fn default_jobs() -> usize {

@@ -23,6 +23,7 @@ mod robot;
 mod runtime;
 mod scenario;
 mod scene;
+mod soak;
 
 pub use self::calibrate::CalibrationConfig;
 pub use self::camera::{CameraConfig, CameraModel};
@@ -45,6 +46,7 @@ pub use self::scenario::{
     OcclusionConfig, RandomPairsConfig, RandomStartsConfig, Scenario, ScenarioFile,
 };
 pub use self::scene::{LightConfig, PropConfig, SceneConfig, MAX_PROPS};
+pub use self::soak::SoakConfig;
 
 /// A configuration file could not be used. Every variant names the file; parse and range errors
 /// also name the field and the value.

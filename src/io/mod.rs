@@ -9,6 +9,7 @@ pub mod json;
 pub mod mcap;
 pub mod model;
 pub mod png;
+pub mod procfs;
 pub mod record_reader;
 pub mod report;
 pub mod serial_line;

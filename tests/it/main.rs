@@ -31,6 +31,7 @@ mod ipc;
 mod monitor;
 mod replay;
 mod runtime;
+mod soak;
 mod zero_alloc;
 
 // The servo bus: the codec and the emulator against the official ROBOTIS SDK.

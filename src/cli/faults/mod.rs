@@ -6,14 +6,14 @@
 
 mod checked;
 mod matrix;
-mod rt_plan;
+pub(crate) mod rt_plan;
 mod sim_plan;
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Result};
 
-use self::checked::Checked;
+pub(crate) use self::checked::Checked;
 use super::default_jobs;
 use hvs::config::{PlanMode, RtPlanFile, Scenario};
 

@@ -14,6 +14,7 @@ use crate::sim::runs::{RunKind, RunResult};
 
 mod plot;
 pub mod runtime;
+pub mod soak;
 pub mod stages;
 mod table;
 mod telemetry;

@@ -130,6 +130,18 @@ pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
     Ok(cleaned)
 }
 
+/// Where iceoryx2 keeps what it creates on this machine: the folder of its node folders, the
+/// folder of its shared-memory segments, and the prefix of every name it creates there.
+pub fn resource_locations() -> (std::path::PathBuf, std::path::PathBuf, String) {
+    let global = &Config::global_config().global;
+    let shm = iceoryx2_bb_posix::config::SHARED_MEMORY_DIRECTORY;
+    (
+        global.node_dir().to_string().into(),
+        shm.to_string().into(),
+        global.prefix.to_string(),
+    )
+}
+
 /// How many nodes on this machine are dead (their process is gone, their resources are not).
 pub fn dead_nodes() -> Result<usize, IpcError> {
     set_log_level_from_env_or(LogLevel::Error);
