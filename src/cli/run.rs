@@ -6,7 +6,9 @@ use anyhow::{bail, Result};
 
 use super::runtime_args::RuntimeArgs;
 use hvs::config::Method;
+use hvs::io::mcap::FrameSelection;
 use hvs::io::report;
+use hvs::runtime::supervisor::Recordings;
 
 /// Launch and supervise plant, capture, the estimators and control as separate processes;
 /// record telemetry; stop after --duration-s or on SIGINT/SIGTERM.
@@ -25,6 +27,14 @@ pub struct Args {
     /// readings, actuator readbacks) and its commands and decisions into DIR (`hvs replay DIR`).
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
+    /// Record the camera's frames (with their poses), every decision, its latency stages, the
+    /// status each second and the faults into an MCAP file (default: run.mcap in the output
+    /// folder), written by a thread of the supervisor off the control loop's CPU.
+    #[arg(long, num_args = 0..=1, value_name = "FILE")]
+    pub mcap: Option<Option<PathBuf>>,
+    /// With --mcap: which frames to keep, `every`, `none` or every Nth (e.g. 10).
+    #[arg(long, default_value = "every", value_parser = FrameSelection::parse, requires = "mcap")]
+    pub mcap_frames: FrameSelection,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -34,19 +44,20 @@ pub fn run(args: Args) -> Result<()> {
         duration_s,
         out,
         record,
+        mcap,
+        mcap_frames,
     } = args;
     if !(duration_s.is_finite() && duration_s > 0.0) {
         bail!("--duration-s {duration_s}: must be a positive number of seconds");
     }
     let runtime = rt.load()?;
     let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/rt-{}", method.name())));
-    let r = hvs::runtime::supervisor::run_recording(
-        &runtime,
-        method,
-        duration_s,
-        &out,
-        record.as_deref(),
-    )?;
+    let recordings = Recordings {
+        record,
+        mcap: mcap.map(|file| (file.unwrap_or_else(|| out.join("run.mcap")), mcap_frames)),
+    };
+    let r =
+        hvs::runtime::supervisor::run_recording(&runtime, method, duration_s, &out, &recordings)?;
     println!(
         "hvs run ({}): {} decisions in {:.1} s, telemetry lost {}, estimator restarts {}, final |q - q*|_inf {:.4} mm: {}",
         r.method,

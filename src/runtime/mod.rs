@@ -14,6 +14,7 @@ pub mod fault_log;
 mod hang_watch;
 pub mod infer;
 pub mod instance_lock;
+pub mod mcap_tap;
 
 pub mod monitor;
 pub mod monitor_view;
@@ -56,6 +57,8 @@ pub enum RuntimeError {
     Camera(#[from] V4l2Error),
     #[error(transparent)]
     Report(#[from] ReportError),
+    #[error(transparent)]
+    Mcap(#[from] crate::io::mcap::McapError),
     #[error(transparent)]
     Line(#[from] crate::io::serial_line::LineError),
     #[error(transparent)]

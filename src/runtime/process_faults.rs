@@ -33,6 +33,28 @@ pub enum Action {
     },
 }
 
+impl Action {
+    /// What the action does, in words (a recording's fault channel).
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Kill { process, .. } => format!("fault plan: kill {process}"),
+            Self::Stop { process } => format!("fault plan: stop {process}"),
+            Self::Continue { process } => format!("fault plan: continue {process}"),
+            Self::StartLoad { cpus, for_ns } => format!(
+                "fault plan: CPU load on {cpus} CPU(s) for {} ms",
+                for_ns / 1_000_000
+            ),
+            Self::StopLoad => "fault plan: CPU load ends".into(),
+            Self::PauseRecorder { for_ns } => {
+                format!(
+                    "fault plan: the recorder pauses for {} ms",
+                    for_ns / 1_000_000
+                )
+            }
+        }
+    }
+}
+
 /// A start or an end of one fault.
 #[derive(Debug, Clone, PartialEq)]
 struct Event {

@@ -82,6 +82,9 @@ impl Journal {
 #[derive(Debug, Clone)]
 pub struct Recording {
     pub rows: Vec<DecisionRow>,
+    /// Each row's decision time and its frame's capture time (the decision's time when it
+    /// decided no frame), CLOCK_MONOTONIC ns: an MCAP recording's stamps.
+    pub stamps: Vec<(u64, u64)>,
     /// The first decision's time (CLOCK_MONOTONIC ns): the rows' `t_s` count from it.
     pub first_decision_ns: Option<u64>,
     /// The plant's newest rest pose (mm).
@@ -96,6 +99,7 @@ impl Recording {
     pub fn new(start_q_mm: [f64; 2]) -> Self {
         Self {
             rows: Vec::new(),
+            stamps: Vec::new(),
             first_decision_ns: None,
             plant_q_mm: start_q_mm,
             lost: 0,
@@ -133,6 +137,11 @@ impl Recording {
             }
         }
         self.rows.push(row);
+        let t_capture_ns = match m.t_capture_ns {
+            t if t > 0 && t <= m.t_ns => t,
+            _ => m.t_ns,
+        };
+        self.stamps.push((m.t_ns, t_capture_ns));
     }
 }
 

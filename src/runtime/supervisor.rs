@@ -9,6 +9,7 @@ use std::process::Child as Process;
 use std::time::Duration;
 
 use super::hang_watch::HangWatch;
+use super::mcap_tap::{McapTap, Note};
 use super::process_faults::{Action, ProcessFaults};
 use super::recorder::{self, Recorder, Recording};
 use super::restart::{Backoff, RestartPolicy, Verdict};
@@ -16,6 +17,7 @@ use super::rt;
 use super::status::StatusClock;
 use super::{RuntimeError, RuntimeSetup};
 use crate::config::{Actuator, Method};
+use crate::io::mcap::{DecisionStamps, FrameSelection};
 use crate::io::report::runtime::RunRecord;
 
 /// How long a child gets to stop on SIGTERM before it is killed.
@@ -401,18 +403,28 @@ pub fn run(
     duration_s: f64,
     out: &Path,
 ) -> Result<RunRecord, RuntimeError> {
-    run_recording(rt_cfg, method, duration_s, out, None)
+    run_recording(rt_cfg, method, duration_s, out, &Recordings::default())
 }
 
-/// [`run`], with the control process recording its task's inputs and outputs into
-/// `record/control-N` (`hvs run --record`, `hvs replay`).
+/// What a run records beyond its telemetry.
+#[derive(Debug, Clone, Default)]
+pub struct Recordings {
+    /// The control process records its task's inputs and outputs into `record/control-N`
+    /// (`hvs run --record`, `hvs replay`).
+    pub record: Option<PathBuf>,
+    /// An MCAP file of the run (`hvs run --mcap`) and the frames it keeps.
+    pub mcap: Option<(PathBuf, FrameSelection)>,
+}
+
+/// [`run`], with the recordings `recordings` asks for.
 pub fn run_recording(
     rt_cfg: &RuntimeSetup,
     method: Method,
     duration_s: f64,
     out: &Path,
-    record: Option<&Path>,
+    recordings: &Recordings,
 ) -> Result<RunRecord, RuntimeError> {
+    let record = recordings.record.as_deref();
     let exe = std::env::current_exe().map_err(|source| RuntimeError::Io {
         path: "/proc/self/exe".into(),
         op: "find this program",
@@ -427,8 +439,17 @@ pub fn run_recording(
     let (recorder, hang_watch) = open_services(rt_cfg, method)?;
     let mut journal = recorder::Journal::create(out)?;
     let timing_path = out.join("control-timing.json");
+    let tap = match &recordings.mcap {
+        Some((path, frames)) => Some(McapTap::start(
+            rt_cfg,
+            path,
+            *frames,
+            about(rt_cfg, method),
+        )?),
+        None => None,
+    };
     let mut tree = start_tree(rt_cfg, method, &exe, out, &timing_path, record)?;
-    let mut watch = Supervision::new(rt_cfg, hang_watch);
+    let mut watch = Supervision::new(rt_cfg, hang_watch, tap);
     let mut failure = None;
     while recorder.keep_running() && watch.elapsed_s() < duration_s {
         watch.step(&recorder, &mut journal, &mut tree.0)?;
@@ -440,7 +461,18 @@ pub fn run_recording(
     stop_load(&mut watch.load);
     stop_all(&mut tree.0);
     recorder.drain(&mut watch.rec)?;
-    let (rec, end) = watch.end(failure.as_ref());
+    let (rec, end, tap) = watch.end(failure.as_ref());
+    if let Some((tap, handed)) = tap {
+        // The last rows are final now: nothing comes after them.
+        hand_rows(&tap, &rec, rt_cfg.rt.target_q_mm, handed, rec.rows.len());
+        let r = tap.finish()?;
+        tracing::info!(
+            "run: MCAP recording: {} decisions, {} frames seen, {} missed",
+            r.decisions,
+            r.frames_seen,
+            r.frames_missed
+        );
+    }
     // A failed run still writes what it recorded, with the reason; then it fails.
     journal.append(&rec, None)?;
     let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
@@ -448,6 +480,33 @@ pub fn run_recording(
     match failure {
         Some(f) => Err(f),
         None => Ok(record),
+    }
+}
+
+/// The MCAP file's `hvs` metadata: what ran, towards what.
+fn about(rt_cfg: &RuntimeSetup, method: Method) -> std::collections::BTreeMap<String, String> {
+    let t = rt_cfg.rt.target_q_mm;
+    let s = rt_cfg.rt.plant.start_q_mm;
+    std::collections::BTreeMap::from([
+        ("config".to_string(), rt_cfg.file.display().to_string()),
+        ("instance".to_string(), rt_cfg.rt.instance.clone()),
+        ("method".to_string(), method.name().to_string()),
+        ("start_q_mm".to_string(), format!("{}, {}", s[0], s[1])),
+        ("target_q_mm".to_string(), format!("{}, {}", t[0], t[1])),
+        ("clock".to_string(), "CLOCK_MONOTONIC".to_string()),
+    ])
+}
+
+/// Hands rows `from..to` of `rec` to the MCAP recorder, each with its stamps.
+fn hand_rows(tap: &McapTap, rec: &Recording, target_q_mm: [f64; 2], from: usize, to: usize) {
+    for (row, (t_decision_ns, t_capture_ns)) in rec.rows[from..to].iter().zip(&rec.stamps[from..to])
+    {
+        let stamps = DecisionStamps {
+            t_decision_ns: *t_decision_ns,
+            t_capture_ns: *t_capture_ns,
+            target_q_mm,
+        };
+        tap.note(Note::Decision(Box::new(row.clone()), stamps));
     }
 }
 
@@ -517,10 +576,15 @@ struct Supervision {
     load: Option<Process>,
     paused_until_ns: u64,
     status: StatusClock,
+    /// The MCAP recorder, and how many rows it was handed.
+    tap: Option<(McapTap, usize)>,
+    /// Estimator restarts the recorder was told of.
+    restarts_noted: u64,
+    target_q_mm: [f64; 2],
 }
 
 impl Supervision {
-    fn new(rt_cfg: &RuntimeSetup, hang_watch: HangWatch) -> Self {
+    fn new(rt_cfg: &RuntimeSetup, hang_watch: HangWatch, tap: Option<McapTap>) -> Self {
         let t0_ns = rt::monotonic_ns();
         Self {
             t0_ns,
@@ -531,6 +595,9 @@ impl Supervision {
             load: None,
             paused_until_ns: 0,
             status: StatusClock::new(t0_ns, rt_cfg),
+            tap: tap.map(|t| (t, 0)),
+            restarts_noted: 0,
+            target_q_mm: rt_cfg.rt.target_q_mm,
         }
     }
 
@@ -547,7 +614,12 @@ impl Supervision {
         children: &mut [Child],
     ) -> Result<(), RuntimeError> {
         for action in self.faults.due(rt::monotonic_ns() - self.t0_ns) {
+            self.note_fault(action.describe());
             inject(action, children, &mut self.load, &mut self.paused_until_ns)?;
+        }
+        if self.restarts > self.restarts_noted {
+            self.restarts_noted = self.restarts;
+            self.note_fault(format!("estimator restarted ({} so far)", self.restarts));
         }
         if rt::monotonic_ns() < self.paused_until_ns {
             // A slow telemetry consumer (fault plan): the samples queue up meanwhile.
@@ -556,6 +628,12 @@ impl Supervision {
             recorder.wait()?;
             recorder.drain(&mut self.rec)?;
             journal.append(&self.rec, Some(rt::monotonic_ns()))?;
+            if let Some((tap, handed)) = self.tap.as_mut() {
+                // Every row but the newest is final (the next sample completes its predecessor).
+                let fin = self.rec.rows.len().saturating_sub(1).max(*handed);
+                hand_rows(tap, &self.rec, self.target_q_mm, *handed, fin);
+                *handed = fin;
+            }
         }
         let now = rt::monotonic_ns();
         let running = |name: &str| {
@@ -564,6 +642,7 @@ impl Supervision {
                 .map(|c| c.started_ns)
         };
         for hung in self.hang_watch.check(now, running)? {
+            self.note_fault(format!("{hung} hung: killed"));
             if let Some(c) = children.iter_mut().find(|c| c.name == hung) {
                 let _ = c.proc.kill();
                 let _ = c.proc.wait();
@@ -571,13 +650,28 @@ impl Supervision {
         }
         if self.status.due(now) {
             let counts = self.hang_watch.take_counts();
-            println!("{}", self.status.line(now, &self.rec, &counts));
+            let line = self.status.line(now, &self.rec, &counts);
+            println!("{line}");
+            if let Some((tap, _)) = &self.tap {
+                tap.note(Note::Status { t_ns: now, line });
+            }
         }
         Ok(())
     }
 
-    /// The recording and how the run ended.
-    fn end(self, failure: Option<&RuntimeError>) -> (Recording, recorder::RunEnd) {
+    /// Tells the MCAP recorder (if any) of a fault now.
+    fn note_fault(&self, what: String) {
+        if let Some((tap, _)) = &self.tap {
+            let t_ns = rt::monotonic_ns();
+            tap.note(Note::Fault { t_ns, what });
+        }
+    }
+
+    /// The recording, how the run ended, and the MCAP recorder with the rows it was handed.
+    fn end(
+        self,
+        failure: Option<&RuntimeError>,
+    ) -> (Recording, recorder::RunEnd, Option<(McapTap, usize)>) {
         let t0 = self.t0_ns;
         let end = recorder::RunEnd {
             process_faults: self.faults.injected,
@@ -589,6 +683,6 @@ impl Supervision {
             duration_s: (rt::monotonic_ns() - t0) as f64 * 1e-9,
             failure: failure.map(ToString::to_string),
         };
-        (self.rec, end)
+        (self.rec, end, self.tap)
     }
 }

@@ -81,21 +81,133 @@ fn the_periodic_runner_allocates_nothing() {
 
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing() {
-    control_cycles_allocate_nothing("test-alloc", false, false);
+    control_cycles_allocate_nothing("test-alloc", Extra::None);
 }
 
 /// The same while recording the task's inputs and outputs (`hvs run --record`): the loop only
 /// enqueues them; the record then replays to the same outputs.
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing_while_recording() {
-    control_cycles_allocate_nothing("test-alloc-rec", false, true);
+    control_cycles_allocate_nothing("test-alloc-rec", Extra::Record);
 }
 
 /// The same with `hvs monitor` attached to the loop's telemetry from another process: the loop
 /// still allocates nothing, and the monitor sees every decision.
 #[test]
 fn ten_thousand_control_cycles_allocate_nothing_with_a_monitor_attached() {
-    control_cycles_allocate_nothing("test-alloc-mon", true, false);
+    control_cycles_allocate_nothing("test-alloc-mon", Extra::Monitor);
+}
+
+/// The same with `hvs run --mcap`'s recorder taking the frames (published here each 33rd
+/// cycle) from shared memory and writing them, every decision and its latency into an MCAP
+/// file on its own thread: the loop allocates nothing, and the file holds every frame and
+/// every decision.
+#[test]
+fn ten_thousand_control_cycles_allocate_nothing_while_an_mcap_recording_is_written() {
+    control_cycles_allocate_nothing("test-alloc-mcap", Extra::Mcap);
+}
+
+/// What runs beside the loop.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Extra {
+    None,
+    /// The loop's own record (`hvs run --record`).
+    Record,
+    /// `hvs monitor` in another process.
+    Monitor,
+    /// The supervisor's MCAP recorder (`hvs run --mcap`).
+    Mcap,
+}
+
+/// The MCAP recorder of the test: frames published to it, decisions handed to it as the
+/// supervisor hands them.
+struct McapSide {
+    tap: hvs::runtime::mcap_tap::McapTap,
+    path: std::path::PathBuf,
+    frames: hvs::runtime::ports::Pub<hvs::runtime::ports::Frame>,
+    ready: hvs::runtime::ports::Notify,
+    rec: hvs::runtime::recorder::Recording,
+    handed: usize,
+    published: u64,
+}
+
+impl McapSide {
+    fn start(runtime: &RuntimeSetup, node: &hvs::runtime::ports::Instance) -> Self {
+        let path = std::env::temp_dir().join(format!("hvs-alloc-{}.mcap", std::process::id()));
+        let tap = hvs::runtime::mcap_tap::McapTap::start(
+            runtime,
+            &path,
+            hvs::io::mcap::FrameSelection::Every,
+            Default::default(),
+        )
+        .unwrap();
+        Self {
+            tap,
+            path,
+            frames: node.publisher(topic::FRAMES).unwrap(),
+            ready: node.notifier(topic::FRAMES).unwrap(),
+            rec: hvs::runtime::recorder::Recording::new([0.0; 2]),
+            handed: 0,
+            published: 0,
+        }
+    }
+
+    fn frame(&mut self, seq: u64, now: u64) {
+        let header = hvs::runtime::ports::FrameHeader {
+            epoch: 1,
+            seq,
+            t_capture_ns: now,
+            t_published_ns: now,
+            width_px: 224,
+            height_px: 224,
+            q_mm: [0.0; 2],
+        };
+        let sent = self.frames.publish_frame(header, |_, rgb| {
+            rgb[..224 * 224 * 3].fill(seq as u8);
+            Ok::<_, hvs::runtime::ports::IpcError>(true)
+        });
+        assert!(sent.unwrap().is_some());
+        self.ready.notify().unwrap();
+        self.published += 1;
+    }
+
+    /// Hands every row but the newest (or all, at the end) to the recorder.
+    fn hand(&mut self, all: bool) {
+        use hvs::runtime::mcap_tap::Note;
+        let end = if all {
+            self.rec.rows.len()
+        } else {
+            self.rec.rows.len().saturating_sub(1)
+        };
+        for k in self.handed..end {
+            let (t_decision_ns, t_capture_ns) = self.rec.stamps[k];
+            let stamps = hvs::io::mcap::DecisionStamps {
+                t_decision_ns,
+                t_capture_ns,
+                target_q_mm: [0.0; 2],
+            };
+            assert!(self
+                .tap
+                .note(Note::Decision(Box::new(self.rec.rows[k].clone()), stamps)));
+        }
+        self.handed = self.handed.max(end);
+    }
+
+    /// Finishes the file: the decisions and the frames it holds, and what the recorder saw.
+    fn finish(mut self) -> (u64, u64, hvs::runtime::mcap_tap::TapReport) {
+        self.hand(true);
+        let report = self.tap.finish().unwrap();
+        let bytes = std::fs::read(&self.path).unwrap();
+        let count = |topic: &str| {
+            mcap::MessageStream::new(&bytes)
+                .unwrap()
+                .filter(|m| m.as_ref().unwrap().channel.topic == topic)
+                .count() as u64
+        };
+        let counts = (count("/hvs/decision"), count("/camera/image"));
+        let _ = std::fs::remove_file(&self.path);
+        (counts.0, counts.1, report)
+    }
 }
 
 /// `hvs monitor` of `instance`, its stdout read line by line on a thread.
@@ -146,7 +258,8 @@ impl Monitor {
     }
 }
 
-fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) {
+fn control_cycles_allocate_nothing(tag: &str, extra: Extra) {
+    let record = extra == Extra::Record;
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("rt-config/rt.toml");
     let mut runtime = RuntimeSetup::load(&file).unwrap();
     runtime.rt.instance = format!("{tag}-{}", std::process::id());
@@ -158,12 +271,13 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) 
             .with_record(&record_dir, &runtime, hvs::config::Method::Hvs)
             .unwrap();
     }
-    let monitor = with_monitor.then(|| Monitor::attach(&runtime.rt.instance));
+    let monitor = (extra == Extra::Monitor).then(|| Monitor::attach(&runtime.rt.instance));
 
     let (node, _) = runtime.join().unwrap();
     let pub_i = node.publisher(topic::ESTIMATE_IBVS).unwrap();
     let pub_d = node.publisher(topic::ESTIMATE_DLBVS).unwrap();
     let sub_t = node.subscriber(topic::TELEMETRY).unwrap();
+    let mut mcap = (extra == Extra::Mcap).then(|| McapSide::start(&runtime, &node));
 
     let period_ns = 1_000_000u64;
     let mut now = hvs::runtime::rt::monotonic_ns();
@@ -194,6 +308,9 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) 
         // get only the non-preferred estimate (fallback at the deadline), some none (miss).
         if cycle % 33 == 0 {
             let seq = cycle / 33 + 1;
+            if let Some(m) = mcap.as_mut() {
+                m.frame(seq, now);
+            }
             let make = |method, sad| Estimate {
                 method,
                 epoch: 1,
@@ -233,6 +350,14 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) 
         while let Some(s) = sub_t.receive().unwrap() {
             decisions += 1;
             assert_eq!(s.payload().seq, decisions, "telemetry in order, none lost");
+            if let Some(m) = mcap.as_mut() {
+                m.rec.push(*s.payload());
+                m.hand(false);
+            }
+        }
+        if mcap.is_some() && cycle % 33 == 0 {
+            // Cycles come faster than the real 1 kHz here: the recorder wakes on each frame.
+            std::thread::sleep(std::time::Duration::from_millis(2));
         }
     }
     // The publisher thread forwards the last decisions a moment later.
@@ -241,6 +366,9 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) 
         while let Some(s) = sub_t.receive().unwrap() {
             decisions += 1;
             assert_eq!(s.payload().seq, decisions);
+            if let Some(m) = mcap.as_mut() {
+                m.rec.push(*s.payload());
+            }
         }
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
@@ -248,6 +376,18 @@ fn control_cycles_allocate_nothing(tag: &str, with_monitor: bool, record: bool) 
     assert!(decisions >= 300, "the loop decided {decisions} times");
     assert_eq!(lp.telemetry_dropped, 0);
     assert_eq!(counted, 0, "allocations inside 10,000 control cycles");
+    if let Some(m) = mcap {
+        let published = m.published;
+        let (recorded_decisions, recorded_frames, seen) = m.finish();
+        assert_eq!(recorded_decisions, decisions, "every decision in the file");
+        // A frame replaced by the next before the recorder woke is counted as missed.
+        assert_eq!(recorded_frames, seen.frames_seen);
+        assert_eq!(seen.frames_seen + seen.frames_missed, published);
+        assert!(
+            seen.frames_seen * 10 >= published * 9,
+            "{seen:?} of {published}"
+        );
+    }
     if record {
         drop(lp);
         let r = hvs::io::record_reader::load(&record_dir.join("control-1")).unwrap();

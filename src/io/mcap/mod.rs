@@ -9,10 +9,15 @@
 //!   with `t_decision_ns`, the decided frame's `t_capture_ns` and the target `q*`
 //!   (`q1_target_mm`, `q2_target_mm`) in the message beside the row.
 //!
-//! Every stamp is on the run's one clock (the lockstep's simulated time). Uncompressed (the
+//! `hvs run` adds JSON channels of its own ([`Recording::add_json_channel`], `channels`):
+//! `/hvs/latency`, `/hvs/status` and `/hvs/fault`.
+//!
+//! Every stamp is on the run's one clock (the lockstep's simulated time, `hvs run`'s
+//! CLOCK_MONOTONIC). Uncompressed (the
 //! crate's zstd and lz4 are C builds, left off), chunked, with the summary and indexes Foxglove
 //! seeks by.
 
+pub mod channels;
 mod protobuf;
 
 use std::collections::BTreeMap;
@@ -103,6 +108,10 @@ pub struct DecisionStamps {
     pub target_q_mm: [f64; 2],
 }
 
+/// A JSON channel added to a recording ([`Recording::add_json_channel`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct JsonChannel(usize);
+
 /// An MCAP file being written.
 pub struct Recording {
     writer: ::mcap::Writer<BufWriter<File>>,
@@ -112,10 +121,12 @@ pub struct Recording {
     frames: FrameSelection,
     camera: u16,
     decision: u16,
+    /// The last frame's number (the camera's count).
     frames_taken: u64,
-    /// Per channel: the next message's sequence number.
-    camera_seq: u32,
+    /// The decisions' next message's sequence number.
     decision_seq: u32,
+    /// The channels added after the camera's and the decisions': id and next sequence number.
+    json: Vec<(u16, u32)>,
     /// Reused message buffers.
     image: Vec<u8>,
     text: String,
@@ -194,14 +205,15 @@ impl Recording {
             camera,
             decision,
             frames_taken: 0,
-            camera_seq: 1,
             decision_seq: 1,
+            json: Vec::new(),
             image: Vec::new(),
             text: String::new(),
         })
     }
 
-    /// The camera took an RGB8 frame at `t_capture_ns`: written if the selection keeps it.
+    /// The camera took an RGB8 frame at `t_capture_ns` (the next of the run): written if the
+    /// selection keeps it.
     pub fn frame(
         &mut self,
         t_capture_ns: u64,
@@ -209,9 +221,22 @@ impl Recording {
         height_px: u32,
         rgb: &[u8],
     ) -> Result<(), McapError> {
-        let k = self.frames_taken;
-        self.frames_taken += 1;
-        if !self.frames.keeps(k) {
+        let seq = self.frames_taken + 1;
+        self.frame_numbered(seq, t_capture_ns, width_px, height_px, rgb)
+    }
+
+    /// The camera's frame `seq` (1-based, as the camera numbers them), taken at `t_capture_ns`:
+    /// written, with `seq` as its message's sequence number, if the selection keeps it.
+    pub fn frame_numbered(
+        &mut self,
+        seq: u64,
+        t_capture_ns: u64,
+        width_px: u32,
+        height_px: u32,
+        rgb: &[u8],
+    ) -> Result<(), McapError> {
+        self.frames_taken = seq;
+        if !self.frames.keeps(seq.saturating_sub(1)) {
             return Ok(());
         }
         protobuf::raw_image_rgb8(
@@ -222,7 +247,8 @@ impl Recording {
             rgb,
             &mut self.image,
         );
-        let channel = (self.camera, &mut self.camera_seq);
+        let mut sequence = u32::try_from(seq).unwrap_or(u32::MAX);
+        let channel = (self.camera, &mut sequence);
         write_message(
             &mut self.writer,
             &self.path,
@@ -265,6 +291,60 @@ impl Recording {
             self.text.as_bytes(),
             "decision",
         )
+    }
+
+    /// Adds a channel `topic` of JSON messages, `schema` (a JSON Schema) named `schema_name`.
+    pub fn add_json_channel(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema: &serde_json::Value,
+    ) -> Result<JsonChannel, McapError> {
+        let err = |what| {
+            let path = self.path.clone();
+            move |source| McapError::Write { path, what, source }
+        };
+        let text = schema.to_string();
+        let schema_id = (self.writer)
+            .add_schema(schema_name, "jsonschema", text.as_bytes())
+            .map_err(err("schema"))?;
+        let id = (self.writer)
+            .add_channel(schema_id, topic, "json", &BTreeMap::new())
+            .map_err(err("channel"))?;
+        self.json.push((id, 1));
+        Ok(JsonChannel(self.json.len() - 1))
+    }
+
+    /// One JSON message (`text`, an object as the channel's schema says) on `channel` at `t_ns`.
+    pub fn json(&mut self, channel: JsonChannel, t_ns: u64, text: &str) -> Result<(), McapError> {
+        let (id, seq) = &mut self.json[channel.0];
+        write_message(
+            &mut self.writer,
+            &self.path,
+            (*id, seq),
+            t_ns,
+            text.as_bytes(),
+            "message",
+        )
+    }
+
+    /// A metadata record `name` (e.g. what the recorder counted, at the end).
+    pub fn metadata(
+        &mut self,
+        name: &str,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<(), McapError> {
+        let record = ::mcap::records::Metadata {
+            name: name.into(),
+            metadata,
+        };
+        (self.writer)
+            .write_metadata(&record)
+            .map_err(|source| McapError::Write {
+                path: self.path.clone(),
+                what: "metadata",
+                source,
+            })
     }
 
     /// Writes the summary, the indexes and the footer.
