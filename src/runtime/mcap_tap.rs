@@ -171,7 +171,9 @@ fn record(
             let new = last.is_none_or(|(epoch, seq)| epoch != f.epoch || f.seq > seq);
             if new {
                 // A capture run numbers its frames from 1.
-                let before = last.filter(|(epoch, _)| *epoch == f.epoch).map_or(0, |l| l.1);
+                let before = last
+                    .filter(|(epoch, _)| *epoch == f.epoch)
+                    .map_or(0, |l| l.1);
                 report.frames_missed += f.seq.saturating_sub(before + 1);
                 last = Some((f.epoch, f.seq));
                 report.frames_seen += 1;

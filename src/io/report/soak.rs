@@ -95,8 +95,12 @@ pub fn growth(measure: String, series: &[u64], tolerance: impl Fn(u64) -> u64) -
     })
 }
 
+/// A measure of a process: its name, how it is read, its tolerance given the first half's
+/// maximum.
+type Measure = (&'static str, fn(&Usage) -> u64, Box<dyn Fn(u64) -> u64>);
+
 /// The three measures of a process, with the tolerance of each under `cfg`.
-fn measures(cfg: &SoakConfig) -> [(&'static str, fn(&Usage) -> u64, Box<dyn Fn(u64) -> u64>); 3] {
+fn measures(cfg: &SoakConfig) -> [Measure; 3] {
     let (fraction, kib) = (cfg.rss_tolerance_fraction, cfg.rss_tolerance_kib);
     let count = cfg.count_tolerance;
     [
