@@ -11,6 +11,7 @@ use std::sync::mpsc::{self, Receiver, SyncSender, TryRecvError};
 use std::time::Duration;
 
 use super::ports::{self, topic};
+use super::recorder::Recording as Rows;
 use super::{rt, RuntimeError, RuntimeSetup};
 use crate::core::telemetry::DecisionRow;
 use crate::io::mcap::channels::{self, LogLevel};
@@ -102,6 +103,37 @@ impl McapTap {
                 source: std::io::Error::other("panic"),
             })
         })
+    }
+}
+
+/// Hands a recording's rows to the recorder once they are final: every row but the newest
+/// while the run goes on (the next sample completes its predecessor's command -> actuator
+/// time), the rest at the end.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RowFeed {
+    handed: usize,
+}
+
+impl RowFeed {
+    /// Hands the rows of `rec` that are final (`all`: the run is over) and were not handed yet,
+    /// each with its stamps and the target; false when the recorder has stopped.
+    pub fn hand(&mut self, tap: &McapTap, rec: &Rows, target_q_mm: [f64; 2], all: bool) -> bool {
+        let end = match all {
+            true => rec.rows.len(),
+            false => rec.rows.len().saturating_sub(1),
+        };
+        let mut open = true;
+        for k in self.handed..end {
+            let (t_decision_ns, t_capture_ns) = rec.stamps[k];
+            let stamps = DecisionStamps {
+                t_decision_ns,
+                t_capture_ns,
+                target_q_mm,
+            };
+            open &= tap.note(Note::Decision(Box::new(rec.rows[k].clone()), stamps));
+        }
+        self.handed = self.handed.max(end);
+        open
     }
 }
 

@@ -205,7 +205,7 @@ impl RuntimeSetup {
 }
 
 /// Longest a waiting consumer sleeps on its wake-up event before it checks for a stop request.
-const WAKEUP_TIMEOUT: Duration = Duration::from_millis(50);
+pub const WAKEUP_TIMEOUT: Duration = Duration::from_millis(50);
 
 /// Logs how the scheduling set-up went: info when everything asked for was granted, a warning
 /// (once) when the process runs best-effort.

@@ -9,7 +9,7 @@ use std::process::Child as Process;
 use std::time::Duration;
 
 use super::hang_watch::HangWatch;
-use super::mcap_tap::{McapTap, Note};
+use super::mcap_tap::{McapTap, Note, RowFeed};
 use super::process_faults::{Action, ProcessFaults};
 use super::recorder::{self, Recorder, Recording};
 use super::restart::{Backoff, RestartPolicy, Verdict};
@@ -17,7 +17,7 @@ use super::rt;
 use super::status::StatusClock;
 use super::{RuntimeError, RuntimeSetup};
 use crate::config::{Actuator, Method};
-use crate::io::mcap::{DecisionStamps, FrameSelection};
+use crate::io::mcap::FrameSelection;
 use crate::io::report::runtime::RunRecord;
 
 /// How long a child gets to stop on SIGTERM before it is killed.
@@ -460,11 +460,18 @@ pub fn run_recording(
     }
     stop_load(&mut watch.load);
     stop_all(&mut tree.0);
+    // Children killed during the run (a fault plan's SIGKILL, a hung estimator) left their
+    // nodes' resources behind: the run removes them as it ends rather than the next one.
+    match super::ports::cleanup_dead_nodes() {
+        Ok(0) => {}
+        Ok(n) => tracing::info!("run: removed the resources of {n} dead node(s)"),
+        Err(e) => tracing::warn!("run: dead nodes not cleaned up: {e}"),
+    }
     recorder.drain(&mut watch.rec)?;
     let (rec, end, tap) = watch.end(failure.as_ref());
-    if let Some((tap, handed)) = tap {
+    if let Some((tap, mut feed)) = tap {
         // The last rows are final now: nothing comes after them.
-        hand_rows(&tap, &rec, rt_cfg.rt.target_q_mm, handed, rec.rows.len());
+        feed.hand(&tap, &rec, rt_cfg.rt.target_q_mm, true);
         let r = tap.finish()?;
         tracing::info!(
             "run: MCAP recording: {} decisions, {} frames seen, {} missed",
@@ -495,19 +502,6 @@ fn about(rt_cfg: &RuntimeSetup, method: Method) -> std::collections::BTreeMap<St
         ("target_q_mm".to_string(), format!("{}, {}", t[0], t[1])),
         ("clock".to_string(), "CLOCK_MONOTONIC".to_string()),
     ])
-}
-
-/// Hands rows `from..to` of `rec` to the MCAP recorder, each with its stamps.
-fn hand_rows(tap: &McapTap, rec: &Recording, target_q_mm: [f64; 2], from: usize, to: usize) {
-    for (row, (t_decision_ns, t_capture_ns)) in rec.rows[from..to].iter().zip(&rec.stamps[from..to])
-    {
-        let stamps = DecisionStamps {
-            t_decision_ns: *t_decision_ns,
-            t_capture_ns: *t_capture_ns,
-            target_q_mm,
-        };
-        tap.note(Note::Decision(Box::new(row.clone()), stamps));
-    }
 }
 
 /// Opens every service the supervisor uses before the first child starts: a stop request after
@@ -576,8 +570,8 @@ struct Supervision {
     load: Option<Process>,
     paused_until_ns: u64,
     status: StatusClock,
-    /// The MCAP recorder, and how many rows it was handed.
-    tap: Option<(McapTap, usize)>,
+    /// The MCAP recorder, and the rows it was handed.
+    tap: Option<(McapTap, RowFeed)>,
     /// Estimator restarts the recorder was told of.
     restarts_noted: u64,
     target_q_mm: [f64; 2],
@@ -595,7 +589,7 @@ impl Supervision {
             load: None,
             paused_until_ns: 0,
             status: StatusClock::new(t0_ns, rt_cfg),
-            tap: tap.map(|t| (t, 0)),
+            tap: tap.map(|t| (t, RowFeed::default())),
             restarts_noted: 0,
             target_q_mm: rt_cfg.rt.target_q_mm,
         }
@@ -628,11 +622,8 @@ impl Supervision {
             recorder.wait()?;
             recorder.drain(&mut self.rec)?;
             journal.append(&self.rec, Some(rt::monotonic_ns()))?;
-            if let Some((tap, handed)) = self.tap.as_mut() {
-                // Every row but the newest is final (the next sample completes its predecessor).
-                let fin = self.rec.rows.len().saturating_sub(1).max(*handed);
-                hand_rows(tap, &self.rec, self.target_q_mm, *handed, fin);
-                *handed = fin;
+            if let Some((tap, feed)) = self.tap.as_mut() {
+                feed.hand(tap, &self.rec, self.target_q_mm, false);
             }
         }
         let now = rt::monotonic_ns();
@@ -671,7 +662,7 @@ impl Supervision {
     fn end(
         self,
         failure: Option<&RuntimeError>,
-    ) -> (Recording, recorder::RunEnd, Option<(McapTap, usize)>) {
+    ) -> (Recording, recorder::RunEnd, Option<(McapTap, RowFeed)>) {
         let t0 = self.t0_ns;
         let end = recorder::RunEnd {
             process_faults: self.faults.injected,

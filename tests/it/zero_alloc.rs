@@ -127,7 +127,7 @@ struct McapSide {
     frames: hvs::runtime::ports::Pub<hvs::runtime::ports::Frame>,
     ready: hvs::runtime::ports::Notify,
     rec: hvs::runtime::recorder::Recording,
-    handed: usize,
+    feed: hvs::runtime::mcap_tap::RowFeed,
     published: u64,
 }
 
@@ -147,7 +147,7 @@ impl McapSide {
             frames: node.publisher(topic::FRAMES).unwrap(),
             ready: node.notifier(topic::FRAMES).unwrap(),
             rec: hvs::runtime::recorder::Recording::new([0.0; 2]),
-            handed: 0,
+            feed: Default::default(),
             published: 0,
         }
     }
@@ -171,26 +171,9 @@ impl McapSide {
         self.published += 1;
     }
 
-    /// Hands every row but the newest (or all, at the end) to the recorder.
+    /// Hands the final rows to the recorder (all of them at the end), as the supervisor does.
     fn hand(&mut self, all: bool) {
-        use hvs::runtime::mcap_tap::Note;
-        let end = if all {
-            self.rec.rows.len()
-        } else {
-            self.rec.rows.len().saturating_sub(1)
-        };
-        for k in self.handed..end {
-            let (t_decision_ns, t_capture_ns) = self.rec.stamps[k];
-            let stamps = hvs::io::mcap::DecisionStamps {
-                t_decision_ns,
-                t_capture_ns,
-                target_q_mm: [0.0; 2],
-            };
-            assert!(self
-                .tap
-                .note(Note::Decision(Box::new(self.rec.rows[k].clone()), stamps)));
-        }
-        self.handed = self.handed.max(end);
+        assert!(self.feed.hand(&self.tap, &self.rec, [0.0; 2], all));
     }
 
     /// Finishes the file: the decisions and the frames it holds, and what the recorder saw.

@@ -16,6 +16,7 @@ use hvs::runtime::{rt, RuntimeSetup};
 use serde_json::{json, Value};
 
 use super::cyclictest::{self, Wake};
+use super::mcap_load::McapLoad;
 use super::sampler::{
     cyclictest_aa, ensure_tools, secaligned_start_ns, AaRun, CtPlace, Cyclictest, Pairing, Sampled,
     CYCLICTEST_CHECK_AFTER, CYCLICTEST_LEAD_NS, HELPER_LIMIT_EXTRA_S, NS_PER_S,
@@ -54,6 +55,11 @@ pub struct Args {
     /// it is measured: the figures with and without it show whether an observer costs the loop.
     #[arg(long)]
     pub with_monitor: bool,
+    /// Write an MCAP recording while the loop is measured, as `hvs run --mcap` does (`hvs
+    /// capture` rendering frames at camera rate, the supervisor's recorder writing them and
+    /// every decision): the figures with and without it show whether recording costs the loop.
+    #[arg(long)]
+    pub with_mcap: bool,
 }
 
 /// What every phase of the bench shares: the runtime, the CPUs, the samplers' places.
@@ -81,6 +87,7 @@ struct Bench {
     /// rt.toml, for the monitor.
     config: PathBuf,
     with_monitor: bool,
+    with_mcap: bool,
 }
 
 impl Bench {
@@ -124,6 +131,7 @@ impl Bench {
             aligned,
             config: args.config.clone(),
             with_monitor: args.with_monitor,
+            with_mcap: args.with_mcap,
         })
     }
 
@@ -183,6 +191,10 @@ impl Bench {
             .with_monitor
             .then(|| self.start_monitor())
             .transpose()?;
+        let mcap_path = std::env::temp_dir().join(format!("{}.mcap", self.runtime.rt.instance));
+        let mcap = (self.with_mcap)
+            .then(|| McapLoad::start(&self.runtime, &self.config, &mcap_path))
+            .transpose()?;
         let run = measure_control_latency(
             &self.runtime,
             self.duration_s,
@@ -192,6 +204,7 @@ impl Bench {
         if let Some(m) = monitor {
             end_monitor(m)?;
         }
+        let mcap = mcap.map(McapLoad::finish).transpose()?;
         // Our loop's error first: it is the cause if both failed.
         let (run, ct) = (run?, ct?);
         let aa = match (self.aa_control && self.aligned, self.sched.phase_us) {
@@ -203,6 +216,7 @@ impl Bench {
             run,
             ct,
             aa,
+            mcap,
         })
     }
 
@@ -298,6 +312,7 @@ impl Bench {
             "ours": ours_json,
             "cyclictest": ct_json,
             "ratio_p99": o.latency.p99 / c.latency.p99,
+            "mcap_recording": m.mcap,
             // a: ours, b: cyclictest.
             "late_pairing": pairing,
             "aa_control": aa.as_ref().map(|(f, s, p)| json!({
@@ -327,6 +342,7 @@ impl Bench {
             "phase_us_after_cyclictest": if self.aligned { self.sched.phase_us } else { None },
             "cyclictest_priority": self.ct_prio,
             "with_monitor": self.with_monitor,
+            "with_mcap": self.with_mcap,
         })
     }
 }
@@ -337,6 +353,8 @@ struct Measured {
     run: LatencyRun,
     ct: cyclictest::Output,
     aa: Option<AaRun>,
+    /// What the MCAP recording beside the loop holds (`--with-mcap`).
+    mcap: Option<Value>,
 }
 
 fn print_phase(

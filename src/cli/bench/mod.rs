@@ -7,6 +7,7 @@ pub mod cyclictest;
 pub mod dlbvs;
 pub mod ipc;
 pub mod latency;
+mod mcap_load;
 mod sampler;
 pub mod servo;
 
