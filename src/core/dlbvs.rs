@@ -21,7 +21,7 @@ use tract_onnx::prelude::*;
 
 use crate::core::kinematics::TendonMm;
 
-mod preprocess;
+pub mod preprocess;
 
 pub use preprocess::{reference_into as preprocess_reference_into, Preprocess};
 

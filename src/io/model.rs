@@ -159,6 +159,13 @@ pub fn load_card(card_path: &Path) -> Result<ModelCard, ModelError> {
         }
         (w, h) = (w / factor, h / factor);
     }
+    let max = crate::core::dlbvs::preprocess::MAX_DOWNSAMPLE;
+    if card.downsample > max {
+        return Err(bad(format!(
+            "field `downsample` = {}: at most {max} (its box sums are 16-bit)",
+            card.downsample
+        )));
+    }
     if !(card.std.is_finite() && card.std > 0.0 && card.mean.is_finite()) {
         return Err(bad(format!(
             "fields `mean` = {}, `std` = {}: need finite values and std > 0",

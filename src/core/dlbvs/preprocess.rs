@@ -1,9 +1,10 @@
 //! DLBVS's pre-processing row by row of the output (module documentation of `core::dlbvs`):
-//! the `f` image rows of an output row are summed down their columns, the columns across each
-//! `f x f` box into the box's destination row, and each destination row normalised straight into
-//! its place in the network's input layout (CHW, or space-to-depth) with the reference's own
-//! expression, in the same order of operations: the tensor is the reference's to the last bit
-//! (tested against it), and each step is a loop over contiguous memory the compiler vectorises.
+//! the `f` image rows of an output row are summed down their columns, then, one run of the
+//! network's input layout (CHW, or space-to-depth) at a time, each `f x f` box's sum across
+//! its columns is looked up in a table of the normalised values and stored in its place. The table
+//! holds the reference's own expression for every possible box sum (`255 f^2 + 1` values), so
+//! the tensor is the reference's to the last bit (tested against it) with no floating-point
+//! work per pixel; the column pass is a loop over contiguous memory the compiler vectorises.
 
 use super::ModelSpec;
 
@@ -11,23 +12,30 @@ use super::ModelSpec;
 #[derive(Debug, Clone)]
 pub struct Preprocess {
     spec: ModelSpec,
-    /// `1 / (255 f^2)`, as the reference scales a box's sum.
-    scale: f32,
     /// Column sums of an output row's image rows (`columns[x * 3 + c]`).
-    columns: Vec<u32>,
-    /// An output row's box sums by destination row: `rows[(c s + rx) sw + cx]` is channel `c` of
-    /// box `cx s + rx` (`s` the space-to-depth factor, `sw` the cells per row).
-    rows: Vec<u32>,
+    columns: Vec<u16>,
+    /// The normalised value of every box sum: `table[sum]` is the reference's
+    /// `(sum * (1 / (255 f^2)) - mean) / std`.
+    table: Vec<f32>,
 }
 
+/// The largest box side whose sums fit the column buffer's `u16` (255 f^2 <= 65535).
+pub const MAX_DOWNSAMPLE: u32 = 16;
+
 impl Preprocess {
+    /// The pre-processing of `spec`'s images; `spec.downsample` is at most [`MAX_DOWNSAMPLE`]
+    /// (the model card refuses others).
     pub fn new(spec: &ModelSpec) -> Self {
         let f = spec.downsample as usize;
+        assert!(spec.downsample <= MAX_DOWNSAMPLE, "downsample {f}");
+        let scale = 1.0 / (255.0 * (f * f) as f32);
+        let table = (0..=255 * f * f)
+            .map(|sum| (sum as f32 * scale - spec.mean) / spec.std)
+            .collect();
         Self {
             spec: *spec,
-            scale: 1.0 / (255.0 * (f * f) as f32),
             columns: vec![0; 3 * spec.image_width_px as usize],
-            rows: vec![0; 3 * (spec.image_width_px / spec.downsample) as usize],
+            table,
         }
     }
 
@@ -58,38 +66,36 @@ impl Preprocess {
         let (sw, sh) = (ow / s, oh / s);
         let plane = sw * sh;
         let row_bytes = w * 3;
-        let (scale, mean, std) = (self.scale, spec.mean, spec.std);
+        let table = &self.table[..];
         let columns = &mut self.columns[..row_bytes];
-        let rows = &mut self.rows[..3 * ow];
         for oy in 0..oh {
             // Down the box's image rows.
-            columns.fill(0);
-            for row in rgb[oy * f * row_bytes..][..f * row_bytes].chunks_exact(row_bytes) {
-                for (col, &v) in columns.iter_mut().zip(row) {
-                    *col += u32::from(v);
-                }
+            let image_rows = &rgb[oy * f * row_bytes..][..f * row_bytes];
+            for (col, &v) in columns.iter_mut().zip(&image_rows[..row_bytes]) {
+                *col = u16::from(v);
             }
-            // Across each box, into its destination row.
-            for (ox, cols) in columns.chunks_exact(3 * f).enumerate() {
-                let (cx, rx) = (ox / s, ox % s);
-                let mut acc = [0u32; 3];
-                for px in cols.chunks_exact(3) {
-                    acc[0] += px[0];
-                    acc[1] += px[1];
-                    acc[2] += px[2];
-                }
-                for (c, sum) in acc.into_iter().enumerate() {
-                    rows[(c * s + rx) * sw + cx] = sum;
+            for row in image_rows[row_bytes..].chunks_exact(row_bytes) {
+                for (col, &v) in columns.iter_mut().zip(row) {
+                    *col += u16::from(v);
                 }
             }
             // Value (c, oy, ox) goes to channel c s^2 + (oy mod s) s + (ox mod s), cell
-            // (oy / s, ox / s): torch's pixel_unshuffle order.
+            // (oy / s, ox / s): torch's pixel_unshuffle order. So this row's boxes `cx s + rx`
+            // of channel `c` fill `sw` consecutive values of plane `(c s + ry) s + rx`, `cy`
+            // rows of cells in: each such run is written in one sweep along the columns.
             let (cy, ry) = (oy / s, oy % s);
-            for (k, sums) in rows.chunks_exact(sw).enumerate() {
-                let (c, rx) = (k / s, k % s);
-                let start = ((c * s + ry) * s + rx) * plane + cy * sw;
-                for (v, &sum) in out[start..][..sw].iter_mut().zip(sums) {
-                    *v = (sum as f32 * scale - mean) / std;
+            for c in 0..3 {
+                for rx in 0..s {
+                    let start = ((c * s + ry) * s + rx) * plane + cy * sw;
+                    let cells = columns.chunks_exact(3 * f * s);
+                    for (v, cell) in out[start..][..sw].iter_mut().zip(cells) {
+                        let px = &cell[rx * 3 * f..][..3 * f];
+                        let mut sum = 0usize;
+                        for dx in 0..f {
+                            sum += usize::from(px[dx * 3 + c]);
+                        }
+                        *v = table[sum];
+                    }
                 }
             }
         }
