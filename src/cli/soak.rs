@@ -17,7 +17,7 @@ use super::faults::rt_plan;
 use hvs::config::{PlanMode, RtPlanFile, SoakConfig};
 use hvs::io::procfs;
 use hvs::io::report::runtime::RunRecord;
-use hvs::io::report::soak::{self, AfterRun, ProcessSample, SoakRecord, SoakRun, SOAK_PROCESS};
+use hvs::io::report::soak::{self, AfterRun, SoakRecord, SoakRun, SOAK_PROCESS};
 
 #[derive(clap::Args, Debug)]
 pub struct Args {
@@ -55,7 +55,8 @@ pub fn run(args: Args) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     let t0 = Instant::now();
-    let sampler = Sampler::start(&cfg, t0)?;
+    let samples_path = args.out.join(soak::SAMPLES_FILE);
+    let sampler = Sampler::start(&cfg, t0, &samples_path)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed);
     let (mut runs, mut after) = (Vec::new(), Vec::new());
     while t0.elapsed().as_secs_f64() < args.duration_s {
@@ -98,7 +99,8 @@ pub fn run(args: Args) -> Result<()> {
             break;
         }
     }
-    let samples = sampler.stop();
+    sampler.stop()?;
+    let samples = soak::read_samples(&samples_path)?;
     let names = plans.iter().map(|(_, p)| p.name.clone()).collect();
     let record = SoakRecord::judged(
         args.seed,
@@ -188,46 +190,53 @@ fn after_run(k: usize, t0: Instant) -> Result<AfterRun> {
     })
 }
 
-/// The thread that measures the soak process and every `hvs` child of it each period.
+/// The thread that measures the soak process and every `hvs` child of it each period, each
+/// sample appended to `samples.csv` as taken: the soak keeps nothing of them in memory, so its
+/// own resident memory measures the supervisor's, not the soak's record.
 struct Sampler {
     run: Arc<AtomicUsize>,
     stop: Arc<AtomicBool>,
-    thread: std::thread::JoinHandle<Vec<ProcessSample>>,
+    thread: std::thread::JoinHandle<Result<()>>,
 }
 
 impl Sampler {
-    fn start(cfg: &SoakConfig, t0: Instant) -> Result<Self> {
+    fn start(cfg: &SoakConfig, t0: Instant, path: &Path) -> Result<Self> {
+        use std::io::Write;
         let exe = std::env::current_exe().context("finding this program")?;
         let period = Duration::from_secs_f64(cfg.sample_period_s);
         let run = Arc::new(AtomicUsize::new(0));
         let stop = Arc::new(AtomicBool::new(false));
         let (r, s) = (run.clone(), stop.clone());
+        let file = std::fs::File::create(path)
+            .with_context(|| format!("{}: cannot create", path.display()))?;
+        let path = path.to_path_buf();
         let thread = std::thread::Builder::new()
             .name("soak-sampler".into())
-            .spawn(move || {
-                let mut out = Vec::new();
+            .spawn(move || -> Result<()> {
+                let mut csv = std::io::BufWriter::new(file);
+                let mut line = String::new();
+                writeln!(csv, "{}", soak::SAMPLES_HEADER)?;
                 while !s.load(Ordering::Relaxed) {
                     let t_s = t0.elapsed().as_secs_f64();
                     let k = r.load(Ordering::Relaxed);
                     for (process, usage) in measure(&exe) {
-                        out.push(ProcessSample {
-                            t_s,
-                            run: k,
-                            process,
-                            usage,
-                        });
+                        line.clear();
+                        soak::sample_line(t_s, k, &process, &usage, &mut line);
+                        csv.write_all(line.as_bytes())?;
                     }
+                    csv.flush()
+                        .with_context(|| format!("{}: cannot write", path.display()))?;
                     std::thread::sleep(period);
                 }
-                out
+                Ok(())
             })
             .context("starting the sampler thread")?;
         Ok(Self { run, stop, thread })
     }
 
-    fn stop(self) -> Vec<ProcessSample> {
+    fn stop(self) -> Result<()> {
         self.stop.store(true, Ordering::Relaxed);
-        self.thread.join().unwrap_or_default()
+        (self.thread.join()).map_err(|_| anyhow::anyhow!("the sampler thread panicked"))?
     }
 }
 

@@ -22,6 +22,50 @@ use crate::io::procfs::Usage;
 
 /// The name the soak process itself is measured under.
 pub const SOAK_PROCESS: &str = "soak";
+/// The samples, one line each, in the soak's folder (written as they are taken).
+pub const SAMPLES_FILE: &str = "samples.csv";
+pub const SAMPLES_HEADER: &str = "t_s,run,process,rss_kib,fds,threads";
+
+/// One line of `samples.csv` (with its newline), appended to `line`.
+pub fn sample_line(t_s: f64, run: usize, process: &str, u: &Usage, line: &mut String) {
+    use std::fmt::Write as _;
+    let _ = writeln!(
+        line,
+        "{t_s:.3},{run},{process},{},{},{}",
+        u.rss_kib, u.fds, u.threads
+    );
+}
+
+/// Reads `samples.csv` back.
+pub fn read_samples(path: &Path) -> Result<Vec<ProcessSample>, ReportError> {
+    let text = std::fs::read_to_string(path).map_err(super::io_err(path))?;
+    let bad = |line: usize, why: &str| ReportError::Io {
+        path: path.to_path_buf(),
+        source: std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("line {line}: {why}"),
+        ),
+    };
+    let mut out = Vec::new();
+    for (k, line) in text.lines().enumerate().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let [t_s, run, process, rss_kib, fds, threads] = f[..] else {
+            return Err(bad(k + 1, "expected 6 fields"));
+        };
+        let n = |v: &str| v.parse::<u64>().map_err(|_| bad(k + 1, "not a count"));
+        out.push(ProcessSample {
+            t_s: t_s.parse().map_err(|_| bad(k + 1, "t_s is not a number"))?,
+            run: run.parse().map_err(|_| bad(k + 1, "run is not a count"))?,
+            process: process.to_string(),
+            usage: Usage {
+                rss_kib: n(rss_kib)?,
+                fds: n(fds)?,
+                threads: n(threads)?,
+            },
+        });
+    }
+    Ok(out)
+}
 
 /// One process measured while run `run` went on.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -447,6 +491,32 @@ mod tests {
             lost: 0,
             reconciled: true,
         }
+    }
+
+    #[test]
+    fn samples_read_back_as_written() {
+        let dir = std::env::temp_dir().join(format!("hvs-soak-samples-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(SAMPLES_FILE);
+        let u = Usage {
+            rss_kib: 31_000,
+            fds: 46,
+            threads: 1,
+        };
+        let mut text = format!("{SAMPLES_HEADER}\n");
+        sample_line(1.5, 3, "infer-dlbvs", &u, &mut text);
+        std::fs::write(&path, &text).unwrap();
+        let back = read_samples(&path).unwrap();
+        assert_eq!(back.len(), 1);
+        assert_eq!(
+            (back[0].t_s, back[0].run, back[0].process.as_str()),
+            (1.5, 3, "infer-dlbvs")
+        );
+        assert_eq!(back[0].usage, u);
+        std::fs::write(&path, format!("{SAMPLES_HEADER}\n1,2,x,3\n")).unwrap();
+        let e = read_samples(&path).unwrap_err().to_string();
+        assert!(e.contains("samples.csv"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
