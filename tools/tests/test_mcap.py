@@ -77,6 +77,18 @@ def raw_image_class(schema):
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
 
 
+def assert_row_equal(decision: dict, row: dict, k: int) -> None:
+    """A decision message carries telemetry.csv's row `k` (NaN as null, numbers exactly)."""
+    for name, text in row.items():
+        got = decision[name]
+        if text == "NaN":
+            assert got is None, (k, name)
+        elif isinstance(got, str):
+            assert got == text, (k, name)
+        else:
+            assert got == float(text) and not math.isnan(got), (k, name, got, text)
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("mcap")
@@ -135,14 +147,7 @@ def test_decision_rows_equal_telemetry_csv_row_for_row(run):
         rows = list(csv.DictReader(f))
     assert len(decisions) == len(rows) == ITERATIONS
     for k, (d, row) in enumerate(zip(decisions, rows)):
-        for name, text in row.items():
-            got = d[name]
-            if text == "NaN":
-                assert got is None, (k, name)
-            elif isinstance(got, str):
-                assert got == text, (k, name)
-            else:
-                assert got == float(text) and not math.isnan(got), (k, name, got, text)
+        assert_row_equal(d, row, k)
         # The stamps: the decided frame's capture time is the row's t_s, decided at or after it.
         assert d["t_capture_ns"] == round(float(row["t_s"]) * 1e9), k
         assert d["t_decision_ns"] >= d["t_capture_ns"], k

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 
 import pytest
 from PIL import Image
 
-from test_mcap import HVS, hvs, raw_image_class, read
+from test_mcap import assert_row_equal, hvs, raw_image_class, read
 
 DURATION_S = 15
 TOPICS = {
@@ -64,14 +63,7 @@ def test_decision_rows_equal_telemetry_csv_row_for_row(run):
     assert len(decisions) == len(rows) == int(metadata["hvs-end"]["decisions"]) > 20 * DURATION_S
     first = decisions[0]["t_decision_ns"]
     for k, (d, row) in enumerate(zip(decisions, rows)):
-        for name, text in row.items():
-            got = d[name]
-            if text == "NaN":
-                assert got is None, (k, name)
-            elif isinstance(got, str):
-                assert got == text, (k, name)
-            else:
-                assert got == float(text) and not math.isnan(got), (k, name, got, text)
+        assert_row_equal(d, row, k)
         # On one clock: t_s counts from the first decision; the frame was taken before.
         assert abs((d["t_decision_ns"] - first) * 1e-9 - float(row["t_s"])) < 1e-6, k
         assert d["t_capture_ns"] <= d["t_decision_ns"], k

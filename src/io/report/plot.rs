@@ -183,7 +183,8 @@ pub struct PlotRun {
     pub rows: Vec<PlotRow>,
 }
 
-const PALETTE: [RGBColor; 8] = [
+/// The figures' series colours, in order.
+pub(super) const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),

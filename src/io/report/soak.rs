@@ -15,7 +15,7 @@ use std::path::Path;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::plot::{draw_png, ensure_font, Canvas, PlotCause, FONT_PATHS};
+use super::plot::{draw_png, ensure_font, Canvas, PlotCause, FONT_PATHS, PALETTE};
 use super::{write_atomic, write_json, ReportError};
 use crate::config::SoakConfig;
 use crate::io::procfs::Usage;
@@ -358,17 +358,6 @@ fn row(s: &mut String, label: &str, g: &Growth) {
     );
 }
 
-const COLORS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
-];
-
 /// One panel's points by series name, over minutes.
 type Panel = BTreeMap<String, Vec<(f64, f64)>>;
 
@@ -434,7 +423,7 @@ fn draw_panel(area: &Canvas<'_>, title: &str, t_max: f64, panel: &Panel) -> Resu
         .draw()
         .map_err(boxed)?;
     for (k, (name, points)) in panel.iter().enumerate() {
-        let color = COLORS[k % COLORS.len()];
+        let color = PALETTE[k % PALETTE.len()];
         chart
             .draw_series(points.iter().map(|p| Circle::new(*p, 2, color.filled())))
             .map_err(boxed)?
