@@ -469,24 +469,28 @@ pub fn run_recording(
     }
     recorder.drain(&mut watch.rec)?;
     let (rec, end, tap) = watch.end(failure.as_ref());
-    if let Some((tap, mut feed)) = tap {
+    // A recording that cannot be finished (a full disk) does not keep the run's own files from
+    // being written; the run then fails with its error.
+    let mcap = tap.map(|(tap, mut feed)| {
         // The last rows are final now: nothing comes after them.
         feed.hand(&tap, &rec, rt_cfg.rt.target_q_mm, true);
-        let r = tap.finish()?;
-        tracing::info!(
-            "run: MCAP recording: {} decisions, {} frames seen, {} missed",
-            r.decisions,
-            r.frames_seen,
-            r.frames_missed
-        );
-    }
+        tap.finish().map(|r| {
+            tracing::info!(
+                "run: MCAP recording: {} decisions, {} frames seen, {} missed",
+                r.decisions,
+                r.frames_seen,
+                r.frames_missed
+            );
+        })
+    });
     // A failed run still writes what it recorded, with the reason; then it fails.
     journal.append(&rec, None)?;
     let record = recorder::finish(rt_cfg, method, &rec, end, &timing_path, out)?;
     journal.remove();
-    match failure {
-        Some(f) => Err(f),
-        None => Ok(record),
+    match (failure, mcap) {
+        (Some(f), _) => Err(f),
+        (None, Some(Err(e))) => Err(e),
+        (None, _) => Ok(record),
     }
 }
 
