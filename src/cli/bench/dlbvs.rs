@@ -173,25 +173,13 @@ fn preprocessing_us(spec: &ModelSpec, rgb: &[u8], runs: usize) -> Result<(Vec<f6
     let mut pre = Preprocess::new(spec);
     let len = spec.input_shape().iter().product::<usize>() / 2;
     let (mut a, mut b) = (vec![0f32; len], vec![0f32; len]);
-    let (mut one, mut reference) = (Vec::with_capacity(runs), Vec::with_capacity(runs));
-    let time = |f: &mut dyn FnMut()| {
-        let t = std::time::Instant::now();
-        f();
-        t.elapsed().as_secs_f64() * 1e6
-    };
-    for k in 0..runs {
-        let mut new = || pre.run(std::hint::black_box(rgb), &mut a);
-        let mut old = || preprocess_reference_into(std::hint::black_box(rgb), spec, &mut b);
-        if k % 2 == 0 {
-            one.push(time(&mut new));
-            reference.push(time(&mut old));
-        } else {
-            reference.push(time(&mut old));
-            one.push(time(&mut new));
-        }
-    }
+    let times = super::interleaved_us(
+        runs,
+        || pre.run(std::hint::black_box(rgb), &mut a),
+        || preprocess_reference_into(std::hint::black_box(rgb), spec, &mut b),
+    );
     if a.iter().zip(&b).any(|(x, y)| x.to_bits() != y.to_bits()) {
         bail!("the one-pass pre-processing differs from the reference");
     }
-    Ok((sorted(one), sorted(reference)))
+    Ok(times)
 }

@@ -53,10 +53,12 @@ use std::path::PathBuf;
 mod convert;
 #[cfg(feature = "v4l2")]
 mod device;
+mod mjpeg;
 
 pub use convert::{rgb24_to_rgb_into, yuyv_to_rgb_into};
 #[cfg(feature = "v4l2")]
 pub use device::{CameraFormat, CapturedFrame, V4l2Camera};
+pub use mjpeg::{decode_scale, mjpeg_to_rgb_into, MjpegError};
 
 /// A V4L2 pixel format code (`v4l2_fourcc(a, b, c, d)` = `a | b << 8 | c << 16 | d << 24`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
