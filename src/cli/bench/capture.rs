@@ -1,5 +1,5 @@
 //! `hvs bench capture`: an MJPEG camera frame to the controller's image
-//! (`hvs::io::v4l2::mjpeg_to_rgb_into`): decoded at JPEG's DCT-domain scale, then cropped and
+//! (`hvs::io::v4l2::MjpegDecoder`): decoded at JPEG's DCT-domain scale, then cropped and
 //! resampled, against the same frame decoded at full size and resampled, in the same run. The
 //! frame is a lab's own (`--jpeg FILE`) or a chessboard view rendered through the 110° lens at
 //! its 2048 x 1536 sensor, with sensor noise, encoded at `--quality`.
@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use hvs::io::report::percentile;
-use hvs::io::v4l2::mjpeg_to_rgb_into;
+use hvs::io::v4l2::MjpegDecoder;
 use rand::SeedableRng;
 
 #[derive(clap::Args, Debug)]
@@ -44,19 +44,21 @@ pub fn run(args: Args) -> Result<()> {
         Some(file) => {
             let bytes =
                 std::fs::read(file).with_context(|| format!("{}: cannot read", file.display()))?;
-            let mut d = jpeg_decoder::Decoder::new(&bytes[..]);
-            d.read_info()
+            let header = turbojpeg::read_header(&bytes)
                 .with_context(|| format!("{}: not a JPEG", file.display()))?;
-            let info = d.info().context("no JPEG header")?;
-            let src = (u32::from(info.width), u32::from(info.height));
+            let side = |v: usize| u32::try_from(v).context("a side over 4 billion px");
+            let src = (side(header.width)?, side(header.height)?);
             (bytes, src, file.display().to_string())
         }
         None => rendered_frame(&args)?,
     };
     let mut scaled = vec![0u8; dst.0 as usize * dst.1 as usize * 3];
     let mut full = scaled.clone();
-    let at = mjpeg_to_rgb_into(&jpeg, src, &mut scaled, dst, false)?;
-    mjpeg_to_rgb_into(&jpeg, src, &mut full, dst, true)?;
+    let mut scaled_decoder = MjpegDecoder::new(src, dst, false)?;
+    let mut full_decoder = MjpegDecoder::new(src, dst, true)?;
+    let at = scaled_decoder.decoded_size();
+    scaled_decoder.decode_into(&jpeg, &mut scaled)?;
+    full_decoder.decode_into(&jpeg, &mut full)?;
     let diff: Vec<u32> = (scaled.iter().zip(&full))
         .map(|(a, b)| u32::from(a.abs_diff(*b)))
         .collect();
@@ -74,11 +76,11 @@ pub fn run(args: Args) -> Result<()> {
     let (t_scaled, t_full) = super::interleaved_us(
         args.runs,
         || {
-            let r = mjpeg_to_rgb_into(std::hint::black_box(&jpeg), src, &mut scaled, dst, false);
+            let r = scaled_decoder.decode_into(std::hint::black_box(&jpeg), &mut scaled);
             assert!(r.is_ok(), "the frame decoded once");
         },
         || {
-            let r = mjpeg_to_rgb_into(std::hint::black_box(&jpeg), src, &mut full, dst, true);
+            let r = full_decoder.decode_into(std::hint::black_box(&jpeg), &mut full);
             assert!(r.is_ok(), "the frame decoded once");
         },
     );

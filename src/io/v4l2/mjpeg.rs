@@ -1,19 +1,18 @@
 //! MJPEG frames (what USB cameras send at full resolution and frame rate) into the controller's
-//! RGB8 image: the JPEG is decoded at the smallest of JPEG's DCT-domain scales (1, 1/2, 1/4,
-//! 1/8 of full size, `jpeg-decoder`'s IDCT scaling, as libjpeg-turbo's `scale_num/denom`) that
-//! still gives the crop at least the destination's pixels, then centre-cropped and resampled as
-//! the other formats are ([`rgb24_to_rgb_into`]). A 2048 x 1536 frame for a 224 x 224 image
-//! decodes at 1/4 (512 x 384): a sixteenth of the full decode's pixels. Anything the decoder
-//! refuses (truncated data, a bad marker, an unsupported process or pixel format) is an error
-//! naming what it was, and a panic inside the decoder is caught and refused the same way: a
-//! bad frame is skipped and counted, never the end of the capture process. What it cannot
-//! catch: bits flipped inside the entropy-coded data mostly decode to a garbled frame of the
-//! right size (JPEG carries no checksum); only a check on the estimate can catch those.
+//! RGB8 image: the JPEG is decoded by libjpeg-turbo (TurboJPEG 2.1, the `turbojpeg` crate over
+//! Debian's `libturbojpeg0-dev`) at the smallest of JPEG's DCT-domain scales (1, 1/2, 1/4, 1/8
+//! of full size: TurboJPEG's scaled decompression) that still gives the crop at least the
+//! destination's pixels, into a buffer allocated once, then centre-cropped and resampled as the
+//! other formats are ([`rgb24_to_rgb_into`]). A 2048 x 1536 frame for a 224 x 224 image decodes
+//! at 1/4 (512 x 384): a sixteenth of the full decode's pixels. Anything the decoder refuses
+//! (truncated data, a bad marker, entropy-coded data that does not add up, another size than
+//! the stream's) is an error naming what it was: a bad frame is skipped and counted, never the
+//! end of the capture process. What it cannot catch: a corruption that still decodes into
+//! valid codes of the right count (JPEG carries no checksum; none of the test's 33 bit flips
+//! did), which only a check on the estimate can catch.
 //!
 //! Not yet used by the V4L2 device (it negotiates YUYV or RGB24): the conversion and its
 //! figures (`hvs bench capture`) come first.
-
-use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use super::{rgb24_to_rgb_into, V4l2Error};
 
@@ -24,19 +23,20 @@ pub enum MjpegError {
     Decode {
         bytes: usize,
         #[source]
-        source: jpeg_decoder::Error,
+        source: turbojpeg::Error,
     },
-    #[error("MJPEG frame ({bytes} bytes): the decoder panicked on it (refused)")]
-    DecoderPanicked { bytes: usize },
     #[error("MJPEG frame is {got_w} x {got_h} px, the camera streams {want_w} x {want_h}")]
     Size {
-        got_w: u32,
-        got_h: u32,
+        got_w: usize,
+        got_h: usize,
         want_w: u32,
         want_h: u32,
     },
-    #[error("MJPEG frame has pixel format {format:?}: only 8-bit RGB (YCbCr) is read")]
-    PixelFormat { format: jpeg_decoder::PixelFormat },
+    #[error("the MJPEG decoder cannot start")]
+    Start {
+        #[source]
+        source: turbojpeg::Error,
+    },
     #[error(transparent)]
     Convert(#[from] V4l2Error),
 }
@@ -45,82 +45,89 @@ pub enum MjpegError {
 /// reduction `1/n` (n = 1, 2, 4, 8) whose centre crop to the destination's aspect ratio still
 /// has at least the destination's pixels on both axes.
 pub fn decode_scale(src_w: u32, src_h: u32, dst_w: u32, dst_h: u32) -> u32 {
+    let (sw, sh, dw, dh) = (
+        u64::from(src_w),
+        u64::from(src_h),
+        u64::from(dst_w),
+        u64::from(dst_h),
+    );
     // The crop of the full frame, as the resample takes it.
-    let (crop_w, crop_h) =
-        if u64::from(src_w) * u64::from(dst_h) > u64::from(src_h) * u64::from(dst_w) {
-            (
-                (u64::from(src_h) * u64::from(dst_w) / u64::from(dst_h)) as u32,
-                src_h,
-            )
-        } else {
-            (
-                src_w,
-                (u64::from(src_w) * u64::from(dst_h) / u64::from(dst_w)) as u32,
-            )
-        };
+    let (crop_w, crop_h) = if sw * dh > sh * dw {
+        (sh * dw / dh, sh)
+    } else {
+        (sw, sw * dh / dw)
+    };
     [8, 4, 2]
         .into_iter()
-        .find(|n| crop_w / n >= dst_w && crop_h / n >= dst_h)
-        .unwrap_or(1)
+        .find(|n| crop_w / n >= dw && crop_h / n >= dh)
+        .map_or(1, |n| n as u32)
 }
 
-/// Decodes one MJPEG frame of a camera streaming `src_w x src_h` into `dst` (`dst_w x dst_h`
-/// RGB8) at [`decode_scale`]; `full_size` decodes at full size instead (the baseline of
-/// `hvs bench capture`). Returns the size it decoded at.
-pub fn mjpeg_to_rgb_into(
-    jpeg: &[u8],
-    (src_w, src_h): (u32, u32),
-    dst: &mut [u8],
-    (dst_w, dst_h): (u32, u32),
-    full_size: bool,
-) -> Result<(u32, u32), MjpegError> {
-    let bytes = jpeg.len();
-    let n = if full_size {
-        1
-    } else {
-        decode_scale(src_w, src_h, dst_w, dst_h)
-    };
-    let decoded = catch_unwind(AssertUnwindSafe(|| decode(jpeg, (src_w, src_h), n)))
-        .map_err(|_| MjpegError::DecoderPanicked { bytes })??;
-    let (w, h, rgb) = decoded;
-    rgb24_to_rgb_into(&rgb, w, h, dst, dst_w, dst_h)?;
-    Ok((w, h))
+/// The MJPEG decoder of one camera stream (`src_w x src_h`) for a `dst_w x dst_h` image: its
+/// TurboJPEG handle and the decoded frame's buffer, both made once.
+pub struct MjpegDecoder {
+    turbo: turbojpeg::Decompressor,
+    src: (u32, u32),
+    dst: (u32, u32),
+    /// The scaled decode's size and pixels.
+    scaled: (u32, u32),
+    rgb: Vec<u8>,
 }
 
-/// The frame decoded at `1/n`: its size and RGB8 pixels.
-fn decode(
-    jpeg: &[u8],
-    (src_w, src_h): (u32, u32),
-    n: u32,
-) -> Result<(u32, u32, Vec<u8>), MjpegError> {
-    let bytes = jpeg.len();
-    let err = |source| MjpegError::Decode { bytes, source };
-    let mut decoder = jpeg_decoder::Decoder::new(jpeg);
-    decoder.read_info().map_err(err)?;
-    let info = decoder.info().ok_or(MjpegError::Size {
-        got_w: 0,
-        got_h: 0,
-        want_w: src_w,
-        want_h: src_h,
-    })?;
-    if (u32::from(info.width), u32::from(info.height)) != (src_w, src_h) {
-        return Err(MjpegError::Size {
-            got_w: info.width.into(),
-            got_h: info.height.into(),
-            want_w: src_w,
-            want_h: src_h,
-        });
+impl MjpegDecoder {
+    /// A decoder at [`decode_scale`]; `full_size` decodes at full size instead (the baseline
+    /// of `hvs bench capture`).
+    pub fn new(src: (u32, u32), dst: (u32, u32), full_size: bool) -> Result<Self, MjpegError> {
+        let n = if full_size {
+            1
+        } else {
+            decode_scale(src.0, src.1, dst.0, dst.1)
+        };
+        let scaled = (src.0.div_ceil(n), src.1.div_ceil(n));
+        let turbo =
+            turbojpeg::Decompressor::new().map_err(|source| MjpegError::Start { source })?;
+        Ok(Self {
+            turbo,
+            src,
+            dst,
+            scaled,
+            rgb: vec![0; scaled.0 as usize * scaled.1 as usize * 3],
+        })
     }
-    if info.pixel_format != jpeg_decoder::PixelFormat::RGB24 {
-        return Err(MjpegError::PixelFormat {
-            format: info.pixel_format,
-        });
+
+    /// The size frames are decoded at.
+    pub fn decoded_size(&self) -> (u32, u32) {
+        self.scaled
     }
-    // The decoder takes the smallest scale that is at least the size asked for.
-    let want = |side: u32| u16::try_from(side.div_ceil(n)).unwrap_or(u16::MAX);
-    let (w, h) = decoder.scale(want(src_w), want(src_h)).map_err(err)?;
-    let rgb = decoder.decode().map_err(err)?;
-    Ok((u32::from(w), u32::from(h), rgb))
+
+    /// Decodes one MJPEG frame into `dst` (`dst_w x dst_h` RGB8).
+    pub fn decode_into(&mut self, jpeg: &[u8], dst: &mut [u8]) -> Result<(), MjpegError> {
+        let bytes = jpeg.len();
+        let err = |source| MjpegError::Decode { bytes, source };
+        let header = self.turbo.read_header(jpeg).map_err(err)?;
+        let (want_w, want_h) = self.src;
+        if (header.width, header.height) != (want_w as usize, want_h as usize) {
+            return Err(MjpegError::Size {
+                got_w: header.width,
+                got_h: header.height,
+                want_w,
+                want_h,
+            });
+        }
+        let (w, h) = (self.scaled.0 as usize, self.scaled.1 as usize);
+        let image = turbojpeg::Image {
+            pixels: &mut self.rgb[..],
+            width: w,
+            pitch: 3 * w,
+            height: h,
+            format: turbojpeg::PixelFormat::RGB,
+        };
+        // TurboJPEG picks the largest scale that fits the size asked for: exactly 1/n here.
+        self.turbo.decompress(jpeg, image).map_err(err)?;
+        let (dw, dh) = self.dst;
+        rgb24_to_rgb_into(&self.rgb, self.scaled.0, self.scaled.1, dst, dw, dh)?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -157,10 +164,12 @@ mod tests {
     fn a_scaled_decode_is_within_a_few_levels_of_the_full_sized_one() {
         let (jpeg, _) = frame_jpeg(2048, 1536, 85);
         let (mut scaled, mut full) = (vec![0u8; 224 * 224 * 3], vec![0u8; 224 * 224 * 3]);
-        let at = mjpeg_to_rgb_into(&jpeg, (2048, 1536), &mut scaled, (224, 224), false).unwrap();
-        assert_eq!(at, (512, 384));
-        let at = mjpeg_to_rgb_into(&jpeg, (2048, 1536), &mut full, (224, 224), true).unwrap();
-        assert_eq!(at, (2048, 1536));
+        let mut dec = MjpegDecoder::new((2048, 1536), (224, 224), false).unwrap();
+        assert_eq!(dec.decoded_size(), (512, 384));
+        dec.decode_into(&jpeg, &mut scaled).unwrap();
+        let mut dec = MjpegDecoder::new((2048, 1536), (224, 224), true).unwrap();
+        assert_eq!(dec.decoded_size(), (2048, 1536));
+        dec.decode_into(&jpeg, &mut full).unwrap();
         let diff: Vec<i32> = (scaled.iter().zip(&full))
             .map(|(a, b)| (i32::from(*a) - i32::from(*b)).abs())
             .collect();
@@ -179,16 +188,18 @@ mod tests {
     fn a_frame_of_another_size_is_refused() {
         let (jpeg, _) = frame_jpeg(320, 240, 85);
         let mut dst = vec![0u8; 224 * 224 * 3];
-        let e = mjpeg_to_rgb_into(&jpeg, (640, 480), &mut dst, (224, 224), false).unwrap_err();
+        let mut dec = MjpegDecoder::new((640, 480), (224, 224), false).unwrap();
+        let e = dec.decode_into(&jpeg, &mut dst).unwrap_err();
         assert!(matches!(e, MjpegError::Size { got_w: 320, .. }), "{e}");
     }
 
     #[test]
-    fn truncated_frames_and_broken_markers_are_refused_and_none_panics() {
+    fn a_hundred_corrupted_frames_are_all_refused() {
         use rand::{Rng, SeedableRng};
         let (jpeg, _) = frame_jpeg(640, 480, 85);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(32);
         let mut dst = vec![0u8; 224 * 224 * 3];
+        let mut dec = MjpegDecoder::new((640, 480), (224, 224), false).unwrap();
         let mut outcomes = std::collections::BTreeMap::<&str, (u32, u32)>::new();
         for k in 0..100 {
             let mut bad = jpeg.clone();
@@ -214,22 +225,16 @@ mod tests {
                     "wrong marker"
                 }
             };
-            let refused = mjpeg_to_rgb_into(&bad, (640, 480), &mut dst, (224, 224), false).is_err();
+            let refused = dec.decode_into(&bad, &mut dst).is_err();
             let e = outcomes.entry(kind).or_default();
             e.0 += u32::from(refused);
             e.1 += 1;
         }
-        // Truncation and broken markers are refused, every one. Flipped bits in the entropy-
-        // coded data mostly decode (JPEG carries no checksum): a garbled frame of the right
-        // size, which only a check on the estimate can catch; none of them panics.
-        for kind in ["truncated", "wrong marker"] {
-            let (refused, of) = outcomes[kind];
+        // Every one refused: libjpeg-turbo reports entropy-coded data that does not add up
+        // (a flipped bit desynchronises the Huffman codes) as corrupt, and the call fails.
+        assert_eq!(outcomes.len(), 3);
+        for (kind, (refused, of)) in &outcomes {
             assert_eq!(refused, of, "{kind}: {refused} of {of} refused");
         }
-        let (refused, of) = outcomes["flipped bits"];
-        assert!(
-            of == 33 && refused < of,
-            "flipped bits: {refused} of {of} refused"
-        );
     }
 }

@@ -58,7 +58,7 @@ mod mjpeg;
 pub use convert::{rgb24_to_rgb_into, yuyv_to_rgb_into};
 #[cfg(feature = "v4l2")]
 pub use device::{CameraFormat, CapturedFrame, V4l2Camera};
-pub use mjpeg::{decode_scale, mjpeg_to_rgb_into, MjpegError};
+pub use mjpeg::{decode_scale, MjpegDecoder, MjpegError};
 
 /// A V4L2 pixel format code (`v4l2_fourcc(a, b, c, d)` = `a | b << 8 | c << 16 | d << 24`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
