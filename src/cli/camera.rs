@@ -30,6 +30,32 @@ pub enum Command {
     /// RMS per view and overall, views above --max-view-rms dropped and named, the parameters'
     /// standard deviations, a coverage PNG, and ROS camera_info YAML camera.toml can name.
     Calibrate(Box<super::camera_calibrate::Args>),
+    /// The V4L2 cameras of this machine: driver, card, bus, and each pixel format with its
+    /// frame sizes and rates (says so, and succeeds, when there is none).
+    List,
+    /// A V4L2 camera's controls (exposure, gain, white balance, focus, ...): id, type, range,
+    /// step, default and current value.
+    Controls(Device),
+    /// One frame of a V4L2 camera at --size, as a PNG.
+    Snapshot(Snapshot),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Device {
+    /// The device node, e.g. /dev/video0.
+    #[arg(long)]
+    pub v4l2: PathBuf,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct Snapshot {
+    #[command(flatten)]
+    pub device: Device,
+    /// The size to stream at (refused if the driver streams another).
+    #[arg(long, value_parser = super::camera_grab::parse_size_px)]
+    pub size: (u32, u32),
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]
@@ -44,6 +70,9 @@ pub fn run(args: Args) -> Result<()> {
         Command::Project(g) => (g, true),
         Command::Unproject(g) => (g, false),
         Command::Calibrate(a) => return super::camera_calibrate::run(a),
+        Command::List => return list(),
+        Command::Controls(d) => return controls(&d.v4l2),
+        Command::Snapshot(s) => return snapshot(s),
     };
     let cam = calibration::load(&geometry.calibration)?;
     let stdin = std::io::stdin().lock();
@@ -94,4 +123,92 @@ fn unproject_line(cam: &LensCamera, v: &[f64]) -> Result<String> {
             None => "none".to_string(),
         },
     )
+}
+
+/// `hvs camera list`.
+#[cfg(feature = "v4l2")]
+fn list() -> Result<()> {
+    use hvs::io::v4l2::inventory;
+    let nodes = inventory::video_nodes();
+    if nodes.is_empty() {
+        println!("no V4L2 camera on this machine (no /dev/video* node)");
+        return Ok(());
+    }
+    for node in nodes {
+        match inventory::describe(&node) {
+            Ok(d) => {
+                let what = if d.captures {
+                    ""
+                } else {
+                    " (no video capture)"
+                };
+                println!(
+                    "{}: {} ({}, {}){what}",
+                    d.path.display(),
+                    d.card,
+                    d.driver,
+                    d.bus
+                );
+                for f in &d.formats {
+                    println!("  {} {}", f.fourcc, f.description);
+                    for (size, rates) in &f.sizes {
+                        println!("    {size}  {}", rates.join(" "));
+                    }
+                }
+            }
+            // A node that is not a camera, or one in use, does not end the listing.
+            Err(e) => println!("{}: {:#}", node.display(), anyhow::Error::new(e)),
+        }
+    }
+    Ok(())
+}
+
+/// `hvs camera controls --v4l2 DEV`.
+#[cfg(feature = "v4l2")]
+fn controls(device: &std::path::Path) -> Result<()> {
+    let listed = hvs::io::v4l2::inventory::controls(device)?;
+    if listed.is_empty() {
+        println!("{}: no controls", device.display());
+    }
+    for c in listed {
+        let value = c.value.map_or("-".to_string(), |v| v.to_string());
+        println!(
+            "{:<36} id {:#010x} {:<10} {}..={} step {} default {} value {value}",
+            c.name, c.id, c.kind, c.minimum, c.maximum, c.step, c.default
+        );
+    }
+    Ok(())
+}
+
+/// `hvs camera snapshot --v4l2 DEV --size WxH --out FILE`.
+#[cfg(feature = "v4l2")]
+fn snapshot(s: &Snapshot) -> Result<()> {
+    use super::camera_grab::{V4l2Views, ViewSource};
+    let mut camera = V4l2Views::open(&s.device.v4l2, s.size)?;
+    let (w, h) = s.size;
+    let mut rgb = vec![0u8; w as usize * h as usize * 3];
+    camera.grab(&mut rgb)?;
+    hvs::io::png::save_rgb_png(&s.out, w, h, &rgb)
+        .with_context(|| format!("writing {}", s.out.display()))?;
+    println!(
+        "{}: {w}x{h} frame written to {}",
+        s.device.v4l2.display(),
+        s.out.display()
+    );
+    Ok(())
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn list() -> Result<()> {
+    bail!("hvs was built without the cargo feature v4l2 (V4L2 cameras)")
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn controls(_: &std::path::Path) -> Result<()> {
+    list()
+}
+
+#[cfg(not(feature = "v4l2"))]
+fn snapshot(_: &Snapshot) -> Result<()> {
+    list()
 }

@@ -394,3 +394,40 @@ fn hvs_doctor_reads_a_fake_root_and_passes_a_ready_host() {
     );
     assert!(text.contains("0 FAIL, 0 WARN, 13 PASS"), "{text}");
 }
+
+/// `hvs camera list` names every V4L2 node of this machine, and on a machine without a camera
+/// says so and succeeds; `hvs camera controls` of a node that is not a camera names it and fails.
+#[test]
+fn camera_list_says_what_this_machine_has() {
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["camera", "list"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{out:?}");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let nodes: Vec<String> = std::fs::read_dir("/dev")
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("video"))
+        .collect();
+    if nodes.is_empty() {
+        assert_eq!(
+            text.trim(),
+            "no V4L2 camera on this machine (no /dev/video* node)"
+        );
+    }
+    for n in &nodes {
+        assert!(
+            text.contains(&format!("/dev/{n}")),
+            "{n} not listed: {text}"
+        );
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_hvs"))
+        .args(["camera", "controls", "--v4l2", "/dev/null"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/dev/null: VIDIOC_QUERY"), "{err}");
+}

@@ -53,6 +53,8 @@ use std::path::PathBuf;
 mod convert;
 #[cfg(feature = "v4l2")]
 mod device;
+#[cfg(feature = "v4l2")]
+pub mod inventory;
 mod mjpeg;
 
 pub use convert::{rgb24_to_rgb_into, yuyv_to_rgb_into};
