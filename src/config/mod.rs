@@ -24,6 +24,7 @@ mod runtime;
 mod scenario;
 mod scene;
 mod soak;
+mod v4l2;
 
 pub use self::calibrate::CalibrationConfig;
 pub use self::camera::{CameraConfig, CameraModel};
@@ -47,6 +48,7 @@ pub use self::scenario::{
 };
 pub use self::scene::{LightConfig, PropConfig, SceneConfig, MAX_PROPS};
 pub use self::soak::SoakConfig;
+pub use self::v4l2::V4l2Settings;
 
 /// A configuration file could not be used. Every variant names the file; parse and range errors
 /// also name the field and the value.

@@ -65,6 +65,9 @@ pub struct RuntimeConfig {
     pub fault_seed: u64,
     #[serde(default)]
     pub process_faults: Vec<super::ProcessFaultConfig>,
+    /// Manual camera settings for a V4L2 camera (`[v4l2]`; none: as the driver has them).
+    #[serde(default)]
+    pub v4l2: super::V4l2Settings,
 }
 
 #[derive(Debug, Clone, Deserialize, PartialEq)]
@@ -331,7 +334,8 @@ impl Validate for RuntimeConfig {
         check_supervisor(c, &self.supervisor)?;
         check_sched(c, "capture", &self.capture)?;
         check_sched(c, "infer", &self.infer)?;
-        check_sched(c, "control", &self.control)
+        check_sched(c, "control", &self.control)?;
+        super::v4l2::check_v4l2(c, &self.v4l2)
     }
 }
 

@@ -375,3 +375,44 @@ fn an_occlusion_beyond_the_image_is_refused_before_anything_runs() {
         ],
     );
 }
+
+/// rt.toml's `[v4l2]` camera settings: parsed into the controls capture sets (each automatic
+/// mode off first); a value out of range or an unknown setting is refused naming the field.
+#[test]
+fn v4l2_camera_settings_parse_and_bad_ones_are_named() {
+    let load = |tag: &str, section: &str| {
+        let dir = common::tmpdir(tag);
+        let path = common::rt_config_with(&dir, section);
+        hvs::runtime::RuntimeSetup::load(&path)
+    };
+    let ok = load(
+        "v4l2-ok",
+        "[v4l2]\nexposure_100us = 300\ngain = 2\nwhite_balance_k = 4600\n",
+    )
+    .expect("loads");
+    let s = ok.rt.v4l2;
+    assert_eq!(
+        (s.exposure_100us, s.gain, s.white_balance_k, s.focus),
+        (Some(300), Some(2), Some(4600), None)
+    );
+    let plan = hvs::io::v4l2::controls::plan(&s);
+    let fields: Vec<&str> = plan.iter().map(|c| c.field).collect();
+    assert_eq!(
+        fields,
+        [
+            "exposure_100us (auto exposure off)",
+            "exposure_100us",
+            "gain",
+            "white_balance_k (auto white balance off)",
+            "white_balance_k"
+        ]
+    );
+    let msg = load("v4l2-range", "[v4l2]\nwhite_balance_k = 99000\n")
+        .expect_err("refused")
+        .to_string();
+    assert_names(&msg, &["rt.toml", "v4l2.white_balance_k", "99000"]);
+    let msg = load("v4l2-unknown", "[v4l2]\nexposure_ms = 30\n")
+        .expect_err("refused")
+        .to_string();
+    assert_names(&msg, &["rt.toml", "exposure_ms"]);
+}

@@ -15,6 +15,9 @@ use v4l::io::traits::{CaptureStream, Stream as _};
 use v4l::video::Capture;
 use v4l::{Device, Format, FourCC};
 
+use super::controls::PlannedControl;
+use crate::config::V4l2Settings;
+
 use super::convert::{check_dst, convert, nonzero, Packing, SrcLayout, MAX_SIDE};
 use super::{FourCc, FourCcList, V4l2Error};
 
@@ -62,6 +65,75 @@ pub struct V4l2Camera {
     /// Set when the stream's state is unknown after a failed `next`.
     stopped: bool,
     stream: Stream<'static>,
+    controls_set: Vec<ControlSet>,
+}
+
+/// A control set at open: rt.toml's field, the id, the value asked for and the one read back
+/// (None: the driver does not read it back).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct ControlSet {
+    pub field: &'static str,
+    pub id: u32,
+    pub asked: i64,
+    pub read_back: Option<i64>,
+}
+
+/// Sets `plan` on `dev`, each checked against the range the driver gives, and reads each back.
+fn set_controls(
+    dev: &Device,
+    path: &Path,
+    plan: &[PlannedControl],
+) -> Result<Vec<ControlSet>, V4l2Error> {
+    if plan.is_empty() {
+        return Ok(Vec::new());
+    }
+    let offered = dev.query_controls().map_err(|source| V4l2Error::Io {
+        device: path.to_path_buf(),
+        op: "VIDIOC_QUERY_EXT_CTRL",
+        source,
+    })?;
+    let mut out = Vec::with_capacity(plan.len());
+    for c in plan {
+        let Some(d) = offered.iter().find(|d| d.id == c.id) else {
+            return Err(V4l2Error::ControlMissing {
+                device: path.to_path_buf(),
+                field: c.field,
+                id: c.id,
+            });
+        };
+        if !(d.minimum..=d.maximum).contains(&c.value) {
+            return Err(V4l2Error::ControlRange {
+                device: path.to_path_buf(),
+                field: c.field,
+                value: c.value,
+                min: d.minimum,
+                max: d.maximum,
+            });
+        }
+        let control = v4l::control::Control {
+            id: c.id,
+            value: v4l::control::Value::Integer(c.value),
+        };
+        dev.set_control(control)
+            .map_err(|source| V4l2Error::ControlRefused {
+                device: path.to_path_buf(),
+                field: c.field,
+                value: c.value,
+                source,
+            })?;
+        let read_back = match dev.control(c.id).map(|r| r.value) {
+            Ok(v4l::control::Value::Integer(v)) => Some(v),
+            Ok(v4l::control::Value::Boolean(b)) => Some(i64::from(b)),
+            _ => None,
+        };
+        out.push(ControlSet {
+            field: c.field,
+            id: c.id,
+            asked: c.value,
+            read_back,
+        });
+    }
+    Ok(out)
 }
 
 impl fmt::Debug for V4l2Camera {
@@ -83,6 +155,19 @@ impl V4l2Camera {
     /// starts streaming. The driver's colour quantisation is not consulted: YUYV is read as
     /// BT.601 limited range. The frame rate is the driver's default.
     pub fn open(path: &Path, want_w: u32, want_h: u32, buffers: u32) -> Result<Self, V4l2Error> {
+        Self::open_with(path, (want_w, want_h), buffers, &V4l2Settings::default())
+    }
+
+    /// [`V4l2Camera::open`], with rt.toml's `[v4l2]` settings set before streaming starts
+    /// (each automatic mode off before its manual value) and read back: see
+    /// [`V4l2Camera::controls_set`]. A control the driver does not offer, a value outside its
+    /// range, or one it refuses is an error naming the field.
+    pub fn open_with(
+        path: &Path,
+        (want_w, want_h): (u32, u32),
+        buffers: u32,
+        settings: &V4l2Settings,
+    ) -> Result<Self, V4l2Error> {
         nonzero("want_w", want_w)?;
         nonzero("want_h", want_h)?;
         if !BUFFERS.contains(&buffers) {
@@ -109,6 +194,7 @@ impl V4l2Camera {
             });
         }
         let (layout, format) = negotiate(&dev, path, want_w, want_h)?;
+        let controls_set = set_controls(&dev, path, &super::controls::plan(settings))?;
         let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, buffers)
             .map_err(io_err("VIDIOC_REQBUFS/VIDIOC_QUERYBUF/mmap"))?;
         let buffers = prequeue(&mut stream, path, buffers)?;
@@ -122,7 +208,13 @@ impl V4l2Camera {
             fd,
             stopped: false,
             stream,
+            controls_set,
         })
+    }
+
+    /// The controls set at open, each with the value the driver reads back.
+    pub fn controls_set(&self) -> &[ControlSet] {
+        &self.controls_set
     }
 
     /// The device path.

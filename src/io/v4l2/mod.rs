@@ -50,6 +50,7 @@ use std::fmt;
 use std::io;
 use std::path::PathBuf;
 
+pub mod controls;
 mod convert;
 #[cfg(feature = "v4l2")]
 mod device;
@@ -59,7 +60,7 @@ mod mjpeg;
 
 pub use convert::{rgb24_to_rgb_into, yuyv_to_rgb_into};
 #[cfg(feature = "v4l2")]
-pub use device::{CameraFormat, CapturedFrame, V4l2Camera};
+pub use device::{CameraFormat, CapturedFrame, ControlSet, V4l2Camera};
 pub use mjpeg::{decode_scale, MjpegDecoder, MjpegError};
 
 /// A V4L2 pixel format code (`v4l2_fourcc(a, b, c, d)` = `a | b << 8 | c << 16 | d << 24`).
@@ -203,6 +204,30 @@ pub enum V4l2Error {
          (corrupt frame, skipped)"
     )]
     CorruptBuffer { device: PathBuf, sequence: u32 },
+    #[error("{device}: rt.toml's v4l2.{field}: the driver offers no control {id:#010x}")]
+    ControlMissing {
+        device: PathBuf,
+        field: &'static str,
+        id: u32,
+    },
+    #[error("{device}: rt.toml's v4l2.{field} = {value}: the driver's range is {min} ..= {max}")]
+    ControlRange {
+        device: PathBuf,
+        field: &'static str,
+        value: i64,
+        min: i64,
+        max: i64,
+    },
+    #[error(
+        "{device}: rt.toml's v4l2.{field} = {value}: refused by the driver (VIDIOC_S_EXT_CTRLS)"
+    )]
+    ControlRefused {
+        device: PathBuf,
+        field: &'static str,
+        value: i64,
+        #[source]
+        source: io::Error,
+    },
     /// A caller's buffer of the wrong size.
     #[error("{field}: {got} bytes, expected {expected}")]
     Length {

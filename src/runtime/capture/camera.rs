@@ -63,7 +63,25 @@ impl Camera {
                 let (want_w, want_h) = sensor.map_or((camera.width_px, camera.height_px), |s| {
                     (s.width_px, s.height_px)
                 });
-                let v4l2 = crate::io::v4l2::V4l2Camera::open(device, want_w, want_h, 4)?;
+                let v4l2 = crate::io::v4l2::V4l2Camera::open_with(
+                    device,
+                    (want_w, want_h),
+                    4,
+                    &rt_cfg.rt.v4l2,
+                )?;
+                for c in v4l2.controls_set() {
+                    match c.read_back {
+                        Some(v) if v == c.asked => {
+                            tracing::info!("capture: v4l2.{} = {v}", c.field);
+                        }
+                        other => tracing::warn!(
+                            "capture: v4l2.{} = {} asked, the driver reads back {}",
+                            c.field,
+                            c.asked,
+                            other.map_or("nothing".into(), |v| v.to_string())
+                        ),
+                    }
+                }
                 let got = v4l2.format();
                 if sensor.is_some() && (got.width, got.height) != (want_w, want_h) {
                     return Err(RuntimeError::SensorSize {
