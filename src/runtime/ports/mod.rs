@@ -115,19 +115,86 @@ fn catch_stop_signals() {
     });
 }
 
-/// Removes the resources of nodes whose processes died; how many.
+/// Removes the resources of nodes whose processes died; how many. A dead node whose clean-up
+/// iceoryx2 cannot finish is removed by [`remove_orphaned_node`] when only its port tags are
+/// left of it.
 pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
+    use iceoryx2::node::{NodeCleanupFailure as Failure, NodeView};
     let mut cleaned = 0;
+    let mut stuck = Vec::new();
     let list = Node::<ipc::Service>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
-            if view.try_remove_stale_resources().is_ok() {
-                cleaned += 1;
+            let id = view.id().value();
+            match view.try_remove_stale_resources() {
+                Ok(()) => cleaned += 1,
+                // Someone else's clean-up, done or under way.
+                Err(
+                    Failure::ResourcesAlreadyCleanedUp
+                    | Failure::AnotherInstanceIsCleaningUpTheNode,
+                ) => {}
+                Err(failure) => stuck.push((id, failure)),
             }
         }
         CallbackProgression::Continue
     });
     list.map_err(port_err("(nodes)", "list the nodes"))?;
+    let (node_dir, _, prefix) = resource_locations();
+    for (id, failure) in stuck {
+        match remove_orphaned_node(&node_dir, &prefix, id) {
+            Ok(true) => {
+                tracing::warn!(
+                    "iceoryx2 could not remove dead node {id} ({failure}): only port tags were left of it, removed (eclipse-iceoryx/iceoryx2#1967)"
+                );
+                cleaned += 1;
+            }
+            Ok(false) => tracing::warn!("iceoryx2 cannot remove dead node {id}: {failure}"),
+            Err(e) => tracing::warn!("dead node {id}: its folder cannot be removed: {e}"),
+        }
+    }
     Ok(cleaned)
+}
+
+/// The folder of dead node `id` when iceoryx2's clean-up stopped short of it: its details and
+/// service tags gone (the node was taken out of every service), one or more port tags left,
+/// which the clean-up fails on at every attempt, so the folder stays for good. Seen after
+/// processes killed with SIGKILL while they were starting (estimators in a fault plan's crash
+/// loop). Removes the port tags, the folder and the node's monitor files, and returns true;
+/// leaves anything else alone (false).
+pub fn remove_orphaned_node(
+    node_dir: &std::path::Path,
+    prefix: &str,
+    id: u128,
+) -> std::io::Result<bool> {
+    let folder = node_dir.join(id.to_string());
+    let Ok(entries) = std::fs::read_dir(&folder) else {
+        return Ok(false);
+    };
+    let files: Vec<std::path::PathBuf> = entries
+        .map(|e| e.map(|e| e.path()))
+        .collect::<std::io::Result<_>>()?;
+    let only_port_tags = files.iter().all(|f| {
+        f.file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n.starts_with(prefix) && n.ends_with(".port_tag"))
+    });
+    if !only_port_tags {
+        return Ok(false);
+    }
+    for f in &files {
+        std::fs::remove_file(f)?;
+    }
+    std::fs::remove_dir(&folder)?;
+    for suffix in [
+        "node_monitor",
+        "node_monitor_context",
+        "node_monitor_owner_lock",
+    ] {
+        match std::fs::remove_file(node_dir.join(format!("{prefix}{id}.{suffix}"))) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+            _ => {}
+        }
+    }
+    Ok(true)
 }
 
 /// Where iceoryx2 keeps what it creates on this machine: the folder of its node folders, the
@@ -226,5 +293,43 @@ mod tests {
         assert_eq!(unsafe { libc::raise(libc::SIGINT) }, 0);
         assert!(take_stop_request());
         assert!(!take_stop_request(), "the request is consumed");
+    }
+
+    #[test]
+    fn a_dead_nodes_folder_holding_only_port_tags_is_removed_and_nothing_else() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = dir.path();
+        let make = |id: u128, files: &[&str]| {
+            let folder = nodes.join(id.to_string());
+            std::fs::create_dir(&folder).unwrap();
+            for f in files {
+                std::fs::write(folder.join(f), b"").unwrap();
+            }
+            for suffix in [
+                "node_monitor",
+                "node_monitor_context",
+                "node_monitor_owner_lock",
+            ] {
+                std::fs::write(nodes.join(format!("iox2_{id}.{suffix}")), b"").unwrap();
+            }
+        };
+        make(7, &["iox2_79228572588420844449746183851.port_tag"]);
+        make(8, &["iox2_1.port_tag", "iox2_node.details"]);
+        assert!(remove_orphaned_node(nodes, "iox2_", 7).unwrap());
+        let left: Vec<String> = std::fs::read_dir(nodes)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains('7'))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+        assert!(
+            !remove_orphaned_node(nodes, "iox2_", 8).unwrap(),
+            "details left: iceoryx2's"
+        );
+        assert!(nodes.join("8/iox2_node.details").exists());
+        assert!(
+            !remove_orphaned_node(nodes, "iox2_", 9).unwrap(),
+            "no such folder"
+        );
     }
 }
