@@ -6,8 +6,8 @@
 //! its maximum over the first half by more than its tolerance (`rt-config/soak.toml`): a leak
 //! keeps raising the maximum, a measure that only fluctuates does not. The series are the
 //! soak process's own use and the machine's `/dev/shm` segments and node folders after each
-//! run, and each run's peak of every process per plan (a plan's processes do the same work in
-//! each of its runs; different plans do not).
+//! run, and each run's median of every process per plan (a plan's processes do the same work
+//! in each of its runs; different plans do not).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -159,7 +159,7 @@ fn measures(cfg: &SoakConfig) -> [Measure; 3] {
 }
 
 /// Every series of the soak judged: the soak process and the machine after each run, and
-/// each process's peak per run of each plan.
+/// each process's median per run of each plan.
 pub fn judge(
     runs: &[SoakRun],
     after: &[AfterRun],
@@ -176,14 +176,28 @@ pub fn judge(
     out.extend(growth("/dev/shm segments".into(), &shm, |_| count));
     let nodes: Vec<u64> = after.iter().map(|a| a.node_folders).collect();
     out.extend(growth("node folders".into(), &nodes, |_| count));
-    // Each run's peak of each process.
-    let mut peaks: BTreeMap<(usize, &str), Usage> = BTreeMap::new();
+    // Each run's median of each process: a moment's extra file (a fault log rewritten under
+    // a temporary name as the sample is taken) does not count, a level that rises does.
+    let mut per_run: BTreeMap<(usize, &str), Vec<Usage>> = BTreeMap::new();
     for s in samples.iter().filter(|s| s.process != SOAK_PROCESS) {
-        let p = peaks.entry((s.run, s.process.as_str())).or_default();
-        p.rss_kib = p.rss_kib.max(s.usage.rss_kib);
-        p.fds = p.fds.max(s.usage.fds);
-        p.threads = p.threads.max(s.usage.threads);
+        (per_run.entry((s.run, s.process.as_str())).or_default()).push(s.usage);
     }
+    let median = |v: &mut Vec<u64>| {
+        v.sort_unstable();
+        v[v.len() / 2]
+    };
+    let peaks: BTreeMap<(usize, &str), Usage> = per_run
+        .into_iter()
+        .map(|(key, usages)| {
+            let of = |f: fn(&Usage) -> u64| median(&mut usages.iter().map(f).collect());
+            let level = Usage {
+                rss_kib: of(|u| u.rss_kib),
+                fds: of(|u| u.fds),
+                threads: of(|u| u.threads),
+            };
+            (key, level)
+        })
+        .collect();
     let plan_of: BTreeMap<usize, &str> = runs.iter().map(|r| (r.run, r.plan.as_str())).collect();
     let mut by_plan: BTreeMap<(&str, &str), Vec<Usage>> = BTreeMap::new();
     for ((run, process), peak) in &peaks {
@@ -555,7 +569,7 @@ mod tests {
     }
 
     #[test]
-    fn each_process_is_judged_by_its_peak_per_run_of_the_same_plan() {
+    fn each_process_is_judged_by_its_median_per_run_of_the_same_plan() {
         let runs = vec![run(1, "a"), run(2, "b"), run(3, "a"), run(4, "b")];
         let sample = |run: usize, rss_kib: u64| ProcessSample {
             t_s: run as f64,
@@ -567,11 +581,15 @@ mod tests {
                 threads: 4,
             },
         };
-        // Plan b's capture always uses more than plan a's: not a leak.
+        // Plan b's capture always uses more than plan a's: not a leak; nor is a moment's
+        // spike (run 3's 60,000 among its 40,500s).
         let samples = vec![
             sample(1, 40_000),
             sample(1, 41_000),
+            sample(1, 41_000),
             sample(2, 90_000),
+            sample(3, 40_500),
+            sample(3, 60_000),
             sample(3, 40_500),
             sample(4, 90_000),
         ];
