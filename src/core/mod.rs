@@ -6,6 +6,7 @@ pub mod command_watchdog;
 pub mod control;
 pub mod control_record;
 pub mod dlbvs;
+pub mod driver_frames;
 pub mod dynamixel;
 pub mod estimate;
 pub mod estimators;

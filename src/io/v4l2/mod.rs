@@ -204,6 +204,10 @@ pub enum V4l2Error {
          (corrupt frame, skipped)"
     )]
     CorruptBuffer { device: PathBuf, sequence: u32 },
+    #[error(
+        "{device}: {count} bad frames in a row (flagged as errors or short): the camera is failing"
+    )]
+    BadFrames { device: PathBuf, count: usize },
     #[error("{device}: rt.toml's v4l2.{field}: the driver offers no control {id:#010x}")]
     ControlMissing {
         device: PathBuf,

@@ -2,6 +2,7 @@
 //! plant's pose, a recording, or a V4L2 camera), written straight into the caller's buffer.
 
 use super::CaptureSource;
+use crate::core::driver_frames::DriverFrames;
 use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::render::{Light, Renderer};
 use crate::io::frame_recording::FrameReplay;
@@ -21,7 +22,7 @@ pub(super) enum Camera {
     },
     Replay(FrameReplay),
     #[cfg(feature = "v4l2")]
-    V4l2(crate::io::v4l2::V4l2Camera),
+    V4l2(crate::io::v4l2::V4l2Camera, DriverFrames),
 }
 
 impl Camera {
@@ -92,7 +93,7 @@ impl Camera {
                         want_h,
                     });
                 }
-                Ok(Self::V4l2(v4l2))
+                Ok(Self::V4l2(v4l2, DriverFrames::default()))
             }
             #[cfg(not(feature = "v4l2"))]
             CaptureSource::V4l2(device) => Err(RuntimeError::NoV4l2 {
@@ -106,13 +107,22 @@ impl Camera {
         match self {
             Self::Render { .. } | Self::Replay(_) => false,
             #[cfg(feature = "v4l2")]
-            Self::V4l2(_) => true,
+            Self::V4l2(..) => true,
         }
     }
 
     /// Fills `rgb` (width x height x 3) and the header's pose and time (the renderer's and the
     /// replay's from `clock`, a camera's from its driver); `Ok(false)` when the source has no
     /// more frames.
+    /// What a V4L2 camera's driver dropped or flagged (None for the other sources).
+    pub(super) fn driver_frames(&self) -> Option<DriverFrames> {
+        match self {
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(_, counts) => Some(*counts),
+            _ => None,
+        }
+    }
+
     pub(super) fn fill(
         &mut self,
         clock: &impl Clock,
@@ -138,11 +148,29 @@ impl Camera {
                 None => Ok(false),
             },
             #[cfg(feature = "v4l2")]
-            Self::V4l2(cam) => {
-                let f =
-                    cam.capture_into(rgb, header.width_px, header.height_px, V4L2_TIMEOUT_MS)?;
-                header.t_capture_ns = f.t_capture_ns;
-                Ok(true)
+            Self::V4l2(cam, counts) => {
+                use crate::io::v4l2::V4l2Error;
+                // A buffer the driver flags as bad (or short) is refused and counted, and the
+                // next one taken: a bad frame never ends the capture.
+                let (w, h) = (header.width_px, header.height_px);
+                for _ in 0..cam.buffer_count() {
+                    match cam.capture_into(rgb, w, h, V4L2_TIMEOUT_MS) {
+                        Ok(f) => {
+                            counts.frame(f.sequence);
+                            header.t_capture_ns = f.t_capture_ns;
+                            return Ok(true);
+                        }
+                        Err(
+                            V4l2Error::CorruptBuffer { sequence, .. }
+                            | V4l2Error::ShortBuffer { sequence, .. },
+                        ) => counts.refused(sequence),
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+                Err(RuntimeError::Camera(V4l2Error::BadFrames {
+                    device: cam.device().to_path_buf(),
+                    count: cam.buffer_count(),
+                }))
             }
         }
     }

@@ -170,15 +170,32 @@ impl CaptureTask {
     }
 
     /// Closes the recording; what capture published and injected.
-    pub fn finish(self) -> Result<CaptureReport, RuntimeError> {
-        if let Some(r) = self.recorder {
+    pub fn finish(mut self) -> Result<CaptureReport, RuntimeError> {
+        let log = self.fault_log();
+        if let Some(r) = self.recorder.take() {
             let n = r.finish()?;
             tracing::info!("capture: recorded {n} frames");
         }
         Ok(CaptureReport {
             published: self.published,
-            log: self.faults.fault_log(),
+            log,
         })
+    }
+
+    /// The faults injected and the camera's bad frames so far (what the fault log's file is
+    /// rewritten on).
+    pub fn fault_count(&self) -> u64 {
+        self.faults.count() + self.cam.driver_frames().map_or(0, |d| d.total())
+    }
+
+    /// The log so far: the plan's faults, and what the camera's driver dropped or flagged.
+    pub fn fault_log(&self) -> FaultLog {
+        let mut log = self.faults.fault_log();
+        if let Some(d) = self.cam.driver_frames() {
+            log.detect("driver_dropped_frames", d.dropped);
+            log.detect("driver_bad_frames", d.refused);
+        }
+        log
     }
 }
 
@@ -275,9 +292,7 @@ pub fn capture(
             header = sent;
             notifier.notify()?;
         }
-        write_through(&mut log_file, task.faults.count(), || {
-            task.faults.fault_log()
-        })?;
+        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
         Ok(Flow::Continue)
     };
     if self_paced {
