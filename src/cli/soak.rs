@@ -38,6 +38,10 @@ pub struct Args {
     /// How often to measure and how growth is judged.
     #[arg(long, default_value = "rt-config/soak.toml")]
     config: PathBuf,
+    /// Keep every run's folder (telemetry, plots, fault logs: about 0.5 MB a run); by default
+    /// only the folders of runs that broke an invariant or lost a decision are kept.
+    #[arg(long)]
+    keep_runs: bool,
 }
 
 pub fn run(args: Args) -> Result<()> {
@@ -69,12 +73,27 @@ pub fn run(args: Args) -> Result<()> {
         sampler.run.store(k, Ordering::Relaxed);
         let out = args.out.join(format!("runs/{k:04}-{}", plan.name));
         let t_start_s = t0.elapsed().as_secs_f64();
-        let checked = rt_plan::check(path, &plan, &out)?;
+        // A run that cannot be checked at all (its files unwritable) ends the soak, with its
+        // report.
+        let checked = match rt_plan::check(path, &plan, &out) {
+            Ok(c) => c,
+            Err(e) => {
+                let mut run = soak_run(k, &plan, t_start_s, None, None);
+                run.broken
+                    .push(format!("the run could not be checked: {e:#}"));
+                runs.push(run);
+                after.push(after_run(k, t0)?);
+                break;
+            }
+        };
         let record: Option<RunRecord> = serde_json::from_str(
             &std::fs::read_to_string(out.join("summary.json")).unwrap_or_default(),
         )
         .ok();
-        let run = soak_run(k, &plan, t_start_s, &checked, record.as_ref());
+        let run = soak_run(k, &plan, t_start_s, Some(&checked), record.as_ref());
+        if !args.keep_runs && run.broken.is_empty() && run.lost == 0 && run.reconciled {
+            let _ = std::fs::remove_dir_all(&out);
+        }
         let a = after_run(k, t0)?;
         println!(
             "soak {:>6.0} s  run {k:>4} {:<28} {}  {} decisions, {} lost; soak RSS {} KiB, fds {}; /dev/shm {}, node folders {}",
@@ -159,7 +178,7 @@ fn soak_run(
     k: usize,
     plan: &RtPlanFile,
     t_start_s: f64,
-    checked: &super::faults::Checked,
+    checked: Option<&super::faults::Checked>,
     record: Option<&RunRecord>,
 ) -> SoakRun {
     SoakRun {
@@ -167,7 +186,7 @@ fn soak_run(
         plan: plan.name.clone(),
         t_start_s,
         duration_s: record.map_or(0.0, |r| r.duration_s),
-        broken: (checked.verdicts.iter())
+        broken: (checked.iter().flat_map(|c| &c.verdicts))
             .filter(|v| !v.holds)
             .map(|v| format!("{}: {}", v.name, v.detail))
             .collect(),
