@@ -148,6 +148,10 @@ pub struct ScenarioFile {
     /// target image, as a real camera adds it.
     #[serde(default)]
     pub image_noise_sigma_dn: f64,
+    /// How a real camera's frames differ from the renderer's (`[appearance]`: exposure, white
+    /// balance, blur, vignetting), on every frame and on the target image, before the noise.
+    #[serde(default)]
+    pub appearance: crate::core::render::appearance::Appearance,
     /// Rate of the simulated control task, which cycles between frames as in `hvs control`.
     #[serde(default = "default_control_rate_hz")]
     pub control_rate_hz: f64,
@@ -548,6 +552,18 @@ impl ScenarioFile {
             1.0,
         )?;
         c.range("image_noise_sigma_dn", self.image_noise_sigma_dn, 0.0, 64.0)?;
+        let a = &self.appearance;
+        c.range("appearance.exposure", a.exposure, 0.1, 10.0)?;
+        for (k, g) in a.white_balance.iter().enumerate() {
+            c.range(&format!("appearance.white_balance[{k}]"), *g, 0.1, 10.0)?;
+        }
+        c.range("appearance.blur_sigma_px", a.blur_sigma_px, 0.0, 10.0)?;
+        c.range(
+            "appearance.vignetting_corner",
+            a.vignetting_corner,
+            0.1,
+            1.0,
+        )?;
         for (i, imp) in self.impacts.iter().enumerate() {
             c.range_u64(
                 &format!("impacts[{i}].iteration"),

@@ -26,7 +26,8 @@ use crate::core::kinematics::{Tdcr, TendonMm};
 use crate::core::lens::LensCamera;
 use crate::core::plant::{Impact, LockstepPlant};
 use crate::core::render::{
-    add_sensor_noise, apply_occluders, light_at, Light, LightSwitch, Occluder, Renderer,
+    add_sensor_noise, appearance::Appearance, apply_occluders, light_at, Light, LightSwitch,
+    Occluder, Renderer,
 };
 use crate::core::telemetry::DecisionRow;
 use crate::io::model::{load_estimators, ModelError};
@@ -97,6 +98,9 @@ struct Disturbances {
     light_switches: Vec<LightSwitch>,
     occlusions: Vec<OcclusionConfig>,
     image_noise_sigma_dn: f64,
+    appearance: Appearance,
+    /// The appearance's blur buffer.
+    scratch: Vec<f32>,
 }
 
 /// Everything a lockstep run needs, with its buffers allocated once; reused across runs.
@@ -137,6 +141,8 @@ impl Lockstep {
                 light_switches: spec.light_changes.iter().map(LightSwitch::from).collect(),
                 occlusions: spec.occlusions.clone(),
                 image_noise_sigma_dn: spec.image_noise_sigma_dn,
+                appearance: spec.appearance,
+                scratch: Vec::new(),
             },
             impacts: spec.impacts.iter().map(Impact::from).collect(),
             actuator_noise_sigma_mm: spec.actuator_noise_sigma_mm,
@@ -160,9 +166,11 @@ impl Lockstep {
         let seed = run_seed(self.seed, run.index);
         // Image noise has its own stream so that it does not shift the actuator noise.
         let mut image_rng = ChaCha8Rng::seed_from_u64(!seed);
-        let (renderer, robot, d) = (&mut self.renderer, &self.robot, &self.disturbances);
+        let (renderer, robot, d) = (&mut self.renderer, &self.robot, &mut self.disturbances);
+        let width_px = self.camera.width_px as usize;
         let target = self.estimators.set_target(|rgb| {
             renderer.render(&robot.camera_pose(&run.target_q_mm), &d.base_light, rgb);
+            d.appearance.apply(rgb, width_px, &mut d.scratch);
             add_sensor_noise(rgb, d.image_noise_sigma_dn, &mut image_rng);
         });
         if let Err(reason) = target {
@@ -300,10 +308,12 @@ impl LockstepRun<'_> {
         let t_ns = (self.frame_seq - 1) * self.sim.timing.frame_period_ns;
         let pose = self.plant.pose(&self.task.command_at(t_ns), iteration);
         let sim = &mut *self.sim;
-        let d = &sim.disturbances;
+        let d = &mut sim.disturbances;
         let light = light_at(&d.base_light, &d.light_switches, iteration);
         let camera_pose = sim.robot.camera_pose(&pose.q_mm);
         sim.renderer.render(&camera_pose, &light, &mut sim.frame);
+        let width_px = sim.camera.width_px as usize;
+        d.appearance.apply(&mut sim.frame, width_px, &mut d.scratch);
         add_sensor_noise(&mut sim.frame, d.image_noise_sigma_dn, &mut self.image_rng);
         let mut occluded = false;
         for o in &d.occlusions {

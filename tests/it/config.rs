@@ -416,3 +416,17 @@ fn v4l2_camera_settings_parse_and_bad_ones_are_named() {
         .to_string();
     assert_names(&msg, &["rt.toml", "exposure_ms"]);
 }
+
+/// A scenario's `[appearance]` (how a real camera's frames differ from the renderer's) is
+/// checked by field: a vignetting that leaves less than a tenth of the light is refused.
+#[test]
+fn a_scenario_appearance_out_of_range_is_refused() {
+    let dir = config_with("sc-appearance", "scenarios/ibvs-basin.toml", |t| {
+        format!("{t}\n[appearance]\nexposure = 1.5\nvignetting_corner = 0.05\n")
+    });
+    let msg = sim_fails(&dir);
+    assert_names(
+        &msg,
+        &["ibvs-basin.toml", "appearance.vignetting_corner", "0.05"],
+    );
+}

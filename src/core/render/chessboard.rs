@@ -180,36 +180,7 @@ fn to_byte(level: f64) -> u8 {
 /// Gaussian blur of a grey image (separable, truncated at 3 sigma, edges clamped), in place;
 /// `scratch` holds one copy of the image.
 pub fn gaussian_blur(gray: &mut [u8], width_px: usize, sigma_px: f64, scratch: &mut Vec<f32>) {
-    if sigma_px <= 0.0 || gray.is_empty() {
-        return;
-    }
-    let height_px = gray.len() / width_px;
-    let radius = (3.0 * sigma_px).ceil() as i64;
-    let weights: Vec<f32> = (-radius..=radius)
-        .map(|k| (-(k * k) as f64 / (2.0 * sigma_px * sigma_px)).exp() as f32)
-        .collect();
-    let total: f32 = weights.iter().sum();
-    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
-    scratch.clear();
-    scratch.resize(gray.len(), 0.0);
-    for y in 0..height_px {
-        for x in 0..width_px {
-            let acc: f32 = (-radius..=radius)
-                .zip(&weights)
-                .map(|(k, wk)| wk * f32::from(gray[y * width_px + clamp(x as i64 + k, width_px)]))
-                .sum();
-            scratch[y * width_px + x] = acc / total;
-        }
-    }
-    for y in 0..height_px {
-        for x in 0..width_px {
-            let acc: f32 = (-radius..=radius)
-                .zip(&weights)
-                .map(|(k, wk)| wk * scratch[clamp(y as i64 + k, height_px) * width_px + x])
-                .sum();
-            gray[y * width_px + x] = (acc / total).round().clamp(0.0, 255.0) as u8;
-        }
-    }
+    super::appearance::blur(gray, width_px, 1, sigma_px, scratch);
 }
 
 /// How the views of a calibration set are drawn.

@@ -12,6 +12,7 @@ use nalgebra::{Isometry3, Point2, Rotation3, Vector2, Vector3};
 use crate::core::camera::PinholeCamera;
 use crate::core::lens::LensCamera;
 
+pub mod appearance;
 pub mod chessboard;
 mod scene;
 mod texture;
