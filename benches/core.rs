@@ -113,7 +113,7 @@ fn controller_iteration(c: &mut Criterion) {
                 let mut total = std::time::Duration::ZERO;
                 for _ in 0..iters {
                     let mut run = sim.start(&spec).expect("target view has features");
-                    run.capture();
+                    run.capture().expect("a raw frame");
                     let t0 = std::time::Instant::now();
                     black_box(run.control());
                     total += t0.elapsed();

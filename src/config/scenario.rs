@@ -152,6 +152,10 @@ pub struct ScenarioFile {
     /// balance, blur, vignetting), on every frame and on the target image, before the noise.
     #[serde(default)]
     pub appearance: crate::core::render::appearance::Appearance,
+    /// A camera streaming MJPEG at this quality (1..=100): every frame and the target image
+    /// encoded and decoded again after the noise and the occluders (none: raw frames).
+    #[serde(default)]
+    pub jpeg_quality: Option<u8>,
     /// Rate of the simulated control task, which cycles between frames as in `hvs control`.
     #[serde(default = "default_control_rate_hz")]
     pub control_rate_hz: f64,
@@ -564,6 +568,9 @@ impl ScenarioFile {
             0.1,
             1.0,
         )?;
+        if let Some(q) = self.jpeg_quality {
+            c.range_u64("jpeg_quality", q.into(), 1, 100)?;
+        }
         for (i, imp) in self.impacts.iter().enumerate() {
             c.range_u64(
                 &format!("impacts[{i}].iteration"),

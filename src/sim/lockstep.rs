@@ -52,6 +52,8 @@ pub struct SimDecision {
 pub enum SimError {
     #[error(transparent)]
     Model(#[from] ModelError),
+    #[error(transparent)]
+    Mjpeg(#[from] crate::sim::mjpeg::MjpegCameraError),
     #[error(
         "the target view at q* = {target_q_mm:?} mm does not show the feature block; IBVS alone \
          cannot servo to it"
@@ -92,7 +94,7 @@ impl SimTiming {
 }
 
 /// The disturbances of a scenario, by iteration.
-#[derive(Debug, Clone)]
+#[derive(Debug)]
 struct Disturbances {
     base_light: Light,
     light_switches: Vec<LightSwitch>,
@@ -101,6 +103,8 @@ struct Disturbances {
     appearance: Appearance,
     /// The appearance's blur buffer.
     scratch: Vec<f32>,
+    /// A camera streaming MJPEG (the scenario's `jpeg_quality`).
+    mjpeg: Option<crate::sim::mjpeg::MjpegCamera>,
 }
 
 /// Everything a lockstep run needs, with its buffers allocated once; reused across runs.
@@ -128,9 +132,10 @@ impl Lockstep {
         let spec = &scenario.spec;
         let renderer = cfg.renderer();
         let frame = vec![0; renderer.frame_len()];
+        let camera = cfg.camera.lens();
         Ok(Self {
             robot: Tdcr::from(&cfg.robot),
-            camera: cfg.camera.lens(),
+            camera,
             renderer,
             estimators: load_estimators(cfg, method.uses_dlbvs())?,
             method,
@@ -143,6 +148,13 @@ impl Lockstep {
                 image_noise_sigma_dn: spec.image_noise_sigma_dn,
                 appearance: spec.appearance,
                 scratch: Vec::new(),
+                mjpeg: match spec.jpeg_quality {
+                    Some(q) => Some(crate::sim::mjpeg::MjpegCamera::new(
+                        (camera.width_px, camera.height_px),
+                        q,
+                    )?),
+                    None => None,
+                },
             },
             impacts: spec.impacts.iter().map(Impact::from).collect(),
             actuator_noise_sigma_mm: spec.actuator_noise_sigma_mm,
@@ -168,11 +180,16 @@ impl Lockstep {
         let mut image_rng = ChaCha8Rng::seed_from_u64(!seed);
         let (renderer, robot, d) = (&mut self.renderer, &self.robot, &mut self.disturbances);
         let width_px = self.camera.width_px as usize;
+        let mut jpeg = Ok(());
         let target = self.estimators.set_target(|rgb| {
             renderer.render(&robot.camera_pose(&run.target_q_mm), &d.base_light, rgb);
             d.appearance.apply(rgb, width_px, &mut d.scratch);
             add_sensor_noise(rgb, d.image_noise_sigma_dn, &mut image_rng);
+            if let Some(m) = d.mjpeg.as_mut() {
+                jpeg = m.round_trip(rgb);
+            }
         });
+        jpeg?;
         if let Err(reason) = target {
             if self.method == Method::Ibvs {
                 return Err(SimError::TargetFeatures {
@@ -302,7 +319,7 @@ impl LockstepRun<'_> {
 
     /// The simulated camera takes the next frame at its capture time: the robot's pose at the
     /// task's command under this iteration's disturbances, rendered, noised and occluded.
-    pub fn capture(&mut self) {
+    pub fn capture(&mut self) -> Result<(), SimError> {
         self.frame_seq += 1;
         let iteration = self.frame_seq as u32;
         let t_ns = (self.frame_seq - 1) * self.sim.timing.frame_period_ns;
@@ -322,6 +339,9 @@ impl LockstepRun<'_> {
                 occluded = true;
             }
         }
+        if let Some(m) = d.mjpeg.as_mut() {
+            m.round_trip(&mut sim.frame)?;
+        }
         self.newest_frame = FrameRecord {
             iteration,
             t_ns,
@@ -336,6 +356,7 @@ impl LockstepRun<'_> {
             faults: 0,
         };
         self.frames.push(self.newest_frame);
+        Ok(())
     }
 
     /// The controller on the newest frame: SAD, features, the preferred estimate (and the other

@@ -6,5 +6,6 @@ pub mod calibrate;
 pub mod dataset;
 
 pub mod lockstep;
+pub mod mjpeg;
 pub mod runs;
 pub mod sweep;

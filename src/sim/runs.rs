@@ -205,7 +205,7 @@ pub fn run_observed(
     let mut control_time_s = Vec::with_capacity(n as usize);
     for iteration in 1..=n {
         let t0 = std::time::Instant::now();
-        run.capture();
+        run.capture()?;
         let t1 = std::time::Instant::now();
         let (t_capture_ns, rgb) = run.newest_frame();
         observer.frame(&CameraFrame {
