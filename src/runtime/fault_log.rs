@@ -69,6 +69,20 @@ impl FaultLog {
     }
 }
 
+/// What capture's fault log calls the frames a V4L2 camera's driver dropped (gaps in its
+/// numbering) and flagged as bad.
+pub const DRIVER_DROPPED: &str = "driver_dropped_frames";
+pub const DRIVER_BAD: &str = "driver_bad_frames";
+
+/// The camera's dropped and bad frames as capture's fault log at `path` has them so far
+/// (written through, so current to the last one); None when there is no log or neither.
+pub fn camera_frames(path: &Path) -> Option<(u64, u64)> {
+    let log: FaultLog = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    let get = |k: &str| log.detected.get(k).copied().unwrap_or(0);
+    let counts = (get(DRIVER_DROPPED), get(DRIVER_BAD));
+    (counts != (0, 0)).then_some(counts)
+}
+
 /// A process's fault log on disk, written through: rewritten whole (under a temporary name,
 /// then renamed) each time the process's count of faults and refusals changes, so that the
 /// file always holds the log up to the last fault, whenever the process dies.
@@ -179,5 +193,19 @@ mod tests {
         let leftovers: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
         assert_eq!(leftovers.len(), 1, "no temporary file left: {leftovers:?}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_cameras_dropped_and_bad_frames_are_read_from_captures_log() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("faults-capture.json");
+        assert_eq!(camera_frames(&path), None, "no log");
+        let mut log = FaultLog::new("capture");
+        FaultLogFile::new(&path).write(&log).unwrap();
+        assert_eq!(camera_frames(&path), None, "nothing counted");
+        log.detect(DRIVER_DROPPED, 4);
+        log.detect(DRIVER_BAD, 1);
+        FaultLogFile::new(&path).write(&log).unwrap();
+        assert_eq!(camera_frames(&path), Some((4, 1)));
     }
 }

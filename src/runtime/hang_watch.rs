@@ -52,6 +52,8 @@ pub struct Counts {
     pub frames: u64,
     /// Per estimator (short names: ibvs, dlbvs).
     pub estimates: Vec<(&'static str, u64)>,
+    /// A V4L2 camera's frames its driver dropped and flagged as bad, so far (None: none).
+    pub camera: Option<(u64, u64)>,
 }
 
 pub struct HangWatch {
@@ -158,6 +160,7 @@ impl HangWatch {
                     (w.child.trim_start_matches("infer-"), n)
                 })
                 .collect(),
+            camera: None,
         }
     }
 }

@@ -351,6 +351,9 @@ pub fn finish(
         duration_s: end.duration_s,
         failure: end.failure,
         control_timing_path,
+        camera_frames: super::fault_log::camera_frames(
+            &out.join(super::supervisor::fault_log_name("capture")),
+        ),
     };
     Ok(write_run(&files, out)?)
 }

@@ -108,7 +108,9 @@ pub fn status_line(s: &StatusInputs<'_>) -> String {
         per_s(s.window.len()),
         per_s(applied_frames.len()),
         if estimates.is_empty() { "-".to_string() } else { estimates.join(", ") },
-    )
+    ) + &s.counts.camera.map_or(String::new(), |(dropped, bad)| {
+        format!("  camera dropped {dropped} bad {bad}")
+    })
 }
 
 /// When the next status line is due, and where the last one's window ended.
@@ -227,9 +229,10 @@ mod tests {
             .collect();
         rows[29].noise_sigma_mm = [[0.1, 0.095], [0.0, 0.0]];
         rows[29].band_factor = [[0.31, 0.457], [1.0, 1.0]];
-        let counts = Counts {
+        let mut counts = Counts {
             frames: 31,
             estimates: vec![("ibvs", 30), ("dlbvs", 29)],
+            camera: None,
         };
         let line = status_line(&inputs(&rows, [0.2, -0.1], &counts));
         for part in [
@@ -248,6 +251,10 @@ mod tests {
         ] {
             assert!(line.contains(part), "{part:?} not in {line:?}");
         }
+        assert!(!line.contains("camera"), "no camera counts, no camera part");
+        counts.camera = Some((4, 1));
+        let line = status_line(&inputs(&rows, [0.2, -0.1], &counts));
+        assert!(line.ends_with("camera dropped 4 bad 1"), "{line}");
         let empty = status_line(&inputs(&[], [1.0, 0.0], &Counts::default()));
         assert!(
             empty.contains("waiting")

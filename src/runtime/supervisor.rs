@@ -20,6 +20,11 @@ use crate::config::{Actuator, Method};
 use crate::io::mcap::FrameSelection;
 use crate::io::report::runtime::RunRecord;
 
+/// A child's fault log in the run's folder.
+pub fn fault_log_name(child: &str) -> String {
+    format!("faults-{child}.json")
+}
+
 /// How long a child gets to stop on SIGTERM before it is killed.
 const STOP_GRACE: Duration = Duration::from_secs(1);
 /// How long a child stopped by a fault plan gets to run after SIGCONT before SIGTERM follows.
@@ -215,11 +220,7 @@ fn process_specs(
 ) -> Vec<(&'static str, Vec<String>, bool)> {
     let base = |sub: &str, extra: &[&str]| base_args(rt_cfg, sub, extra);
     // What each injects of a fault plan and refuses of the frames.
-    let log = |name: &str| {
-        out.join(format!("faults-{name}.json"))
-            .display()
-            .to_string()
-    };
+    let log = |name: &str| out.join(fault_log_name(name)).display().to_string();
     let mut specs = vec![(
         "capture",
         base("capture", &["--fault-log", &log("capture")]),
@@ -449,7 +450,7 @@ pub fn run_recording(
         None => None,
     };
     let mut tree = start_tree(rt_cfg, method, &exe, out, &timing_path, record)?;
-    let mut watch = Supervision::new(rt_cfg, hang_watch, tap);
+    let mut watch = Supervision::new(rt_cfg, hang_watch, tap, out);
     let mut failure = None;
     while recorder.keep_running() && watch.elapsed_s() < duration_s {
         watch.step(&recorder, &mut journal, &mut tree.0)?;
@@ -579,10 +580,12 @@ struct Supervision {
     /// Estimator restarts the recorder was told of.
     restarts_noted: u64,
     target_q_mm: [f64; 2],
+    /// Capture's fault log (written through): the camera's dropped and bad frames.
+    capture_log: PathBuf,
 }
 
 impl Supervision {
-    fn new(rt_cfg: &RuntimeSetup, hang_watch: HangWatch, tap: Option<McapTap>) -> Self {
+    fn new(rt_cfg: &RuntimeSetup, hang_watch: HangWatch, tap: Option<McapTap>, out: &Path) -> Self {
         let t0_ns = rt::monotonic_ns();
         Self {
             t0_ns,
@@ -596,6 +599,7 @@ impl Supervision {
             tap: tap.map(|t| (t, RowFeed::default())),
             restarts_noted: 0,
             target_q_mm: rt_cfg.rt.target_q_mm,
+            capture_log: out.join(fault_log_name("capture")),
         }
     }
 
@@ -644,7 +648,8 @@ impl Supervision {
             }
         }
         if self.status.due(now) {
-            let counts = self.hang_watch.take_counts();
+            let mut counts = self.hang_watch.take_counts();
+            counts.camera = super::fault_log::camera_frames(&self.capture_log);
             let line = self.status.line(now, &self.rec, &counts);
             println!("{line}");
             if let Some((tap, _)) = &self.tap {

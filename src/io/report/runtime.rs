@@ -95,6 +95,12 @@ pub struct RunRecord {
     pub metrics: Metrics,
     /// `control-timing.json` of the (last) control process.
     pub control_timing: Option<LoopTiming>,
+    /// A V4L2 camera's frames its driver dropped (gaps in its numbering) and flagged as bad;
+    /// the control task saw each as a frame that did not come.
+    #[serde(default)]
+    pub camera_dropped_frames: u64,
+    #[serde(default)]
+    pub camera_bad_frames: u64,
 }
 
 /// Everything a run's files are made of.
@@ -119,6 +125,8 @@ pub struct RunFiles<'a> {
     pub failure: Option<String>,
     /// `control-timing.json` written by the control process (read into the summary).
     pub control_timing_path: &'a Path,
+    /// A V4L2 camera's frames its driver dropped and flagged as bad (capture's fault log).
+    pub camera_frames: Option<(u64, u64)>,
 }
 
 /// The run's telemetry as CSV: the runtime's columns of the one telemetry table.
@@ -202,6 +210,8 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         latency_stages_us: super::stages::stage_table(f.rows),
         metrics,
         control_timing,
+        camera_dropped_frames: f.camera_frames.map_or(0, |c| c.0),
+        camera_bad_frames: f.camera_frames.map_or(0, |c| c.1),
     };
     write_json(&out.join("summary.json"), &record)?;
     let run = PlotRun {

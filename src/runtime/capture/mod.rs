@@ -192,8 +192,8 @@ impl CaptureTask {
     pub fn fault_log(&self) -> FaultLog {
         let mut log = self.faults.fault_log();
         if let Some(d) = self.cam.driver_frames() {
-            log.detect("driver_dropped_frames", d.dropped);
-            log.detect("driver_bad_frames", d.refused);
+            log.detect(super::fault_log::DRIVER_DROPPED, d.dropped);
+            log.detect(super::fault_log::DRIVER_BAD, d.refused);
         }
         log
     }
