@@ -152,7 +152,12 @@ impl ViewSource for V4l2Views {
         let ring = self.camera.buffer_count();
         for _ in 0..=ring {
             match self.camera.capture_into(rgb, w, h, 0) {
-                Ok(_) | Err(V4l2Error::CorruptBuffer { .. } | V4l2Error::ShortBuffer { .. }) => {}
+                Ok(_)
+                | Err(
+                    V4l2Error::CorruptBuffer { .. }
+                    | V4l2Error::ShortBuffer { .. }
+                    | V4l2Error::BadMjpeg { .. },
+                ) => {}
                 Err(V4l2Error::Timeout { .. }) => break,
                 Err(e) => return Err(e.into()),
             }
@@ -161,7 +166,11 @@ impl ViewSource for V4l2Views {
         for _ in 0..ring {
             match self.camera.capture_into(rgb, w, h, GRAB_TIMEOUT_MS) {
                 Ok(_) => return Ok(()),
-                Err(e @ (V4l2Error::CorruptBuffer { .. } | V4l2Error::ShortBuffer { .. })) => {
+                Err(
+                    e @ (V4l2Error::CorruptBuffer { .. }
+                    | V4l2Error::ShortBuffer { .. }
+                    | V4l2Error::BadMjpeg { .. }),
+                ) => {
                     last = Some(e);
                 }
                 Err(e) => return Err(e.into()),

@@ -20,6 +20,10 @@ pub struct V4l2Settings {
     pub white_balance_k: Option<i64>,
     /// Focus position in the driver's units (V4L2_CID_FOCUS_ABSOLUTE); autofocus off.
     pub focus: Option<i64>,
+    /// Stream MJPEG when the camera offers it (USB cameras send their full resolution at frame
+    /// rate only so); otherwise YUYV, else RGB24, else MJPEG.
+    #[serde(default)]
+    pub prefer_mjpeg: bool,
 }
 
 /// Bounds no camera's driver goes beyond (each driver's own range is checked when the camera

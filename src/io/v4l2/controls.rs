@@ -69,6 +69,7 @@ mod tests {
             gain: Some(4),
             white_balance_k: Some(4600),
             focus: None,
+            prefer_mjpeg: false,
         });
         let ids: Vec<(u32, i64)> = p.iter().map(|c| (c.id, c.value)).collect();
         assert_eq!(

@@ -16,6 +16,7 @@ use v4l::video::Capture;
 use v4l::{Device, Format, FourCC};
 
 use super::controls::PlannedControl;
+use super::{MjpegDecoder, MjpegError};
 use crate::config::V4l2Settings;
 
 use super::convert::{check_dst, convert, nonzero, Packing, SrcLayout, MAX_SIDE};
@@ -44,9 +45,42 @@ pub struct CapturedFrame {
 pub struct CameraFormat {
     pub width: u32,
     pub height: u32,
-    /// YUYV or RGB3.
+    /// YUYV, RGB3 or MJPG.
     pub fourcc: FourCc,
     pub bytes_per_line: u32,
+}
+
+/// How a frame's bytes become the image: raw pixels (YUYV, RGB24) converted, or MJPEG decoded
+/// (its decoder made at the first frame for the image's size, again if that changes).
+enum Pixels {
+    Raw(SrcLayout),
+    Mjpeg(Option<MjpegDecoder>),
+}
+
+impl Pixels {
+    /// The fewest bytes a frame can have.
+    fn min_len(&self) -> usize {
+        match self {
+            Self::Raw(layout) => layout.min_len(),
+            Self::Mjpeg(_) => 1,
+        }
+    }
+}
+
+/// Decodes one MJPEG frame of a `src` stream into `dst` (`dst_size`), making the decoder if
+/// there is none for these sizes yet.
+fn decode_mjpeg(
+    decoder: &mut Option<MjpegDecoder>,
+    src: (u32, u32),
+    jpeg: &[u8],
+    dst: &mut [u8],
+    dst_size: (u32, u32),
+) -> Result<(), MjpegError> {
+    let d = match decoder {
+        Some(d) if d.sizes() == (src, dst_size) => d,
+        _ => decoder.insert(MjpegDecoder::new(src, dst_size, false)?),
+    };
+    d.decode_into(jpeg, dst)
 }
 
 /// A V4L2 capture device streaming through memory-mapped buffers.
@@ -57,7 +91,7 @@ pub struct CameraFormat {
 pub struct V4l2Camera {
     device: PathBuf,
     format: CameraFormat,
-    layout: SrcLayout,
+    pixels: Pixels,
     /// Buffers in rotation.
     buffers: u32,
     /// The device's descriptor (owned by `stream`), for `poll`.
@@ -148,7 +182,7 @@ impl fmt::Debug for V4l2Camera {
 }
 
 impl V4l2Camera {
-    /// Opens `path`, checks it is a streaming video capture device, picks YUYV (else RGB24)
+    /// Opens `path`, checks it is a streaming video capture device, picks YUYV (else RGB24, else MJPEG)
     /// among the formats it lists and asks for it at `want_w x want_h`, progressive (the driver
     /// may answer with another size, accepted), maps `buffers` driver buffers (2..=32; one of
     /// them is always with the caller, so the driver fills into `buffers - 1`), queues them and
@@ -193,7 +227,7 @@ impl V4l2Camera {
                 caps: caps.capabilities.bits(),
             });
         }
-        let (layout, format) = negotiate(&dev, path, want_w, want_h)?;
+        let (pixels, format) = negotiate(&dev, path, (want_w, want_h), settings.prefer_mjpeg)?;
         let controls_set = set_controls(&dev, path, &super::controls::plan(settings))?;
         let mut stream = Stream::with_buffers(&dev, Type::VideoCapture, buffers)
             .map_err(io_err("VIDIOC_REQBUFS/VIDIOC_QUERYBUF/mmap"))?;
@@ -203,7 +237,7 @@ impl V4l2Camera {
         Ok(Self {
             device: path.to_path_buf(),
             format,
-            layout,
+            pixels,
             buffers,
             fd,
             stopped: false,
@@ -276,8 +310,20 @@ impl V4l2Camera {
             }
         };
         let t_dequeue_ns = monotonic_ns();
-        let src = frame_bytes(&self.device, buf, meta, self.layout)?;
-        convert(src, self.layout, dst_rgb, dst_w, dst_h)?;
+        let src = frame_bytes(&self.device, buf, meta, self.pixels.min_len())?;
+        match &mut self.pixels {
+            Pixels::Raw(layout) => convert(src, *layout, dst_rgb, dst_w, dst_h)?,
+            Pixels::Mjpeg(decoder) => {
+                let size = (self.format.width, self.format.height);
+                decode_mjpeg(decoder, size, src, dst_rgb, (dst_w, dst_h)).map_err(|source| {
+                    V4l2Error::BadMjpeg {
+                        device: self.device.clone(),
+                        sequence: meta.sequence,
+                        source: Box::new(source),
+                    }
+                })?;
+            }
+        }
         let driver_ns = buffer_time_ns(meta);
         Ok(CapturedFrame {
             sequence: meta.sequence,
@@ -325,11 +371,13 @@ fn set_cloexec(fd: RawFd) -> io::Result<()> {
     Ok(())
 }
 
-/// YUYV if listed, else RGB24 if listed.
-fn choose_fourcc(offered: &[FourCc]) -> Option<FourCc> {
-    [FourCc::YUYV, FourCc::RGB3]
-        .into_iter()
-        .find(|code| offered.contains(code))
+/// YUYV if listed, else RGB24, else MJPEG; MJPEG first when `prefer_mjpeg`.
+fn choose_fourcc(offered: &[FourCc], prefer_mjpeg: bool) -> Option<FourCc> {
+    let order = match prefer_mjpeg {
+        true => [FourCc::MJPG, FourCc::YUYV, FourCc::RGB3],
+        false => [FourCc::YUYV, FourCc::RGB3, FourCc::MJPG],
+    };
+    order.into_iter().find(|code| offered.contains(code))
 }
 
 /// Picks the pixel format, sets it (VIDIOC_S_FMT, read back with VIDIOC_G_FMT) and checks the
@@ -337,9 +385,9 @@ fn choose_fourcc(offered: &[FourCc]) -> Option<FourCc> {
 fn negotiate(
     dev: &Device,
     path: &Path,
-    want_w: u32,
-    want_h: u32,
-) -> Result<(SrcLayout, CameraFormat), V4l2Error> {
+    (want_w, want_h): (u32, u32),
+    prefer_mjpeg: bool,
+) -> Result<(Pixels, CameraFormat), V4l2Error> {
     let io_err = |op| {
         move |source| V4l2Error::Io {
             device: path.to_path_buf(),
@@ -353,7 +401,7 @@ fn negotiate(
         .iter()
         .map(|desc| FourCc(u32::from(desc.fourcc)))
         .collect();
-    let Some(wanted) = choose_fourcc(&offered) else {
+    let Some(wanted) = choose_fourcc(&offered, prefer_mjpeg) else {
         return Err(V4l2Error::NoFormat {
             device: path.to_path_buf(),
             offered: FourCcList(offered),
@@ -364,7 +412,31 @@ fn negotiate(
     let got = dev
         .set_format(&request)
         .map_err(io_err("VIDIOC_S_FMT/VIDIOC_G_FMT"))?;
-    layout_of(path, &got, wanted)
+    if wanted == FourCc::MJPG && FourCc(u32::from(got.fourcc)) == FourCc::MJPG {
+        return Ok((Pixels::Mjpeg(None), mjpeg_format(path, &got)?));
+    }
+    let (layout, format) = layout_of(path, &got, wanted)?;
+    Ok((Pixels::Raw(layout), format))
+}
+
+/// Checks a negotiated MJPEG format: sides in 1..=32768.
+fn mjpeg_format(path: &Path, fmt: &Format) -> Result<CameraFormat, V4l2Error> {
+    for (field, value) in [("width", fmt.width), ("height", fmt.height)] {
+        if !(1..=MAX_SIDE).contains(&value) {
+            return Err(V4l2Error::Driver {
+                device: path.to_path_buf(),
+                field,
+                value: value.into(),
+                requirement: "must be in 1..=32768",
+            });
+        }
+    }
+    Ok(CameraFormat {
+        width: fmt.width,
+        height: fmt.height,
+        fourcc: FourCc::MJPG,
+        bytes_per_line: 0,
+    })
 }
 
 /// Checks the negotiated format: YUYV or RGB24, sides in 1..=32768 (even width for YUYV), whole
@@ -525,12 +597,12 @@ fn wait_readable(fd: RawFd, path: &Path, timeout_ms: i32) -> Result<(), V4l2Erro
 }
 
 /// The bytes of a dequeued frame (`buf` is the whole mapped buffer), if the driver did not flag
-/// it as corrupt and it holds a whole frame of `layout`.
+/// it as corrupt and it holds at least `expected` bytes (a whole raw frame; MJPEG: any).
 fn frame_bytes<'a>(
     path: &Path,
     buf: &'a [u8],
     meta: &Metadata,
-    layout: SrcLayout,
+    expected: usize,
 ) -> Result<&'a [u8], V4l2Error> {
     if meta.flags.contains(Flags::ERROR) {
         return Err(V4l2Error::CorruptBuffer {
@@ -539,7 +611,6 @@ fn frame_bytes<'a>(
         });
     }
     let used = (meta.bytesused as usize).min(buf.len());
-    let expected = layout.min_len();
     if used < expected {
         return Err(V4l2Error::ShortBuffer {
             device: path.to_path_buf(),

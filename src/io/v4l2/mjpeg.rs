@@ -11,8 +11,8 @@
 //! valid codes of the right count (JPEG carries no checksum; none of the test's 33 bit flips
 //! did), which only a check on the estimate can catch.
 //!
-//! Not yet used by the V4L2 device (it negotiates YUYV or RGB24): the conversion and its
-//! figures (`hvs bench capture`) come first.
+//! The V4L2 device streams MJPEG when rt.toml's `[v4l2] prefer_mjpeg` asks for it (or the
+//! camera offers nothing else) and decodes each frame here.
 
 use super::{rgb24_to_rgb_into, V4l2Error};
 
@@ -98,6 +98,11 @@ impl MjpegDecoder {
     /// The size frames are decoded at.
     pub fn decoded_size(&self) -> (u32, u32) {
         self.scaled
+    }
+
+    /// The stream's frame size and the image's it was made for.
+    pub fn sizes(&self) -> ((u32, u32), (u32, u32)) {
+        (self.src, self.dst)
     }
 
     /// Decodes one MJPEG frame into `dst` (`dst_w x dst_h` RGB8).

@@ -24,7 +24,8 @@
 //!   pixels.
 //!
 //! What the device part adds to the crate: format negotiation (YUYV if the device lists it,
-//! else RGB24), checks of the negotiated format, a timeout of its own (`poll` on the device
+//! else RGB24, else MJPEG; MJPEG first with rt.toml's `[v4l2] prefer_mjpeg`, decoded by
+//! [`MjpegDecoder`]), checks of the negotiated format, a timeout of its own (`poll` on the device
 //! before each `CaptureStream::next`, which is called only once a frame is ready: the crate's
 //! own timeout leaves its stream requeueing a buffer twice), the timestamp policy and the
 //! checks of each frame (V4L2_BUF_FLAG_ERROR, `bytesused`).
@@ -71,6 +72,8 @@ impl FourCc {
     pub const YUYV: Self = Self::new(b"YUYV");
     /// V4L2_PIX_FMT_RGB24.
     pub const RGB3: Self = Self::new(b"RGB3");
+    /// V4L2_PIX_FMT_MJPEG.
+    pub const MJPG: Self = Self::new(b"MJPG");
 
     pub const fn new(code: &[u8; 4]) -> Self {
         Self(u32::from_le_bytes(*code))
@@ -141,7 +144,7 @@ pub enum V4l2Error {
     )]
     NotCapture { device: PathBuf, caps: u32 },
     /// The device lists neither YUYV nor RGB24.
-    #[error("{device}: offers pixel formats {offered}; YUYV or RGB3 is needed")]
+    #[error("{device}: offers pixel formats {offered}; YUYV, RGB3 or MJPG is needed")]
     NoFormat {
         device: PathBuf,
         offered: FourCcList,
@@ -204,6 +207,13 @@ pub enum V4l2Error {
          (corrupt frame, skipped)"
     )]
     CorruptBuffer { device: PathBuf, sequence: u32 },
+    #[error("{device}: MJPEG frame (sequence {sequence}) refused")]
+    BadMjpeg {
+        device: PathBuf,
+        sequence: u32,
+        #[source]
+        source: Box<MjpegError>,
+    },
     #[error(
         "{device}: {count} bad frames in a row (flagged as errors or short): the camera is failing"
     )]

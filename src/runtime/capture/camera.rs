@@ -150,8 +150,9 @@ impl Camera {
             #[cfg(feature = "v4l2")]
             Self::V4l2(cam, counts) => {
                 use crate::io::v4l2::V4l2Error;
-                // A buffer the driver flags as bad (or short) is refused and counted, and the
-                // next one taken: a bad frame never ends the capture.
+                // A buffer the driver flags as bad, a short one or an MJPEG frame that does
+                // not decode is refused and counted, and the next one taken: a bad frame never
+                // ends the capture.
                 let (w, h) = (header.width_px, header.height_px);
                 for _ in 0..cam.buffer_count() {
                     match cam.capture_into(rgb, w, h, V4L2_TIMEOUT_MS) {
@@ -162,7 +163,8 @@ impl Camera {
                         }
                         Err(
                             V4l2Error::CorruptBuffer { sequence, .. }
-                            | V4l2Error::ShortBuffer { sequence, .. },
+                            | V4l2Error::ShortBuffer { sequence, .. }
+                            | V4l2Error::BadMjpeg { sequence, .. },
                         ) => counts.refused(sequence),
                         Err(e) => return Err(e.into()),
                     }

@@ -75,19 +75,55 @@ fn v4l2_open_rejects_bad_arguments_before_opening() {
 }
 
 #[test]
-fn v4l2_format_choice_prefers_yuyv() {
-    let (mjpg, yuyv, rgb3) = (FourCc::new(b"MJPG"), FourCc::YUYV, FourCc::RGB3);
-    assert_eq!(choose_fourcc(&[mjpg, rgb3, yuyv]), Some(yuyv));
-    assert_eq!(choose_fourcc(&[mjpg, rgb3]), Some(rgb3));
-    assert_eq!(choose_fourcc(&[mjpg]), None);
-    assert_eq!(choose_fourcc(&[]), None);
+fn v4l2_format_choice_prefers_yuyv_unless_mjpeg_is_preferred() {
+    let (mjpg, yuyv, rgb3) = (FourCc::MJPG, FourCc::YUYV, FourCc::RGB3);
+    assert_eq!(choose_fourcc(&[mjpg, rgb3, yuyv], false), Some(yuyv));
+    assert_eq!(choose_fourcc(&[mjpg, rgb3], false), Some(rgb3));
+    assert_eq!(choose_fourcc(&[mjpg], false), Some(mjpg));
+    assert_eq!(choose_fourcc(&[mjpg, rgb3, yuyv], true), Some(mjpg));
+    assert_eq!(choose_fourcc(&[rgb3, yuyv], true), Some(yuyv));
+    assert_eq!(choose_fourcc(&[], true), None);
     let err = V4l2Error::NoFormat {
         device: PathBuf::from("/dev/video3"),
-        offered: FourCcList(vec![mjpg, FourCc::new(b"H264")]),
+        offered: FourCcList(vec![FourCc::new(b"H264")]),
     };
     assert_eq!(
         err.to_string(),
-        "/dev/video3: offers pixel formats MJPG, H264; YUYV or RGB3 is needed"
+        "/dev/video3: offers pixel formats H264; YUYV, RGB3 or MJPG is needed"
+    );
+}
+
+/// An MJPEG frame as the driver hands it (a recorded buffer: the encoded frame, the rest of the
+/// mapping after `bytesused`) decodes into the image; one cut short is refused, the next good
+/// one decodes again.
+#[test]
+fn v4l2_mjpeg_buffers_decode_and_a_broken_one_is_refused() {
+    let (w, h) = (640u32, 480u32);
+    let rgb: Vec<u8> = (0..w * h * 3).map(|k| ((k / 3 % w) / 3) as u8).collect();
+    let mut jpeg = Vec::new();
+    jpeg_encoder::Encoder::new(&mut jpeg, 85)
+        .encode(&rgb, w as u16, h as u16, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    let mut mapping = jpeg.clone();
+    mapping.resize(jpeg.len() + 4096, 0);
+    let dev = Path::new("/dev/video3");
+    let m = meta(jpeg.len() as u32, Flags::empty());
+    let frame = frame_bytes(dev, &mapping, &m, 1).unwrap();
+    assert_eq!(frame.len(), jpeg.len());
+    let mut decoder = None;
+    let mut dst = vec![0u8; 224 * 224 * 3];
+    decode_mjpeg(&mut decoder, (w, h), frame, &mut dst, (224, 224)).unwrap();
+    // The gradient's middle column of the crop, a third of its way across the full width.
+    let middle = dst[(112 * 224 + 112) * 3];
+    assert!((100..=113).contains(&middle), "{middle}");
+    assert!(decoder.is_some(), "made once, kept");
+    let cut = &jpeg[..jpeg.len() / 2];
+    assert!(decode_mjpeg(&mut decoder, (w, h), cut, &mut dst, (224, 224)).is_err());
+    decode_mjpeg(&mut decoder, (w, h), frame, &mut dst, (224, 224)).unwrap();
+    let err = frame_bytes(dev, &mapping, &meta(0, Flags::empty()), 1).unwrap_err();
+    assert!(
+        matches!(err, V4l2Error::ShortBuffer { got: 0, .. }),
+        "{err:?}"
     );
 }
 
@@ -154,15 +190,15 @@ fn v4l2_bad_frames_are_errors_not_panics() {
     };
     let buf = [7u8; 20];
     assert_eq!(
-        frame_bytes(dev, &buf, &meta(16, Flags::empty()), layout)
+        frame_bytes(dev, &buf, &meta(16, Flags::empty()), layout.min_len())
             .unwrap()
             .len(),
         16
     );
     // bytesused beyond the mapping is clamped to it.
-    let frame = frame_bytes(dev, &buf, &meta(4096, Flags::empty()), layout).unwrap();
+    let frame = frame_bytes(dev, &buf, &meta(4096, Flags::empty()), layout.min_len()).unwrap();
     assert_eq!(frame.len(), 20);
-    let err = frame_bytes(dev, &buf, &meta(15, Flags::empty()), layout).unwrap_err();
+    let err = frame_bytes(dev, &buf, &meta(15, Flags::empty()), layout.min_len()).unwrap_err();
     assert!(
         matches!(
             err,
@@ -175,12 +211,13 @@ fn v4l2_bad_frames_are_errors_not_panics() {
         ),
         "{err:?}"
     );
-    let err = frame_bytes(dev, &buf[..10], &meta(16, Flags::empty()), layout).unwrap_err();
+    let err =
+        frame_bytes(dev, &buf[..10], &meta(16, Flags::empty()), layout.min_len()).unwrap_err();
     assert!(
         matches!(err, V4l2Error::ShortBuffer { got: 10, .. }),
         "{err:?}"
     );
-    let err = frame_bytes(dev, &buf, &meta(16, Flags::ERROR), layout).unwrap_err();
+    let err = frame_bytes(dev, &buf, &meta(16, Flags::ERROR), layout.min_len()).unwrap_err();
     assert!(
         matches!(err, V4l2Error::CorruptBuffer { sequence: 17, .. }),
         "{err:?}"
