@@ -354,6 +354,9 @@ pub fn finish(
         camera_frames: super::fault_log::camera_frames(
             &out.join(super::supervisor::fault_log_name("capture")),
         ),
+        camera: std::fs::read_to_string(out.join(super::capture::CAMERA_RECORD))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok()),
     };
     Ok(write_run(&files, out)?)
 }

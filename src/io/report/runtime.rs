@@ -101,6 +101,9 @@ pub struct RunRecord {
     pub camera_dropped_frames: u64,
     #[serde(default)]
     pub camera_bad_frames: u64,
+    /// A V4L2 camera's format and the controls set at start, read back (`camera.json`).
+    #[serde(default)]
+    pub camera: Option<crate::io::v4l2::controls::CameraRecord>,
 }
 
 /// Everything a run's files are made of.
@@ -127,6 +130,8 @@ pub struct RunFiles<'a> {
     pub control_timing_path: &'a Path,
     /// A V4L2 camera's frames its driver dropped and flagged as bad (capture's fault log).
     pub camera_frames: Option<(u64, u64)>,
+    /// A V4L2 camera's format and controls (capture's `camera.json`).
+    pub camera: Option<crate::io::v4l2::controls::CameraRecord>,
 }
 
 /// The run's telemetry as CSV: the runtime's columns of the one telemetry table.
@@ -212,6 +217,7 @@ pub fn write_run(f: &RunFiles<'_>, out: &Path) -> Result<RunRecord, ReportError>
         control_timing,
         camera_dropped_frames: f.camera_frames.map_or(0, |c| c.0),
         camera_bad_frames: f.camera_frames.map_or(0, |c| c.1),
+        camera: f.camera.clone(),
     };
     write_json(&out.join("summary.json"), &record)?;
     let run = PlotRun {

@@ -16,6 +16,27 @@ pub const CID_FOCUS_AUTO: u32 = CID_CAMERA_CLASS_BASE + 12;
 /// V4L2_CID_EXPOSURE_AUTO's menu: V4L2_EXPOSURE_MANUAL.
 pub const EXPOSURE_MANUAL: i64 = 1;
 
+/// What a V4L2 camera streamed and had set (`camera.json` of `hvs run`, `camera` in its
+/// summary.json): written by capture when it opens the camera.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct CameraRecord {
+    pub device: String,
+    /// The pixel format and size the driver settled on (e.g. `MJPG`, 2048 x 1536).
+    pub fourcc: String,
+    pub width_px: u32,
+    pub height_px: u32,
+    pub controls: Vec<ControlRecord>,
+}
+
+/// A control set at open: rt.toml's field, the id, the value asked for, the one read back.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ControlRecord {
+    pub field: String,
+    pub id: u32,
+    pub asked: i64,
+    pub read_back: Option<i64>,
+}
+
 /// One control to set: its id, the rt.toml field it comes from, the value.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct PlannedControl {
@@ -82,5 +103,24 @@ mod tests {
                 (0x0098_091a, 4600)
             ]
         );
+    }
+
+    #[test]
+    fn a_camera_record_reads_back_as_written() {
+        let record = CameraRecord {
+            device: "/dev/video0".into(),
+            fourcc: "MJPG".into(),
+            width_px: 2048,
+            height_px: 1536,
+            controls: vec![ControlRecord {
+                field: "gain".into(),
+                id: CID_GAIN,
+                asked: 4,
+                read_back: Some(4),
+            }],
+        };
+        let text = serde_json::to_string(&record).unwrap();
+        assert_eq!(serde_json::from_str::<CameraRecord>(&text).unwrap(), record);
+        assert!(text.contains("\"read_back\":4"), "{text}");
     }
 }

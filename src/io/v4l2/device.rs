@@ -251,6 +251,27 @@ impl V4l2Camera {
         &self.controls_set
     }
 
+    /// What the camera streams and had set, as a run records it.
+    pub fn record(&self) -> super::controls::CameraRecord {
+        let code: String = (self.format.fourcc.0.to_le_bytes().iter())
+            .map(|b| char::from(*b))
+            .collect();
+        super::controls::CameraRecord {
+            device: self.device.display().to_string(),
+            fourcc: code,
+            width_px: self.format.width,
+            height_px: self.format.height,
+            controls: (self.controls_set.iter())
+                .map(|c| super::controls::ControlRecord {
+                    field: c.field.to_string(),
+                    id: c.id,
+                    asked: c.asked,
+                    read_back: c.read_back,
+                })
+                .collect(),
+        }
+    }
+
     /// The device path.
     pub fn device(&self) -> &Path {
         &self.device

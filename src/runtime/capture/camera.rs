@@ -114,6 +114,15 @@ impl Camera {
     /// Fills `rgb` (width x height x 3) and the header's pose and time (the renderer's and the
     /// replay's from `clock`, a camera's from its driver); `Ok(false)` when the source has no
     /// more frames.
+    /// What a V4L2 camera streams and had set (None for the other sources).
+    pub(super) fn record(&self) -> Option<crate::io::v4l2::controls::CameraRecord> {
+        match self {
+            #[cfg(feature = "v4l2")]
+            Self::V4l2(cam, _) => Some(cam.record()),
+            _ => None,
+        }
+    }
+
     /// What a V4L2 camera's driver dropped or flagged (None for the other sources).
     pub(super) fn driver_frames(&self) -> Option<DriverFrames> {
         match self {

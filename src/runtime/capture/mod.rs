@@ -246,6 +246,10 @@ pub fn capture(
 ) -> Result<CaptureReport, RuntimeError> {
     let mut log_file = FaultLogFile::at(fault_log);
     let mut task = CaptureTask::open(rt_cfg, source, record, &Monotonic)?;
+    // A V4L2 camera's format and controls, beside the fault log in the run's folder.
+    if let (Some(camera), Some(log)) = (task.cam.record(), fault_log) {
+        crate::io::report::write_json(&log.with_file_name(CAMERA_RECORD), &camera)?;
+    }
     let status = rt::setup(&rt_cfg.rt.capture);
     super::log_rt_status("capture", &status);
     let (ports, cleaned) = rt_cfg.join()?;
@@ -307,6 +311,9 @@ pub fn capture(
     }
     Ok(report)
 }
+
+/// A V4L2 camera's record in the run's folder, beside capture's fault log.
+pub const CAMERA_RECORD: &str = "camera.json";
 
 /// What `hvs capture` did: frames published, faults injected.
 #[derive(Debug, Clone)]
