@@ -91,6 +91,8 @@ pub struct FaultLogFile {
     path: PathBuf,
     /// The count the file was last written at.
     written: Option<u64>,
+    /// The last write failed (reported once).
+    failing: bool,
 }
 
 impl FaultLogFile {
@@ -98,6 +100,7 @@ impl FaultLogFile {
         Self {
             path: path.to_path_buf(),
             written: None,
+            failing: false,
         }
     }
 
@@ -134,16 +137,37 @@ impl FaultLogFile {
     }
 }
 
-/// Updates `file` (if any) from a task's count and log: the call of a process's loop.
-pub fn write_through(
-    file: &mut Option<FaultLogFile>,
-    count: u64,
-    log: impl FnOnce() -> FaultLog,
-) -> Result<(), crate::io::report::ReportError> {
-    match file {
-        Some(f) => f.update(count, log),
-        None => Ok(()),
+/// Updates `file` (if any) from a task's count and log: the call of a process's loop. A log
+/// that cannot be written (a full disk) does not stop the process it describes: the failure is
+/// logged once (again after a write succeeds), the write tried again at the next change, and
+/// the final write at the process's end still reports an error.
+pub fn write_through(file: &mut Option<FaultLogFile>, count: u64, log: impl FnOnce() -> FaultLog) {
+    let Some(f) = file else {
+        return;
+    };
+    match f.update(count, log) {
+        Ok(()) => f.failing = false,
+        Err(e) if !f.failing => {
+            f.failing = true;
+            tracing::warn!(
+                "{:#}: the fault log is not current until a write succeeds",
+                error_chain(&e)
+            );
+        }
+        Err(_) => {}
     }
+}
+
+/// `e` with its causes, as one line.
+fn error_chain(e: &dyn std::error::Error) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        text.push_str(": ");
+        text.push_str(&c.to_string());
+        cause = c.source();
+    }
+    text
 }
 
 /// The frame faults of rt.toml that `hvs capture` (`in_capture`) or an estimator injects, with
@@ -207,5 +231,27 @@ mod tests {
         log.detect(DRIVER_BAD, 1);
         FaultLogFile::new(&path).write(&log).unwrap();
         assert_eq!(camera_frames(&path), Some((4, 1)));
+    }
+
+    #[test]
+    fn a_log_that_cannot_be_written_does_not_stop_the_process_and_catches_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let folder = dir.path().join("not-yet");
+        let path = folder.join("faults-capture.json");
+        let mut file = Some(FaultLogFile::new(&path));
+        let mut log = FaultLog::new("capture");
+        log.injected.insert("drop".into(), 1);
+        write_through(&mut file, 1, || log.clone());
+        assert!(
+            file.as_ref().unwrap().failing,
+            "the write failed, and was reported"
+        );
+        std::fs::create_dir(&folder).unwrap();
+        log.injected.insert("drop".into(), 2);
+        write_through(&mut file, 2, || log.clone());
+        assert!(!file.as_ref().unwrap().failing);
+        let back: FaultLog =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(back.injected["drop"], 2, "current again at the next change");
     }
 }

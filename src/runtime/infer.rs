@@ -218,7 +218,7 @@ pub fn infer(
     let wakeup = ports.listener(topic::FRAMES)?;
     runner::on_samples(&frames, &wakeup, WAKEUP_TIMEOUT, max_estimates, |sample| {
         let estimate = task.process(&Monotonic, sample.payload());
-        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
+        write_through(&mut log_file, task.fault_count(), || task.fault_log());
         let Some(e) = estimate else {
             return Ok(false);
         };

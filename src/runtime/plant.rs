@@ -192,7 +192,7 @@ pub fn plant(
             input.release();
         }
         publ.send(step.state)?;
-        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
+        write_through(&mut log_file, task.fault_count(), || task.fault_log());
         Ok::<_, RuntimeError>(Flow::Continue)
     })?;
     let report = task.report(rt_cfg.rt.command_max_age_ms);

@@ -312,7 +312,7 @@ pub fn plant_serial(
             if let Some(state) = step.state {
                 publ.send(state)?;
             }
-            write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
+            write_through(&mut log_file, task.fault_count(), || task.fault_log());
             Ok(LineWait {
                 counted,
                 next_due_ns: step.next_due_ns,

@@ -296,7 +296,7 @@ pub fn capture(
             header = sent;
             notifier.notify()?;
         }
-        write_through(&mut log_file, task.fault_count(), || task.fault_log())?;
+        write_through(&mut log_file, task.fault_count(), || task.fault_log());
         Ok(Flow::Continue)
     };
     if self_paced {
