@@ -197,17 +197,42 @@ fn soak_run(
     }
 }
 
-/// The machine and the soak process after run `k`.
+/// The machine and the soak process after run `k`: the least of [`AFTER_RUN_READS`] readings a
+/// few milliseconds apart, so that a moment's file (the sampler's own `/proc` listing) does not
+/// count and a level that stays does.
 fn after_run(k: usize, t0: Instant) -> Result<AfterRun> {
     let (nodes, shm, prefix) = hvs::runtime::ports::resource_locations();
-    Ok(AfterRun {
-        t_s: t0.elapsed().as_secs_f64(),
-        run: k,
-        shm_segments: procfs::count_entries(&shm, &prefix),
-        node_folders: procfs::count_folders(&nodes),
-        soak: procfs::usage(std::process::id() as i32).context("reading /proc/self")?,
-    })
+    let mut least: Option<AfterRun> = None;
+    for _ in 0..AFTER_RUN_READS {
+        let u = procfs::usage(std::process::id() as i32).context("reading /proc/self")?;
+        let a = AfterRun {
+            t_s: t0.elapsed().as_secs_f64(),
+            run: k,
+            shm_segments: procfs::count_entries(&shm, &prefix),
+            node_folders: procfs::count_folders(&nodes),
+            soak: u,
+        };
+        least = Some(match least {
+            None => a,
+            Some(l) => AfterRun {
+                shm_segments: l.shm_segments.min(a.shm_segments),
+                node_folders: l.node_folders.min(a.node_folders),
+                soak: procfs::Usage {
+                    rss_kib: l.soak.rss_kib.min(a.soak.rss_kib),
+                    fds: l.soak.fds.min(a.soak.fds),
+                    threads: l.soak.threads.min(a.soak.threads),
+                },
+                ..a
+            },
+        });
+        std::thread::sleep(AFTER_RUN_GAP);
+    }
+    least.context("no reading")
 }
+
+/// Readings of the machine after a run, and the time between them.
+const AFTER_RUN_READS: usize = 3;
+const AFTER_RUN_GAP: Duration = Duration::from_millis(20);
 
 /// The thread that measures the soak process and every `hvs` child of it each period, each
 /// sample appended to `samples.csv` as taken: the soak keeps nothing of them in memory, so its

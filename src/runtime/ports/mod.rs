@@ -116,8 +116,7 @@ fn catch_stop_signals() {
 }
 
 /// Removes the resources of nodes whose processes died; how many. A dead node whose clean-up
-/// iceoryx2 cannot finish is removed by [`remove_orphaned_node`] when only its port tags are
-/// left of it.
+/// iceoryx2 cannot finish is removed by [`remove_orphaned_node`] when only tags are left of it.
 pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
     use iceoryx2::node::{NodeCleanupFailure as Failure, NodeView};
     let mut cleaned = 0;
@@ -143,7 +142,7 @@ pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
         match remove_orphaned_node(&node_dir, &prefix, id) {
             Ok(true) => {
                 tracing::warn!(
-                    "iceoryx2 could not remove dead node {id} ({failure}): only port tags were left of it, removed (eclipse-iceoryx/iceoryx2#1967)"
+                    "iceoryx2 could not remove dead node {id} ({failure}): only tags were left of it, removed (eclipse-iceoryx/iceoryx2#1967)"
                 );
                 cleaned += 1;
             }
@@ -154,12 +153,12 @@ pub fn cleanup_dead_nodes() -> Result<usize, IpcError> {
     Ok(cleaned)
 }
 
-/// The folder of dead node `id` when iceoryx2's clean-up stopped short of it: its details and
-/// service tags gone (the node was taken out of every service), one or more port tags left,
-/// which the clean-up fails on at every attempt, so the folder stays for good. Seen after
-/// processes killed with SIGKILL while they were starting (estimators in a fault plan's crash
-/// loop). Removes the port tags, the folder and the node's monitor files, and returns true;
-/// leaves anything else alone (false).
+/// The folder of dead node `id` when iceoryx2's clean-up stopped short of it: its details gone,
+/// one or more port or service tags left (empty ones: the process was killed while writing
+/// them), which the clean-up fails on at every attempt, so the folder stays for good. Seen
+/// after processes killed with SIGKILL while they were starting (estimators in a fault plan's
+/// crash loop). Removes the tags, the folder and the node's monitor files, and returns true;
+/// leaves a folder that still has its details alone (false).
 pub fn remove_orphaned_node(
     node_dir: &std::path::Path,
     prefix: &str,
@@ -172,12 +171,12 @@ pub fn remove_orphaned_node(
     let files: Vec<std::path::PathBuf> = entries
         .map(|e| e.map(|e| e.path()))
         .collect::<std::io::Result<_>>()?;
-    let only_port_tags = files.iter().all(|f| {
-        f.file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with(prefix) && n.ends_with(".port_tag"))
+    let only_tags = files.iter().all(|f| {
+        f.file_name().and_then(|n| n.to_str()).is_some_and(|n| {
+            n.starts_with(prefix) && (n.ends_with(".port_tag") || n.ends_with(".service_tag"))
+        })
     });
-    if !only_port_tags {
+    if !only_tags {
         return Ok(false);
     }
     for f in &files {
@@ -315,6 +314,14 @@ mod tests {
         };
         make(7, &["iox2_79228572588420844449746183851.port_tag"]);
         make(8, &["iox2_1.port_tag", "iox2_node.details"]);
+        make(
+            6,
+            &["iox2_5165ddb52547297e8cd80c0df0895ae9e84fa0ed.service_tag"],
+        );
+        assert!(
+            remove_orphaned_node(nodes, "iox2_", 6).unwrap(),
+            "a service tag alone"
+        );
         assert!(remove_orphaned_node(nodes, "iox2_", 7).unwrap());
         let left: Vec<String> = std::fs::read_dir(nodes)
             .unwrap()
