@@ -151,23 +151,11 @@ pub fn write_through(file: &mut Option<FaultLogFile>, count: u64, log: impl FnOn
             f.failing = true;
             tracing::warn!(
                 "{:#}: the fault log is not current until a write succeeds",
-                error_chain(&e)
+                super::error_chain(&e)
             );
         }
         Err(_) => {}
     }
-}
-
-/// `e` with its causes, as one line.
-fn error_chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut cause = e.source();
-    while let Some(c) = cause {
-        text.push_str(": ");
-        text.push_str(&c.to_string());
-        cause = c.source();
-    }
-    text
 }
 
 /// The frame faults of rt.toml that `hvs capture` (`in_capture`) or an estimator injects, with
